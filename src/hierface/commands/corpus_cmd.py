@@ -1,0 +1,97 @@
+"""``hierface corpus build | info | show``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+log = logging.getLogger("hierface")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("corpus", help="build and inspect a corpus (video clips -> frames, landmarks, audio, observations)",
+                       description="Build and inspect a corpus: a recorded speaker's frames, 68 landmarks per frame, "
+                                   "mono audio and observations (sentences).")
+    csub = p.add_subparsers(dest="corpus_command", metavar="ACTION", required=True)
+
+    b = csub.add_parser("build", help="landmark video clips into a corpus directory",
+                        description="Decode every frame, landmark it, extract the mono audio and write a corpus "
+                                    "directory. One observation per clip, named by file stem. Resumable: run the "
+                                    "same command again after an interruption; a finished corpus is not rebuilt.")
+    b.add_argument("videos", nargs="+", metavar="VIDEO", help="input video clips (any format FFmpeg reads)")
+    b.add_argument("--out", required=True, metavar="DIR", help="corpus directory to create")
+    b.add_argument("--align-dir", metavar="DIR", help="folder with GRID-style STEM.align word alignments")
+    b.add_argument("--landmarker", choices=["dlib", "dsm"], default="dlib",
+                   help="dlib: pretrained 68-point detector, tracked (default); dsm: the thesis's downhill-simplex "
+                        "tracker (refines dlib's output, or tracks alone from --seed-landmarks)")
+    b.add_argument("--seed-landmarks", metavar="FILE", help="labelled frames for --landmarker dsm: a landmark CSV "
+                   "(frame,x0,y0,...,x67,y67) or a folder of FRAME.pts files")
+    b.add_argument("--jobs", type=int, default=2, metavar="N", help="worker processes (default 2)")
+    b.add_argument("--store-frames", action="store_true", help="also store all decoded frames (large)")
+    b.add_argument("--redetect-every", type=int, default=25, metavar="N",
+                   help="run the face detector at least every N frames (default 25)")
+    b.add_argument("--upsample", type=int, default=0, metavar="N", help="face detector upsampling for small faces")
+    b.set_defaults(func=_build)
+
+    i = csub.add_parser("info", help="summarise a corpus", description="Summarise a corpus directory.")
+    i.add_argument("corpus", metavar="DIR")
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.set_defaults(func=_info)
+
+    s = csub.add_parser("show", help="draw a frame with its numbered landmarks",
+                        description="Write one corpus frame, upscaled, with its 68 landmarks numbered, to a PNG.")
+    s.add_argument("corpus", metavar="DIR")
+    s.add_argument("--frame", type=int, required=True, metavar="N", help="global frame index")
+    s.add_argument("--out", required=True, metavar="PNG")
+    s.add_argument("--scale", type=int, default=3, help="upscaling factor (default 3)")
+    s.set_defaults(func=_show)
+
+
+def _build(args: argparse.Namespace) -> int:
+    from hierface.corpus.build import build_corpus
+
+    report = build_corpus(
+        args.videos, args.out, align_dir=args.align_dir, landmarker=args.landmarker, jobs=args.jobs,
+        seed_landmarks=args.seed_landmarks, store_frames=args.store_frames,
+        redetect_every=args.redetect_every, upsample=args.upsample, progress=not args.quiet,
+    )
+    info = report.corpus.info()
+    if report.did_work:
+        print(f"built {args.out}: {info['n_observations']} observations, {info['n_frames']} frames "
+              f"({info['duration_s']:.1f} s) in {report.seconds:.1f} s; "
+              f"{info['n_frames_without_face']} frame(s) without a face")
+    else:
+        print(f"{args.out} is up to date ({info['n_frames']} frames); nothing to do")
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    from hierface.corpus.store import Corpus
+
+    info = Corpus(args.corpus).info()
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"corpus        {info['path']}")
+    print(f"observations  {info['n_observations']} ({info['n_observations_with_transcript']} with transcript)")
+    print(f"frames        {info['n_frames']} at {info['fps']:g} fps ({info['duration_s']:.1f} s), "
+          f"{info['frame_size'][0]}x{info['frame_size'][1]}")
+    print(f"audio         {info['audio_sample_rate']} Hz mono, {info['n_audio_samples']} samples")
+    print(f"landmarks     {info['landmark_scheme']} by {info['landmarker'].get('landmarker')}, "
+          f"mean confidence {info['mean_confidence']:.2f}")
+    print(f"no face       {info['n_frames_without_face']} frame(s); several faces: {info['n_frames_multiple_faces']}")
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    from hierface.corpus.show import show_frame
+    from hierface.corpus.store import Corpus
+    from hierface.errors import CorpusError
+
+    corpus = Corpus(args.corpus)
+    if not 0 <= args.frame < corpus.n_frames:
+        raise CorpusError(f"--frame {args.frame} is outside the corpus (0 .. {corpus.n_frames - 1})")
+    show_frame(corpus, args.frame, args.out, scale=args.scale)
+    print(f"wrote {args.out}")
+    return 0

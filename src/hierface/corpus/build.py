@@ -1,0 +1,431 @@
+"""Building a corpus directory from video clips (the *Acquire* stage).
+
+The build is resumable and idempotent:
+
+1. Inputs are checked first (every video opens and has audio, frame rates and
+   sizes agree, every ``.align`` file parses and fits its clip), so bad input
+   fails before any long work starts.
+2. Landmarking runs in *units* (a clip, or a segment of at most
+   ``unit_frames`` frames of a long video), in parallel over ``jobs``
+   processes. Each finished unit is saved at once under ``OUT/work/``; an
+   interrupted build started again skips finished units.
+3. When every unit is done, the arrays, observations and audio are written
+   and ``manifest.json`` last: its presence means the corpus is complete. A
+   re-run with the same inputs then does no work at all.
+
+An output folder that holds a *different* corpus (other sources or settings)
+is refused rather than overwritten.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from hierface import __version__
+from hierface.corpus.alignment import AlignedWord, check_fits, parse_align, transcript
+from hierface.corpus.store import FORMAT_NAME, FORMAT_VERSION, Corpus, Observation, Source
+from hierface.errors import CorpusError, HierfaceError, MediaError
+from hierface.io import media
+from hierface.io.files import read_json, read_npz, sha1_of_file, write_json, write_npz
+
+log = logging.getLogger(__name__)
+
+LANDMARKERS = ("dlib", "dsm")
+
+
+@dataclass(frozen=True)
+class BuildSettings:
+    """What determines a corpus's content (changing any of it makes a different corpus)."""
+
+    landmarker: str = "dlib"
+    redetect_every: int = 25
+    upsample: int = 0
+    seed_landmarks_sha1: str | None = None
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class _Unit:
+    source_index: int
+    path: str
+    start: int
+    stop: int | None  # None: to the end of the video
+    out_file: str
+
+
+@dataclass
+class BuildReport:
+    corpus: Corpus
+    did_work: bool
+    seconds: float
+    frames_landmarked: int
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames_landmarked / self.seconds if self.seconds > 0 else float("nan")
+
+
+# -- worker side -------------------------------------------------------------------
+_WORKER_LANDMARKER = None
+
+
+def _init_worker(redetect_every: int, upsample: int) -> None:
+    global _WORKER_LANDMARKER
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from hierface.landmarks.dlib68 import DlibLandmarker
+
+    _WORKER_LANDMARKER = DlibLandmarker(redetect_every=redetect_every, upsample=upsample)
+
+
+def _landmark_unit(unit: _Unit) -> tuple[str, int]:
+    """Landmark one unit with the worker's landmarker and save its arrays."""
+    lm = _WORKER_LANDMARKER
+    lm.reset()
+    rows = []
+    for frame in media.iter_frames(unit.path, start=unit.start, stop=unit.stop):
+        rows.append(lm(frame))
+    n = len(rows)
+    if n == 0:
+        raise MediaError(f"{unit.path}: no frames decoded from frame {unit.start}")
+    write_npz(
+        unit.out_file,
+        {
+            "landmarks": np.stack([r.points for r in rows]).astype(np.float32),
+            "confidence": np.array([r.confidence for r in rows], np.float32),
+            "no_face": np.array([not r.has_face for r in rows], bool),
+            "n_faces": np.array([r.n_faces for r in rows], np.int16),
+            "detected": np.array([r.detected for r in rows], bool),
+            "box": np.stack([r.box for r in rows]).astype(np.float32),
+            "start": np.array(unit.start),
+        },
+        compress=False,
+    )
+    return unit.out_file, n
+
+
+# -- main side ---------------------------------------------------------------------
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr, dynamic_ncols=True)
+
+
+def _check_sources(videos: Sequence[Path]) -> list[media.QuickInfo]:
+    if not videos:
+        raise CorpusError("no input videos given")
+    stems = [p.stem for p in videos]
+    dupes = sorted({s for s in stems if stems.count(s) > 1})
+    if dupes:
+        raise CorpusError(f"several input videos share a file stem ({', '.join(dupes)}); observations are named by stem")
+    infos = [media.quick_info(p) for p in videos]
+    for info in infos:
+        if info.audio_rate is None:
+            raise MediaError(f"{info.path}: has no audio stream; a corpus needs the speech that goes with the video")
+    first = infos[0]
+    for info in infos[1:]:
+        if info.fps != first.fps:
+            raise CorpusError(f"{info.path}: frame rate {info.fps} differs from {first.path}'s {first.fps}")
+        if (info.width, info.height) != (first.width, first.height):
+            raise CorpusError(f"{info.path}: frame size {info.width}x{info.height} differs from {first.path}'s")
+        if info.audio_rate != first.audio_rate:
+            raise CorpusError(f"{info.path}: audio rate {info.audio_rate} Hz differs from {first.path}'s {first.audio_rate} Hz")
+    return infos
+
+
+def _read_alignments(videos: Sequence[Path], infos: Sequence[media.QuickInfo], align_dir: Path | None):
+    alignments: list[list[AlignedWord] | None] = []
+    missing = []
+    for path, info in zip(videos, infos):
+        if align_dir is None:
+            alignments.append(None)
+            continue
+        align_path = align_dir / f"{path.stem}.align"
+        if not align_path.exists():
+            missing.append(path.stem)
+            alignments.append(None)
+            continue
+        words = parse_align(align_path)
+        if info.duration_s is not None:
+            check_fits(words, duration_s=info.duration_s, path=align_path)
+        alignments.append(words)
+    if missing:
+        log.warning("%d clip(s) have no .align file in %s (e.g. %s); their observations have no transcript",
+                    len(missing), align_dir, ", ".join(missing[:3]))
+    return alignments
+
+
+def _plan_units(videos: Sequence[Path], sha1s: Sequence[str], infos, work: Path, unit_frames: int) -> list[_Unit]:
+    units = []
+    for k, (path, sha1, info) in enumerate(zip(videos, sha1s, infos)):
+        est = int(round((info.duration_s or 0) * float(info.fps)))
+        if est <= unit_frames * 1.5:
+            bounds = [(0, None)]
+        else:
+            starts = list(range(0, est, unit_frames))
+            bounds = [(s, s + unit_frames) for s in starts[:-1]] + [(starts[-1], None)]
+        for start, stop in bounds:
+            units.append(_Unit(k, str(path), start, stop, str(work / f"lm_{sha1[:16]}_{start:07d}.npz")))
+    return units
+
+
+def build_corpus(
+    videos: Sequence[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    *,
+    align_dir: str | os.PathLike | None = None,
+    landmarker: str = "dlib",
+    jobs: int = 1,
+    seed_landmarks: str | os.PathLike | None = None,
+    store_frames: bool = False,
+    redetect_every: int = 25,
+    upsample: int = 0,
+    unit_frames: int = 1500,
+    progress: bool = True,
+    dsm_options: dict | None = None,
+) -> BuildReport:
+    """Build (or resume, or confirm) the corpus of ``videos`` in ``out_dir``.
+
+    Parameters
+    ----------
+    videos : paths of the input clips; one observation per clip, named by file stem.
+    out_dir : corpus directory to create.
+    align_dir : folder holding GRID-style ``STEM.align`` word alignments.
+    landmarker : ``"dlib"`` (pretrained detector, tracked) or ``"dsm"`` (the thesis's
+        downhill-simplex tracker: refines the detector's output, or with
+        ``seed_landmarks`` tracks on its own from a few labelled frames).
+    jobs : worker processes for landmarking.
+    seed_landmarks : landmark CSV file or folder of ``.pts`` files (``--landmarker dsm``).
+    store_frames : also store every decoded frame in ``frames.npy`` (large).
+    """
+    t_start = time.perf_counter()
+    if landmarker not in LANDMARKERS:
+        raise CorpusError(f"unknown landmarker {landmarker!r}; choose one of {', '.join(LANDMARKERS)}")
+    if seed_landmarks is not None and landmarker != "dsm":
+        raise CorpusError("--seed-landmarks is only used with --landmarker dsm")
+    jobs = max(1, int(jobs))
+    out = Path(out_dir)
+    videos = [Path(v) for v in videos]
+    align_path = Path(align_dir) if align_dir is not None else None
+    if align_path is not None and not align_path.is_dir():
+        raise CorpusError(f"{align_path}: --align-dir is not a directory")
+
+    infos = _check_sources(videos)
+    sha1s = [sha1_of_file(p) for p in videos]
+    settings = BuildSettings(
+        landmarker=landmarker, redetect_every=redetect_every, upsample=upsample,
+        seed_landmarks_sha1=_seed_sha1(seed_landmarks),
+    )
+    identity = {"sources": sha1s, "settings": settings.to_dict(), "align": align_path is not None,
+                "store_frames": store_frames}
+
+    manifest_path = out / "manifest.json"
+    if manifest_path.exists():
+        existing = read_json(manifest_path)
+        if existing.get("identity") == identity:
+            log.info("%s is up to date; nothing to do", out)
+            return BuildReport(Corpus(out), False, time.perf_counter() - t_start, 0)
+        raise CorpusError(
+            f"{out} already holds a different corpus (other videos or settings); "
+            "choose a new --out folder or delete the old one"
+        )
+    if out.exists() and any(out.iterdir()) and not (out / "work").exists():
+        raise CorpusError(f"{out} exists and is not a corpus folder; choose a new --out folder")
+    work = out / "work"
+    work.mkdir(parents=True, exist_ok=True)
+    state_path = work / "build_state.json"
+    if state_path.exists():
+        if read_json(state_path) != identity:
+            raise CorpusError(
+                f"{out} holds an unfinished build of a different corpus; use another --out folder or delete it"
+            )
+        log.info("resuming the unfinished build in %s", out)
+    else:
+        write_json(state_path, identity)
+
+    alignments = _read_alignments(videos, infos, align_path)
+
+    # -- landmarks, per unit, resumable ---------------------------------------------
+    units = _plan_units(videos, sha1s, infos, work, unit_frames)
+    todo = [u for u in units if not Path(u.out_file).exists()]
+    done_frames = 0
+    t_lm = time.perf_counter()
+    if todo:
+        est_total = sum(int(round((i.duration_s or 0) * float(i.fps))) for i in infos)
+        log.info("landmarking %d of %d unit(s) with %d job(s)", len(todo), len(units), jobs)
+        with _progress(est_total, "landmarks", progress) as bar:
+            bar.update(est_total - sum(_unit_estimate(u, infos) for u in todo))
+            for _, n in _run_units(todo, jobs, redetect_every, upsample):
+                done_frames += n
+                bar.update(n)
+    t_lm = time.perf_counter() - t_lm
+
+    # -- assemble ----------------------------------------------------------------------
+    per_source: list[list[dict]] = [[] for _ in videos]
+    for u in units:
+        arrays = read_npz(u.out_file)
+        per_source[u.source_index].append(arrays)
+    arrays: dict[str, list[np.ndarray]] = {k: [] for k in ("landmarks", "confidence", "no_face", "n_faces", "detected", "box")}
+    sources: list[Source] = []
+    observations: list[Observation] = []
+    audio_chunks: list[np.ndarray] = []
+    frame_offset = sample_offset = 0
+    audio_rate = infos[0].audio_rate
+    for k, (path, sha1, parts) in enumerate(zip(videos, sha1s, per_source)):
+        parts.sort(key=lambda a: int(a["start"]))
+        n_frames = 0
+        for a in parts:
+            if int(a["start"]) != n_frames:
+                raise CorpusError(f"{path}: landmark checkpoints do not line up; delete {work} and rebuild")
+            n_frames += len(a["landmarks"])
+            for key in arrays:
+                arrays[key].append(a[key])
+        audio, rate = media.read_audio(path)
+        if rate != audio_rate:
+            raise CorpusError(f"{path}: decoded audio rate {rate} Hz differs from {audio_rate} Hz")
+        audio_chunks.append(audio)
+        duration = n_frames / float(infos[k].fps)
+        words = alignments[k]
+        if words is not None:
+            check_fits(words, duration_s=duration, path=align_path / f"{path.stem}.align")
+        sources.append(Source(str(path.resolve()), sha1, path.stat().st_size, n_frames, frame_offset, len(audio), sample_offset))
+        observations.append(Observation(
+            name=path.stem, source=k, frame_start=frame_offset, frame_stop=frame_offset + n_frames,
+            sample_start=sample_offset, sample_stop=sample_offset + len(audio),
+            transcript=transcript(words) if words else "", words=tuple(words or ()),
+        ))
+        frame_offset += n_frames
+        sample_offset += len(audio)
+
+    lm = {k: np.concatenate(v) for k, v in arrays.items()}
+    _report_faces(lm, sources, videos)
+    if landmarker == "dsm":
+        from hierface.corpus.dsm_pass import run_dsm_pass
+
+        lm = run_dsm_pass(videos, sources, lm, seed_landmarks=seed_landmarks, work=work,
+                          progress=progress, options=dsm_options or {})
+
+    write_npz(out / "landmarks.npz", lm)
+    write_json(out / "observations.json", {"observations": [o.to_dict() for o in observations]})
+    _write_audio(out / "audio.flac", np.concatenate(audio_chunks), audio_rate)
+    if store_frames:
+        _store_frames(out / "frames.npy", videos, frame_offset, infos[0], progress)
+
+    no_face = lm["no_face"]
+    manifest = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "created_by": f"hierface {__version__}",
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "identity": identity,
+        "sources": [s.to_dict() for s in sources],
+        "fps": float(infos[0].fps),
+        "fps_fraction": [infos[0].fps.numerator, infos[0].fps.denominator],
+        "frame_size": [infos[0].width, infos[0].height],
+        "audio_sample_rate": audio_rate,
+        "audio_note": "mono (mean of the source channels), native rate, not resampled; 16-bit FLAC",
+        "n_frames": frame_offset,
+        "n_audio_samples": sample_offset,
+        "n_observations": len(observations),
+        "landmark_scheme": "ibug68",
+        "landmarker": settings.to_dict(),
+        "n_frames_without_face": int(no_face.sum()),
+        "n_frames_multiple_faces": int((lm["n_faces"] > 1).sum()),
+        "mean_confidence": float(np.nanmean(np.where(no_face, np.nan, lm["confidence"]))) if (~no_face).any() else 0.0,
+        "timing_s": {"landmarks": round(t_lm, 3), "total": round(time.perf_counter() - t_start, 3)},
+    }
+    write_json(manifest_path, manifest)
+    shutil.rmtree(work, ignore_errors=True)
+    return BuildReport(Corpus(out), True, time.perf_counter() - t_start, done_frames)
+
+
+def _unit_estimate(unit: _Unit, infos) -> int:
+    info = infos[unit.source_index]
+    total = int(round((info.duration_s or 0) * float(info.fps)))
+    stop = total if unit.stop is None else min(unit.stop, total)
+    return max(0, stop - unit.start)
+
+
+def _run_units(units: Sequence[_Unit], jobs: int, redetect_every: int, upsample: int):
+    if jobs == 1:
+        _init_worker(redetect_every, upsample)
+        for u in units:
+            yield _landmark_unit(u)
+        return
+    ctx = mp.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                                initargs=(redetect_every, upsample)) as pool:
+        futures = [pool.submit(_landmark_unit, u) for u in units]
+        try:
+            for fut in cf.as_completed(futures):
+                yield fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def _seed_sha1(seed_landmarks) -> str | None:
+    if seed_landmarks is None:
+        return None
+    p = Path(seed_landmarks)
+    if p.is_dir():
+        import hashlib
+
+        h = hashlib.sha1()
+        for f in sorted(p.glob("*.pts")):
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+        return h.hexdigest()
+    if not p.exists():
+        raise CorpusError(f"{p}: seed landmark file not found")
+    return sha1_of_file(p)
+
+
+def _report_faces(lm: dict, sources: Sequence[Source], videos: Sequence[Path]) -> None:
+    no_face = lm["no_face"]
+    if no_face.any():
+        bad = [videos[k].name for k, s in enumerate(sources) if no_face[s.frame_offset:s.frame_offset + s.n_frames].any()]
+        log.warning("%d frame(s) have no face (flagged in the corpus), in %s", int(no_face.sum()), ", ".join(bad[:5]))
+    multi = int((lm["n_faces"] > 1).sum())
+    if multi:
+        log.warning("%d detection(s) saw several faces; the largest was landmarked (recorded as n_faces)", multi)
+
+
+def _write_audio(path: Path, audio: np.ndarray, rate: int) -> None:
+    import soundfile as sf
+
+    from hierface.io.files import atomic_path
+
+    with atomic_path(path) as tmp:
+        sf.write(str(tmp), np.clip(audio, -1.0, 1.0), rate, subtype="PCM_16", format="FLAC")
+
+
+def _store_frames(path: Path, videos: Sequence[Path], n_frames: int, info, progress: bool) -> None:
+    from hierface.io.files import atomic_path
+
+    with atomic_path(path, suffix=".npy") as tmp:
+        arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(n_frames, info.height, info.width, 3))
+        i = 0
+        with _progress(n_frames, "frames", progress) as bar:
+            for v in videos:
+                for frame in media.iter_frames(v):
+                    arr[i] = frame
+                    i += 1
+                    bar.update(1)
+        arr.flush()
+        del arr
+
+

@@ -1,0 +1,230 @@
+"""Decoding video frames and audio with PyAV.
+
+Frames come out as ``(H, W, 3)`` uint8 RGB, numbered from 0 in decode order.
+Audio comes out as mono float32 in [-1, 1] at the file's *native* sample rate
+(channels are averaged; nothing is resampled here). Every decoding problem is
+turned into a :class:`~hierface.errors.MediaError` that names the file.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Iterator
+
+import av
+import numpy as np
+
+from hierface.errors import MediaError
+
+log = logging.getLogger(__name__)
+
+_AV_ERRORS: tuple[type[BaseException], ...] = (av.error.FFmpegError, OSError, ValueError, IndexError)
+
+
+@dataclass(frozen=True)
+class MediaInfo:
+    """What a media file holds, measured by decoding it.
+
+    Attributes
+    ----------
+    path : Path
+    fps : Fraction
+        Nominal video frame rate.
+    n_frames : int
+        Frames actually decoded (container metadata is not trusted).
+    width, height : int
+    audio_rate : int or None
+        Native audio sample rate, ``None`` when the file has no audio stream.
+    audio_channels : int or None
+    n_audio_samples : int or None
+        Decoded audio samples (per channel).
+    """
+
+    path: Path
+    fps: Fraction
+    n_frames: int
+    width: int
+    height: int
+    audio_rate: int | None
+    audio_channels: int | None
+    n_audio_samples: int | None
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_frames / float(self.fps)
+
+    @property
+    def has_audio(self) -> bool:
+        return self.audio_rate is not None
+
+
+def _open(path: str | os.PathLike) -> av.container.InputContainer:
+    path = Path(path)
+    if not path.exists():
+        raise MediaError(f"{path}: file not found")
+    if path.is_dir():
+        raise MediaError(f"{path}: is a directory, expected a video file")
+    try:
+        return av.open(str(path))
+    except _AV_ERRORS as exc:
+        raise MediaError(f"{path}: cannot be opened as a video ({exc})") from None
+
+
+def _video_stream(container: av.container.InputContainer, path: Path) -> av.video.stream.VideoStream:
+    if not container.streams.video:
+        raise MediaError(f"{path}: has no video stream")
+    stream = container.streams.video[0]
+    stream.thread_type = "AUTO"
+    return stream
+
+
+def probe(path: str | os.PathLike) -> MediaInfo:
+    """Decode ``path`` once (video and audio) and report what it holds."""
+    path = Path(path)
+    with _open(path) as container:
+        stream = _video_stream(container, path)
+        fps = stream.average_rate or stream.base_rate or stream.guessed_rate
+        if not fps:
+            raise MediaError(f"{path}: the video stream has no frame rate")
+        width, height = stream.codec_context.width, stream.codec_context.height
+        n_frames = 0
+        try:
+            for packet in container.demux(stream):
+                n_frames += len(packet.decode())
+        except _AV_ERRORS as exc:
+            raise MediaError(f"{path}: video is corrupt after frame {n_frames} ({exc})") from None
+    if n_frames == 0:
+        raise MediaError(f"{path}: no video frame could be decoded (corrupt or empty file)")
+    rate = channels = n_samples = None
+    with _open(path) as container:
+        if container.streams.audio:
+            astream = container.streams.audio[0]
+            rate, channels = astream.codec_context.sample_rate, astream.codec_context.channels
+            n_samples = 0
+            try:
+                for frame in container.decode(astream):
+                    n_samples += frame.samples
+            except _AV_ERRORS as exc:
+                raise MediaError(f"{path}: audio is corrupt after {n_samples} samples ({exc})") from None
+    return MediaInfo(path, Fraction(fps), n_frames, width, height, rate, channels, n_samples)
+
+
+def iter_frames(path: str | os.PathLike, *, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+    """Yield RGB frames ``start`` .. ``stop - 1`` (decode-order indices from 0).
+
+    For ``start > 0`` the reader seeks to a keyframe some way before the wanted
+    frame and numbers frames from their timestamps. Some containers (MPEG
+    program streams among them) seek imprecisely and may land *after* the
+    target; then it seeks further back, and finally decodes from the start, so
+    the indices are always exact.
+    """
+    path = Path(path)
+    margins_s = (1.0, 10.0, 60.0, None) if start > 0 else (None,)
+    for margin in margins_s:
+        with _open(path) as container:
+            stream = _video_stream(container, path)
+            fps = Fraction(stream.average_rate or stream.guessed_rate)
+            t0 = stream.start_time if stream.start_time is not None else 0
+            index: int | None = 0
+            if margin is not None:
+                seconds = max(0.0, start / float(fps) - margin)
+                if seconds <= 0.0:
+                    continue  # seeking to 0 gains nothing; try the next margin / plain decode
+                container.seek(int(seconds / stream.time_base) + t0, stream=stream, backward=True, any_frame=False)
+                index = None
+            try:
+                for frame in container.decode(stream):
+                    if index is None:
+                        if frame.pts is None:
+                            break  # no timestamps: fall back to decoding from the start
+                        index = int(round(float((frame.pts - t0) * stream.time_base * fps)))
+                        if index > start:
+                            break  # overshot: seek further back
+                    if stop is not None and index >= stop:
+                        return
+                    if index >= start:
+                        yield frame.to_ndarray(format="rgb24")
+                    index += 1
+                else:
+                    return
+            except _AV_ERRORS as exc:
+                raise MediaError(f"{path}: video is corrupt at frame {index} ({exc})") from None
+    raise MediaError(f"{path}: cannot position the decoder at frame {start}")  # pragma: no cover
+
+
+def read_frame(path: str | os.PathLike, index: int) -> np.ndarray:
+    """Decode one frame by index."""
+    for frame in iter_frames(path, start=index, stop=index + 1):
+        return frame
+    raise MediaError(f"{path}: has no frame {index}")
+
+
+def read_audio(path: str | os.PathLike) -> tuple[np.ndarray, int]:
+    """Decode the first audio stream as mono float32 at its native rate.
+
+    Returns
+    -------
+    samples : ndarray, shape (n,), float32 in [-1, 1]
+        The mean of all channels.
+    rate : int
+        Samples per second.
+    """
+    path = Path(path)
+    with _open(path) as container:
+        if not container.streams.audio:
+            raise MediaError(f"{path}: has no audio stream; hierface needs the speech track")
+        stream = container.streams.audio[0]
+        rate = stream.codec_context.sample_rate
+        # Convert to planar float and average the channels ourselves: FFmpeg's
+        # mono down-mix scales by sqrt(2) and can exceed [-1, 1].
+        resampler = av.AudioResampler(format="fltp", rate=rate)
+        chunks: list[np.ndarray] = []
+        try:
+            for frame in container.decode(stream):
+                for out in resampler.resample(frame):
+                    chunks.append(out.to_ndarray().mean(axis=0))
+            for out in resampler.resample(None):
+                chunks.append(out.to_ndarray().mean(axis=0))
+        except _AV_ERRORS as exc:
+            raise MediaError(f"{path}: audio is corrupt ({exc})") from None
+    if not chunks:
+        raise MediaError(f"{path}: the audio stream holds no samples")
+    return np.concatenate(chunks).astype(np.float32, copy=False), int(rate)
+
+
+@dataclass(frozen=True)
+class QuickInfo:
+    """Stream facts read from the container header, without decoding."""
+
+    path: Path
+    fps: Fraction
+    width: int
+    height: int
+    audio_rate: int | None
+    audio_channels: int | None
+    duration_s: float | None
+
+
+def quick_info(path: str | os.PathLike) -> QuickInfo:
+    """Open ``path`` and read its stream parameters (fast; frame counts are not exact)."""
+    path = Path(path)
+    with _open(path) as container:
+        stream = _video_stream(container, path)
+        fps = stream.average_rate or stream.base_rate or stream.guessed_rate
+        if not fps:
+            raise MediaError(f"{path}: the video stream has no frame rate")
+        duration = None
+        if stream.duration is not None and stream.time_base is not None:
+            duration = float(stream.duration * stream.time_base)
+        elif container.duration is not None:
+            duration = container.duration / 1_000_000
+        rate = channels = None
+        if container.streams.audio:
+            a = container.streams.audio[0].codec_context
+            rate, channels = a.sample_rate, a.channels
+        return QuickInfo(path, Fraction(fps), stream.codec_context.width, stream.codec_context.height,
+                         rate, channels, duration)

@@ -1,0 +1,39 @@
+"""Shared fixtures: the real data beside the checkout, and small generated media."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def _require_shared() -> Path:
+    if not SHARED_DATA.is_dir():
+        if os.environ.get("CI"):
+            pytest.fail(f"CI is set but the shared data is missing at {SHARED_DATA}")
+        pytest.skip(f"shared data not found at {SHARED_DATA}")
+    return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """``../shared/data`` (a failure under CI when missing, a skip elsewhere)."""
+    return _require_shared()
+
+
+@pytest.fixture(scope="session")
+def grid_train(shared_data: Path) -> Path:
+    return shared_data / "grid_s1" / "train"
+
+
+@pytest.fixture(scope="session")
+def grid_clips(grid_train: Path) -> list[Path]:
+    """Three real GRID s1 clips (one of them a 74-frame one when present)."""
+    names = ["bbaf2n", "bgaa6n", "lrae3s"]
+    clips = [grid_train / f"{n}.mpg" for n in names if (grid_train / f"{n}.mpg").exists()]
+    if len(clips) < 3:
+        clips = sorted(grid_train.glob("*.mpg"))[:3]
+    return clips
