@@ -143,3 +143,29 @@ def test_cli_errors_are_one_line_without_traceback(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "hierface: error:" in err and "Traceback" not in err
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def test_landmark_export_and_import_round_trip(grid_clips, tmp_path):
+    c = build_corpus(grid_clips[:1], tmp_path / "c", progress=False).corpus
+    csv = tmp_path / "lm.csv"
+    assert main(["corpus", "export-landmarks", str(c.root), "--out", str(csv), "--frames", "0-4,10"]) == 0
+    pts_dir = tmp_path / "pts"
+    assert main(["corpus", "export-landmarks", str(c.root), "--out", str(pts_dir), "--format", "pts",
+                 "--frames", "3"]) == 0
+    assert (pts_dir / "000003.pts").exists()
+    from hierface.landmarks.formats import read_landmark_csv, read_pts
+
+    rows = read_landmark_csv(csv)
+    assert sorted(rows) == [0, 1, 2, 3, 4, 10]
+    np.testing.assert_allclose(rows[10], c.landmarks[10], atol=1e-3)
+    np.testing.assert_allclose(read_pts(pts_dir / "000003.pts"), c.landmarks[3], atol=1e-3)
+    # a hand correction moves frame 2's landmarks by 1 px
+    from hierface.landmarks.formats import write_landmark_csv
+
+    fixed = tmp_path / "fixed.csv"
+    write_landmark_csv(fixed, {2: rows[2] + 1.0})
+    assert main(["corpus", "import-landmarks", str(c.root), str(fixed)]) == 0
+    c2 = Corpus(c.root)
+    np.testing.assert_allclose(c2.landmarks[2], c.landmarks[2] + 1.0, atol=1e-3)
+    np.testing.assert_allclose(c2.landmarks[3], c.landmarks[3])
+    assert c2.confidence[2] == 1.0 and c2.manifest["landmark_edits"][0]["n_frames"] == 1

@@ -47,6 +47,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--scale", type=int, default=3, help="upscaling factor (default 3)")
     s.set_defaults(func=_show)
 
+    e = csub.add_parser("export-landmarks", help="write landmarks as CSV or iBUG .pts files",
+                        description="Write a corpus's landmarks as the landmark CSV (frame,x0,y0,...,x67,y67; "
+                                    "0-based pixels) or as a folder of iBUG .pts files (1-based, 300-W convention) "
+                                    "named by frame index. Frames without a face are left out.")
+    e.add_argument("corpus", metavar="DIR")
+    e.add_argument("--out", required=True, metavar="PATH", help="CSV file, or folder for --format pts")
+    e.add_argument("--format", choices=["csv", "pts"], default="csv")
+    e.add_argument("--frames", metavar="RANGES", help="e.g. 0-99,150 (default: all)")
+    e.set_defaults(func=_export)
+
+    m = csub.add_parser("import-landmarks", help="replace landmarks of some frames with corrected ones",
+                        description="Read a landmark CSV or a folder of FRAME.pts files and replace those frames' "
+                                    "landmarks (hand corrections, Sec. 4.3.2). The edit is recorded in the manifest.")
+    m.add_argument("corpus", metavar="DIR")
+    m.add_argument("source", metavar="FILE_OR_DIR")
+    m.set_defaults(func=_import)
+
 
 def _build(args: argparse.Namespace) -> int:
     from hierface.corpus.build import build_corpus
@@ -94,4 +111,22 @@ def _show(args: argparse.Namespace) -> int:
         raise CorpusError(f"--frame {args.frame} is outside the corpus (0 .. {corpus.n_frames - 1})")
     show_frame(corpus, args.frame, args.out, scale=args.scale)
     print(f"wrote {args.out}")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from hierface.corpus.landmark_io import export_landmarks, parse_frame_ranges
+    from hierface.corpus.store import Corpus
+
+    corpus = Corpus(args.corpus)
+    n = export_landmarks(corpus, args.out, fmt=args.format, frames=parse_frame_ranges(args.frames, corpus.n_frames))
+    print(f"wrote landmarks of {n} frame(s) to {args.out}")
+    return 0
+
+
+def _import(args: argparse.Namespace) -> int:
+    from hierface.corpus.landmark_io import import_landmarks
+
+    n = import_landmarks(args.corpus, args.source)
+    print(f"replaced the landmarks of {n} frame(s) in {args.corpus}")
     return 0
