@@ -9,4 +9,5 @@ they appear in ``hierface --help``.
 COMMAND_MODULES = [
     "hierface.commands.demo_cmd",
     "hierface.commands.corpus_cmd",
+    "hierface.commands.synth_cmd",
 ]

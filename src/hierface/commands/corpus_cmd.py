@@ -32,6 +32,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--redetect-every", type=int, default=25, metavar="N",
                    help="run the face detector at least every N frames (default 25)")
     b.add_argument("--upsample", type=int, default=0, metavar="N", help="face detector upsampling for small faces")
+    b.add_argument("--dsm-r", type=int, metavar="R", help="DSM: patch size r for every region (default: Table 4.1)")
+    b.add_argument("--dsm-k", type=int, metavar="K", help="DSM: k-means starts for every region (default: Table 4.1)")
+    b.add_argument("--dsm-patch-step", type=int, default=2, metavar="S",
+                   help="DSM: sample every S-th pixel of each r x r patch (default 2; 1 = every pixel, slower)")
     b.set_defaults(func=_build)
 
     i = csub.add_parser("info", help="summarise a corpus", description="Summarise a corpus directory.")
@@ -72,6 +76,8 @@ def _build(args: argparse.Namespace) -> int:
         args.videos, args.out, align_dir=args.align_dir, landmarker=args.landmarker, jobs=args.jobs,
         seed_landmarks=args.seed_landmarks, store_frames=args.store_frames,
         redetect_every=args.redetect_every, upsample=args.upsample, progress=not args.quiet,
+        dsm_options={k: v for k, v in (("r", args.dsm_r), ("k", args.dsm_k), ("patch_step", args.dsm_patch_step))
+                     if v is not None} if args.landmarker == "dsm" else None,
     )
     info = report.corpus.info()
     if report.did_work:

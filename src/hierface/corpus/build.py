@@ -230,6 +230,8 @@ def build_corpus(
     )
     identity = {"sources": sha1s, "settings": settings.to_dict(), "align": align_path is not None,
                 "store_frames": store_frames}
+    if landmarker == "dsm":
+        identity["dsm_options"] = dict(sorted((dsm_options or {}).items()))
 
     manifest_path = out / "manifest.json"
     if manifest_path.exists():
