@@ -169,3 +169,36 @@ def test_landmark_export_and_import_round_trip(grid_clips, tmp_path):
     np.testing.assert_allclose(c2.landmarks[2], c.landmarks[2] + 1.0, atol=1e-3)
     np.testing.assert_allclose(c2.landmarks[3], c.landmarks[3])
     assert c2.confidence[2] == 1.0 and c2.manifest["landmark_edits"][0]["n_frames"] == 1
+
+
+@pytest.fixture(scope="module")
+def short_clip(grid_clips, tmp_path_factory):
+    d = tmp_path_factory.mktemp("short")
+    frames = list(media.iter_frames(grid_clips[0]))[20:32]
+    audio, _ = media.read_audio(grid_clips[0])
+    return write_clip(d / "short.mp4", frames, audio=audio[20 * 1764: 32 * 1764])
+
+
+def test_dsm_refinement_stays_near_the_detector(short_clip, tmp_path):
+    fast = {"r": 9, "k": 1, "patch_step": 3, "max_iter": 60}
+    dlib_c = build_corpus([short_clip], tmp_path / "d", progress=False).corpus
+    dsm_c = build_corpus([short_clip], tmp_path / "s", landmarker="dsm", dsm_options=fast, progress=False).corpus
+    assert dsm_c.manifest["landmarker"]["landmarker"] == "dsm"
+    err = np.linalg.norm(dsm_c.landmarks - dlib_c.landmarks, axis=2)
+    assert err.mean() < 3.0
+    assert not np.array_equal(dsm_c.landmarks, dlib_c.landmarks)  # it really refined
+
+
+def test_dsm_standalone_from_seed_landmarks(short_clip, tmp_path):
+    from hierface.landmarks.formats import write_landmark_csv
+
+    dlib_c = build_corpus([short_clip], tmp_path / "d", progress=False).corpus
+    seeds = tmp_path / "seeds.csv"
+    write_landmark_csv(seeds, {0: dlib_c.landmarks[0], 6: dlib_c.landmarks[6], 11: dlib_c.landmarks[11]})
+    c = build_corpus([short_clip], tmp_path / "s", landmarker="dsm", seed_landmarks=seeds,
+                     dsm_options={"r": 9, "k": 1, "patch_step": 3, "max_iter": 60}, progress=False).corpus
+    np.testing.assert_allclose(c.landmarks[6], dlib_c.landmarks[6], atol=1e-3)  # seeds kept
+    err = np.linalg.norm(c.landmarks - dlib_c.landmarks, axis=2).mean()
+    assert err < 3.0
+    with pytest.raises(CorpusError, match="only used with --landmarker dsm"):
+        build_corpus([short_clip], tmp_path / "x", seed_landmarks=seeds, progress=False)
