@@ -37,3 +37,23 @@ def grid_clips(grid_train: Path) -> list[Path]:
     if len(clips) < 3:
         clips = sorted(grid_train.glob("*.mpg"))[:3]
     return clips
+
+
+@pytest.fixture(scope="session")
+def synthetic_speaker(tmp_path_factory) -> Path:
+    """~36 s of the built-in synthetic speaker (clips, .align files, truth.npz), made once per run."""
+    from hierface.synthspeaker.generate import generate_speaker
+
+    out = tmp_path_factory.mktemp("synthetic_speaker")
+    generate_speaker(out, minutes=0.6, seed=11, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def synthetic_corpus(synthetic_speaker, tmp_path_factory):
+    """The corpus built from :func:`synthetic_speaker`'s clips (dlib landmarks, with alignments)."""
+    from hierface.corpus.build import build_corpus
+
+    clips = sorted((synthetic_speaker / "clips").glob("*.mp4"))
+    out = tmp_path_factory.mktemp("synthetic_corpus") / "corpus"
+    return build_corpus(clips, out, align_dir=synthetic_speaker / "clips", jobs=2, progress=False).corpus

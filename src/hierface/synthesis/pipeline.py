@@ -1,0 +1,225 @@
+"""Speech -> appearance: training data, fitting and synthesis around SAM and HMCM.
+
+This glues the speech model (:mod:`hierface.speech.model`) to the synthesisers
+(:mod:`hierface.synthesis.sam`, :mod:`hierface.synthesis.hmcm`) on generic
+per-observation data, so it knows nothing of the hierarchy's files:
+
+* an *observation* is an appearance track at the video rate (e.g. the mouth
+  node's ``c`` at 25 fps, NaN rows where no face was found) and its audio;
+* appearance tracks are interpolated to 50 Hz (Sec. 5.1,
+  :func:`hierface.synthesis.interpolate.resample_track`), exactly ``2N`` rows
+  for ``N`` video frames at 25 fps, lined up with the 50 Hz speech frames
+  (see ``docs/speech.md`` for the convention);
+* short gaps (no-face frames) are filled by linear interpolation in time;
+  observations with more than ``max_missing`` of their frames missing are
+  left out and reported.
+
+:class:`SpeechSynthesiser` bundles the fitted speech model and synthesisers
+and saves them as pickle-free ``.npz`` files in one folder.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from hierface.errors import AudioError, ModelFileError
+from hierface.io.files import read_json, read_npz, write_json, write_npz
+from hierface.speech.audio import check_speech, resample, SPEECH_RATE
+from hierface.speech.model import SpeechModel
+from hierface.synthesis.interpolate import resample_track
+
+log = logging.getLogger(__name__)
+
+PARAM_RATE = 50.0
+FORMAT = "hierface-speech-synth"
+VERSION = 1
+METHODS = ("sam", "hmcm")
+
+
+@dataclass
+class Observation:
+    """One training observation: appearance at ``fps`` and its mono audio at ``audio_rate``."""
+
+    name: str
+    appearance: np.ndarray  # (N, d), NaN rows allowed
+    audio: np.ndarray  # (n,)
+    audio_rate: int
+    fps: float
+
+
+@dataclass
+class TrainingSet:
+    """50 Hz appearance and speech tracks, one pair per usable observation."""
+
+    names: list[str]
+    appearance: list[np.ndarray]  # (T, d) at 50 Hz
+    speech: list[np.ndarray]  # (T, k) at 50 Hz
+    skipped: dict[str, str] = field(default_factory=dict)
+
+
+def fill_gaps(track: np.ndarray) -> tuple[np.ndarray, float]:
+    """Linearly interpolate NaN rows of a (N, d) track in time; return it and the missing fraction."""
+    x = np.asarray(track, dtype=np.float64).copy()
+    bad = ~np.isfinite(x).all(axis=1)
+    frac = float(bad.mean()) if len(x) else 1.0
+    if bad.any() and not bad.all():
+        t = np.arange(len(x))
+        for j in range(x.shape[1]):
+            x[bad, j] = np.interp(t[bad], t[~bad], x[~bad, j])
+    return x, frac
+
+
+def to_param_rate(track: np.ndarray, *, fps: float) -> np.ndarray:
+    """A video-rate track -> 50 Hz, ``round(N * 50 / fps)`` rows (2N at 25 fps)."""
+    n_out = int(round(len(track) * PARAM_RATE / fps))
+    return resample_track(track, src_rate=fps, dst_rate=PARAM_RATE, n_frames=n_out)
+
+
+def speech_signal(audio: np.ndarray, audio_rate: int) -> np.ndarray:
+    """Mono audio at any rate -> float32 at the speech model's internal rate."""
+    audio = np.asarray(audio, dtype=np.float32)
+    if audio_rate == SPEECH_RATE:
+        return audio
+    return resample(audio, orig_rate=audio_rate, target_rate=SPEECH_RATE)
+
+
+def build_training_set(observations: Sequence[Observation], speech_model: SpeechModel | None = None, *,
+                       max_missing: float = 0.2, energy: float = 0.98) -> tuple[TrainingSet, SpeechModel]:
+    """Fill gaps, interpolate to 50 Hz, fit the speech model (unless given) and transform the audio."""
+    kept: list[tuple[str, np.ndarray, np.ndarray, int]] = []
+    skipped: dict[str, str] = {}
+    for obs in observations:
+        app, missing = fill_gaps(obs.appearance)
+        if missing > max_missing:
+            skipped[obs.name] = f"{missing:.0%} of frames have no face"
+            continue
+        a50 = to_param_rate(app, fps=obs.fps)
+        sig = speech_signal(obs.audio, obs.audio_rate)
+        try:
+            check_speech(sig, sample_rate=SPEECH_RATE, source=obs.name)
+        except AudioError as exc:
+            skipped[obs.name] = str(exc)
+            continue
+        kept.append((obs.name, a50, sig, len(a50)))
+    if skipped:
+        log.warning("left out %d observation(s): %s", len(skipped), "; ".join(f"{k}: {v}" for k, v in list(skipped.items())[:3]))
+    if len(kept) < 2:
+        raise ModelFileError("fewer than 2 usable observations for the speech models; is the corpus long enough?")
+    if speech_model is None:
+        speech_model = SpeechModel(energy=energy).fit([k[2] for k in kept], sample_rate=SPEECH_RATE,
+                                                     n_frames=[k[3] for k in kept])
+    speech = [speech_model.transform(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]) for k in kept]
+    return TrainingSet([k[0] for k in kept], [k[1] for k in kept], speech, skipped), speech_model
+
+
+class SpeechSynthesiser:
+    """A fitted speech model plus SAM and/or HMCM for one node's appearance parameters."""
+
+    def __init__(self, *, node: str, speech_model: SpeechModel, synths: dict, settings: dict) -> None:
+        self.node = node
+        self.speech_model = speech_model
+        self.synths = synths
+        self.settings = settings
+
+    @property
+    def methods(self) -> list[str]:
+        return list(self.synths)
+
+    @classmethod
+    def fit(cls, observations: Sequence[Observation], *, node: str, methods: Sequence[str] = METHODS,
+            n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65,
+            speech_energy: float = 0.98, seed: int = 0, progress=None) -> "SpeechSynthesiser":
+        from hierface.synthesis.hmcm import HMCM
+        from hierface.synthesis.sam import SAM
+
+        unknown = [m for m in methods if m not in METHODS]
+        if unknown:
+            raise ValueError(f"unknown synthesis method(s) {unknown}; choose from {', '.join(METHODS)}")
+        t0 = time.perf_counter()
+        data, speech_model = build_training_set(observations, energy=speech_energy)
+        n_frames = sum(len(a) for a in data.appearance)
+        # with little data, fewer clusters/states than the thesis's 120
+        cap = max(2, n_frames // 40)
+        timings = {"speech_s": round(time.perf_counter() - t0, 2)}
+        synths: dict = {}
+        for m in methods:
+            t = time.perf_counter()
+            if progress:
+                progress(f"fitting {m.upper()} on {len(data.names)} observations ({n_frames} frames at 50 Hz)")
+            if m == "sam":
+                synths[m] = SAM(n_clusters=min(n_clusters, cap), appearance_energy=appearance_energy,
+                                random_state=seed).fit(data.appearance, data.speech)
+            else:
+                synths[m] = HMCM(n_states=min(n_states, cap), appearance_energy=appearance_energy,
+                                 random_state=seed).fit(data.appearance, data.speech)
+            timings[f"{m}_s"] = round(time.perf_counter() - t, 2)
+        settings = {"n_states": min(n_states, cap), "n_clusters": min(n_clusters, cap),
+                    "appearance_energy": appearance_energy, "speech_energy": speech_energy, "seed": seed,
+                    "n_observations": len(data.names), "n_frames_50hz": n_frames,
+                    "skipped_observations": data.skipped, "speech_components": int(speech_model.n_components_),
+                    "timings": timings}
+        return cls(node=node, speech_model=speech_model, synths=synths, settings=settings)
+
+    # -- synthesis ---------------------------------------------------------------
+    def speech_params(self, audio: np.ndarray, audio_rate: int, *, n_frames: int | None = None) -> np.ndarray:
+        sig = speech_signal(audio, audio_rate)
+        check_speech(sig, sample_rate=SPEECH_RATE, source="speech")
+        return self.speech_model.transform(sig, sample_rate=SPEECH_RATE, n_frames=n_frames)
+
+    def predict(self, audio: np.ndarray, audio_rate: int, *, method: str = "hmcm",
+                n_frames: int | None = None, **options) -> np.ndarray:
+        """Audio -> (T, d) appearance track at 50 Hz. ``options`` set synthesis-time switches
+        of the synthesiser (e.g. ``trellis="viterbi"``, ``pathlet=3``, ``hybrid=True`` for HMCM)."""
+        if method not in self.synths:
+            raise ModelFileError(f"this model has no {method.upper()} (it has {', '.join(self.methods) or 'none'}); "
+                                 f"train with --synth {method}")
+        S = self.speech_params(audio, audio_rate, n_frames=n_frames)
+        synth = self.synths[method]
+        saved = {k: getattr(synth, k) for k in options}
+        try:
+            for k, v in options.items():
+                setattr(synth, k, v)
+            return synth.predict(S)
+        finally:
+            for k, v in saved.items():
+                setattr(synth, k, v)
+
+    # -- files ---------------------------------------------------------------------
+    def save(self, directory: str | os.PathLike) -> None:
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        write_npz(d / "speech_model.npz", self.speech_model.to_arrays())
+        for m, s in self.synths.items():
+            write_npz(d / f"{m}.npz", s.to_arrays())
+        write_json(d / "synth.json", {"format": FORMAT, "version": VERSION, "node": self.node,
+                                       "methods": self.methods, "settings": self.settings})
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike) -> "SpeechSynthesiser":
+        from hierface.synthesis.hmcm import HMCM
+        from hierface.synthesis.sam import SAM
+
+        d = Path(directory)
+        if not (d / "synth.json").exists():
+            raise ModelFileError(f"{d}: no speech synthesisers in this model; train with --synth sam,hmcm")
+        meta = read_json(d / "synth.json")
+        if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+            raise ModelFileError(f"{d / 'synth.json'}: format {meta.get('format')} v{meta.get('version')} is not "
+                                 f"{FORMAT} v{VERSION}; retrain the model")
+        speech = SpeechModel.from_arrays(read_npz(d / "speech_model.npz"), source=str(d / "speech_model.npz"))
+        classes = {"sam": SAM, "hmcm": HMCM}
+        synths = {m: classes[m].from_arrays(read_npz(d / f"{m}.npz"), source=str(d / f"{m}.npz"))
+                  for m in meta["methods"]}
+        return cls(node=meta["node"], speech_model=speech, synths=synths, settings=meta["settings"])
+
+
+def describe(s: SpeechSynthesiser) -> str:
+    return json.dumps({"node": s.node, "methods": s.methods, **s.settings}, indent=2)

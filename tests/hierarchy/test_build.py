@@ -1,0 +1,323 @@
+"""Building every node of a hierarchy: unit steps on hand-made data, the whole build on real GRID clips."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from hierface.errors import CorpusError, HierfaceError, ModelFileError, SpecError
+from hierface.hierarchy.build import StreamingPCA, TrainSettings, chunk_pca, select_frames, train_hierarchy
+from hierface.hierarchy.model import HierarchicalModel
+from hierface.hierarchy.node import TextureSampler, frame_to_float
+from hierface.hierarchy.spec import load_spec
+from hierface.io.files import read_npz, write_npz
+from hierface.models.colour import rgb_to_yiq
+from hierface.models.pca import PCAModel
+from hierface.models.warp import PiecewiseAffineWarp
+
+SMALL = TrainSettings(chunk_size=100, subsample=80, merge_energy=0.999)
+_CACHE: dict[str, Path] = {}
+
+
+def small_corpus(clips: list[Path], base: Path) -> Path:
+    """A 3-clip real corpus, built once per session."""
+    if "corpus" not in _CACHE:
+        from hierface.corpus.build import build_corpus
+
+        out = base / "hier_corpus"
+        build_corpus([str(c) for c in clips], out, align_dir=str(clips[0].parent), jobs=2, progress=False)
+        _CACHE["corpus"] = out
+    return _CACHE["corpus"]
+
+
+def small_model(clips: list[Path], base: Path, spec: str = "model1") -> Path:
+    """A model trained on :func:`small_corpus`, once per session and spec."""
+    if spec not in _CACHE:
+        out = base / f"hier_{spec}"
+        train_hierarchy(small_corpus(clips, base), load_spec(spec), out, settings=SMALL, jobs=1)
+        _CACHE[spec] = out
+    return _CACHE[spec]
+
+
+@pytest.fixture(scope="session")
+def model1_dir(grid_clips, tmp_path_factory) -> Path:
+    return small_model(grid_clips, tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="session")
+def corpus_dir(grid_clips, tmp_path_factory) -> Path:
+    return small_corpus(grid_clips, tmp_path_factory.getbasetemp())
+
+
+# ------------------------------------------------------------------ unit steps, hand-made data
+
+
+def _principal_angles(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    s = np.linalg.svd(A @ B.T, compute_uv=False)
+    return np.degrees(np.arccos(np.clip(s, -1, 1)))
+
+
+def test_chunk_pca_equals_batch_pca_both_regimes():
+    rng = np.random.default_rng(1)
+    for n, d in ((40, 300), (200, 12)):  # Gram (D >= n) and covariance (D < n)
+        X = rng.standard_normal((n, 5)) @ rng.standard_normal((5, d)) * 3 + rng.standard_normal((n, d)) * 0.1
+        a, b = chunk_pca(X), PCAModel.fit(X)
+        np.testing.assert_allclose(a.eigenvalues_, b.eigenvalues_[: a.n_components], rtol=1e-8)
+        np.testing.assert_allclose(np.abs(np.sum(a.components_[:5] * b.components_[:5], axis=1)), 1, atol=1e-8)
+        np.testing.assert_allclose(a.components_ @ a.components_.T, np.eye(a.n_components), atol=1e-8)
+        assert a.total_variance_ == pytest.approx(b.total_variance_)
+
+
+def test_chunk_pca_truncates_before_forming_components():
+    rng = np.random.default_rng(2)
+    X = rng.standard_normal((50, 80)) * np.linspace(3, 0.01, 80)
+    m = chunk_pca(X, keep_energy=0.9)
+    assert m.explained_energy >= 0.9 > PCAModel.fit(X, n_components=m.n_components - 1).explained_energy
+    assert chunk_pca(X, max_components=4).n_components == 4
+
+
+def test_streaming_pca_without_truncation_is_batch_pca():
+    rng = np.random.default_rng(3)
+    X = rng.standard_normal((230, 6)) @ rng.standard_normal((6, 40)) + rng.standard_normal(40) * 5
+    s = StreamingPCA(merge_energy=None, max_components=None)
+    for i in range(0, 230, 50):
+        s.add(X[i:i + 50])
+    a, b = s.result(1.0), PCAModel.fit(X)
+    np.testing.assert_allclose(a.mean_, b.mean_, atol=1e-10)
+    np.testing.assert_allclose(a.eigenvalues_[:6], b.eigenvalues_[:6], rtol=1e-8)
+    assert _principal_angles(a.components_[:6], b.components_[:6]).max() < 1e-4
+
+
+def test_texture_sampler_matches_warp_sample():
+    rng = np.random.default_rng(4)
+    img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    ref = np.array([[0, 0], [20, 0], [20, 15], [0, 15], [10, 7]], float)
+    w = PiecewiseAffineWarp.from_shape(ref, margin=2)
+    shape = ref * 1.3 + [5.2, 3.7]
+    want = w.sample(rgb_to_yiq(img.astype(np.float32) / 255), shape)
+    got = TextureSampler(w).sample(frame_to_float(img), shape)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_select_frames_skips_no_face_and_limits_observations():
+    lm = np.zeros((10, 68, 2), np.float32)
+    lm[3] = np.nan
+    obs = [SimpleNamespace(frame_start=0, frame_stop=6), SimpleNamespace(frame_start=6, frame_stop=10)]
+    no_face = np.zeros(10, bool)
+    no_face[1] = True
+    corpus = SimpleNamespace(landmarks=lm, no_face=no_face, observations=obs, root="c")
+    assert np.flatnonzero(select_frames(corpus)).tolist() == [0, 2, 4, 5, 6, 7, 8, 9]
+    assert np.flatnonzero(select_frames(corpus, observations=1)).tolist() == [0, 2, 4, 5]
+    with pytest.raises(CorpusError, match="only 2"):
+        select_frames(corpus, observations=3)
+
+
+def test_settings_are_checked():
+    with pytest.raises(SpecError, match="chunk size"):
+        TrainSettings(chunk_size=5000).check()
+    with pytest.raises(SpecError, match="energy"):
+        TrainSettings(energy=1.5).check()
+
+
+# ------------------------------------------------------------------ the whole build on real clips
+
+
+def test_model1_build_has_six_models_per_node(model1_dir):
+    m = HierarchicalModel.load(model1_dir)
+    spec = load_spec("model1")
+    assert m.node_names == spec.names
+    used = m.used
+    assert used.sum() == m.manifest["n_used"] > 100
+    for n in spec.nodes:
+        node = m.node_model(n.name)
+        info = m.node_info(n.name)
+        assert node.pdm.n_points == n.n_points
+        assert node.pdm.scale == n.scale_alignment
+        for pca in (node.pdm.pca_, node.glm.pca_, node.luminance, node.hue, node.saturation):
+            assert pca.explained_energy >= 0.98 - 1e-9
+        assert node.appearance.n_components >= 1
+        assert node.warp.n_pixels == node.luminance.n_features == node.hue.n_features
+        assert info["lut"] == (n.parent is not None)
+        p = m.params(n.name)
+        assert np.isfinite(p["c"][used]).all() and np.isnan(p["c"][~used]).all()
+        assert p["c"].shape == (m.n_frames, node.appearance.n_components)
+        # shape-free frame at video resolution: about as many pixels as the mean shape's hull area
+        ref = node.warp.reference
+        area = 0.5 * abs(np.sum(ref[:-1, 0] * ref[1:, 1] - ref[1:, 0] * ref[:-1, 1]))
+        assert node.warp.n_pixels > 50 and area > 0
+
+
+def test_model2_build(grid_clips, tmp_path_factory):
+    m = HierarchicalModel.load(small_model(grid_clips, tmp_path_factory.getbasetemp(), "model2"))
+    assert m.node_names == ["face", "mouth"]
+    assert m.node_info("mouth")["n_pixels"] > m.node_info("face")["n_pixels"] / 10
+    assert m.lut("mouth").n_rows == m.manifest["n_used"]
+
+
+def test_reencoding_a_training_frame_reproduces_its_params(model1_dir, corpus_dir):
+    from hierface.corpus.store import Corpus
+
+    m, corpus = HierarchicalModel.load(model1_dir), Corpus(corpus_dir)
+    i = int(np.flatnonzero(m.used)[37])
+    enc = m.encode(corpus.frame(i), corpus.landmarks[i])
+    for name in m.node_names:
+        stored = m.params(name)
+        for kind in ("c", "b_x", "b_g", "b_l", "b_h", "b_s", "pose", "alpha", "beta"):
+            np.testing.assert_allclose(enc[name][kind], stored[kind][i], rtol=1e-4, atol=1e-5, err_msg=f"{name}.{kind}")
+
+
+def test_training_frame_reconstruction_has_small_luminance_rms(model1_dir, corpus_dir):
+    from hierface.corpus.store import Corpus
+
+    m, corpus = HierarchicalModel.load(model1_dir), Corpus(corpus_dir)
+    frames = np.flatnonzero(m.used)[::40]
+    for name in m.node_names:
+        node, p = m.node_model(name), m.params(name)
+        errs, spread = [], []
+        for i in frames:
+            y = node.sample(corpus.frame(int(i)), corpus.landmarks[i])[:, 0]
+            _, lum = node.decode(p["c"][i], alpha=p["alpha"][i], beta=p["beta"][i])
+            errs.append(np.mean((lum - y) ** 2))
+            spread.append(np.mean((node.glm.decode(np.zeros(1), p["alpha"][i], p["beta"][i]) - y) ** 2))
+        rms = 255 * np.sqrt(np.mean(errs))
+        assert rms < 8.0, f"{name}: luminance RMS {rms:.2f} grey levels"
+        assert np.mean(errs) < np.mean(spread)  # better than the mean texture alone
+
+
+def test_root_frame_points_place_children_on_the_root_mean(model1_dir):
+    m = HierarchicalModel.load(model1_dir)
+    root = m.node_model("face")
+    np.testing.assert_allclose(m.root_frame_points("face"), root.warp.reference, atol=1e-9)
+    for name in ("mouth", "right_eye", "lower_face"):
+        pts = m.root_frame_points(name)
+        assert pts.shape == (m.spec.node(name).n_points, 2)
+        pose = m.model_to_root(name)
+        fit = pose.apply(m.mean_shape(name))
+        # a child's mean shape matches its place on the root's mean up to a similarity (within ~1 px)
+        assert np.sqrt(np.mean(np.sum((fit - pts) ** 2, axis=1))) < 1.5
+        assert 0.9 < pose.scale < 1.1
+
+
+def test_save_load_round_trip_is_identical(model1_dir, tmp_path):
+    a = HierarchicalModel.load(model1_dir)
+    a.save(tmp_path / "copy")
+    b = HierarchicalModel.load(tmp_path / "copy")
+    for name in a.node_names:
+        xa, xb = a.node_model(name).to_arrays(), b.node_model(name).to_arrays()
+        assert xa.keys() == xb.keys()
+        for k in xa:
+            np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+        for k, v in a.params(name).items():
+            np.testing.assert_array_equal(v, b.params(name)[k])
+        if a.node_info(name)["lut"]:
+            np.testing.assert_array_equal(np.asarray(a.lut(name).values), np.asarray(b.lut(name).values))
+            np.testing.assert_array_equal(a.lut(name).keys, b.lut(name).keys)
+    assert a.manifest["nodes"] == b.manifest["nodes"]
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_mismatched_array_names_the_array(model1_dir, tmp_path):
+    d = _copy(model1_dir, tmp_path / "bad")
+    arrays = read_npz(d / "nodes" / "mouth.npz")
+    arrays["lum.components"] = arrays["lum.components"][:-1]
+    write_npz(d / "nodes" / "mouth.npz", arrays, compress=False)
+    with pytest.raises(ModelFileError, match=r"mouth\.npz: array 'lum\.components' has shape"):
+        HierarchicalModel.load(d)
+
+
+def test_corrupt_and_missing_files_give_model_file_errors(model1_dir, tmp_path):
+    d = _copy(model1_dir, tmp_path / "bad")
+    (d / "params.npz").write_bytes(b"not a zip file")
+    with pytest.raises(ModelFileError, match="params.npz"):
+        HierarchicalModel.load(d)
+    d2 = _copy(model1_dir, tmp_path / "bad2")
+    (d2 / "lut" / "mouth.values.npy").unlink()
+    with pytest.raises(ModelFileError, match="mouth.values.npy"):
+        HierarchicalModel.load(d2)
+    d3 = _copy(model1_dir, tmp_path / "bad3")
+    man = json.loads((d3 / "manifest.json").read_text())
+    man["version"] = 99
+    (d3 / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ModelFileError, match="version 99"):
+        HierarchicalModel.load(d3)
+    d4 = _copy(model1_dir, tmp_path / "bad4")
+    arrays = read_npz(d4 / "params.npz")
+    arrays["face.c"] = arrays["face.c"][:, :-1]
+    write_npz(d4 / "params.npz", arrays)
+    with pytest.raises(ModelFileError, match="array 'face.c' has shape"):
+        HierarchicalModel.load(d4)
+    with pytest.raises(ModelFileError, match="no such model"):
+        HierarchicalModel.load(tmp_path / "nothing")
+
+
+def test_chunked_merged_texture_pca_matches_batch_on_real_data(corpus_dir, model1_dir):
+    from hierface.corpus.store import Corpus
+
+    m, corpus = HierarchicalModel.load(model1_dir), Corpus(corpus_dir)
+    node = m.node_model("mouth")
+    used = np.flatnonzero(m.used)
+    Y = np.array([node.sample(f, corpus.landmarks[i])[:, 0]
+                  for i, f in enumerate(corpus.iter_frames()) if m.used[i]], dtype=np.float64)
+    assert Y.shape[0] == used.size
+    batch = PCAModel.fit(Y)
+    s = StreamingPCA(merge_energy=0.999, max_components=None)
+    for i in range(0, Y.shape[0], 100):
+        s.add(Y[i:i + 100])
+    stream = s.result(1.0)
+    k = 10
+    np.testing.assert_allclose(stream.eigenvalues_[:k], batch.eigenvalues_[:k], rtol=0.02)
+    assert _principal_angles(stream.components_[:k], batch.components_[:k]).max() < 5.0
+    assert stream.explained_energy > 0.99
+    # the model's own luminance PCA is this streamed model truncated at 98 %
+    np.testing.assert_allclose(node.luminance.eigenvalues_[:k], batch.eigenvalues_[:k], rtol=0.02)
+
+
+# ------------------------------------------------------------------ command line
+
+
+def _run(argv: list[str]) -> int:
+    from hierface.cli import _configure_logging
+    from hierface.commands import modes_cmd, train_cmd
+
+    parser = argparse.ArgumentParser(prog="hierface")
+    parser.add_argument("-q", "--quiet", action="store_true")
+    sub = parser.add_subparsers(dest="command")
+    train_cmd.register(sub)
+    modes_cmd.register(sub)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except HierfaceError as exc:
+        raise exc
+
+
+def test_cli_train_summary_up_to_date_and_refusals(corpus_dir, tmp_path, capsys):
+    out = tmp_path / "m"
+    argv = ["-q", "train", str(corpus_dir), "--hierarchy", "model2", "--out", str(out), "--chunk-size", "200",
+            "--subsample", "50", "--energy", "0.9", "--jobs", "2"]
+    assert _run(argv) == 0
+    text = capsys.readouterr().out
+    assert "trained model2" in text and "mouth" in text
+    assert HierarchicalModel.load(out).node_info("mouth")["energy"] == 0.9
+    assert _run(argv) == 0
+    assert "up to date" in capsys.readouterr().out
+    with pytest.raises(ModelFileError, match="different model"):
+        _run(argv[:-4] + ["--energy", "0.8"])
+    with pytest.raises(HierfaceError, match="no such corpus"):
+        _run(["-q", "train", str(tmp_path / "nope"), "--out", str(tmp_path / "x")])
+    with pytest.raises(SpecError, match="no such hierarchy"):
+        _run(["-q", "train", str(corpus_dir), "--hierarchy", str(tmp_path / "x.toml"), "--out", str(tmp_path / "x")])
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(ModelFileError, match="not a hierface model"):
+        _run(["-q", "train", str(corpus_dir), "--out", str(tmp_path / "other")])

@@ -1,0 +1,45 @@
+"""Speech -> mouth on the synthetic speaker, with a landmark-shape proxy for appearance."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hierface.models.pdm import PointDistributionModel
+from hierface.synthesis.pipeline import Observation, SpeechSynthesiser, fill_gaps, to_param_rate
+
+
+def test_fill_gaps_and_rate():
+    x = np.array([[0.0], [np.nan], [2.0], [np.nan]])
+    filled, frac = fill_gaps(x)
+    np.testing.assert_allclose(filled[:, 0], [0, 1, 2, 2])
+    assert frac == 0.5
+    assert to_param_rate(np.zeros((75, 3)), fps=25).shape == (150, 3)
+
+
+def test_hmcm_follows_held_out_speech(synthetic_corpus, tmp_path):
+    c = synthetic_corpus
+    mouth = c.landmarks[:, 48:68]
+    pdm = PointDistributionModel(energy=0.98).fit(mouth)
+    B = pdm.encode_many(mouth)[0]
+    obs = [Observation(o.name, B[o.frame_start:o.frame_stop], c.observation_audio(o.name), c.audio_sample_rate, c.fps)
+           for o in c.observations]
+    test, train = obs[::4], [o for i, o in enumerate(obs) if i % 4]
+    synth = SpeechSynthesiser.fit(train, node="mouth", n_states=20, n_clusters=20, seed=0)
+    synth.save(tmp_path / "speech")
+    synth = SpeechSynthesiser.load(tmp_path / "speech")
+
+    def opening(b):
+        pts = np.stack([pdm.decode(x) for x in b])
+        return np.linalg.norm(pts[:, 18] - pts[:, 14], axis=1)  # inner lips 66 vs 62
+
+    for method in ("hmcm", "sam"):
+        own, other = [], []
+        for i, o in enumerate(test):
+            true = opening(to_param_rate(o.appearance, fps=o.fps))
+            pred = synth.predict(o.audio, o.audio_rate, method=method, n_frames=len(true))
+            own.append(np.corrcoef(opening(pred), true)[0, 1])
+            wrong = test[(i + 1) % len(test)]
+            pred_w = synth.predict(wrong.audio, wrong.audio_rate, method=method, n_frames=len(true))
+            other.append(np.corrcoef(opening(pred_w), true)[0, 1])
+        assert np.mean(own) > 0.6, (method, own)
+        assert np.mean(own) > np.mean(other) + 0.3, (method, own, other)
