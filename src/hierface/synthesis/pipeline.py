@@ -99,7 +99,7 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
     for obs in observations:
         app, missing = fill_gaps(obs.appearance)
         if missing > max_missing:
-            skipped[obs.name] = f"{missing:.0%} of frames have no face"
+            skipped[obs.name] = f"{missing:.0%} of frames have no parameters (no face, or not used to train the model)"
             continue
         a50 = to_param_rate(app, fps=obs.fps)
         sig = speech_signal(obs.audio, obs.audio_rate)

@@ -1,0 +1,58 @@
+"""``hierface animate``: speech and/or keyframes -> an MP4 of the talking head."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "animate", help="animate the model from speech (mouth) and keyframes (eyes, brows) into an MP4",
+        description="Synthesise a talking-head video. --speech drives the speech node (the mouth) with the "
+                    "HMCM or SAM; --keyframes drives eyes and eyebrows (see examples/keyframes.toml); the "
+                    "result is rendered onto background frames of the training video with the speech as its "
+                    "audio track.")
+    p.add_argument("model", metavar="MODEL")
+    p.add_argument("--speech", metavar="AUDIO", help="speech to animate (WAV, FLAC, MP3, or a video's audio)")
+    p.add_argument("--method", choices=["hmcm", "sam"], default="hmcm", help="speech synthesiser (default hmcm)")
+    p.add_argument("--trellis", choices=["thesis", "viterbi"], help="HMCM trellis search (default: thesis)")
+    p.add_argument("--pathlet", type=int, metavar="L", help="HMCM: pick runs of L consecutive training frames")
+    p.add_argument("--hybrid", action="store_true", help="HMCM state selection + SAM projection")
+    p.add_argument("--keyframes", metavar="FILE", help="keyframe file (.toml or .json)")
+    p.add_argument("--seconds", type=float, help="length when there is no speech (default: the keyframes')")
+    p.add_argument("--fps", type=int, choices=[25, 50], default=50, help="output frame rate (default 50)")
+    p.add_argument("--background", choices=["corpus", "none"], default="corpus",
+                   help="paste onto training-video frames (default) or render the face alone")
+    p.add_argument("--background-observation", metavar="NAME", help="corpus observation to use as background")
+    p.add_argument("--background-mode", choices=["loop", "pingpong"], default="pingpong")
+    p.add_argument("--out", required=True, metavar="MP4")
+    p.add_argument("--params-out", metavar="NPZ", help="also save the 50 Hz parameter tracks")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.io.files import write_npz
+    from hierface.render.renderer import render_video
+    from hierface.synthesis.animate import animation_tracks
+
+    model = HierarchicalModel.load(args.model)
+    opts = {k: v for k, v in (("trellis", args.trellis), ("pathlet", args.pathlet)) if v is not None}
+    if args.hybrid:
+        opts["hybrid"] = True
+    if opts and args.method != "hmcm":
+        from hierface.errors import HierfaceError
+
+        raise HierfaceError("--trellis, --pathlet and --hybrid are HMCM options; use them with --method hmcm")
+    anim = animation_tracks(model, speech=args.speech, method=args.method, keyframes=args.keyframes,
+                            seconds=args.seconds, synth_options=opts)
+    if args.params_out:
+        write_npz(args.params_out, {f"{k}.c": v for k, v in anim.tracks.items()} | {"rate": np.float64(anim.rate)})
+    render_video(model, anim.tracks, args.out, rate=anim.rate, fps=args.fps, audio=anim.audio,
+                 audio_rate=anim.audio_rate, background=args.background,
+                 background_observation=args.background_observation, background_mode=args.background_mode,
+                 progress=not args.quiet)
+    print(f"wrote {args.out}: {anim.duration_s:.2f} s at {args.fps} fps")
+    return 0

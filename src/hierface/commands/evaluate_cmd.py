@@ -1,0 +1,100 @@
+"""``hierface evaluate``: objective errors of visual speech synthesis (thesis Ch. 11)."""
+
+from __future__ import annotations
+
+import argparse
+
+DEFAULT_METHODS = "hmcm,sam,hmcm_viterbi,hmcm_pathlet3,hmcm_hybrid,nearest_frame,mean_mouth,mismatched_audio"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate", help="leave-out / held-out errors of SAM, HMCM and baselines against real frames",
+        description="Cross-validate the speech synthesisers on a corpus (train a hierarchy on it, hold "
+                    "observations out, synthesise them from their speech, compare with their own encoded "
+                    "parameters), or evaluate a trained model on another recording (--model, --test-corpus). "
+                    "Writes DIR/metrics.json, per_observation.csv, report.md and plots.")
+    p.add_argument("corpus", nargs="?", metavar="CORPUS", help="corpus to cross-validate on")
+    p.add_argument("--hierarchy", default="model2", help="model1, model2 or a spec file (default model2)")
+    p.add_argument("--model", metavar="MODEL", help="use this trained model instead of training one")
+    p.add_argument("--test-corpus", metavar="CORPUS2", help="held-out recording (needs --model with speech stage)")
+    p.add_argument("--method", default=DEFAULT_METHODS, help=f"comma-separated (default: {DEFAULT_METHODS})")
+    p.add_argument("--folds", default="10", help="'loo' or a number of folds by observation (default 10)")
+    p.add_argument("--max-folds", type=int, help="run only the first N folds (quicker estimate)")
+    p.add_argument("--states", type=int, default=120, help="HMM states / GMM clusters (default 120)")
+    p.add_argument("--energy", type=float, default=0.65, help="appearance energy for clustering (default 0.65)")
+    p.add_argument("--face-hmcm", action="store_true", help="also evaluate an HMCM on the face node (11.3)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import logging
+    from pathlib import Path
+
+    from hierface.corpus.store import Corpus
+    from hierface.errors import HierfaceError
+    from hierface.evaluation.report import markdown_table, write_evaluation
+    from hierface.evaluation.speech_eval import BASELINES, VARIANTS, NodeGeometry, cross_validate, held_out
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.synthesis.stage import speech_node
+
+    log = logging.getLogger("hierface")
+    methods = [m.strip() for m in args.method.split(",") if m.strip()]
+    bad = [m for m in methods if m not in VARIANTS and m not in BASELINES]
+    if bad:
+        raise HierfaceError(f"unknown method(s) {bad}; choose from {', '.join(list(VARIANTS) + list(BASELINES))}")
+    folds = args.folds if args.folds == "loo" else int(args.folds)
+    out = Path(args.out)
+    say = (lambda msg: log.info(msg)) if not args.quiet else None
+
+    if args.test_corpus:
+        if not args.model:
+            raise HierfaceError("--test-corpus needs --model (a trained model with its speech synthesisers)")
+        model = HierarchicalModel.load(args.model)
+        node = speech_node(model)
+        result = held_out(model, Corpus(args.test_corpus), node=node, methods=methods, progress=say,
+                          show_bars=not args.quiet)
+    else:
+        if not args.corpus:
+            raise HierfaceError("give a CORPUS to cross-validate on, or --model with --test-corpus")
+        corpus = Corpus(args.corpus)
+        if args.model:
+            model = HierarchicalModel.load(args.model)
+        else:
+            from hierface.hierarchy.build import train_hierarchy
+
+            model_dir = out / "model"
+            model = train_hierarchy_for_eval(train_hierarchy, corpus, args.hierarchy, model_dir, args)
+        node = speech_node(model)
+        result = cross_validate(model, corpus, node=node, methods=methods, folds=folds, n_states=args.states,
+                                n_clusters=args.states, appearance_energy=args.energy, seed=args.seed,
+                                progress=say, max_folds=args.max_folds)
+    geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks))
+    extra = {}
+    if args.face_hmcm and not args.test_corpus:
+        root = model.spec.root.name
+        face = cross_validate(model, corpus, node=root, methods=["hmcm", "mean_mouth"], folds=folds,
+                              n_states=args.states, n_clusters=args.states, appearance_energy=args.energy,
+                              seed=args.seed, progress=say, max_folds=args.max_folds, keep_tracks=0,
+                              focus=tuple(range(48, 68)))
+        extra["face_hmcm"] = face.summary()
+        extra["face_hmcm_note"] = ("HMCM trained on the face (root) node's parameters; shape metrics on the "
+                                   "mouth landmarks 48-67 of the decoded face shape; luminance over the whole face")
+    doc = write_evaluation(result, out, geom=geom, extra=extra)
+    print(markdown_table({k: v for k, v in doc.items() if isinstance(v, dict) and "n_observations" in v}))
+    print(f"wrote {out / 'metrics.json'}")
+    return 0
+
+
+def train_hierarchy_for_eval(train_hierarchy, corpus, hierarchy, model_dir, args):
+    """Train (or reuse) the hierarchy the evaluation measures in."""
+    from hierface.hierarchy.model import HierarchicalModel
+
+    from hierface.hierarchy.spec import load_spec
+
+    if (model_dir / "manifest.json").exists():
+        return HierarchicalModel.load(model_dir)
+    train_hierarchy(corpus, load_spec(hierarchy), model_dir, progress=not args.quiet)
+    return HierarchicalModel.load(model_dir)

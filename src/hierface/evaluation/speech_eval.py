@@ -1,0 +1,282 @@
+"""Objective evaluation of visual speech synthesis (thesis Ch. 11).
+
+Protocol (11.1): observations are held out (leave-one-out, or N folds by
+observation for corpora of many short clips such as GRID), the speech
+synthesisers are trained on the rest, the held-out speech drives the
+speech node, and the synthesised parameters are compared with the held-out
+frames' own encoded parameters (the ground truth). The hierarchical
+appearance model itself is trained once on the whole corpus — it is the
+representation both sides are measured in, as in the thesis.
+
+For each held-out observation and method the errors are computed at the
+video rate (synthesised 50 Hz tracks are averaged to 25 fps):
+
+* ``rms_luminance`` — RMS of the node's shape-free luminance (0-255);
+* ``rms_shape_px`` — RMS point error of the node's landmarks (pixels, model frame);
+* ``rms_shape_rel`` — the same divided by the mean mouth width;
+* ``rms_b_l``, ``rms_b_x``, ``rms_c`` — parameter RMS (luminance PCA, shape PCA, appearance);
+* ``mouth_open_corr`` — correlation of inner-lip height, synthetic vs true;
+* ``av_offset_frames`` — the lag maximising that correlation (0 = in sync).
+
+Methods: ``hmcm`` and ``sam``; option variants (``hmcm_viterbi``,
+``hmcm_pathlet3``, ``hmcm_hybrid``); and baselines measured in the same run:
+``mean_mouth`` (all parameters 0), ``nearest_frame`` (the training frame with
+the nearest speech vector, no HMM), ``mismatched_audio`` (HMCM driven by the
+speech of a *different* held-out observation, paired cyclically, cut or
+tiled to length). GRID sentences share a template with similar timing, so
+only the margin over ``mismatched_audio`` shows that the mouth follows the
+speech it is given.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from hierface.evaluation import metrics as M
+from hierface.synthesis.interpolate import downsample_tracks
+from hierface.synthesis.pipeline import PARAM_RATE, Observation, SpeechSynthesiser, build_training_set, to_param_rate
+
+log = logging.getLogger(__name__)
+
+METRICS = ("rms_luminance", "rms_shape_px", "rms_shape_rel", "rms_b_l", "rms_b_x", "rms_c",
+           "mouth_open_corr", "av_offset_frames")
+VARIANTS: dict[str, tuple[str, dict]] = {
+    "hmcm": ("hmcm", {}),
+    "sam": ("sam", {}),
+    "hmcm_viterbi": ("hmcm", {"trellis": "viterbi"}),
+    "hmcm_pathlet3": ("hmcm", {"pathlet": 3}),
+    "hmcm_hybrid": ("hmcm", {"hybrid": True}),
+}
+BASELINES = ("mean_mouth", "nearest_frame", "mismatched_audio")
+
+
+@dataclass
+class NodeGeometry:
+    """Decoding helpers for one node: parameters -> shapes, luminance, b_x, b_l, mouth opening."""
+
+    node_model: object
+    landmark_ids: tuple[int, ...]
+    focus: tuple[int, ...] | None = None  # shape metrics on these landmarks only (e.g. the mouth of the face node)
+
+    def __post_init__(self) -> None:
+        ids = list(self.landmark_ids)
+        self._n = len(ids)
+        pos = {lm: i for i, lm in enumerate(ids)}
+        self._keep = [pos[i] for i in self.focus if i in pos] if self.focus else list(range(self._n))
+        self._top = [pos[i] for i in (61, 62, 63) if i in pos]
+        self._bottom = [pos[i] for i in (67, 66, 65) if i in pos]
+        self._corners = [pos.get(48), pos.get(54)]
+        mean = np.asarray(self.node_model.mean_shape)
+        self.mean_width = (float(np.linalg.norm(mean[self._corners[0]] - mean[self._corners[1]]))
+                           if None not in self._corners else float(np.ptp(mean[:, 0])))
+
+    def decode(self, C: np.ndarray) -> dict[str, np.ndarray]:
+        nm = self.node_model
+        shapes, lums, bxs = [], [], []
+        for c in np.asarray(C, np.float64):
+            shape, lum = nm.decode(c)
+            shapes.append(shape[: self._n])
+            lums.append(lum)
+            bxs.append(nm.appearance.decode(c)[0])
+        lum = np.stack(lums)
+        return {"shape": np.stack(shapes), "luminance": lum * 255.0, "b_x": np.stack(bxs),
+                "b_l": nm.luminance.project(lum), "c": np.asarray(C, np.float64)}
+
+    def opening(self, shapes: np.ndarray) -> np.ndarray:
+        if not self._top or len(self._top) != len(self._bottom):
+            return np.full(len(shapes), np.nan)
+        return np.linalg.norm(shapes[:, self._top] - shapes[:, self._bottom], axis=-1).mean(axis=1)
+
+
+def observation_metrics(geom: NodeGeometry, truth: dict, pred: dict) -> dict[str, float]:
+    open_t, open_p = geom.opening(truth["shape"]), geom.opening(pred["shape"])
+    keep = geom._keep
+    shape_px = M.shape_rms_px(pred["shape"][:, keep], truth["shape"][:, keep])
+    return {
+        "rms_luminance": M.rms(pred["luminance"], truth["luminance"]),
+        "rms_shape_px": shape_px,
+        "rms_shape_rel": shape_px / geom.mean_width,
+        "rms_b_l": M.rms(pred["b_l"], truth["b_l"]),
+        "rms_b_x": M.rms(pred["b_x"], truth["b_x"]),
+        "rms_c": M.rms(pred["c"], truth["c"]),
+        "mouth_open_corr": M.correlation(open_p, open_t),
+        "av_offset_frames": float(M.best_lag(open_p, open_t, max_lag=6)),
+    }
+
+
+class NearestFrame:
+    """Baseline: each input speech frame takes the appearance of the nearest training speech frame."""
+
+    def __init__(self, synth: SpeechSynthesiser, train: Sequence[Observation]) -> None:
+        from scipy.spatial import cKDTree
+
+        data, _ = build_training_set(train, synth.speech_model)
+        self._app = np.concatenate(data.appearance)
+        self._tree = cKDTree(np.concatenate(data.speech))
+        self._synth = synth
+
+    def predict(self, audio: np.ndarray, rate: int, *, n_frames: int) -> np.ndarray:
+        S = self._synth.speech_params(audio, rate, n_frames=n_frames)
+        _, idx = self._tree.query(S)
+        return self._app[idx]
+
+
+def _fit_length(audio: np.ndarray, n: int) -> np.ndarray:
+    if len(audio) >= n:
+        return audio[:n]
+    reps = int(np.ceil(n / max(len(audio), 1)))
+    return np.tile(audio, reps)[:n]
+
+
+@dataclass
+class EvaluationResult:
+    per_observation: dict[str, list[dict]] = field(default_factory=dict)  # method -> rows
+    tracks: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # obs -> {"truth": c, method: c}
+    timings: dict[str, float] = field(default_factory=dict)
+    settings: dict = field(default_factory=dict)
+
+    def add(self, method: str, name: str, values: dict) -> None:
+        self.per_observation.setdefault(method, []).append({"observation": name, **values})
+
+    def summary(self) -> dict:
+        out = {}
+        for method, rows in self.per_observation.items():
+            out[method] = {k: M.summarise(r[k] for r in rows) for k in METRICS}
+            out[method]["n_observations"] = len(rows)
+        return out
+
+
+def make_folds(names: Sequence[str], folds: str | int, *, seed: int = 0) -> list[list[str]]:
+    """Test sets: ``"loo"`` (one observation each) or ``N`` folds of shuffled observations."""
+    names = list(names)
+    if folds == "loo":
+        return [[n] for n in names]
+    k = int(folds)
+    if not 2 <= k <= len(names):
+        raise ValueError(f"--folds must be 'loo' or between 2 and {len(names)}, got {folds}")
+    order = np.random.default_rng(seed).permutation(len(names))
+    return [[names[i] for i in order[j::k]] for j in range(k)]
+
+
+def score_observations(geom: NodeGeometry, synth: SpeechSynthesiser, test: Sequence[Observation], *,
+                       methods: Sequence[str], result: EvaluationResult, nearest: NearestFrame | None = None,
+                       keep_tracks: int = 0) -> None:
+    """Synthesise every held-out observation with every method and add its metrics to ``result``."""
+    t1 = time.perf_counter()
+    for i, obs in enumerate(test):
+        truth_c = np.nan_to_num(np.asarray(obs.appearance, np.float64))
+        valid = np.isfinite(obs.appearance).all(axis=1)
+        if valid.mean() < 0.8:
+            log.info("skipping %s: %.0f%% of its frames have no face", obs.name, 100 * (1 - valid.mean()))
+            continue
+        n50 = int(round(len(truth_c) * PARAM_RATE / obs.fps))
+        truth = geom.decode(truth_c[valid])
+        preds: dict[str, np.ndarray] = {}
+        for m in methods:
+            if m in VARIANTS:
+                base_m, opts = VARIANTS[m]
+                if base_m not in synth.synths:
+                    continue
+                c50 = synth.predict(obs.audio, obs.audio_rate, method=base_m, n_frames=n50, **opts)
+            elif m == "mean_mouth":
+                c50 = np.zeros((n50, truth_c.shape[1]))
+            elif m == "nearest_frame":
+                if nearest is None:
+                    continue
+                c50 = nearest.predict(obs.audio, obs.audio_rate, n_frames=n50)
+            elif m == "mismatched_audio":
+                if len(test) < 2:
+                    continue
+                other = test[(i + 1) % len(test)]
+                audio = _fit_length(other.audio, len(obs.audio))
+                c50 = synth.predict(audio, obs.audio_rate, method="hmcm", n_frames=n50)
+            else:
+                raise ValueError(f"unknown method {m!r}; choose from {', '.join(list(VARIANTS) + list(BASELINES))}")
+            c25 = downsample_tracks(c50, src_rate=PARAM_RATE, dst_rate=obs.fps, n_frames=len(truth_c))
+            preds[m] = c25
+            result.add(m, obs.name, observation_metrics(geom, truth, geom.decode(c25[valid])))
+        if len(result.tracks) < keep_tracks:
+            result.tracks[obs.name] = {"truth": truth_c, **preds}
+    result.timings["predict_s"] = result.timings.get("predict_s", 0.0) + time.perf_counter() - t1
+
+
+def evaluate_fold(geom: NodeGeometry, train: Sequence[Observation], test: Sequence[Observation], *,
+                  methods: Sequence[str], result: EvaluationResult, n_states: int, n_clusters: int,
+                  appearance_energy: float, seed: int, keep_tracks: int = 0,
+                  progress: Callable[[str], None] | None = None) -> None:
+    """Train the synthesisers on ``train`` and score ``test``."""
+    base = sorted({VARIANTS[m][0] for m in methods if m in VARIANTS} | {"hmcm"})
+    t0 = time.perf_counter()
+    synth = SpeechSynthesiser.fit(train, node="eval", methods=base, n_states=n_states, n_clusters=n_clusters,
+                                  appearance_energy=appearance_energy, seed=seed, progress=progress)
+    result.timings["fit_s"] = result.timings.get("fit_s", 0.0) + time.perf_counter() - t0
+    nearest = NearestFrame(synth, train) if "nearest_frame" in methods else None
+    score_observations(geom, synth, test, methods=methods, result=result, nearest=nearest, keep_tracks=keep_tracks)
+
+
+def cross_validate(model, corpus, *, node: str, methods: Sequence[str], folds: str | int = 10,
+                   n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65, seed: int = 0,
+                   keep_tracks: int = 4, progress: Callable[[str], None] | None = None,
+                   max_folds: int | None = None, focus: tuple[int, ...] | None = None) -> EvaluationResult:
+    """The 11.1 protocol on ``model``'s own corpus."""
+    from hierface.synthesis.stage import node_observations
+
+    obs = node_observations(model, corpus, node)
+    by_name = {o.name: o for o in obs}
+    geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks), focus)
+    result = EvaluationResult(settings={"node": node, "folds": folds, "focus": list(focus) if focus else None, "n_states": n_states, "n_clusters": n_clusters,
+                                        "appearance_energy": appearance_energy, "seed": seed,
+                                        "methods": list(methods)})
+    fold_sets = make_folds(list(by_name), folds, seed=seed)
+    if max_folds is not None:
+        fold_sets = fold_sets[:max_folds]
+    for k, test_names in enumerate(fold_sets):
+        if progress:
+            progress(f"fold {k + 1}/{len(fold_sets)}: {len(test_names)} held-out observation(s)")
+        test = [by_name[n] for n in test_names]
+        train = [o for n, o in by_name.items() if n not in set(test_names)]
+        evaluate_fold(geom, train, test, methods=methods, result=result, n_states=n_states, n_clusters=n_clusters,
+                      appearance_energy=appearance_energy, seed=seed, keep_tracks=keep_tracks, progress=progress)
+    result.settings["n_folds_run"] = len(fold_sets)
+    return result
+
+
+def encode_corpus_node(model, corpus, node: str, *, progress: bool = False) -> np.ndarray:
+    """Encode every frame of another corpus through ``node``'s models: (F, k) ``c`` (NaN without a face)."""
+    from tqdm import tqdm
+
+    nm = model.node_model(node)
+    out = np.full((corpus.n_frames, nm.appearance.n_components), np.nan)
+    lm = corpus.landmarks
+    for i, frame in enumerate(tqdm(corpus.iter_frames(), total=corpus.n_frames, desc=f"encoding {node}",
+                                   disable=not progress)):
+        if np.isfinite(lm[i]).all():
+            out[i] = nm.encode(frame, lm[i])["c"]
+    return out
+
+
+def held_out(model, test_corpus, *, node: str, methods: Sequence[str], keep_tracks: int = 4,
+             progress: Callable[[str], None] | None = None, show_bars: bool = False) -> EvaluationResult:
+    """Evaluate the synthesisers already in ``model`` on another recording of the speaker."""
+    from hierface.synthesis.stage import load_speech_stage, model_corpus, node_observations
+
+    synth = load_speech_stage(model)
+    if synth.node != node:
+        node = synth.node
+    train_corpus = model_corpus(model)
+    train = node_observations(model, train_corpus, node)
+    C = encode_corpus_node(model, test_corpus, node, progress=show_bars)
+    test = [Observation(o.name, C[o.frame_start:o.frame_stop], test_corpus.observation_audio(o.name),
+                        test_corpus.audio_sample_rate, test_corpus.fps) for o in test_corpus.observations]
+    geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks))
+    result = EvaluationResult(settings={"node": node, "protocol": "held-out", "test_corpus": str(test_corpus.root),
+                                        "methods": list(methods)})
+    nearest = NearestFrame(synth, train) if "nearest_frame" in methods else None
+    score_observations(geom, synth, test, methods=methods, result=result, nearest=nearest, keep_tracks=keep_tracks)
+    return result
