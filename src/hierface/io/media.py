@@ -82,14 +82,19 @@ def _video_stream(container: av.container.InputContainer, path: Path) -> av.vide
     return stream
 
 
+def _frame_rate(stream, path: Path) -> Fraction:
+    fps = stream.average_rate or stream.base_rate or stream.guessed_rate
+    if not fps:
+        raise MediaError(f"{path}: the video stream has no frame rate")
+    return Fraction(fps)
+
+
 def probe(path: str | os.PathLike) -> MediaInfo:
     """Decode ``path`` once (video and audio) and report what it holds."""
     path = Path(path)
     with _open(path) as container:
         stream = _video_stream(container, path)
-        fps = stream.average_rate or stream.base_rate or stream.guessed_rate
-        if not fps:
-            raise MediaError(f"{path}: the video stream has no frame rate")
+        fps = _frame_rate(stream, path)
         width, height = stream.codec_context.width, stream.codec_context.height
         n_frames = 0
         try:
@@ -127,7 +132,7 @@ def iter_frames(path: str | os.PathLike, *, start: int = 0, stop: int | None = N
     for margin in margins_s:
         with _open(path) as container:
             stream = _video_stream(container, path)
-            fps = Fraction(stream.average_rate or stream.guessed_rate)
+            fps = _frame_rate(stream, path)
             t0 = stream.start_time if stream.start_time is not None else 0
             index: int | None = 0
             if margin is not None:
@@ -214,9 +219,7 @@ def quick_info(path: str | os.PathLike) -> QuickInfo:
     path = Path(path)
     with _open(path) as container:
         stream = _video_stream(container, path)
-        fps = stream.average_rate or stream.base_rate or stream.guessed_rate
-        if not fps:
-            raise MediaError(f"{path}: the video stream has no frame rate")
+        fps = _frame_rate(stream, path)
         duration = None
         if stream.duration is not None and stream.time_base is not None:
             duration = float(stream.duration * stream.time_base)
