@@ -1,75 +1,248 @@
 """The main job on a built-in default: ``make demo`` / ``hierface demo``.
 
-With ``--video`` it runs on the user's own recording. Without it, it makes a
-speaker with the built-in synthetic-speaker generator (no data needed). The
-pipeline grows stage by stage; each stage that exists runs, and the report
-says which ran.
+Without ``--video`` it generates a synthetic speaker (no data needed), holds
+its last sentences out, and runs the whole pipeline:
+
+1. **Acquire** — corpus of the training clips (dlib landmarks), checked
+   against the generator's true landmarks;
+2. **Learn** — hierarchical model 1, the speech model, SAM and HMCM;
+3. **Synthesise + Reconstruct** — the held-out sentences' speech drives the
+   mouth, ``examples/keyframes.toml``-style keyframes drive a blink and the
+   brows, rendered onto the training video → ``OUT/out.mp4``;
+4. **Evaluate** — HMCM, SAM and baselines on held-out observations
+   (``OUT/evaluation/metrics.json``) and the mouth opening of the animation
+   against the generator's truth;
+
+and writes ``OUT/report.md`` with frame strips and plots. With ``--video`` it
+runs the same on the user's own clips (the last clip is held out).
+Finished stages are reused when the demo is run again in the same folder.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
 from hierface.errors import HierfaceError
 
 log = logging.getLogger(__name__)
 
+DEMO_KEYFRAMES = """\
+# Keyframes of the demo: a blink, a left wink, raised then lowered brows.
+fps = 25
 
-def _synthetic_clips(out: Path, *, minutes: float, seed: int) -> tuple[list[Path], Path | None]:
-    try:
-        from hierface.synthspeaker.generate import generate_speaker
-    except ImportError as exc:  # pragma: no cover - only while the generator is absent
-        raise HierfaceError(
-            "the built-in synthetic speaker is not available in this version; run "
-            "`make demo VIDEO=your_clip.mp4` on a recording of your own"
-        ) from exc
-    speaker = generate_speaker(out / "speaker", minutes=minutes, seed=seed)
-    clips = sorted((out / "speaker" / "clips").glob("*.mp4"))
-    align_dir = out / "speaker" / "clips" if any((out / "speaker" / "clips").glob("*.align")) else None
-    del speaker
-    return clips, align_dir
+[[behaviour]]
+type = "blink"
+time = 0.6
+intensity = 2.5
+
+[[behaviour]]
+type = "brow_raise"
+side = "both"
+time = 1.4
+intensity = 2.0
+
+[[behaviour]]
+type = "wink"
+side = "left"
+time = 2.6
+intensity = 2.5
+
+[[behaviour]]
+type = "brow_lower"
+side = "both"
+time = 3.4
+intensity = 1.5
+"""
+
+
+def _say(progress: bool, msg: str) -> None:
+    log.info(msg)
+    if progress:
+        print(f"[demo] {msg}", flush=True)
+
+
+def _synthetic_clips(out: Path, *, minutes: float, seed: int, progress: bool) -> tuple[list[Path], Path]:
+    from hierface.synthspeaker.generate import generate_speaker
+
+    spk = out / "speaker"
+    if not (spk / "manifest.json").exists():
+        generate_speaker(spk, minutes=minutes, seed=seed, progress=progress)
+    return sorted((spk / "clips").glob("*.mp4")), spk / "clips"
+
+
+def frame_strip(video: str | os.PathLike, out_png: str | os.PathLike, *, every_s: float = 0.2, n: int = 12,
+                start_s: float = 0.0, height: int = 144) -> None:
+    """A row of frames from ``video`` (one every ``every_s`` seconds), written as a PNG."""
+    import av
+    import cv2
+
+    from hierface.io.files import atomic_path
+
+    picks, t_next = [], start_s
+    with av.open(str(video)) as c:
+        for f in c.decode(video=0):
+            if f.time is not None and f.time + 1e-6 >= t_next:
+                img = f.to_ndarray(format="rgb24")
+                scale = height / img.shape[0]
+                img = cv2.resize(img, (int(img.shape[1] * scale), height), interpolation=cv2.INTER_AREA)
+                cv2.putText(img, f"{f.time:.2f}s", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+                picks.append(img)
+                t_next += every_s
+                if len(picks) == n:
+                    break
+    if not picks:
+        raise HierfaceError(f"{video}: no frames to make a strip from")
+    with atomic_path(out_png, suffix=".png") as tmp:
+        cv2.imwrite(str(tmp), cv2.cvtColor(np.hstack(picks), cv2.COLOR_RGB2BGR))
+
+
+def _concat_audio(corpus, names: Sequence[str]) -> np.ndarray:
+    return np.concatenate([corpus.observation_audio(n) for n in names])
 
 
 def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] = (), minutes: float = 1.5,
-             seed: int = 0, jobs: int = 2, progress: bool = True) -> Path:
-    """Run every available stage and write ``OUT/report.md``; return its path."""
+             seed: int = 0, jobs: int = 2, progress: bool = True, hierarchy: str = "model1") -> Path:
+    """Run the whole pipeline and write ``OUT/report.md``; return its path."""
     from hierface.corpus.build import build_corpus
     from hierface.corpus.show import show_frame
+    from hierface.evaluation.report import markdown_table, write_evaluation
+    from hierface.evaluation.speech_eval import NodeGeometry, cross_validate
+    from hierface.hierarchy.build import train_hierarchy
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.hierarchy.semantics import describe_modes, ensure_semantics
+    from hierface.hierarchy.spec import load_spec
+    from hierface.render.renderer import render_video
+    from hierface.synthesis.animate import animation_tracks
+    from hierface.synthesis.stage import load_speech_stage, speech_node, train_speech_stage
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    lines = ["# hierface demo", ""]
     t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    lines = ["# hierface demo", ""]
+
+    # 1. input ---------------------------------------------------------------------
     if videos:
         clips, align_dir, source = [Path(v) for v in videos], None, "your video(s)"
+        if len(clips) < 2:
+            raise HierfaceError("the demo holds one clip out for animation: give at least 2 clips (--video A --video B)")
     else:
-        clips, align_dir = _synthetic_clips(out, minutes=minutes, seed=seed)
-        source = f"the built-in synthetic speaker ({minutes:g} min, seed {seed})"
-    lines += [f"Input: {source}, {len(clips)} clip(s).", ""]
+        _say(progress, f"generating a {minutes:g}-minute synthetic speaker")
+        clips, align_dir = _synthetic_clips(out, minutes=minutes, seed=seed, progress=progress)
+        source = f"the built-in synthetic speaker ({minutes:g} min, seed {seed}; espeak-ng speech, astronaut photo)"
+    n_test = max(1, min(3, len(clips) // 8))
+    train_clips, test_clips = clips[:-n_test], clips[-n_test:]
+    timings["input"] = time.perf_counter() - t0
+    lines += [f"Input: {source}: {len(train_clips)} training clip(s), {len(test_clips)} held out "
+              f"({', '.join(c.stem for c in test_clips)}).", ""]
 
-    report = build_corpus(clips, out / "corpus", align_dir=align_dir, jobs=jobs, progress=progress)
-    corpus = report.corpus
+    # 2. acquire -------------------------------------------------------------------
+    t = time.perf_counter()
+    _say(progress, "Acquire: building the corpus (landmarks on every frame)")
+    corpus = build_corpus(train_clips, out / "corpus", align_dir=align_dir, jobs=jobs, progress=progress).corpus
+    test_corpus = build_corpus(test_clips, out / "test_corpus", align_dir=align_dir, jobs=jobs,
+                               progress=progress).corpus
+    timings["acquire"] = time.perf_counter() - t
     info = corpus.info()
-    lines += [
-        "## Acquire: corpus",
-        "",
-        f"- {info['n_observations']} observations, {info['n_frames']} frames at {info['fps']:g} fps "
-        f"({info['duration_s']:.1f} s), {info['frame_size'][0]}x{info['frame_size'][1]}",
-        f"- audio {info['audio_sample_rate']} Hz mono",
-        f"- frames without a face: {info['n_frames_without_face']}; mean landmark confidence {info['mean_confidence']:.2f}",
-        f"- built in {report.seconds:.1f} s ({report.frames_per_second:.0f} frames/s)" if report.did_work else "- up to date",
-        "",
-    ]
-    for k, idx in enumerate(sorted({0, corpus.n_frames // 2, corpus.n_frames - 1})):
-        png = out / f"landmarks_{k}.png"
-        show_frame(corpus, idx, png)
-        lines.append(f"![frame {idx}]({png.name})")
-    lines += ["", "Later stages (train, animate, evaluate) are added to this demo as they land.", "",
-              f"Total time {time.perf_counter() - t0:.1f} s."]
+    lines += ["## 1. Acquire", "",
+              f"- corpus: {info['n_observations']} observations, {info['n_frames']} frames at {info['fps']:g} fps "
+              f"({info['duration_s']:.1f} s), {info['frame_size'][0]}x{info['frame_size'][1]}, audio "
+              f"{info['audio_sample_rate']} Hz; frames without a face: {info['n_frames_without_face']}"]
+    truth_path = out / "speaker" / "truth.npz"
+    if not videos and truth_path.exists():
+        truth = np.load(truth_path)
+        n = corpus.n_frames
+        err = np.linalg.norm(corpus.landmarks - truth["landmarks"][:n], axis=2)
+        lines.append(f"- landmarks vs the generator's truth: mean {err.mean():.2f} px, mouth "
+                     f"{err[:, 48:].mean():.2f} px (goal < 1.5 px)")
+    show_frame(corpus, corpus.n_frames // 2, out / "landmarks.png", scale=2)
+    lines += ["", "![landmarks](landmarks.png)", ""]
+
+    # 3. learn ---------------------------------------------------------------------
+    t = time.perf_counter()
+    model_dir = out / "model"
+    if not (model_dir / "manifest.json").exists():
+        _say(progress, f"Learn: training hierarchical {hierarchy} (every node's shape, appearance and colour models)")
+        train_hierarchy(corpus, load_spec(hierarchy), model_dir, jobs=jobs, progress=progress)
+    model = HierarchicalModel.load(model_dir)
+    if "speech" not in model.manifest.get("stages", {}):
+        _say(progress, "Learn: speech model, SAM and HMCM")
+        train_speech_stage(model, n_states=40, n_clusters=40, seed=seed)
+        model = HierarchicalModel.load(model_dir)
+    ensure_semantics(model)
+    timings["learn"] = time.perf_counter() - t
+    lines += ["## 2. Learn", "", f"- {hierarchy}: " + ", ".join(
+        f"{s['name']} ({s.get('appearance', s.get('n_appearance', '?'))} modes)" if isinstance(s, dict) and "name" in s
+        else str(s) for s in model.summary()), f"- speech stage: {json.dumps(model.manifest['stages']['speech'].get('methods'))}, "
+              f"{model.manifest['stages']['speech'].get('speech_components')} speech components", "",
+              "```", describe_modes(model), "```", ""]
+
+    # 4. animate ------------------------------------------------------------------
+    t = time.perf_counter()
+    _say(progress, "Synthesise + Reconstruct: animating the held-out speech with keyframes")
+    speech_wav = out / "held_out_speech.wav"
+    import soundfile as sf
+
+    sf.write(str(speech_wav), _concat_audio(test_corpus, [o.name for o in test_corpus.observations]),
+             test_corpus.audio_sample_rate)
+    kf = out / "keyframes.toml"
+    kf.write_text(DEMO_KEYFRAMES, encoding="utf-8")
+    anim = animation_tracks(model, speech=speech_wav, method="hmcm", keyframes=kf)
+    render_video(model, anim.tracks, out / "out.mp4", rate=anim.rate, fps=50, audio=anim.audio,
+                 audio_rate=anim.audio_rate, background="corpus", background_mode="pingpong", progress=progress)
+    timings["animate"] = time.perf_counter() - t
+    frame_strip(out / "out.mp4", out / "strip.png", every_s=0.16, n=14)
+    lines += ["## 3. Animate", "", f"- `out.mp4`: {anim.duration_s:.1f} s at 50 fps, HMCM mouth from the held-out "
+              "speech, a blink, a wink and brow movements from keyframes, pasted on the training video, "
+              f"rendered in {timings['animate']:.1f} s", "", "![frames](strip.png)", ""]
+
+    # 5. evaluate -----------------------------------------------------------------
+    t = time.perf_counter()
+    _say(progress, "Evaluate: HMCM, SAM and baselines on held-out observations")
+    node = speech_node(model)
+    result = cross_validate(model, corpus, node=node, methods=["hmcm", "sam", "nearest_frame", "mean_mouth",
+                                                               "mismatched_audio"],
+                            folds=4, max_folds=1, n_states=40, n_clusters=40, seed=seed)
+    geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks))
+    doc = write_evaluation(result, out / "evaluation", geom=geom)
+    if not videos and truth_path.exists():
+        synth = load_speech_stage(model)
+        truth = np.load(truth_path)
+        from hierface.evaluation.metrics import correlation, inner_lip_height
+        from hierface.synthesis.interpolate import downsample_tracks
+
+        rs = []
+        for o in test_corpus.observations:
+            c50 = synth.predict(test_corpus.observation_audio(o.name), test_corpus.audio_sample_rate,
+                                n_frames=2 * o.n_frames)
+            c25 = downsample_tracks(c50, n_frames=o.n_frames)
+            shapes = np.stack([model.decode(node, c)[0] for c in c25])
+            ids = list(model.spec.node(node).landmarks)
+            pos = {lm: i for i, lm in enumerate(ids)}
+            top = shapes[:, [pos[i] for i in (61, 62, 63)]]
+            bottom = shapes[:, [pos[i] for i in (67, 66, 65)]]
+            opening = np.linalg.norm(top - bottom, axis=-1).mean(1)
+            k = int(np.flatnonzero(np.asarray([c.stem for c in clips]) == o.name)[0])
+            start = int(truth["clip_start"][k])
+            true_open = inner_lip_height(truth["landmarks"][start:start + o.n_frames])
+            rs.append(correlation(opening, true_open))
+        doc["held_out_vs_truth_mouth_open_corr"] = float(np.nanmean(rs))
+        lines.append(f"- HMCM on the held-out sentences vs the generator's true mouth opening: r = {np.nanmean(rs):.2f} "
+                     "(goal > 0.8)")
+    timings["evaluate"] = time.perf_counter() - t
+    lines += ["## 4. Evaluate", "", markdown_table(result.summary()), "",
+              "![trajectories](evaluation/trajectories.png)", ""]
+
+    timings["total"] = time.perf_counter() - t0
+    lines += ["## Timings", "", "| stage | seconds |", "|---|---|"] + [f"| {k} | {v:.1f} |" for k, v in timings.items()]
+    (out / "metrics.json").write_text(json.dumps({"evaluation": doc, "timings_s": timings}, indent=2, default=float))
     report_path = out / "report.md"
     report_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return report_path

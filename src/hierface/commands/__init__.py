@@ -10,4 +10,10 @@ COMMAND_MODULES = [
     "hierface.commands.demo_cmd",
     "hierface.commands.corpus_cmd",
     "hierface.commands.synth_cmd",
+    "hierface.commands.train_cmd",
+    "hierface.commands.modes_cmd",
+    "hierface.commands.reconstruct_cmd",
+    "hierface.commands.animate_cmd",
+    "hierface.commands.analyse_cmd",
+    "hierface.commands.evaluate_cmd",
 ]

@@ -1,0 +1,119 @@
+"""``hierface train``: build every node of a hierarchy from a corpus.
+
+Later stages (speech models: ``--synth``, ``--states``) are meant to add
+their own options here and their files into the same model directory,
+recording themselves with :meth:`HierarchicalModel.add_stage`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+log = logging.getLogger("hierface")
+
+#: files a hierarchy build writes; an existing directory holding only these (no manifest) is an unfinished build.
+_OWN_NAMES = {"nodes", "lut", "params.npz", "manifest.json"}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train", help="build a hierarchical model (every node's shape, appearance, colour models, LUTs) from a corpus",
+        description="Build every node of a hierarchy from a corpus: per node a shape model, a luminance "
+                    "appearance model, luminance/hue/saturation PCA models and (child nodes) a colour look-up "
+                    "table; every training frame is encoded into per-node parameters. Textures are streamed in "
+                    "chunks, so memory does not grow with the corpus apart from the per-frame parameters.")
+    p.add_argument("corpus", metavar="CORPUS", help="corpus directory (from `hierface corpus build`)")
+    p.add_argument("--hierarchy", default="model1", metavar="SPEC",
+                   help="model1 (default), model2, or a hierarchy .toml file")
+    p.add_argument("--out", required=True, metavar="MODEL", help="model directory to create")
+    p.add_argument("--energy", type=float, metavar="P",
+                   help="fraction of variance every model keeps (default: the node's spec value, else 0.98)")
+    p.add_argument("--jobs", type=int, default=2, metavar="N", help="threads for the chunk PCAs (default 2)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the normalisation subsample (default 0)")
+    p.add_argument("--observations", type=int, metavar="N",
+                   help="train on the first N observations of the corpus only (default: all)")
+    p.add_argument("--chunk-size", type=int, default=1000, metavar="N",
+                   help="frames per chunk PCA, at most 1000 (default 1000)")
+    p.add_argument("--merge-energy", type=float, default=0.99, metavar="P",
+                   help="running PCAs are truncated to this energy after every eigenspace merge (default 0.99; "
+                        "1 keeps everything: exact but slow)")
+    p.add_argument("--max-components", type=int, default=800, metavar="K",
+                   help="cap on every streamed texture PCA's size (default 800; 0 = no cap). Bounds memory and "
+                        "time; a capped model may hold slightly less than --energy (see the summary)")
+    p.add_argument("--subsample", type=int, default=500, metavar="N",
+                   help="frames for the photometric normalisation mean (default 500)")
+    p.add_argument("--no-lut", action="store_true", help="skip the colour look-up tables")
+    p.add_argument("--force", action="store_true", help="replace an existing, different model at --out")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_train)
+
+
+def _same_model(manifest: dict, spec_dict: dict, corpus_path: str, settings: dict) -> bool:
+    return (manifest.get("spec") == spec_dict and manifest.get("corpus", {}).get("path") == corpus_path
+            and manifest.get("settings") == settings)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from hierface.corpus.store import Corpus
+    from hierface.errors import ModelFileError
+    from hierface.hierarchy.build import TrainSettings, train_hierarchy
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.hierarchy.spec import load_spec
+    from hierface.io.files import read_json
+
+    spec = load_spec(args.hierarchy)
+    corpus = Corpus(args.corpus)
+    settings = TrainSettings(
+        energy=args.energy, chunk_size=args.chunk_size,
+        merge_energy=None if args.merge_energy is not None and args.merge_energy >= 1 else args.merge_energy,
+        max_components=args.max_components or None, subsample=args.subsample,
+        observations=args.observations, seed=args.seed, luts=not args.no_lut,
+    )
+    settings.check()
+    out = Path(args.out)
+    corpus_path = str(Path(corpus.root).resolve())
+    if (out / "manifest.json").exists():
+        try:
+            manifest = read_json(out / "manifest.json")
+        except Exception:
+            manifest = {}
+        if _same_model(manifest, spec.to_dict(), corpus_path, settings.to_dict()) and not args.force:
+            model = HierarchicalModel.load(out)
+            print(f"{out} is up to date ({spec.name} from {corpus_path}); nothing to do")
+            _print_summary(model, as_json=args.json)
+            return 0
+        if not args.force:
+            raise ModelFileError(
+                f"{out}: holds a different model ({manifest.get('spec', {}).get('name', '?')} from "
+                f"{manifest.get('corpus', {}).get('path', '?')}); choose another --out or pass --force to replace it"
+            )
+        (out / "manifest.json").unlink()
+    elif out.exists() and not out.is_dir():
+        raise ModelFileError(f"{out}: exists and is not a directory; choose another --out")
+    elif out.is_dir():
+        foreign = [p.name for p in out.iterdir() if p.name not in _OWN_NAMES and not p.name.startswith(".")]
+        if foreign and not args.force:
+            raise ModelFileError(f"{out}: is a non-empty directory that is not a hierface model "
+                                 f"(holds {', '.join(sorted(foreign)[:3])} ...); choose another --out")
+    model = train_hierarchy(corpus, spec, out, settings=settings, jobs=args.jobs, progress=not args.quiet)
+    t = model.manifest["timings"]
+    print(f"trained {spec.name} into {out}: {len(spec.nodes)} nodes, {model.manifest['n_used']} of "
+          f"{model.n_frames} frames, {t['total_s']:.1f} s")
+    _print_summary(model, as_json=args.json)
+    return 0
+
+
+def _print_summary(model, *, as_json: bool) -> None:
+    rows = model.summary()
+    if as_json:
+        print(json.dumps({"nodes": rows, "timings": model.manifest.get("timings", {})}, indent=2))
+        return
+    head = f"{'node':<14} {'parent':<14} {'points':>6} {'pixels':>6} {'shape':>5} {'grey':>5} {'app':>5} " \
+           f"{'lum':>5} {'hue':>5} {'sat':>5} lut"
+    print(head)
+    for r in rows:
+        print(f"{r['node']:<14} {r['parent']:<14} {r['points']:>6} {r['pixels']:>6} {r['shape']:>5} {r['grey']:>5} "
+              f"{r['app']:>5} {r['lum']:>5} {r['hue']:>5} {r['sat']:>5} {'yes' if r['lut'] else '-'}")

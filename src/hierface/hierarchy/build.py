@@ -1,0 +1,506 @@
+"""Build every node of a hierarchy from a corpus, streaming (thesis Sec. 4.1, 4.5-4.8, App. A).
+
+:func:`train_hierarchy` makes four passes, none of which holds the textures
+of all frames:
+
+1. **landmarks** (no decoding): per node, the PDM (Procrustes + PCA) on the
+   node's points of every used frame; its mean shape placed in a pixel frame
+   gives the node's reference frame (:class:`~hierface.models.warp.PiecewiseAffineWarp`).
+2. **subsample** (decoding, sampling only ``subsample`` seeded frames): the
+   photometric normalisation mean of each node's luminance by the thesis's
+   iteration (:func:`~hierface.models.texture.normalise_textures`), and the
+   value range of hue/saturation for the look-up tables' uint8 codes.
+3. **texture** (decoding every used frame): per node, shape-free Y, I, Q
+   textures are buffered in chunks of ``chunk_size`` frames; each full chunk
+   becomes four chunk PCAs (normalised Y, raw Y, I, Q) merged into running
+   models by eigenspace addition (:meth:`~hierface.models.pca.PCAModel.merge`).
+   After every merge the running model is truncated to ``merge_energy`` of
+   the variance seen so far (and at most ``max_components``), which bounds
+   memory and time; the chunk model is truncated the same way before merging.
+   The look-up tables' I/Q rows are written to disk as they are sampled.
+   Finally every PCA is truncated to the node's energy (98 %).
+4. **encoding** (decoding again): every used frame's ``b_g, b_l, b_h, b_s``
+   and photometric ``alpha, beta``; then the combined appearance model
+   (:class:`~hierface.models.appearance.AppearanceModel`) on ``[r b_x; b_g]``
+   of all used frames (small: parameters only) and each frame's ``c``; the
+   look-up tables' keys.
+
+Per-frame parameter arrays (and the LUT files on disk) are the only things
+that grow with the corpus.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hierface.corpus.store import Corpus
+from hierface.errors import CorpusError, SpecError
+from hierface.hierarchy.lut import ColourLUT, LUTValueWriter, quantisation_range
+from hierface.hierarchy.node import DEFAULT_MARGIN, PARAM_KINDS, NodeModel, TextureSampler, frame_to_float
+from hierface.io.files import write_npz
+from hierface.hierarchy.spec import HierarchySpec, NodeSpec, check_geometry
+from hierface.models.appearance import AppearanceModel
+from hierface.models.pca import NEGLIGIBLE_RTOL, PCAModel, n_components_for_energy
+from hierface.models.pdm import PointDistributionModel
+from hierface.models.texture import GreyLevelModel, normalise_texture, normalise_textures
+from hierface.models.warp import PiecewiseAffineWarp
+
+__all__ = ["TrainSettings", "train_hierarchy", "select_frames", "chunk_pca", "StreamingPCA", "node_energy"]
+
+log = logging.getLogger(__name__)
+
+#: texture channels modelled per node: name -> what is fed to the PCA
+CHANNELS = ("glm", "lum", "hue", "sat")
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Options of :func:`train_hierarchy` (stored in the model manifest).
+
+    Attributes
+    ----------
+    energy : float or None
+        Energy for every model of every node; ``None`` uses each node's spec
+        ``energy`` or 0.98.
+    chunk_size : int
+        Frames per chunk PCA (<= 1000 as in App. A.1.3).
+    merge_energy : float or None
+        Truncation of the running (and chunk) models at every merge; ``None``
+        keeps every non-negligible component (exact, slow, large).
+    max_components : int or None
+        Cap on the running (and therefore the final) texture models' size during
+        streaming (default 800). Noisy video spreads variance thinly: without a cap the
+        face node's running models grow past 4,000 components on the 9-minute corpus
+        (> 5 GB, > 13 min); with it, a model may hold a little less than its energy
+        target (the manifest records the energy each model holds).
+    subsample : int
+        Frames used to estimate the photometric normalisation mean and the LUT ranges.
+    observations : int or None
+        Train on the first N observations only (``None``: all).
+    seed : int
+        Seed of the subsample.
+    margin : int
+        Pixels around the mean shape in each reference frame.
+    luts : bool
+        Build the colour look-up tables of the child nodes.
+    """
+
+    energy: float | None = None
+    chunk_size: int = 1000
+    merge_energy: float | None = 0.99
+    max_components: int | None = 800
+    subsample: int = 500
+    observations: int | None = None
+    seed: int = 0
+    margin: int = DEFAULT_MARGIN
+    luts: bool = True
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+    def check(self) -> None:
+        if self.energy is not None and not 0 < self.energy <= 1:
+            raise SpecError(f"energy must be in (0, 1], got {self.energy}")
+        if not 2 <= self.chunk_size <= 1000:
+            raise SpecError(f"chunk size must be in 2..1000 (App. A.1.3 uses 1000), got {self.chunk_size}")
+        if self.merge_energy is not None and not 0 < self.merge_energy <= 1:
+            raise SpecError(f"merge energy must be in (0, 1], got {self.merge_energy}")
+        if self.subsample < 2:
+            raise SpecError(f"the normalisation subsample needs at least 2 frames, got {self.subsample}")
+        if self.observations is not None and self.observations < 1:
+            raise SpecError(f"--observations must be >= 1, got {self.observations}")
+
+
+def node_energy(node: NodeSpec, settings: TrainSettings) -> float:
+    """The energy used for a node: the ``--energy`` setting, else the node's spec value, else 0.98."""
+    if settings.energy is not None:
+        return float(settings.energy)
+    return float(node.energy) if node.energy is not None else 0.98
+
+
+def select_frames(corpus: Corpus, *, observations: int | None = None) -> np.ndarray:
+    """Boolean (F,) mask of the frames to train on: with a face, finite landmarks, in the chosen observations."""
+    lm = corpus.landmarks
+    used = ~np.asarray(corpus.no_face, dtype=bool) & np.all(np.isfinite(lm), axis=(1, 2))
+    if observations is not None:
+        obs = corpus.observations
+        if observations > len(obs):
+            raise CorpusError(f"{corpus.root}: --observations {observations} but the corpus has only {len(obs)}")
+        keep = np.zeros_like(used)
+        for o in obs[:observations]:
+            keep[o.frame_start:o.frame_stop] = True
+        used &= keep
+    return used
+
+
+# --------------------------------------------------------------------------------------
+# chunked PCA
+# --------------------------------------------------------------------------------------
+
+
+def chunk_pca(X: np.ndarray, *, keep_energy: float | None = None, max_components: int | None = None) -> PCAModel:
+    """PCA of one chunk (n, D), computing only the components that will be kept.
+
+    Uses the Turk-Pentland Gram matrix (App. A.1.1) when ``D >= n`` and the
+    covariance otherwise; ``keep_energy``/``max_components`` truncate the
+    chunk model *before* its eigenvectors are formed (the expensive step).
+    ``total_variance_`` is the chunk's full variance either way, so energies
+    stay measured against the data's true total.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    n, d = X.shape
+    mean = X.mean(axis=0)
+    if n < 2:
+        return PCAModel(mean, np.zeros((0, d)), np.zeros(0), n, total_variance=0.0)
+    G = X - mean
+    total = float(np.einsum("ij,ij->", G, G))
+    if d >= n:
+        w, V = np.linalg.eigh(G @ G.T)
+    else:
+        w, V = np.linalg.eigh(G.T @ G)
+    w, V = w[::-1], V[:, ::-1]
+    k = int(np.count_nonzero(w > max(NEGLIGIBLE_RTOL * w[0], 1e-24 * total))) if w[0] > 0 else 0
+    if keep_energy is not None and k:
+        k = min(k, n_components_for_energy(w[:k], keep_energy, total))
+    if max_components is not None:
+        k = min(k, int(max_components))
+    w, V = w[:k], V[:, :k]
+    if d >= n:
+        comps = (V.T @ G) / np.sqrt(w)[:, None]
+        # one Gram-Schmidt pass (QR) restores orthonormality lost to round-off
+        q, _ = np.linalg.qr(comps.T)
+        comps = np.ascontiguousarray((q * np.sign(np.einsum("ij,ji->i", comps, q))).T)
+    else:
+        comps = np.ascontiguousarray(V.T)
+    if k:
+        idx = np.argmax(np.abs(comps), axis=1)
+        comps *= np.sign(comps[np.arange(k), idx])[:, None]
+    return PCAModel(mean, comps, w / (n - 1), n, total_variance=total / (n - 1))
+
+
+class StreamingPCA:
+    """A running PCA fed chunk by chunk (App. A.1.3), truncated after every merge."""
+
+    def __init__(self, *, merge_energy: float | None, max_components: int | None) -> None:
+        self.merge_energy = merge_energy
+        self.max_components = max_components
+        self.model: PCAModel | None = None
+        self.n_chunks = 0
+        self.peak_components = 0
+
+    def add(self, X: np.ndarray) -> None:
+        part = chunk_pca(X, keep_energy=self.merge_energy, max_components=self.max_components)
+        old, self.model = self.model, None
+        model = part if old is None else old.merge(part)
+        del part, old  # the previous running model is freed before the truncated copy is made
+        if self.merge_energy is not None or self.max_components is not None:
+            self.peak_components = max(self.peak_components, model.n_components)
+            model = model.truncate(energy=self.merge_energy, n_components=self.max_components)
+        self.peak_components = max(self.peak_components, model.n_components)
+        self.model = model
+        self.n_chunks += 1
+
+    def result(self, energy: float) -> PCAModel:
+        if self.model is None:
+            raise ValueError("no data was added")
+        return self.model.truncate(energy=energy)
+
+
+# --------------------------------------------------------------------------------------
+# the build
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class _NodeState:
+    spec: NodeSpec
+    energy: float
+    pdm: PointDistributionModel
+    warp: PiecewiseAffineWarp
+    points: np.ndarray  # (F_used, P, 2) float32 node points of used frames
+    b_x: np.ndarray
+    pose: np.ndarray
+    norm_mean: np.ndarray | None = None
+    streams: dict[str, StreamingPCA] = field(default_factory=dict)
+    lut_writer: LUTValueWriter | None = None
+    lut_range: tuple[np.ndarray, np.ndarray] | None = None
+    alpha: np.ndarray | None = None
+    beta: np.ndarray | None = None
+    sampler: object = None
+
+
+def _iter_used(corpus: Corpus, used_idx: np.ndarray, wanted: np.ndarray | None = None):
+    """Yield (row, frame_index, frame) for used frames (or the subset ``wanted`` of them), decoding sequentially."""
+    rows = np.arange(used_idx.size) if wanted is None else np.asarray(wanted)
+    if rows.size == 0:
+        return
+    frames = used_idx[rows]
+    pos = 0
+    for i, frame in enumerate(corpus.iter_frames(int(frames[0]), int(frames[-1]) + 1), start=int(frames[0])):
+        if i == frames[pos]:
+            yield int(rows[pos]), i, frame
+            pos += 1
+            if pos == frames.size:
+                return
+
+
+def _progress(iterable, *, total: int, desc: str, enabled: bool):
+    if not enabled:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, unit="frame", leave=False, dynamic_ncols=True)
+
+
+def train_hierarchy(
+    corpus: Corpus | str | os.PathLike,
+    spec: HierarchySpec,
+    out: str | os.PathLike,
+    *,
+    settings: TrainSettings | None = None,
+    jobs: int = 1,
+    progress: bool = False,
+):
+    """Build and save every node of ``spec`` from ``corpus`` into the model directory ``out``.
+
+    Parameters
+    ----------
+    corpus : Corpus or its directory
+    spec : HierarchySpec
+    out : model directory (created; existing hierarchy files in it are replaced)
+    settings : TrainSettings, optional
+    jobs : int
+        Threads for the per-chunk PCAs (numpy releases the GIL).
+    progress : bool
+        tqdm bars on stderr.
+
+    Returns
+    -------
+    HierarchicalModel
+        The saved model, loaded back from ``out``.
+    """
+    from hierface.hierarchy.model import LUT_DIR, HierarchicalModel
+
+    settings = settings or TrainSettings()
+    settings.check()
+    if not isinstance(corpus, Corpus):
+        corpus = Corpus(corpus)
+    out = Path(out)
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+
+    used = select_frames(corpus, observations=settings.observations)
+    used_idx = np.flatnonzero(used)
+    n_used = int(used_idx.size)
+    if n_used < 3:
+        raise CorpusError(f"{corpus.root}: only {n_used} frame(s) with a face; training needs at least 3")
+    lm = corpus.landmarks.astype(np.float64)
+    check_geometry(spec, np.nanmean(lm[used_idx], axis=0))
+    log.info("training %s on %d of %d frames (%s)", spec.name, n_used, corpus.n_frames, corpus.root)
+
+    # ---- pass 1: shape models ------------------------------------------------------
+    t0 = time.perf_counter()
+    states: dict[str, _NodeState] = {}
+    for node in spec.top_down():
+        e = node_energy(node, settings)
+        pts = node.points(lm[used_idx])
+        pdm = PointDistributionModel(scale=node.scale_alignment, energy=e).fit(pts)
+        b_x, pose = pdm.encode_many(pts)
+        warp = PiecewiseAffineWarp.from_shape(pdm.mean_shape_, margin=settings.margin)
+        states[node.name] = _NodeState(node, e, pdm, warp, pts.astype(np.float32), b_x, pose,
+                                       sampler=TextureSampler(warp))
+        log.info("node %-14s shape model: %d points, %d modes; reference frame %dx%d, %d pixels",
+                 node.name, node.n_points, pdm.n_components, warp.frame_shape[1], warp.frame_shape[0], warp.n_pixels)
+    timings["shape_s"] = time.perf_counter() - t0
+
+    # ---- pass 2: normalisation mean and LUT ranges from a seeded subsample ---------
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(settings.seed)
+    m = min(settings.subsample, n_used)
+    sub_rows = np.sort(rng.choice(n_used, size=m, replace=False))
+    sub_tex = {name: np.empty((m, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+    for j, (row, _i, frame) in enumerate(_progress(_iter_used(corpus, used_idx, sub_rows), total=m,
+                                                   desc="subsample", enabled=progress)):
+        f = frame_to_float(frame)
+        for name, st in states.items():
+            sub_tex[name][j] = st.sampler.sample(f, st.points[row])
+    for name, st in states.items():
+        _, st.norm_mean, _, _ = normalise_textures(sub_tex[name][:, :, 0].astype(np.float64))
+        st.lut_range = quantisation_range(sub_tex[name][:, :, 1:])
+    del sub_tex
+    timings["subsample_s"] = time.perf_counter() - t0
+
+    # ---- pass 3: streamed texture PCAs ----------------------------------------------
+    t0 = time.perf_counter()
+    children = [n.name for n in spec.nodes if n.parent is not None] if settings.luts else []
+    lut_tmp = out / LUT_DIR
+    for name, st in states.items():
+        st.streams = {ch: StreamingPCA(merge_energy=settings.merge_energy, max_components=settings.max_components)
+                      for ch in CHANNELS}
+        st.alpha = np.empty(n_used)
+        st.beta = np.empty(n_used)
+        if name in children:
+            lo, sc = st.lut_range
+            st.lut_writer = LUTValueWriter(lut_tmp / f"{name}.values.npy", n_used, st.warp.n_pixels, lo, sc)
+    cs = min(settings.chunk_size, n_used)
+    bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+    pool = ThreadPoolExecutor(max_workers=max(1, jobs)) if jobs > 1 else None
+
+    def flush(n_rows: int, first_row: int) -> None:
+        # textures are converted to float64 inside each task, so only the running tasks' copies exist at once
+        def feed(name: str, ch: str) -> np.ndarray:
+            st, B = states[name], bufs[name][:n_rows]
+            if ch == "glm":
+                Yn, a, b = normalise_texture(B[:, :, 0].astype(np.float64), st.norm_mean)
+                st.alpha[first_row:first_row + n_rows] = a
+                st.beta[first_row:first_row + n_rows] = b
+                return Yn
+            return B[:, :, {"lum": 0, "hue": 1, "sat": 2}[ch]]
+
+        tasks = [(name, ch) for name in states for ch in CHANNELS]
+        # biggest first so two threads finish together
+        tasks.sort(key=lambda t: -states[t[0]].warp.n_pixels)
+
+        def run(task: tuple[str, str]) -> None:
+            states[task[0]].streams[task[1]].add(feed(*task))
+
+        if pool is None:
+            for task in tasks:
+                run(task)
+        else:
+            list(pool.map(run, tasks))
+
+    try:
+        fill, first = 0, 0
+        for row, _i, frame in _progress(_iter_used(corpus, used_idx), total=n_used, desc="textures", enabled=progress):
+            f = frame_to_float(frame)
+            for name, st in states.items():
+                tex = st.sampler.sample(f, st.points[row])
+                bufs[name][fill] = tex
+                if st.lut_writer is not None:
+                    st.lut_writer.write(row, tex[:, 1:])
+            fill += 1
+            if fill == cs:
+                flush(fill, first)
+                first += fill
+                fill = 0
+        if fill:
+            flush(fill, first)
+        for st in states.values():
+            if st.lut_writer is not None:
+                st.lut_writer.close()
+    except BaseException:
+        for st in states.values():
+            if st.lut_writer is not None:
+                st.lut_writer.abort()
+        raise
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    del bufs
+    timings["texture_s"] = time.perf_counter() - t0
+
+    models: dict[str, dict] = {}
+    for name, st in states.items():
+        glm = GreyLevelModel(energy=st.energy, normalise=True)
+        glm.pca_ = st.streams["glm"].result(st.energy)
+        glm.mean_texture_, glm.alphas_, glm.betas_ = st.norm_mean, st.alpha, st.beta
+        models[name] = {"glm": glm, "lum": st.streams["lum"].result(st.energy),
+                        "hue": st.streams["hue"].result(st.energy), "sat": st.streams["sat"].result(st.energy),
+                        "peak": {ch: s.peak_components for ch, s in st.streams.items()}}
+        st.streams = {}
+
+    # ---- pass 4: encode every used frame -----------------------------------------------
+    t0 = time.perf_counter()
+    enc = {name: {k: np.empty((n_used, models[name][ch].n_components))
+                  for k, ch in (("b_g", "lum"), ("b_l", "lum"), ("b_h", "hue"), ("b_s", "sat"))}
+           for name in states}
+    for name in states:
+        enc[name]["b_g"] = np.empty((n_used, models[name]["glm"].n_components))
+        enc[name]["res2"] = np.empty(n_used)
+    bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+
+    def encode_chunk(n_rows: int, first_row: int) -> None:
+        sl = slice(first_row, first_row + n_rows)
+        for name in states:
+            md, e = models[name], enc[name]
+            B = bufs[name][:n_rows]
+            Y = B[:, :, 0].astype(np.float64)
+            bg, _, _ = md["glm"].encode(Y)
+            e["b_g"][sl] = bg
+            bl = md["lum"].project(Y)
+            e["b_l"][sl] = bl
+            D = Y - md["lum"].mean_
+            e["res2"][sl] = np.maximum(np.einsum("ij,ij->i", D, D) - np.einsum("ij,ij->i", bl, bl), 0.0)
+            e["b_h"][sl] = md["hue"].project(B[:, :, 1])
+            e["b_s"][sl] = md["sat"].project(B[:, :, 2])
+
+    fill, first = 0, 0
+    for row, _i, frame in _progress(_iter_used(corpus, used_idx), total=n_used, desc="encoding", enabled=progress):
+        f = frame_to_float(frame)
+        for name, st in states.items():
+            bufs[name][fill] = st.sampler.sample(f, st.points[row])
+        fill += 1
+        if fill == cs:
+            encode_chunk(fill, first)
+            first += fill
+            fill = 0
+    if fill:
+        encode_chunk(fill, first)
+    del bufs
+
+    # appearance models and c
+    F = corpus.n_frames
+    params: dict[str, np.ndarray] = {"used": used}
+    nodes: dict[str, NodeModel] = {}
+    for name, st in states.items():
+        md, e = models[name], enc[name]
+        app = AppearanceModel.fit(st.b_x, e["b_g"], shape_pca=st.pdm.pca_, texture_pca=md["glm"].pca_, energy=st.energy)
+        node = NodeModel(st.spec, st.pdm, st.warp, md["glm"], app, md["lum"], md["hue"], md["sat"])
+        nodes[name] = node
+        per = {"c": app.encode(st.b_x, e["b_g"]), "b_x": st.b_x, "b_g": e["b_g"], "b_l": e["b_l"], "b_h": e["b_h"],
+               "b_s": e["b_s"], "pose": st.pose, "alpha": st.alpha, "beta": st.beta}
+        for kind in PARAM_KINDS:
+            v = per[kind]
+            full = np.full((F,) + v.shape[1:], np.nan)
+            full[used_idx] = v
+            params[f"{name}.{kind}"] = full
+        if name in children:
+            lo, sc = st.lut_range
+            arrays = ColourLUT.key_arrays(e["b_l"], e["res2"], used_idx, lo, sc)
+            write_npz(out / LUT_DIR / f"{name}.keys.npz", arrays)
+            if st.lut_writer is not None and st.lut_writer.clipped:
+                log.info("node %s: %d I/Q values clipped to the look-up table's range", name, st.lut_writer.clipped)
+    timings["encode_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - t_all
+
+    node_info = {}
+    for name, node in nodes.items():
+        info = node.sizes()
+        info["energy"] = states[name].energy
+        info["explained"] = {
+            "shape": node.pdm.pca_.explained_energy, "grey_level": node.glm.pca_.explained_energy,
+            "luminance": node.luminance.explained_energy, "hue": node.hue.explained_energy,
+            "saturation": node.saturation.explained_energy,
+            "appearance": float(node.appearance.eigenvalues_.sum() / node.appearance.total_variance_),
+        }
+        info["streaming_peak_components"] = models[name]["peak"]
+        info["lut"] = name in children
+        node_info[name] = info
+        log.info("node %-14s modes: shape %d, grey-level %d, appearance %d, luminance %d, hue %d, saturation %d",
+                 name, info["shape"], info["grey_level"], info["appearance"], info["luminance"], info["hue"],
+                 info["saturation"])
+    model = HierarchicalModel.from_parts(
+        spec, nodes, params, corpus=corpus, settings=settings, node_info=node_info, timings=timings,
+        n_used=n_used,
+    )
+    model.save(out)
+    return HierarchicalModel.load(out)
+

@@ -1,0 +1,660 @@
+"""Reconstruction of a full face from per-node appearance parameters (thesis Sec. 9.1-9.3).
+
+For one output frame, given ``{node: c}`` (luminance-appearance parameters):
+
+1. **Node textures** (9.1). Each node's shape (model frame) and luminance come
+   from its appearance model (eqs 4.26, 4.27), the luminance denormalised with
+   the node's training-mean ``alpha``/``beta`` (or per-frame values given by the
+   caller); a child's hue and saturation come from its colour look-up table
+   (nearest training luminance, Sec. 4.7.1). A node that is absent or whose
+   parameters are all zero keeps its mean (its luminance, hue and saturation
+   PCA means). The root (a "dumb" node) always contributes its mean L, H, S.
+2. **LUT flicker filter** (9.1 / 8.3). Over a sequence, each child's looked-up
+   H and S vectors are smoothed over time with the inverse-local-s.d. Gaussian
+   (:class:`StreamingInverseSD`): a 3-frame filter, so the reconstruction runs
+   one frame behind its input.
+3. **Top-down merge** (9.1.1). Starting from the root's mean shape-free L, H, S,
+   every child's shape-free texture is warped onto its *mean* position in the
+   root's reference frame, in :meth:`HierarchySpec.top_down` order (each child
+   over its parent, grandchildren last). The warps are fixed, so each is a
+   precomputed sparse bilinear operator (:class:`MergeOperator`).
+4. **Combined shape** (9.1.1). ``x_final = x_bar + x_offset``: the root's mean
+   landmarks plus, per landmark, the offset of the owning node's shape from
+   its mean, rotated into the root frame (:func:`combine_shapes`). Where
+   several nodes hold a landmark the higher ``precedence`` wins (ties: the
+   node later in merge order); every node's ``anchors`` keep the mean face
+   position.
+5. **Parent approximation** (9.2, eqs 9.1-9.6). The merged L, H, S vectors are
+   projected through the root's luminance/hue/saturation PCA models, the
+   weights clamped to +-``clamp_sd`` s.d., and reconstructed.
+6. **Image** (9.2 end, 9.3). The texture is painted in the root's reference
+   frame and converted YIQ -> RGB; :mod:`hierface.render.renderer` warps it from
+   the root mean shape onto the combined shape in the output frame and applies
+   the optional unsharp mask (eq. 9.7) there. :meth:`Reconstructor.face_image`
+   does the same inside the root's reference frame (for tests and figures).
+
+Coordinates: every shape returned here is in the root node's *reference*
+frame (pixels; the root's mean shape there is ``root.warp.reference``).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from hierface.errors import HierfaceError, ModelFileError
+from hierface.hierarchy.spec import HierarchySpec
+from hierface.models.colour import YIQ_TO_RGB
+from hierface.models.warp import PiecewiseAffineWarp
+
+__all__ = [
+    "Reconstructor",
+    "Reconstruction",
+    "NodeOutput",
+    "MergeOperator",
+    "StreamingInverseSD",
+    "combine_shapes",
+    "shape_owners",
+    "parent_approximation",
+    "texture_to_rgb_image",
+]
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- shapes
+
+
+def shape_owners(spec: HierarchySpec) -> dict[int, str]:
+    """Which node's shape gives each landmark of the combined shape (Sec. 9.1.1).
+
+    Among the non-root nodes holding a landmark, the highest
+    :attr:`NodeSpec.precedence` wins; on a tie the node later in
+    :meth:`HierarchySpec.top_down` order (the deeper one, painted later) wins.
+    Landmarks no child holds are absent (they stay at the mean face).
+    """
+    owners: dict[int, tuple[int, int, str]] = {}
+    for order, node in enumerate(spec.top_down()):
+        if node.parent is None:
+            continue
+        for lm in node.landmarks:
+            key = (node.precedence, order)
+            if lm not in owners or key > owners[lm][:2]:
+                owners[lm] = (node.precedence, order, node.name)
+    return {lm: v[2] for lm, v in owners.items()}
+
+
+def combine_shapes(
+    spec: HierarchySpec,
+    mean_landmarks: np.ndarray,
+    offsets: Mapping[str, np.ndarray],
+) -> np.ndarray:
+    """``x_final = x_bar + x_offset`` with precedence and anchors (Sec. 9.1.1, steps 1-4).
+
+    Parameters
+    ----------
+    spec : HierarchySpec
+    mean_landmarks : (68, 2) array
+        The mean face's landmarks (root reference frame).
+    offsets : mapping node name -> (n_landmarks_of_node, 2) array
+        Each node's shape minus its mean shape, already in the root frame, for
+        the node's *landmarks* (``NodeSpec.landmarks`` order; padding points
+        are not part of the face shape). Missing nodes contribute no offset.
+
+    Returns
+    -------
+    (68, 2) float64 combined landmarks. Landmarks owned by a node absent from
+    ``offsets``, held by no child, or listed as an anchor by any node keep
+    ``mean_landmarks``.
+    """
+    mean = np.asarray(mean_landmarks, dtype=np.float64)
+    if mean.shape != (68, 2):
+        raise ValueError(f"mean_landmarks must be (68, 2), got {mean.shape}")
+    out = mean.copy()
+    owners = shape_owners(spec)
+    anchors = {a for n in spec.nodes for a in n.anchors}
+    for name, off in offsets.items():
+        node = spec.node(name)
+        off = np.asarray(off, dtype=np.float64)
+        if off.shape != (len(node.landmarks), 2):
+            raise ValueError(f"offsets[{name!r}] must be ({len(node.landmarks)}, 2), got {off.shape}")
+        for j, lm in enumerate(node.landmarks):
+            if owners.get(lm) == name and lm not in anchors:
+                out[lm] = mean[lm] + off[j]
+    return out
+
+
+# ----------------------------------------------------------------------------- merge
+
+
+class MergeOperator:
+    """The fixed warp of a child's shape-free texture onto its mean position in the root frame.
+
+    ``merged[rows] = matrix @ child_texture``: ``rows`` are the root texture
+    elements covered by the child's triangulation placed at its mean points in
+    the root frame (:meth:`HierarchicalModel.root_frame_points`), ``matrix`` the
+    4-tap bilinear sample of the child's reference image (extended past its
+    hull by the nearest texture element) at the corresponding child-frame point.
+
+    Parameters
+    ----------
+    root_warp : the root's reference-frame warp.
+    child_warp : the child's reference-frame warp.
+    target : (P_child, 2) the child's mean points in the root reference frame.
+    """
+
+    def __init__(self, root_warp: PiecewiseAffineWarp, child_warp: PiecewiseAffineWarp, target: np.ndarray) -> None:
+        target = np.asarray(target, dtype=np.float64)
+        try:
+            placed = PiecewiseAffineWarp(target, frame_shape=root_warp.frame_shape, triangles=child_warp.triangles)
+        except ValueError as exc:
+            raise ModelFileError(f"a child node does not cover any pixel of the root frame ({exc})") from None
+        # root texture element of each root-frame pixel (-1 outside the root mask)
+        root_of_pixel = np.full(root_warp.frame_shape[0] * root_warp.frame_shape[1], -1, dtype=np.intp)
+        root_of_pixel[root_warp.pixel_index] = np.arange(root_warp.n_pixels)
+        keep = root_of_pixel[placed.pixel_index] >= 0
+        self.rows = root_of_pixel[placed.pixel_index[keep]]
+        bary = placed.pixel_bary[keep]
+        verts = child_warp.triangles[placed.pixel_triangle[keep]]
+        src = np.einsum("nk,nkd->nd", bary, child_warp.reference[verts])  # child reference (x, y)
+        ch, cw = child_warp.frame_shape
+        x = np.clip(src[:, 0], 0.0, cw - 1.0)
+        y = np.clip(src[:, 1], 0.0, ch - 1.0)
+        x0 = np.minimum(np.floor(x).astype(np.intp), max(cw - 2, 0))
+        y0 = np.minimum(np.floor(y).astype(np.intp), max(ch - 2, 0))
+        fx, fy = x - x0, y - y0
+        # texture element nearest to every child-frame pixel (the paint(fill=None) extension)
+        nearest = child_warp.paint(np.arange(child_warp.n_pixels, dtype=np.float64), fill=None,
+                                   dtype=np.float64).ravel().astype(np.intp)
+        taps = [(y0, x0, (1 - fx) * (1 - fy)), (y0, x0 + 1, fx * (1 - fy)),
+                (y0 + 1, x0, (1 - fx) * fy), (y0 + 1, x0 + 1, fx * fy)]
+        n = self.rows.size
+        r = np.concatenate([np.arange(n)] * 4)
+        c = np.concatenate([nearest[np.minimum(yy, ch - 1) * cw + np.minimum(xx, cw - 1)] for yy, xx, _ in taps])
+        w = np.concatenate([ww for _, _, ww in taps])
+        self.matrix = sp.csr_matrix((w, (r, c)), shape=(n, child_warp.n_pixels))
+        self.matrix.sum_duplicates()
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.rows.size)
+
+    def apply(self, merged: np.ndarray, child_texture: np.ndarray) -> None:
+        """Paint ``child_texture`` ((n_child,) or (n_child, C)) over ``merged`` in place."""
+        merged[self.rows] = self.matrix @ np.asarray(child_texture, dtype=np.float64)
+
+
+# ----------------------------------------------------------------------------- parent approximation
+
+
+def parent_approximation(merged: np.ndarray, pcas, *, clamp_sd: float | None = 2.0) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Eqs 9.1-9.6: project each channel of ``merged`` (n, 3) through its PCA model, clamp, reconstruct.
+
+    Parameters
+    ----------
+    merged : (n_pixels, 3) YIQ texture (shape-free, root frame).
+    pcas : three :class:`~hierface.models.pca.PCAModel` (luminance, hue, saturation).
+    clamp_sd : +- limit in standard deviations (thesis: 2); None = no clamp.
+
+    Returns
+    -------
+    texture : (n_pixels, 3) float64, the approximated texture.
+    params : the three clamped weight vectors ``b_l, b_h, b_s``.
+    """
+    out = np.empty(merged.shape, dtype=np.float64)
+    params = []
+    for ch, pca in enumerate(pcas):
+        b = pca.project(merged[:, ch])
+        if clamp_sd is not None:
+            b = pca.clamp(b, clamp_sd)
+        out[:, ch] = pca.reconstruct(b)
+        params.append(b)
+    return out, params
+
+
+def texture_to_rgb_image(warp: PiecewiseAffineWarp, texture: np.ndarray) -> np.ndarray:
+    """(n_pixels, 3) YIQ texture (Y in [0, 1]) -> (H_ref, W_ref, 3) float32 RGB in 0..255, extended past the hull."""
+    img = warp.paint(np.asarray(texture, dtype=np.float32), fill=None, dtype=np.float32)
+    rgb = img @ (YIQ_TO_RGB.T * 255.0).astype(np.float32)
+    return rgb
+
+
+# ----------------------------------------------------------------------------- temporal filter
+
+
+class StreamingInverseSD:
+    """The Sec. 8.3 inverse-local-s.d. Gaussian, applied frame by frame with one frame of look-ahead.
+
+    :func:`hierface.synthesis.smoothing.inverse_sd_gaussian` normalises the
+    local (3-frame) s.d. by its minimum and maximum over the whole track. A
+    stream does not know those, so here they are the running minimum and
+    maximum over the frames seen so far (per element), unless a fixed
+    ``normalisation=(lo, span)`` is given (then the result equals the batch
+    filter with the same normalisation; with the batch filter's own global
+    ``lo``/``span`` it equals the batch filter exactly).
+
+    Use :meth:`push` with each new vector; it returns the filtered vector of
+    the *previous* frame (None for the first push); :meth:`flush` returns the
+    last one.
+    """
+
+    def __init__(self, *, normalisation: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self._buf: list[np.ndarray] = []  # up to 3 frames: t-1, t, t+1
+        self._fixed = normalisation
+        self._lo: np.ndarray | None = None
+        self._hi: np.ndarray | None = None
+        self._t = 0  # index of the next frame to emit
+
+    @staticmethod
+    def _sd(frames: list[np.ndarray]) -> np.ndarray:
+        return np.std(np.stack(frames), axis=0)
+
+    def _emit(self, window: list[np.ndarray], centre: int) -> np.ndarray:
+        sd = self._sd(window)
+        if self._fixed is not None:
+            lo, span = (np.asarray(a, dtype=np.float64) for a in self._fixed)
+        else:
+            self._lo = sd.copy() if self._lo is None else np.minimum(self._lo, sd)
+            self._hi = sd.copy() if self._hi is None else np.maximum(self._hi, sd)
+            lo, span = self._lo, self._hi - self._lo
+        with np.errstate(invalid="ignore", divide="ignore"):
+            norm = np.where(span > 0, (sd - lo) / np.where(span > 0, span, 1.0), 0.0)
+        sigma = 1.0 - norm
+        x = window[centre]
+        num = x.astype(np.float64).copy()
+        den = np.ones_like(num)
+        for j, v in enumerate(window):
+            if j == centre:
+                continue
+            with np.errstate(divide="ignore", over="ignore", under="ignore"):
+                w = np.where(sigma > 0, np.exp(-1.0 / (2.0 * np.maximum(sigma, 1e-300) ** 2)), 0.0)
+            num += w * v
+            den += w
+        return num / den
+
+    def push(self, x: np.ndarray) -> np.ndarray | None:
+        """Add the next frame's vector; return the filtered previous frame (None on the first call)."""
+        self._buf.append(np.asarray(x, dtype=np.float64))
+        if len(self._buf) == 1:
+            return None
+        if len(self._buf) == 2:  # first frame: window (0, 1), truncated
+            out = self._emit(self._buf, 0)
+        else:
+            out = self._emit(self._buf, 1)
+            self._buf.pop(0)
+        self._t += 1
+        return out
+
+    def flush(self) -> np.ndarray | None:
+        """Filtered last frame (window truncated at the end); None if nothing is pending."""
+        if not self._buf:
+            return None
+        if len(self._buf) == 1:  # a one-frame stream
+            out = self._buf[0].copy()
+        else:
+            out = self._emit(self._buf[-2:], 1)
+        self._buf = []
+        return out
+
+
+# ----------------------------------------------------------------------------- reconstruction
+
+
+class _NodeLinear:
+    """A node's appearance decoding and LUT key as small precomputed linear maps of ``c``.
+
+    ``shape = x_bar + c A_x`` and ``g = g_bar + c A_g`` (eqs 4.26, 4.27 folded
+    through the combined model), luminance ``l = alpha g + beta``, and the LUT
+    key ``b_l = L^T (l - l_bar) = alpha (u + c G) + beta v - w``: every product
+    is with a (t, .) matrix, t = the node's few appearance parameters.
+    """
+
+    def __init__(self, node, lut) -> None:
+        app = node.appearance
+        kx = app.n_shape_
+        Q = app.Q_  # (kx + kg, t): b = c @ Q.T
+        self.n_params = int(app.n_components)
+        self.Ax = (Q[:kx].T / app.r_) @ app.shape_pca_.components_[:kx]  # (t, 2P)
+        self.x_bar = app.shape_pca_.mean_
+        kg = app.n_texture_
+        self.Ag = Q[kx:kx + kg].T @ app.texture_pca_.components_[:kg]  # (t, n)
+        self.g_bar = app.texture_pca_.mean_
+        self.alpha = float(node.glm.default_alpha)
+        self.beta = float(node.glm.default_beta)
+        self.mean_colour = node.colour()
+        self.lut = lut
+        if lut is not None:
+            L = node.luminance.components_  # (k, n)
+            self.G = self.Ag @ L.T  # (t, k)
+            self.u = L @ self.g_bar
+            self.v = L.sum(axis=1)
+            self.w = L @ node.luminance.mean_
+            self.keys = np.ascontiguousarray(lut.keys, dtype=np.float32)
+            k64 = self.keys.astype(np.float64)
+            self.key_sq = np.einsum("ij,ij->i", k64, k64)
+            self.k_lut = self.keys.shape[1]
+
+    def decode(self, C: np.ndarray, alpha: np.ndarray, beta: np.ndarray):
+        """(B, t) parameters -> shapes (B, P, 2), luminances (B, n), LUT rows (B,) or None."""
+        shapes = (self.x_bar + C @ self.Ax).reshape(len(C), -1, 2)
+        g = self.g_bar + C @ self.Ag
+        lum = alpha[:, None] * g + beta[:, None]
+        if self.lut is None:
+            return shapes, lum, None
+        # = ColourLUT.match(lum): an appearance-model luminance is not in the luminance PCA
+        # subspace, so it is matched on its b_l alone
+        b_l = alpha[:, None] * (self.u + C @ self.G) + beta[:, None] * self.v - self.w
+        k = self.k_lut
+        if b_l.shape[1] < k:
+            b_l = np.hstack([b_l, np.zeros((len(b_l), k - b_l.shape[1]))])
+        d2 = self.key_sq[None, :] - 2.0 * (b_l[:, :k].astype(np.float32) @ self.keys.T).astype(np.float64)
+        return shapes, lum, np.argmin(d2, axis=1)
+
+
+@dataclass
+class NodeOutput:
+    """One node's outputs for one frame, before merging.
+
+    Attributes
+    ----------
+    shape : (P, 2) model-frame shape.
+    texture : (n_pixels, 3) YIQ shape-free texture (H and S from the LUT, possibly smoothed).
+    lut_row : look-up table row used (-1: none, the node's mean colour).
+    at_mean : whether the node was absent / all-zero.
+    """
+
+    shape: np.ndarray
+    texture: np.ndarray
+    lut_row: int = -1
+    at_mean: bool = False
+
+
+@dataclass
+class Reconstruction:
+    """One reconstructed frame (root reference frame).
+
+    Attributes
+    ----------
+    landmarks : (68, 2) combined shape ``x_final`` (landmarks).
+    shape : (P_root, 2) the root's points of ``x_final`` (landmarks then padding): the warp target.
+    merged : (n_root_pixels, 3) YIQ merged texture before parent approximation.
+    texture : (n_root_pixels, 3) YIQ texture after parent approximation (= ``merged`` when it is off).
+    approx_params : clamped ``b_l, b_h, b_s`` of the parent approximation (None when off).
+    lut_rows : node -> LUT row used.
+    """
+
+    landmarks: np.ndarray
+    shape: np.ndarray
+    merged: np.ndarray
+    texture: np.ndarray
+    approx_params: list[np.ndarray] | None = None
+    lut_rows: dict[str, int] = field(default_factory=dict)
+
+
+class Reconstructor:
+    """Per-node appearance parameters -> full-face texture and shape (Sec. 9.1-9.2).
+
+    Parameters
+    ----------
+    model : HierarchicalModel
+    parent_approximation : bool, keyword-only
+        Apply Sec. 9.2 (default on).
+    clamp_sd : float, keyword-only
+        Parent-approximation weight limit in s.d. (thesis: 2).
+    unsharp : bool or None, keyword-only
+        Unsharp mask (Sec. 9.3) in the final images; None = the hierarchy's
+        default (``spec.unsharp_mask``, ``spec.unsharp_alpha``).
+    unsharp_alpha : float or None, keyword-only
+        Override the spec's alpha.
+    lut_smoothing : bool, keyword-only
+        Temporal inverse-s.d. filter on the children's looked-up H, S in
+        :meth:`stream` (default on).
+
+    Examples
+    --------
+    >>> rec = Reconstructor(model)                                 # doctest: +SKIP
+    >>> r = rec.frame({"mouth": c_mouth})                          # one frame, no smoothing
+    >>> for r in rec.stream(({"mouth": c} for c in track)): ...    # a sequence, smoothed
+    """
+
+    def __init__(self, model, *, parent_approximation: bool = True, clamp_sd: float = 2.0,
+                 unsharp: bool | None = None, unsharp_alpha: float | None = None,
+                 lut_smoothing: bool = True) -> None:
+        if clamp_sd <= 0:
+            raise HierfaceError(f"clamp_sd must be positive (the thesis uses 2), got {clamp_sd}")
+        self.model = model
+        self.spec: HierarchySpec = model.spec
+        self.parent_approximation = bool(parent_approximation)
+        self.clamp_sd = float(clamp_sd)
+        self.unsharp = bool(self.spec.unsharp_mask) if unsharp is None else bool(unsharp)
+        self.unsharp_alpha = float(self.spec.unsharp_alpha if unsharp_alpha is None else unsharp_alpha)
+        self.lut_smoothing = bool(lut_smoothing)
+        self.root_name = self.spec.root.name
+        self.root = model.node_model(self.root_name)
+        self.order = [n.name for n in self.spec.top_down() if n.parent is not None]
+        self.nodes = {n: model.node_model(n) for n in self.order}
+        self.luts = {}
+        for n in self.order:
+            try:
+                self.luts[n] = model.lut(n)
+            except ModelFileError:
+                log.warning("node %s has no colour look-up table; its mean hue and saturation are used", n)
+        self.mean_landmarks = model.root_mean_landmarks()
+        if not np.all(np.isfinite(self.mean_landmarks[list(self.spec.root.landmarks)])):
+            raise ModelFileError("the root's mean landmarks are not finite; retrain the model")
+        # per child: linear part of model frame -> root frame, and the fixed merge warp
+        self.to_root: dict[str, np.ndarray] = {}
+        self.merge_ops: dict[str, MergeOperator] = {}
+        for n in self.order:
+            self.to_root[n] = model.model_to_root(n).matrix
+            self.merge_ops[n] = MergeOperator(self.root.warp, self.nodes[n].warp, model.root_frame_points(n))
+        self.root_mean_texture = self.root.colour()  # (n, 3) mean L, H, S
+        self.root_pcas = (self.root.luminance, self.root.hue, self.root.saturation)
+        # float32 copies for the parent approximation (batched products)
+        self._pa = [(p.mean_.astype(np.float32), np.ascontiguousarray(p.components_, dtype=np.float32),
+                     (self.clamp_sd * p.std_).astype(np.float32)) for p in self.root_pcas]
+        self._lin = {n: _NodeLinear(self.nodes[n], self.luts.get(n)) for n in self.order}
+
+    # ------------------------------------------------------------------ stage 1: nodes
+
+    def node_outputs_batch(self, params: list[Mapping[str, np.ndarray | None]], *,
+                           photometric: list[Mapping[str, tuple[float, float]] | None] | None = None,
+                           ) -> list[dict[str, NodeOutput]]:
+        """:meth:`node_outputs` of several frames at once (the decoding and LUT products are batched)."""
+        B = len(params)
+        for p in params:
+            for k in p:
+                self.spec.node(k)
+            if self.root_name in p and p[self.root_name] is not None and np.any(p[self.root_name]):
+                log.debug("the root node %s is a driven node: its own parameters are not used", self.root_name)
+        out: list[dict[str, NodeOutput]] = [{} for _ in range(B)]
+        for n in self.order:
+            lin = self._lin[n]
+            t = lin.n_params
+            C = np.zeros((B, t))
+            live = np.zeros(B, dtype=bool)
+            alpha = np.full(B, lin.alpha)
+            beta = np.full(B, lin.beta)
+            for i, p in enumerate(params):
+                c = p.get(n)
+                if c is None:
+                    continue
+                c = np.asarray(c, dtype=np.float64)
+                if c.shape != (t,):
+                    raise HierfaceError(f"node {n!r} takes {t} appearance parameters, got shape {c.shape}; "
+                                        "use parameters from this model")
+                if not np.all(np.isfinite(c)):
+                    raise HierfaceError(f"node {n!r}: the parameters contain NaN or infinite values")
+                if np.any(c):
+                    C[i], live[i] = c, True
+                ph = (photometric[i] or {}).get(n) if photometric is not None else None
+                if ph is not None:
+                    alpha[i] = lin.alpha if ph[0] is None else ph[0]
+                    beta[i] = lin.beta if ph[1] is None else ph[1]
+            idx = np.flatnonzero(live)
+            if idx.size:
+                shapes, lums, rows = lin.decode(C[idx], alpha[idx], beta[idx])
+            node = self.nodes[n]
+            for i in range(B):
+                if not live[i]:
+                    out[i][n] = NodeOutput(node.mean_shape.copy(), lin.mean_colour.copy(), -1, True)
+            for j, i in enumerate(idx):
+                if rows is None:
+                    h, sat, row = node.hue.mean_, node.saturation.mean_, -1
+                else:
+                    row = int(rows[j])
+                    h, sat = self.luts[n].row(row)
+                out[i][n] = NodeOutput(shapes[j], np.column_stack([lums[j], h, sat]), row, False)
+        return out
+
+    def node_output(self, name: str, c: np.ndarray | None, *, alpha: float | None = None,
+                    beta: float | None = None) -> NodeOutput:
+        """Shape and L, H, S of one child node (Sec. 9.1); ``c`` None or all zero -> the node's mean."""
+        if name not in self.nodes:
+            self.spec.node(name)
+            raise HierfaceError(f"{name!r} is the root; it has no outputs of its own")
+        return self.node_outputs_batch([{name: c}], photometric=[{name: (alpha, beta)}])[0][name]
+
+    def node_outputs(self, params: Mapping[str, np.ndarray | None], *,
+                     photometric: Mapping[str, tuple[float, float]] | None = None) -> dict[str, NodeOutput]:
+        """:meth:`node_output` of every child; unknown node names raise, the root's entry is ignored."""
+        return self.node_outputs_batch([params], photometric=[photometric])[0]
+
+    # ------------------------------------------------------------------ stage 2: merge
+
+    def merge(self, outputs: Mapping[str, NodeOutput]) -> np.ndarray:
+        """Top-down merge of the children's shape-free textures over the root's mean texture (Sec. 9.1.1)."""
+        merged = self.root_mean_texture.astype(np.float64, copy=True)
+        for n in self.order:
+            if n in outputs:
+                self.merge_ops[n].apply(merged, outputs[n].texture)
+        return merged
+
+    def combined_shape(self, outputs: Mapping[str, NodeOutput]) -> tuple[np.ndarray, np.ndarray]:
+        """(68, 2) combined landmarks and the root's (P_root, 2) points of them (root reference frame)."""
+        offsets = {}
+        for n, o in outputs.items():
+            k = len(self.spec.node(n).landmarks)
+            d = o.shape[:k] - self.nodes[n].mean_shape[:k]
+            offsets[n] = d @ self.to_root[n].T
+        lm = combine_shapes(self.spec, self.mean_landmarks, offsets)
+        delta = np.nan_to_num(lm - self.mean_landmarks)  # landmarks the root lacks stay NaN: no offset
+        shape = self.root.warp.reference + self.spec.root.points(delta)
+        return lm, shape
+
+    def assemble(self, outputs: Mapping[str, NodeOutput]) -> Reconstruction:
+        """Merge, combine shapes and (optionally) parent-approximate a frame's node outputs."""
+        return self.assemble_batch([outputs])[0]
+
+    def assemble_batch(self, outputs: list[Mapping[str, NodeOutput]]) -> list[Reconstruction]:
+        """:meth:`assemble` of several frames (the parent approximation is one matrix product per channel)."""
+        merged = np.stack([self.merge(o) for o in outputs])  # (B, n, 3)
+        shapes = [self.combined_shape(o) for o in outputs]
+        if self.parent_approximation:
+            tex, params = self._approximate(merged)
+        else:
+            tex, params = merged, None
+        return [Reconstruction(lm, shape, merged[i], tex[i], None if params is None else [p[i] for p in params],
+                               {n: o.lut_row for n, o in outputs[i].items()})
+                for i, ((lm, shape), o) in enumerate(zip(shapes, outputs))]
+
+    def _approximate(self, merged: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """:func:`parent_approximation` of (B, n, 3) textures with the root's models, in float32."""
+        out = np.empty(merged.shape, dtype=np.float64)
+        params = []
+        for ch, (mean, comps, lim) in enumerate(self._pa):
+            b = (merged[:, :, ch].astype(np.float32) - mean) @ comps.T  # (B, k)
+            np.clip(b, -lim, lim, out=b)
+            out[:, :, ch] = mean + b @ comps
+            params.append(b.astype(np.float64))
+        return out, params
+
+    # ------------------------------------------------------------------ frames and streams
+
+    def frame(self, params: Mapping[str, np.ndarray | None], *,
+              photometric: Mapping[str, tuple[float, float]] | None = None) -> Reconstruction:
+        """Reconstruct one frame on its own (no temporal filtering)."""
+        return self.assemble(self.node_outputs(params, photometric=photometric))
+
+    def stream(self, frames: Iterable[Mapping[str, np.ndarray | None]], *,
+               photometric: Iterable[Mapping[str, tuple[float, float]] | None] | None = None,
+               batch: int = 16) -> Iterator[Reconstruction]:
+        """Reconstruct a sequence of ``{node: c}`` frames, yielding one :class:`Reconstruction` per frame.
+
+        Frames are read ``batch`` at a time (batched matrix products; memory
+        stays a few frames). With ``lut_smoothing`` the children's H and S are
+        filtered over time (Sec. 8.3), which needs one frame of look-ahead.
+        """
+        if batch < 1:
+            raise ValueError("batch must be >= 1")
+        photo = iter(photometric) if photometric is not None else None
+        filters = {n: StreamingInverseSD() for n in self.order} if self.lut_smoothing else None
+        waiting: list[dict[str, NodeOutput]] = []  # read, not yet filtered
+        ready: list[dict[str, NodeOutput]] = []  # filtered, not yet assembled
+
+        def smoothed(outs: dict[str, NodeOutput], values: dict[str, np.ndarray]) -> dict[str, NodeOutput]:
+            new = {}
+            for n, o in outs.items():
+                tex = o.texture.copy()
+                tex[:, 1:] = values[n].reshape(-1, 2)
+                new[n] = NodeOutput(o.shape, tex, o.lut_row, o.at_mean)
+            return new
+
+        def take(outs_list):
+            for outs in outs_list:
+                if filters is None:
+                    ready.append(outs)
+                    continue
+                waiting.append(outs)
+                vals = {n: filters[n].push(outs[n].texture[:, 1:].ravel()) for n in self.order}
+                if vals[self.order[0]] is not None:
+                    ready.append(smoothed(waiting.pop(0), vals))
+
+        chunk: list = []
+        pchunk: list = []
+        for p in frames:
+            chunk.append(p)
+            pchunk.append(next(photo) if photo else None)
+            if len(chunk) == batch:
+                take(self.node_outputs_batch(chunk, photometric=pchunk))
+                chunk, pchunk = [], []
+                while len(ready) >= batch:
+                    yield from self.assemble_batch(ready[:batch])
+                    del ready[:batch]
+        if chunk:
+            take(self.node_outputs_batch(chunk, photometric=pchunk))
+        if filters is not None and waiting:
+            vals = {n: filters[n].flush() for n in self.order}
+            ready.append(smoothed(waiting.pop(0), vals))
+        while ready:
+            yield from self.assemble_batch(ready[:batch])
+            del ready[:batch]
+
+    # ------------------------------------------------------------------ images in the reference frame
+
+    def reference_image(self, texture: np.ndarray) -> np.ndarray:
+        """(H_ref, W_ref, 3) float32 RGB 0..255 of a root-frame YIQ texture (mean shape, extended past the hull)."""
+        return texture_to_rgb_image(self.root.warp, texture)
+
+    def face_image(self, rec: Reconstruction, *, texture: str = "texture") -> tuple[np.ndarray, np.ndarray]:
+        """The face at its combined shape, drawn in the root's reference frame: ((H, W, 3) uint8, (H, W) mask).
+
+        ``texture`` picks ``"texture"`` (final) or ``"merged"`` (before parent
+        approximation). The unsharp mask is applied when enabled.
+        """
+        from hierface.render.postprocess import unsharp_mask
+
+        tex = getattr(rec, texture)
+        img = self.reference_image(tex)
+        out, mask = self.root.warp.render(img, rec.shape, self.root.warp.frame_shape)
+        if self.unsharp:
+            out = unsharp_mask(out, alpha=self.unsharp_alpha)
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8), mask
+
+    @property
+    def n_children(self) -> int:
+        return len(self.order)

@@ -1,0 +1,596 @@
+"""Streaming renderer: per-node parameter tracks -> colour video frames (thesis Sec. 9.1-9.4).
+
+:func:`render_frames` is a generator (a 10-minute animation never sits in
+memory): for each output frame it reconstructs the face
+(:class:`~hierface.render.reconstruct.Reconstructor`, one frame of look-ahead
+for the LUT flicker filter), then, with background footage (Sec. 9.4):
+
+1. aligns the combined shape to the background frame's landmarks by rotation +
+   translation (:func:`~hierface.render.background.align_to_background`, no scale);
+2. warps the background frame so its landmarks move to the aligned shape
+   (the same warp as :func:`~hierface.render.background.warp_background`:
+   landmarks plus fixed frame-border points, piecewise affine);
+3. warps the face texture from the root mean shape onto the aligned shape;
+4. applies the optional unsharp mask (Sec. 9.3) to the face;
+5. pastes it with the 10-pixel linear border blend
+   (:func:`~hierface.render.background.blend_weights`).
+
+Steps 2 and 3 are piecewise-affine warps onto a shape that changes every
+frame; :class:`TriangleRemap` does them with OpenCV (triangle ids rasterised
+by ``cv2.fillConvexPoly``, one affine map per triangle, one ``cv2.remap``)
+restricted to the bounding box of the moving triangles, which is several
+times faster than the pure-numpy :meth:`PiecewiseAffineWarp.render`. The
+tests check the two agree.
+
+:func:`render_video` streams the frames into an H.264 MP4 with optional audio.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial import Delaunay
+
+from hierface.errors import CorpusError, HierfaceError, ModelFileError
+from hierface.models.pdm import Pose
+from hierface.render.background import (
+    BackgroundSequence,
+    align_to_background,
+    apply_rigid,
+    blend_weights,
+    border_points,
+)
+from hierface.render.postprocess import unsharp_mask
+from hierface.render.reconstruct import Reconstruction, Reconstructor
+
+__all__ = ["TriangleRemap", "Renderer", "RenderedFrame", "render_frames", "render_stream", "render_video",
+           "make_renderer", "corpus_background", "prepare_tracks"]
+
+log = logging.getLogger(__name__)
+
+_SHIFT = 4  # fixed-point bits for cv2.fillConvexPoly vertex coordinates
+
+
+class TriangleRemap:
+    """Piecewise-affine warp of a source image from ``source_points`` onto a per-call target shape.
+
+    Parameters
+    ----------
+    source_points : (P, 2) vertex positions in the source image.
+    triangles : (M, 3) triangulation (indices into the points).
+    """
+
+    def __init__(self, source_points: np.ndarray, triangles: np.ndarray) -> None:
+        self.source = np.asarray(source_points, dtype=np.float64)
+        self.triangles = np.asarray(triangles, dtype=np.intp)
+        src = self.source[self.triangles]  # (M, 3, 2)
+        self._src_h = np.concatenate([src, np.ones(src.shape[:2] + (1,))], axis=2)  # (M, 3, 3)
+
+    def maps(self, target: np.ndarray, out_hw: tuple[int, int], *, bbox: tuple[int, int, int, int] | None = None,
+             triangles: np.ndarray | None = None, identity_outside: bool = False):
+        """Inverse maps for the pixels of ``bbox`` = (x0, y0, x1, y1) (exclusive end; default the targets' box).
+
+        Returns ``(map_x, map_y, mask, bbox)``; ``mask`` marks the pixels inside a
+        (non-degenerate) target triangle; map values outside it are -1, or the
+        pixel itself with ``identity_outside``.
+        """
+        tgt = np.asarray(target, dtype=np.float64)
+        tri = self.triangles if triangles is None else np.asarray(triangles, dtype=np.intp)
+        h, w = int(out_hw[0]), int(out_hw[1])
+        if bbox is None:
+            used = tgt[np.unique(tri)]
+            lo = np.floor(used.min(axis=0)).astype(int)
+            hi = np.ceil(used.max(axis=0)).astype(int) + 1
+            bbox = (max(lo[0], 0), max(lo[1], 0), min(hi[0], w), min(hi[1], h))
+        x0, y0, x1, y1 = bbox
+        bw, bh = x1 - x0, y1 - y0
+        if bw <= 0 or bh <= 0:
+            return (np.full((max(bh, 0), max(bw, 0)), -1, np.float32),) * 2 + (np.zeros((max(bh, 0), max(bw, 0)), bool), bbox)
+        T = tgt[tri]  # (M, 3, 2)
+        Th = np.concatenate([T, np.ones(T.shape[:2] + (1,))], axis=2)  # (M, 3, 3)
+        det = np.linalg.det(Th)
+        ok = np.abs(det) > 1e-9
+        # per triangle the affine A (2 x 3) with A @ [x_t, y_t, 1] = source point; row 0 (id 0, no
+        # triangle) maps every pixel to (-1, -1)
+        S = self.source[tri]
+        A = np.zeros((len(tri) + 1, 2, 3))
+        if identity_outside:
+            A[0] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+        else:
+            A[0, :, 2] = -1.0
+        if ok.any():
+            X = np.linalg.solve(Th[ok], S[ok])  # Th @ X = S: [x, y, 1] @ X = source
+            A[1:][ok] = np.transpose(X, (0, 2, 1))
+        # express in bbox-local pixel coordinates: source = A[:, :, :2] @ (x_l + x0, y_l + y0) + A[:, :, 2]
+        A[:, :, 2] += A[:, :, 0] * x0 + A[:, :, 1] * y0
+        coef = A.reshape(len(tri) + 1, 6).astype(np.float32)
+        ids = np.zeros((bh, bw), dtype=np.int32)
+        pts = np.rint((T - [x0, y0]) * (1 << _SHIFT)).astype(np.int32)
+        for k in np.flatnonzero(ok):
+            cv2.fillConvexPoly(ids, pts[k], int(k) + 1, lineType=cv2.LINE_8, shift=_SHIFT)
+        mask = ids > 0
+        c = coef[ids]  # (bh, bw, 6)
+        gx = np.arange(bw, dtype=np.float32)[None, :]
+        gy = np.arange(bh, dtype=np.float32)[:, None]
+        map_x = c[..., 0] * gx + c[..., 1] * gy + c[..., 2]
+        map_y = c[..., 3] * gx + c[..., 4] * gy + c[..., 5]
+        return map_x, map_y, mask, bbox
+
+    def warp(self, image: np.ndarray, target: np.ndarray, out_hw: tuple[int, int], *,
+             bbox: tuple[int, int, int, int] | None = None,
+             triangles: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int, int]]:
+        """Warp ``image`` onto ``target``: (patch of the bbox (bh, bw, C) float32, mask (bh, bw), bbox).
+
+        Bilinear, border-replicated; pixels outside the mask hold samples at -1 (edge replicas).
+        """
+        map_x, map_y, mask, bbox = self.maps(target, out_hw, bbox=bbox, triangles=triangles)
+        if map_x.size == 0:
+            return np.zeros(map_x.shape + image.shape[2:], np.float32), mask, bbox
+        patch = cv2.remap(np.ascontiguousarray(image, dtype=np.float32), map_x, map_y, cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+        return patch, mask, bbox
+
+
+@dataclass
+class RenderedFrame:
+    """One output frame with what the metrics need.
+
+    Attributes
+    ----------
+    image : (H, W, 3) uint8 RGB.
+    mask : (H, W) bool, the face pixels (inside the warped face triangulation).
+    shape : (P_root, 2) the face shape in frame coordinates.
+    reconstruction : the :class:`Reconstruction` it came from.
+    background_index : source frame of the background (-1 for a plain background).
+    """
+
+    image: np.ndarray
+    mask: np.ndarray
+    shape: np.ndarray
+    reconstruction: Reconstruction
+    background_index: int
+
+
+def _mean_root_pose(model) -> Pose:
+    """The median training pose of the root (places a face on a plain background)."""
+    root = model.spec.root.name
+    try:
+        pose = np.asarray(model.params(root)["pose"], dtype=np.float64)
+        pose = pose[np.all(np.isfinite(pose), axis=1)]
+    except (ModelFileError, KeyError):
+        pose = np.zeros((0, 4))
+    if len(pose) == 0:
+        w, h = model.manifest.get("corpus", {}).get("frame_size", (360, 288))
+        return Pose(w / 2.0, h / 2.0, 0.0, 1.0)
+    med = np.median(pose, axis=0)
+    return Pose(float(med[0]), float(med[1]), float(med[2]), float(med[3]))
+
+
+class Renderer:
+    """Composites reconstructed faces into output frames (Sec. 9.3, 9.4); see the module docs.
+
+    Parameters
+    ----------
+    model : HierarchicalModel
+    reconstructor : Reconstructor, optional (default: ``Reconstructor(model, **reconstruct_options)``)
+    background : BackgroundSequence or None
+        None: a plain background of ``size`` with the face at its median training pose.
+    size : (W, H) of the output for a plain background (default: the corpus frame size).
+    colour : plain background colour.
+    band : border blend width in pixels (thesis 10).
+    background_fps, fps : background frame rate and output rate (background frame for output
+        frame ``i`` is ``floor(i * background_fps / fps)``, then looped / ping-ponged by the sequence).
+    align_points : landmarks used for the rigid alignment (default all the root's landmarks).
+    warp_background : warp the background to the new face shape (default on).
+    background_step : the background warp's maps are computed every this many pixels and
+        interpolated (1 = every pixel; default 2). The face is always warped at every pixel.
+    """
+
+    def __init__(self, model, *, reconstructor: Reconstructor | None = None,
+                 background: BackgroundSequence | None = None, size: tuple[int, int] | None = None,
+                 colour: tuple[int, int, int] = (0, 0, 0), band: float = 10, background_fps: float | None = None,
+                 fps: float = 50, align_points=None, warp_background: bool = True, background_step: int = 2,
+                 **reconstruct_options) -> None:
+        self.model = model
+        self.rec = reconstructor if reconstructor is not None else Reconstructor(model, **reconstruct_options)
+        self.background = background
+        self.band = float(band)
+        self.fps = float(fps)
+        self.background_fps = float(background_fps) if background_fps is not None else self.fps
+        self.warp_bg = bool(warp_background)
+        if int(background_step) < 1:
+            raise HierfaceError(f"background_step must be >= 1, got {background_step}")
+        self.background_step = int(background_step)
+        self._grid: dict = {}
+        root = self.rec.root
+        self.root_spec = model.spec.root
+        self.n_lm = len(self.root_spec.landmarks)
+        self.align_points = None if align_points is None else np.asarray(align_points, dtype=np.intp)
+        self.face_warp = TriangleRemap(root.warp.reference, root.warp.triangles)
+        if size is None:
+            fs = model.manifest.get("corpus", {}).get("frame_size")
+            if fs is None:
+                raise ModelFileError("the model records no corpus frame size; pass size=(W, H)")
+            size = (int(fs[0]), int(fs[1]))
+        self.size = (int(size[0]), int(size[1]))
+        self.plain = np.empty((self.size[1], self.size[0], 3), dtype=np.uint8)
+        self.plain[:] = np.asarray(colour, dtype=np.uint8)
+        self.plain_pose = _mean_root_pose(model)
+        self._ref_offset = root.ref_offset
+        self._bg_tri: dict[int, np.ndarray] = {}
+        self._border: dict[tuple[int, int], np.ndarray] = {}
+
+    # ------------------------------------------------------------------ pieces
+
+    def _background_tri(self, index: int, pts: np.ndarray) -> np.ndarray:
+        tri = self._bg_tri.get(index)
+        if tri is None:
+            tri = Delaunay(pts).simplices
+            if len(self._bg_tri) < 4096:
+                self._bg_tri[index] = tri
+        return tri
+
+    def _warp_background(self, image: np.ndarray, landmarks: np.ndarray, new: np.ndarray, index: int) -> np.ndarray:
+        """The Sec. 9.4 background warp (landmarks + fixed border points), on the moving triangles' box only."""
+        h, w = image.shape[:2]
+        key = (h, w)
+        if key not in self._border:
+            self._border[key] = border_points(h, w)
+        border = self._border[key]
+        src = np.vstack([landmarks, border])
+        tgt = np.vstack([new, border])
+        tri = self._background_tri(index, src)
+        moved = np.any(np.abs(tgt - src) > 1e-9, axis=1)
+        tri = tri[moved[tri].any(axis=1)]
+        if tri.size == 0:
+            return image.astype(np.float32)
+        remap = TriangleRemap(src, tri)
+        if self.background_step > 1:
+            map_x, map_y, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
+        else:
+            map_x, map_y, _, (x0, y0, x1, y1) = remap.maps(tgt, (h, w), identity_outside=True)
+        out = image.copy()
+        if map_x.size:
+            out[y0:y1, x0:x1] = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out
+
+    def _coarse_maps(self, remap: TriangleRemap, tgt: np.ndarray, hw: tuple[int, int]):
+        """Background maps computed every ``background_step`` pixels and interpolated bilinearly.
+
+        The warp is piecewise affine and continuous, so the interpolation is exact inside triangles
+        and off by at most (change of slope across an edge) x step / 2 in cells crossing an edge.
+        """
+        h, w = hw
+        st = self.background_step
+        used = tgt[np.unique(remap.triangles)]
+        lo = np.floor(used.min(axis=0)).astype(int)
+        hi = np.ceil(used.max(axis=0)).astype(int) + 1
+        x0, y0, x1, y1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], w), min(hi[1], h)
+        bw, bh = x1 - x0, y1 - y0
+        if bw <= 0 or bh <= 0:
+            return np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), (x0, y0, x1, y1)
+        cw, ch = (bw - 1) // st + 2, (bh - 1) // st + 2
+        # the coarse grid point (i, j) is the fine pixel (x0 + i st, y0 + j st): scale the problem by 1/st
+        small = remap
+        scaled = (tgt - [x0, y0]) / st
+        mx, my, inside, _ = small.maps(scaled, (ch, cw), bbox=(0, 0, cw, ch))
+        # outside every moved triangle the warp is the identity (in full-resolution pixels)
+        jj, ii = np.nonzero(~inside)
+        mx[jj, ii] = x0 + ii * st
+        my[jj, ii] = y0 + jj * st
+        key = (bw, bh, st)
+        if key not in self._grid:
+            gx = np.arange(bw, dtype=np.float32) / st
+            gy = np.arange(bh, dtype=np.float32) / st
+            self._grid = {key: (np.broadcast_to(gx[None, :], (bh, bw)).copy(), np.broadcast_to(gy[:, None], (bh, bw)).copy())}
+        fx, fy = self._grid[key]
+        map_x = cv2.remap(mx, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        map_y = cv2.remap(my, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return map_x, map_y, (x0, y0, x1, y1)
+
+    def _face_shape(self, rec: Reconstruction, landmarks: np.ndarray | None) -> np.ndarray:
+        """The combined shape (root reference frame) moved into the output frame."""
+        if landmarks is None:
+            return self.plain_pose.apply(rec.shape - self._ref_offset)
+        lm_idx = list(self.root_spec.landmarks)
+        syn = rec.shape[: self.n_lm]
+        bg = np.asarray(landmarks, dtype=np.float64)[lm_idx]
+        R, t = align_to_background(syn, bg, points=self.align_points)
+        return apply_rigid(rec.shape, R, t)
+
+    def composite(self, rec: Reconstruction, background: np.ndarray, landmarks: np.ndarray | None,
+                  *, index: int = -1) -> RenderedFrame:
+        """One output frame from a reconstruction and a background frame (with its (68, 2) landmarks or None)."""
+        h, w = background.shape[:2]
+        shape = self._face_shape(rec, landmarks)
+        if landmarks is not None and self.warp_bg:
+            lm_idx = list(self.root_spec.landmarks)
+            bg = self._warp_background(background, np.asarray(landmarks, dtype=np.float64)[lm_idx],
+                                       shape[: self.n_lm], index)
+        else:
+            bg = np.array(background, dtype=np.uint8, copy=True)
+        ref_img = self.rec.reference_image(rec.texture)
+        patch, mask, (x0, y0, x1, y1) = self.face_warp.warp(ref_img, shape, (h, w))
+        full_mask = np.zeros((h, w), dtype=bool)
+        if patch.size:
+            # crop with a 2-px margin so the blend weights equal the full-frame ones
+            cx0, cy0, cx1, cy1 = max(x0 - 2, 0), max(y0 - 2, 0), min(x1 + 2, w), min(y1 + 2, h)
+            region = bg[cy0:cy1, cx0:cx1].astype(np.float32)
+            face = region.copy()
+            m = np.zeros(face.shape[:2], dtype=bool)
+            sub = (slice(y0 - cy0, y1 - cy0), slice(x0 - cx0, x1 - cx0))
+            m[sub] = mask
+            face[sub][mask] = patch[mask]
+            if self.rec.unsharp:
+                face = unsharp_mask(face, alpha=self.rec.unsharp_alpha)
+            wgt = blend_weights(m, band=self.band)[:, :, None]
+            blended = wgt * face + (1.0 - wgt) * region
+            bg[cy0:cy1, cx0:cx1] = np.clip(np.rint(blended), 0, 255).astype(np.uint8)
+            full_mask[cy0:cy1, cx0:cx1] = m
+        return RenderedFrame(bg, full_mask, shape, rec, index)
+
+    # ------------------------------------------------------------------ streams
+
+    def frames(self, params: Iterator[Mapping[str, np.ndarray | None]], *,
+               photometric=None) -> Iterator[RenderedFrame]:
+        """Render a stream of ``{node: c}`` frames (at the output rate)."""
+        for i, rec in enumerate(self.rec.stream(params, photometric=photometric)):
+            if self.background is None:
+                yield self.composite(rec, self.plain, None)
+                continue
+            k = int(np.floor(i * self.background_fps / self.fps + 1e-9))
+            bgf = self.background[k]
+            if bgf.landmarks is None:
+                img = bgf.image
+                if img.shape[:2] != (self.size[1], self.size[0]):
+                    img = np.broadcast_to(img[:1, :1], (self.size[1], self.size[0], 3))
+                yield self.composite(rec, np.asarray(img), None)
+            else:
+                yield self.composite(rec, bgf.image, bgf.landmarks, index=bgf.index)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def prepare_tracks(model, tracks: Mapping[str, np.ndarray], *, rate: float, fps: float,
+                   n_frames: int | None = None) -> tuple[dict[str, np.ndarray], int]:
+    """Check per-node ``(T, k)`` tracks at ``rate`` and resample them to ``fps``; NaN rows become the mean (0).
+
+    Returns the resampled tracks and the output frame count (``round(T * fps / rate)`` unless given).
+    """
+    from hierface.synthesis.interpolate import resample_track
+
+    if not tracks:
+        raise HierfaceError("no parameter tracks given; pass {node: (T, k) array} for at least one node")
+    lengths = set()
+    out = {}
+    for name, tr in tracks.items():
+        model.spec.node(name)
+        a = np.asarray(tr, dtype=np.float64)
+        k = model.node_model(name).appearance.n_components
+        if a.ndim != 2 or a.shape[1] != k:
+            raise HierfaceError(f"track of node {name!r} must be (T, {k}), got shape {a.shape}")
+        bad = ~np.all(np.isfinite(a), axis=1)
+        if bad.any():
+            log.warning("node %s: %d frame(s) without parameters are rendered at the node's mean", name, int(bad.sum()))
+            a = a.copy()
+            a[bad] = 0.0
+        lengths.add(a.shape[0])
+        out[name] = a
+    if len(lengths) != 1:
+        raise HierfaceError(f"the node tracks have different lengths {sorted(lengths)}; give every node the same "
+                            "number of frames")
+    T = lengths.pop()
+    if T == 0:
+        raise HierfaceError("the parameter tracks are empty")
+    if n_frames is None:
+        n_frames = max(1, int(round(T * float(fps) / float(rate))))
+    if float(rate) != float(fps) or n_frames != T:
+        out = {n: resample_track(a, src_rate=rate, dst_rate=fps, n_frames=n_frames) for n, a in out.items()}
+    return out, int(n_frames)
+
+
+def corpus_background(model, *, observation: str | None = None, mode: str = "loop",
+                      corpus=None) -> tuple[BackgroundSequence, float]:
+    """A :class:`BackgroundSequence` of a corpus observation's frames and landmarks (default: the first).
+
+    Frames are decoded on demand in order (the source is read once per pass;
+    looping re-reads it), so only one frame is held at a time. Returns the
+    sequence and the corpus frame rate.
+    """
+    from hierface.corpus.store import Corpus
+
+    if corpus is None:
+        path = model.manifest.get("corpus", {}).get("path")
+        if not path or not Path(path).is_dir():
+            raise CorpusError(f"the corpus this model was trained on ({path}) is not available; put it back or "
+                              "render with background='none'")
+        corpus = Corpus(path)
+    obs = corpus.observation(observation) if observation is not None else corpus.observations[0]
+    lm = corpus.landmarks
+    good = [i for i in range(obs.frame_start, obs.frame_stop) if np.all(np.isfinite(lm[i]))]
+    if not good:
+        raise CorpusError(f"observation {obs.name!r} has no landmarked frame to use as background")
+    return BackgroundSequence(_CorpusFrames(corpus, good), mode=mode), corpus.fps
+
+
+class _CorpusFrames:
+    """Sequence view of corpus frames (with landmarks) that decodes sequentially.
+
+    Footage of up to ``cache_frames`` frames (a sentence) is kept once decoded, so looping and
+    ping-ponging do not decode again; longer footage keeps only the last frame (then a jump back,
+    or playing backwards, re-opens the decoder).
+    """
+
+    def __init__(self, corpus, indices: list[int], *, cache_frames: int = 300) -> None:
+        self.corpus = corpus
+        self.indices = indices
+        self._it = None
+        self._next = None  # position the iterator will yield next
+        self._last: tuple[int, tuple[np.ndarray, np.ndarray]] | None = None
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] | None = {} if len(indices) <= cache_frames else None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, k: int):
+        if self._last is not None and self._last[0] == k:
+            return self._last[1]
+        if self._cache is not None and k in self._cache:
+            return self._cache[k]
+        g = self.indices[k]
+        contiguous = self._it is not None and self._next is not None and self.indices[self._next - 1] < g and \
+            g - self.indices[self._next - 1] < 16
+        if not contiguous:
+            self._it = self.corpus.iter_frames(g, self.indices[-1] + 1)
+            cur = g
+        else:
+            cur = self.indices[self._next - 1] + 1
+        frame = None
+        while cur <= g:
+            frame = next(self._it)
+            cur += 1
+        self._next = k + 1
+        item = (frame, self.corpus.landmarks[g].astype(np.float64))
+        self._last = (k, item)
+        if self._cache is not None:
+            self._cache[k] = item
+        return item
+
+
+def render_frames(model, tracks: Mapping[str, np.ndarray], *, rate: float = 50, fps: float = 50,
+                  background: str | BackgroundSequence | None = "corpus", background_observation: str | None = None,
+                  background_mode: str = "loop", background_fps: float | None = None,
+                  n_frames: int | None = None, renderer: Renderer | None = None,
+                  **options) -> Iterator[np.ndarray]:
+    """Render per-node appearance tracks into (H, W, 3) uint8 RGB frames, one at a time.
+
+    Parameters
+    ----------
+    model : HierarchicalModel
+    tracks : mapping node -> (T, k) appearance parameters ``c`` at ``rate`` Hz
+        Nodes left out stay at their mean.
+    rate : parameter rate (Hz), keyword-only; default 50.
+    fps : output frame rate; tracks are resampled when it differs from ``rate``.
+    background : "corpus" (frames of ``background_observation`` of the model's
+        corpus, default its first observation), "none" (a plain frame of the
+        corpus frame size) or a :class:`BackgroundSequence`.
+    background_mode : "loop" or "pingpong" for an animation longer than the footage.
+    background_fps : rate of a given BackgroundSequence (default ``fps``; the corpus rate for "corpus").
+    n_frames : output length (default ``round(T * fps / rate)``).
+    renderer : a prepared :class:`Renderer` (then ``background`` and ``options`` are ignored).
+    **options : passed to :class:`Renderer` / :class:`Reconstructor` (``parent_approximation``,
+        ``unsharp``, ``lut_smoothing``, ``clamp_sd``, ``band``, ...).
+
+    Yields
+    ------
+    (H, W, 3) uint8 RGB frames.
+    """
+    for f in render_stream(model, tracks, rate=rate, fps=fps, background=background,
+                           background_observation=background_observation, background_mode=background_mode,
+                           background_fps=background_fps, n_frames=n_frames, renderer=renderer, **options):
+        yield f.image
+
+
+def make_renderer(model, *, fps: float, background: str | BackgroundSequence | None = "corpus",
+                  background_observation: str | None = None, background_mode: str = "loop",
+                  background_fps: float | None = None, **options) -> Renderer:
+    """A :class:`Renderer` for the ``background`` choice of :func:`render_frames`."""
+    if background_mode not in ("loop", "pingpong", "once"):
+        raise HierfaceError(f"background_mode must be loop or pingpong, got {background_mode!r}")
+    if isinstance(background, BackgroundSequence):
+        seq, bfps = background, (fps if background_fps is None else background_fps)
+    elif background in (None, "none"):
+        seq, bfps = None, fps
+    elif background == "corpus":
+        seq, bfps = corpus_background(model, observation=background_observation, mode=background_mode)
+        if background_fps is not None:
+            bfps = background_fps
+    else:
+        raise HierfaceError(f"background must be 'corpus', 'none' or a BackgroundSequence, got {background!r}")
+    return Renderer(model, background=seq, fps=fps, background_fps=bfps, **options)
+
+
+def render_stream(model, tracks: Mapping[str, np.ndarray], *, rate: float = 50, fps: float = 50,
+                  background: str | BackgroundSequence | None = "corpus", background_observation: str | None = None,
+                  background_mode: str = "loop", background_fps: float | None = None,
+                  n_frames: int | None = None, renderer: Renderer | None = None, photometric=None,
+                  **options) -> Iterator[RenderedFrame]:
+    """Like :func:`render_frames` but yields :class:`RenderedFrame` (image, face mask, shape, reconstruction)."""
+    tr, n = prepare_tracks(model, tracks, rate=rate, fps=fps, n_frames=n_frames)
+    if renderer is None:
+        renderer = make_renderer(model, fps=fps, background=background, background_observation=background_observation,
+                                 background_mode=background_mode, background_fps=background_fps, **options)
+    names = list(tr)
+    params = ({name: tr[name][i] for name in names} for i in range(n))
+    yield from renderer.frames(params, photometric=photometric)
+
+
+def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.PathLike, *, rate: float = 50,
+                 fps: float = 50, audio: np.ndarray | None = None, audio_rate: int | None = None,
+                 background: str | BackgroundSequence | None = "corpus", background_observation: str | None = None,
+                 background_mode: str = "loop", progress: bool = True, crf: int = 18, **options) -> dict:
+    """Render tracks straight into an MP4 (H.264, AAC audio when given), streaming.
+
+    Parameters as :func:`render_frames`; ``audio`` (N,) samples at ``audio_rate`` Hz are muxed in.
+
+    Returns
+    -------
+    dict with ``path``, ``n_frames``, ``fps``, ``size`` (W, H).
+    """
+    from hierface.io.encode import VideoWriter
+
+    tr, n = prepare_tracks(model, tracks, rate=rate, fps=fps)
+    renderer = make_renderer(model, fps=fps, background=background, background_observation=background_observation,
+                             background_mode=background_mode, **options)
+    it = render_frames(model, tr, rate=fps, fps=fps, n_frames=n, renderer=renderer)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, total=n, desc="render", unit="frame", leave=False, dynamic_ncols=True)
+    it = iter(it)
+    try:
+        first = next(it)
+    except StopIteration:
+        raise HierfaceError("nothing to render: the tracks give no output frame") from None
+    size = (first.shape[1], first.shape[0])
+    count = 0
+    # encode in a second thread (PyAV/x264 release the GIL) while the next frames are rendered
+    q: queue.Queue = queue.Queue(maxsize=4)
+    failure: list[BaseException] = []
+
+    def writer(vw) -> None:
+        try:
+            while (frame := q.get()) is not None:
+                vw.write(frame)
+        except BaseException as exc:  # reported in the main thread
+            failure.append(exc)
+            while q.get() is not None:  # drain so the producer never blocks
+                pass
+
+    with VideoWriter(out_mp4, fps=fps, size=size, audio=audio, audio_rate=audio_rate, crf=crf) as vw:
+        th = threading.Thread(target=writer, args=(vw,), name="hierface-encode", daemon=True)
+        th.start()
+        try:
+            q.put(first)
+            count = 1
+            for frame in it:
+                if failure:
+                    break
+                q.put(frame)
+                count += 1
+        finally:
+            q.put(None)
+            th.join()
+        if failure:
+            raise failure[0]
+    log.info("wrote %s: %d frames at %g fps", out_mp4, count, fps)
+    return {"path": str(out_mp4), "n_frames": count, "fps": fps, "size": size}

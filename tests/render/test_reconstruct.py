@@ -1,0 +1,252 @@
+"""Reconstruction (Sec. 9.1-9.2): shape combination, merge order, parent approximation, LUT flicker filter."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hierface.hierarchy.spec import load_spec, parse_spec
+from hierface.models.pca import PCAModel
+from hierface.render.reconstruct import (
+    NodeOutput,
+    Reconstructor,
+    StreamingInverseSD,
+    combine_shapes,
+    parent_approximation,
+    shape_owners,
+)
+from hierface.synthesis.smoothing import inverse_sd_gaussian, local_sd
+
+_CACHE: dict[str, Path] = {}
+
+
+def small_model_dir(clips, base: Path, spec: str = "model1") -> Path:
+    """A model trained on 3 real GRID clips, once per session and spec."""
+    if spec not in _CACHE:
+        from hierface.corpus.build import build_corpus
+        from hierface.hierarchy.build import TrainSettings, train_hierarchy
+
+        corpus = base / "render_corpus"
+        if "corpus" not in _CACHE:
+            build_corpus([str(c) for c in clips], corpus, align_dir=str(clips[0].parent), jobs=2, progress=False)
+            _CACHE["corpus"] = corpus
+        out = base / f"render_{spec}"
+        train_hierarchy(corpus, load_spec(spec), out,
+                        settings=TrainSettings(chunk_size=100, subsample=80, merge_energy=0.999), jobs=1)
+        _CACHE[spec] = out
+    return _CACHE[spec]
+
+
+@pytest.fixture(scope="session")
+def model1(grid_clips, tmp_path_factory):
+    from hierface.hierarchy.model import HierarchicalModel
+
+    return HierarchicalModel.load(small_model_dir(grid_clips, tmp_path_factory.getbasetemp()))
+
+
+# ------------------------------------------------------------------ shapes (hand-made spec)
+
+TINY = {
+    "hierarchy": {"name": "tiny"},
+    "node": [
+        {"name": "root", "landmarks": ["0-67"]},
+        {"name": "a", "parent": "root", "landmarks": ["0-5"], "precedence": 1},
+        {"name": "b", "parent": "root", "landmarks": ["3-8"], "precedence": 2, "anchors": [8]},
+        {"name": "c", "parent": "a", "landmarks": ["0-2"], "precedence": 1, "anchors": [1]},
+    ],
+}
+
+
+def test_owners_follow_precedence_then_depth():
+    spec = parse_spec(TINY, source="tiny")
+    own = shape_owners(spec)
+    assert [own[i] for i in range(9)] == ["c", "c", "c", "b", "b", "b", "b", "b", "b"]
+    assert 9 not in own  # held by the root only
+    m1 = load_spec("model1")
+    own1 = shape_owners(m1)
+    assert all(own1[i] == "mouth" for i in range(48, 68))  # mouth over the lower face's mouth points
+    assert all(own1[i] == "right_eyebrow" for i in range(36, 42))  # eyebrow over eye
+    assert all(own1[i] == "left_eyebrow" for i in range(42, 48))
+    assert own1[30] == "lower_face"
+
+
+def test_combine_shapes_by_hand():
+    spec = parse_spec(TINY, source="tiny")
+    mean = np.arange(136, dtype=float).reshape(68, 2)
+    offsets = {"a": np.full((6, 2), 10.0), "b": np.full((6, 2), 20.0), "c": np.full((3, 2), 30.0)}
+    out = combine_shapes(spec, mean, offsets)
+    d = out - mean
+    np.testing.assert_array_equal(d[0], [30, 30])  # c (deeper, same precedence as a)
+    np.testing.assert_array_equal(d[1], [0, 0])  # anchor of c: mean face
+    np.testing.assert_array_equal(d[2], [30, 30])
+    np.testing.assert_array_equal(d[3:8], np.full((5, 2), 20.0))  # b beats a on 3-5
+    np.testing.assert_array_equal(d[8], [0, 0])  # anchor of b
+    np.testing.assert_array_equal(d[9:], 0)
+    # a node that is left out contributes nothing, even where it would win
+    out2 = combine_shapes(spec, mean, {"a": np.full((6, 2), 10.0)})
+    np.testing.assert_array_equal((out2 - mean)[:3], 0)  # owned by c, which is absent
+    np.testing.assert_array_equal((out2 - mean)[3:6], 0)  # owned by b
+    with pytest.raises(ValueError):
+        combine_shapes(spec, mean, {"a": np.zeros((5, 2))})
+
+
+# ------------------------------------------------------------------ parent approximation (hand-made PCA)
+
+
+def test_parent_approximation_clamps_to_2sd():
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((60, 4)) @ rng.standard_normal((4, 30)) + 0.5
+    pcas = [PCAModel.fit(X + k) for k in range(3)]
+    far = np.column_stack([p.mean_ + 100.0 * p.components_[0] - 80.0 * p.components_[1] for p in pcas])
+    tex, params = parent_approximation(far, pcas, clamp_sd=2.0)
+    for p, b in zip(pcas, params):
+        assert np.all(np.abs(b) <= 2.0 * p.std_ + 1e-9)
+        assert abs(b[0]) == pytest.approx(2.0 * p.std_[0])
+    # inside the limits and inside the span: reproduced exactly
+    near = np.column_stack([p.reconstruct(0.5 * p.std_) for p in pcas])
+    tex2, _ = parent_approximation(near, pcas, clamp_sd=2.0)
+    np.testing.assert_allclose(tex2, near, atol=1e-9)
+
+
+# ------------------------------------------------------------------ temporal filter
+
+
+def test_streaming_filter_equals_batch_with_global_normalisation():
+    rng = np.random.default_rng(1)
+    x = np.cumsum(rng.standard_normal((40, 5)), axis=0)
+    batch = inverse_sd_gaussian(x)
+    sd = local_sd(x)
+    f = StreamingInverseSD(normalisation=(sd.min(axis=0), sd.max(axis=0) - sd.min(axis=0)))
+    out = [y for y in (f.push(v) for v in x) if y is not None] + [f.flush()]
+    np.testing.assert_allclose(np.array(out), batch, atol=1e-12)
+
+
+def test_streaming_filter_reduces_flicker():
+    rng = np.random.default_rng(2)
+    # small frame-to-frame jitter (near-duplicate LUT rows) on a slow change, with one real jump
+    t = np.arange(100)[:, None]
+    flicker = np.sin(t / 15.0) + 0.05 * rng.standard_normal((100, 50)) + (t >= 60)
+    f = StreamingInverseSD()
+    out = [y for y in (f.push(v) for v in flicker) if y is not None] + [f.flush()]
+    out = np.array(out)
+    assert out.shape == flicker.shape
+    assert np.abs(np.diff(out, axis=0)).mean() < 0.8 * np.abs(np.diff(flicker, axis=0)).mean()
+    g = StreamingInverseSD()
+    assert g.push(np.ones(3)) is None
+    np.testing.assert_array_equal(g.flush(), np.ones(3))
+
+
+# ------------------------------------------------------------------ real small model
+
+
+def test_mean_frame_is_the_mean_face(model1):
+    rec = Reconstructor(model1, parent_approximation=False)
+    r = rec.frame({})
+    np.testing.assert_allclose(r.shape, rec.root.warp.reference, atol=1e-9)
+    zeros = {n: np.zeros(model1.node_model(n).appearance.n_components) for n in model1.node_names}
+    r0 = rec.frame(zeros)
+    np.testing.assert_allclose(r0.merged, r.merged)
+    assert all(v == -1 for v in r0.lut_rows.values())
+
+
+def test_merge_order_child_over_parent_grandchildren_last(model1):
+    rec = Reconstructor(model1, parent_approximation=False)
+    value = {n: 0.1 * (k + 1) for k, n in enumerate(rec.order)}
+    outs = {n: NodeOutput(rec.nodes[n].mean_shape, np.full((rec.nodes[n].n_pixels, 3), value[n]))
+            for n in rec.order}
+    merged = rec.merge(outs)[:, 0]
+    rows = {n: set(rec.merge_ops[n].rows.tolist()) for n in rec.order}
+    assert rows["mouth"] <= rows["lower_face"] | rows["mouth"]
+    mouth = np.array(sorted(rows["mouth"]))
+    np.testing.assert_allclose(merged[mouth], value["mouth"])  # grandchild over its parent
+    lower_only = np.array(sorted(rows["lower_face"] - rows["mouth"] - rows["right_eye"] - rows["left_eye"]))
+    assert lower_only.size > 100
+    np.testing.assert_allclose(merged[lower_only], value["lower_face"])
+    for side in ("right", "left"):
+        eye = np.array(sorted(rows[f"{side}_eye"]))
+        np.testing.assert_allclose(merged[eye], value[f"{side}_eye"])  # eye over eyebrow
+        brow_only = np.array(sorted(rows[f"{side}_eyebrow"] - rows[f"{side}_eye"] - rows["lower_face"]))
+        np.testing.assert_allclose(merged[brow_only], value[f"{side}_eyebrow"])
+    untouched = np.setdiff1d(np.arange(rec.root.n_pixels), np.array(sorted(set().union(*rows.values()))))
+    np.testing.assert_allclose(merged[untouched], rec.root_mean_texture[untouched, 0])
+
+
+def test_combined_shape_on_real_model_keeps_anchors(model1):
+    rec = Reconstructor(model1)
+    p = model1.params("right_eyebrow")["c"]
+    f = int(np.flatnonzero(np.all(np.isfinite(p), axis=1))[5])
+    cs = {n: model1.params(n)["c"][f] for n in model1.node_names}
+    r = rec.frame(cs)
+    for a in (0, 1, 27, 28, 15, 16):
+        np.testing.assert_allclose(r.landmarks[a], rec.mean_landmarks[a])
+    moved = np.linalg.norm(r.landmarks - rec.mean_landmarks, axis=1)
+    assert moved[48:68].max() > 0.1  # the mouth moved
+    # eye landmarks follow the eyebrow node, not the eye node
+    eye_only = rec.frame({"right_eye": cs["right_eye"]})
+    np.testing.assert_allclose(eye_only.landmarks[36:42], rec.mean_landmarks[36:42])
+
+
+def test_parent_approximation_on_real_model_clamps(model1):
+    rec = Reconstructor(model1, clamp_sd=2.0)
+    outs = rec.node_outputs({})
+    outs["mouth"].texture[:] = 5.0  # far outside anything seen
+    r = rec.assemble(outs)
+    for pca, b in zip(rec.root_pcas, r.approx_params):
+        assert np.all(np.abs(b) <= 2.0 * pca.std_ * (1 + 1e-5) + 1e-7)
+    assert np.abs(r.merged - r.texture).max() > 1.0
+    assert r.texture[:, 0].max() < 2.0
+
+
+def test_stream_yields_every_frame_and_smooths_colour(model1):
+    obs = slice(0, 40)
+    cs = {n: model1.params(n)["c"][obs] for n in model1.node_names}
+    frames = [{n: cs[n][i] for n in cs} for i in range(40)]
+    raw = list(Reconstructor(model1, lut_smoothing=False, parent_approximation=False).stream(iter(frames)))
+    smooth = list(Reconstructor(model1, lut_smoothing=True, parent_approximation=False).stream(iter(frames)))
+    assert len(raw) == len(smooth) == 40
+    d_raw = np.mean([np.abs(raw[i + 1].merged[:, 1] - raw[i].merged[:, 1]).mean() for i in range(39)])
+    d_s = np.mean([np.abs(smooth[i + 1].merged[:, 1] - smooth[i].merged[:, 1]).mean() for i in range(39)])
+    assert d_s < d_raw
+    np.testing.assert_allclose(smooth[7].landmarks, raw[7].landmarks)  # shapes are not filtered
+
+
+def test_reconstructed_training_frame_is_close(model1):
+    from hierface.corpus.store import Corpus
+    from hierface.models.colour import rgb_to_yiq
+    from hierface.render.renderer import Renderer
+
+    corpus = Corpus(model1.manifest["corpus"]["path"])
+    f = int(np.flatnonzero(model1.used)[20])
+    rec = Reconstructor(model1, unsharp=False)
+    r = rec.frame({n: model1.params(n)["c"][f] for n in model1.node_names})
+    out = Renderer(model1, reconstructor=rec, fps=25).composite(r, corpus.frame(f), corpus.landmarks[f])
+    y_syn = rgb_to_yiq(out.image[out.mask].astype(np.float64))[:, 0]
+    y_org = rgb_to_yiq(corpus.frame(f)[out.mask].astype(np.float64))[:, 0]
+    rms = float(np.sqrt(np.mean((y_syn - y_org) ** 2)))
+    assert out.mask.sum() > 5000
+    assert rms < 12.0, rms
+
+
+def test_lut_rows_match_the_tables_own_lookup(model1):
+    rec = Reconstructor(model1)
+    used = np.flatnonzero(model1.used)[::7][:10]
+    for n in ("mouth", "lower_face", "left_eye"):
+        for f in used:
+            c = model1.params(n)["c"][f]
+            _, lum = rec.nodes[n].decode(c)
+            assert rec.node_output(n, c).lut_row == model1.lut(n).lookup(lum)[2]
+
+
+def test_batched_decode_equals_node_decode(model1):
+    rec = Reconstructor(model1)
+    f = np.flatnonzero(model1.used)[[3, 30, 60]]
+    for n in rec.order:
+        C = model1.params(n)["c"][f]
+        outs = rec.node_outputs_batch([{n: c} for c in C], photometric=[{n: (1.1, 0.02)}, None, None])
+        for i, c in enumerate(C):
+            kw = {"alpha": 1.1, "beta": 0.02} if i == 0 else {}
+            shape, lum = rec.nodes[n].decode(c, **kw)
+            np.testing.assert_allclose(outs[i][n].shape, shape, atol=1e-8)
+            np.testing.assert_allclose(outs[i][n].texture[:, 0], lum, atol=1e-8)

@@ -1,0 +1,204 @@
+"""The streaming renderer (Sec. 9.4) and ``hierface reconstruct``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+
+import av
+import numpy as np
+import pytest
+
+from hierface.errors import CorpusError, HierfaceError
+from hierface.models.warp import PiecewiseAffineWarp
+from hierface.render.background import BackgroundSequence, warp_background
+from hierface.render.reconstruct import Reconstructor
+from hierface.render.renderer import Renderer, TriangleRemap, render_frames, render_stream, render_video
+from tests.render.test_reconstruct import small_model_dir
+
+
+@pytest.fixture(scope="session")
+def model_dir(grid_clips, tmp_path_factory):
+    return small_model_dir(grid_clips, tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="session")
+def model1(model_dir):
+    from hierface.hierarchy.model import HierarchicalModel
+
+    return HierarchicalModel.load(model_dir)
+
+
+def _tracks(model, n, start=0):
+    return {k: model.params(k)["c"][start:start + n] for k in model.node_names if k != model.spec.root.name}
+
+
+# ------------------------------------------------------------------ the fast warp agrees with the reference ones
+
+
+def test_triangle_remap_matches_piecewise_affine_render():
+    rng = np.random.default_rng(0)
+    ref = np.array([[2, 2], [30, 3], [28, 25], [3, 27], [15, 14]], dtype=float)
+    warp = PiecewiseAffineWarp(ref, frame_shape=(30, 34))
+    yy, xx = np.mgrid[0:30, 0:34]
+    img = np.stack([100 + 60 * np.sin(xx / 4.0 + c) * np.cos(yy / 5.0) for c in range(3)], axis=-1).astype(np.float32)
+    target = ref * 1.4 + [5, 3] + rng.normal(0, 1.0, ref.shape)
+    want, wmask = warp.render(img, target, (50, 60))
+    patch, mask, (x0, y0, x1, y1) = TriangleRemap(ref, warp.triangles).warp(img, target, (50, 60))
+    got = np.zeros_like(want)
+    gmask = np.zeros_like(wmask)
+    got[y0:y1, x0:x1][mask] = patch[mask]
+    gmask[y0:y1, x0:x1] = mask
+    both = wmask & gmask
+    assert both.sum() > 0.95 * wmask.sum()
+    assert (gmask ^ wmask).sum() < 0.1 * wmask.sum()  # only edge pixels differ in coverage
+    # cv2.remap interpolates at 1/32 pixel: the error is at most ~|gradient| / 32 (here < 1 grey level)
+    np.testing.assert_allclose(got[both], want[both], atol=1.0)
+    assert np.abs(got[both] - want[both]).mean() < 0.2
+
+
+def test_background_warp_matches_reference(model1):
+    from hierface.corpus.store import Corpus
+
+    corpus = Corpus(model1.manifest["corpus"]["path"])
+    f = 10
+    img, lm = corpus.frame(f), corpus.landmarks[f].astype(np.float64)
+    new = lm.copy()
+    new[17:27, 1] += 4.0  # lowered eyebrows
+    want = warp_background(img, lm, new).astype(float)
+    r = Renderer(model1, fps=25)
+    got = r._warp_background(img, lm, new, 0).astype(float)
+    assert np.abs(got - want).mean() < 0.2
+    assert np.abs(got - img).max() > 20  # it did warp
+
+
+# ------------------------------------------------------------------ blending
+
+
+def test_border_blend_is_used(model1):
+    rec = Reconstructor(model1, unsharp=False)
+    r = rec.frame({})
+    plain = np.zeros((288, 360, 3), np.uint8)
+    plain[:] = (255, 0, 255)
+    hard = Renderer(model1, reconstructor=rec, band=0, fps=25).composite(r, plain, None)
+    soft = Renderer(model1, reconstructor=rec, band=10, fps=25).composite(r, plain, None)
+    from scipy.ndimage import distance_transform_edt
+
+    d = distance_transform_edt(hard.mask)
+    edge = hard.mask & (d <= 1.0)
+    deep = hard.mask & (d > 11.0)
+    band = hard.mask & (d > 3) & (d < 8)
+    np.testing.assert_array_equal(soft.image[edge], plain[edge])  # weight 0 at the mask edge
+    np.testing.assert_array_equal(soft.image[deep], hard.image[deep])  # untouched 10 px in
+    diff = np.abs(soft.image[band].astype(int) - hard.image[band].astype(int)).sum(axis=1)
+    assert np.mean(diff > 0) > 0.9  # blended in between
+    np.testing.assert_array_equal(soft.image[~hard.mask], plain[~hard.mask])
+
+
+# ------------------------------------------------------------------ frames, rates, video
+
+
+@pytest.mark.parametrize("fps", [25, 50])
+def test_render_frames_count_and_size(model1, fps):
+    frames = list(render_frames(model1, _tracks(model1, 12), rate=25, fps=fps, background="corpus"))
+    assert len(frames) == 12 * fps // 25
+    assert all(f.shape == (288, 360, 3) and f.dtype == np.uint8 for f in frames)
+    none = list(render_frames(model1, _tracks(model1, 6), rate=25, fps=fps, background="none"))
+    assert len(none) == 6 * fps // 25 and none[0].shape == (288, 360, 3)
+    assert (none[0][0, 0] == 0).all()  # plain background
+
+
+def test_render_frames_is_lazy_and_loops_the_background(model1):
+    from hierface.corpus.store import Corpus
+
+    corpus = Corpus(model1.manifest["corpus"]["path"])
+    short = [(corpus.frame(i), corpus.landmarks[i]) for i in range(3)]
+    seq = BackgroundSequence(short, mode="pingpong")
+    gen = render_stream(model1, _tracks(model1, 8), rate=25, fps=25, background=seq)
+    first = next(gen)
+    assert first.background_index == 0
+    rest = [f.background_index for f in gen]
+    assert rest == [1, 2, 1, 0, 1, 2, 1]
+
+
+def test_render_video_writes_playable_mp4_with_audio(model1, tmp_path):
+    from hierface.corpus.store import Corpus
+
+    corpus = Corpus(model1.manifest["corpus"]["path"])
+    n = 20
+    audio = corpus.audio[: int(n / 25 * corpus.audio_sample_rate)]
+    out = tmp_path / "anim.mp4"
+    info = render_video(model1, _tracks(model1, n), out, rate=25, fps=50, audio=audio,
+                        audio_rate=corpus.audio_sample_rate, progress=False)
+    assert info["n_frames"] == 40 and info["size"] == (360, 288)
+    with av.open(str(out)) as c:
+        kinds = sorted(s.type for s in c.streams)
+        assert kinds == ["audio", "video"]
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == 40 and frames[0].shape == (288, 360, 3)
+
+
+def test_track_errors(model1):
+    with pytest.raises(HierfaceError, match="different lengths"):
+        list(render_frames(model1, {"mouth": model1.params("mouth")["c"][:5],
+                                    "left_eye": model1.params("left_eye")["c"][:6]}, rate=25, fps=25))
+    with pytest.raises(HierfaceError, match="must be"):
+        list(render_frames(model1, {"mouth": np.zeros((5, 3))}, rate=25, fps=25))
+
+
+# ------------------------------------------------------------------ the command
+
+
+def _parse(argv):
+    from hierface.commands import reconstruct_cmd
+
+    p = argparse.ArgumentParser()
+    p.add_argument("-q", "--quiet", action="store_true")
+    reconstruct_cmd.register(p.add_subparsers())
+    return p.parse_args(argv)
+
+
+def test_reconstruct_command(model_dir, model1, tmp_path, capsys):
+    from hierface.corpus.store import Corpus
+
+    name = Corpus(model1.manifest["corpus"]["path"]).observations[0].name
+    out = tmp_path / "rec.mp4"
+    args = _parse(["-q", "reconstruct", str(model_dir), "--observation", name, "--out", str(out), "--compare",
+                   "--json"])
+    assert args.func(args) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert 20 < res["psnr_db"] < 60
+    assert res["luminance_rms"] < 12.0
+    with av.open(str(out)) as c:
+        assert c.streams.video[0].codec_context.width == 720
+        assert len(c.streams.audio) == 1
+    with pytest.raises(CorpusError, match="no observation"):
+        a = _parse(["-q", "reconstruct", str(model_dir), "--observation", "nope", "--out", str(out)])
+        a.func(a)
+
+
+def test_reconstruct_command_without_corpus(model_dir, tmp_path):
+    moved = tmp_path / "model"
+    shutil.copytree(model_dir, moved)
+    m = json.loads((moved / "manifest.json").read_text())
+    m["corpus"]["path"] = str(tmp_path / "gone")
+    (moved / "manifest.json").write_text(json.dumps(m))
+    a = _parse(["-q", "reconstruct", str(moved), "--observation", "x", "--out", str(tmp_path / "o.mp4")])
+    with pytest.raises(CorpusError, match="not there any more"):
+        a.func(a)
+
+
+def test_coarse_background_maps_match_full_resolution(model1):
+    from hierface.corpus.store import Corpus
+
+    corpus = Corpus(model1.manifest["corpus"]["path"])
+    img, lm = corpus.frame(30), corpus.landmarks[30].astype(np.float64)
+    new = lm.copy()
+    new[17:27, 1] += 3.0
+    new[48:68] += [1.0, 2.0]
+    full = Renderer(model1, fps=25, background_step=1)._warp_background(img, lm, new, 0).astype(float)
+    coarse = Renderer(model1, fps=25, background_step=2)._warp_background(img, lm, new, 0).astype(float)
+    assert np.abs(full - img).max() > 10
+    assert np.abs(coarse - full).mean() < 0.3
+    assert np.percentile(np.abs(coarse - full), 99) < 8
