@@ -40,7 +40,7 @@ fps = 25
 [[behaviour]]
 type = "blink"
 time = 0.6
-intensity = 2.5
+intensity = {close}
 
 [[behaviour]]
 type = "brow_raise"
@@ -52,7 +52,7 @@ intensity = 2.0
 type = "wink"
 side = "left"
 time = 2.6
-intensity = 2.5
+intensity = {close}
 
 [[behaviour]]
 type = "brow_lower"
@@ -78,8 +78,11 @@ def _synthetic_clips(out: Path, *, minutes: float, seed: int, progress: bool) ->
 
 
 def frame_strip(video: str | os.PathLike, out_png: str | os.PathLike, *, every_s: float = 0.2, n: int = 12,
-                start_s: float = 0.0, height: int = 144) -> None:
-    """A row of frames from ``video`` (one every ``every_s`` seconds), written as a PNG."""
+                start_s: float = 0.0, height: int = 144, crop: tuple[int, int, int, int] | None = None) -> None:
+    """A row of frames from ``video`` (one every ``every_s`` seconds), written as a PNG.
+
+    ``crop`` = (x0, y0, x1, y1) cuts each frame (e.g. to the face) before scaling.
+    """
     import av
     import cv2
 
@@ -90,6 +93,9 @@ def frame_strip(video: str | os.PathLike, out_png: str | os.PathLike, *, every_s
         for f in c.decode(video=0):
             if f.time is not None and f.time + 1e-6 >= t_next:
                 img = f.to_ndarray(format="rgb24")
+                if crop is not None:
+                    x0, y0, x1, y1 = crop
+                    img = np.ascontiguousarray(img[max(0, y0):y1, max(0, x0):x1])
                 scale = height / img.shape[0]
                 img = cv2.resize(img, (int(img.shape[1] * scale), height), interpolation=cv2.INTER_AREA)
                 cv2.putText(img, f"{f.time:.2f}s", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
@@ -101,6 +107,22 @@ def frame_strip(video: str | os.PathLike, out_png: str | os.PathLike, *, every_s
         raise HierfaceError(f"{video}: no frames to make a strip from")
     with atomic_path(out_png, suffix=".png") as tmp:
         cv2.imwrite(str(tmp), cv2.cvtColor(np.hstack(picks), cv2.COLOR_RGB2BGR))
+
+
+def _face_box(corpus, *, margin: float = 0.15) -> tuple[int, int, int, int]:
+    """Pixel box around the corpus's mean face (for frame strips)."""
+    mean = np.nanmean(corpus.landmarks, axis=0)
+    lo, hi = mean.min(axis=0), mean.max(axis=0)
+    pad = margin * (hi - lo)
+    return (int(lo[0] - pad[0]), int(lo[1] - 2.5 * pad[1]), int(hi[0] + pad[0]), int(hi[1] + pad[1]))
+
+
+def _model_table(model) -> list[str]:
+    rows = model.summary()
+    keys = [k for k in rows[0] if k not in ("parent",)]
+    out = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    out += ["| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows]
+    return out
 
 
 def _concat_audio(corpus, names: Sequence[str]) -> np.ndarray:
@@ -178,10 +200,12 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
         model = HierarchicalModel.load(model_dir)
     ensure_semantics(model)
     timings["learn"] = time.perf_counter() - t
-    lines += ["## 2. Learn", "", f"- {hierarchy}: " + ", ".join(
-        f"{s['name']} ({s.get('appearance', s.get('n_appearance', '?'))} modes)" if isinstance(s, dict) and "name" in s
-        else str(s) for s in model.summary()), f"- speech stage: {json.dumps(model.manifest['stages']['speech'].get('methods'))}, "
-              f"{model.manifest['stages']['speech'].get('speech_components')} speech components", "",
+    speech = model.manifest["stages"]["speech"]
+    lines += ["## 2. Learn", "", f"Hierarchical {hierarchy}, modes kept per model of each node:", "",
+              *_model_table(model), "",
+              f"- speech stage: {', '.join(speech.get('methods', []))} on the `{speech.get('node')}` node, "
+              f"{speech.get('speech_components')} speech PCA components, {speech.get('n_states')} HMM states",
+              "", "Modes found from landmark geometry (used by the keyframes):", "",
               "```", describe_modes(model), "```", ""]
 
     # 4. animate ------------------------------------------------------------------
@@ -193,15 +217,26 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     sf.write(str(speech_wav), _concat_audio(test_corpus, [o.name for o in test_corpus.observations]),
              test_corpus.audio_sample_rate)
     kf = out / "keyframes.toml"
-    kf.write_text(DEMO_KEYFRAMES, encoding="utf-8")
+    from hierface.synthesis.animate import data_limits, load_mode_map
+
+    mode_map = load_mode_map(model)
+    limits = {(lim.node, lim.mode): lim for lim in data_limits(model, mode_map)}
+    extents = [(limits[(r.node, r.mode)].hi if r.sign > 0 else -limits[(r.node, r.mode)].lo)
+               for r in mode_map.eye_close.values() if (r.node, r.mode) in limits]
+    close = round(min(extents), 2) if extents else 3.0  # fully closed, as far as the corpus shows
+    kf.write_text(DEMO_KEYFRAMES.format(close=close), encoding="utf-8")
     anim = animation_tracks(model, speech=speech_wav, method="hmcm", keyframes=kf)
     render_video(model, anim.tracks, out / "out.mp4", rate=anim.rate, fps=50, audio=anim.audio,
                  audio_rate=anim.audio_rate, background="corpus", background_mode="pingpong", progress=progress)
     timings["animate"] = time.perf_counter() - t
-    frame_strip(out / "out.mp4", out / "strip.png", every_s=0.16, n=14)
+    face_box = _face_box(corpus)
+    frame_strip(out / "out.mp4", out / "strip.png", every_s=0.12, n=12, crop=face_box, height=160)
+    frame_strip(out / "out.mp4", out / "strip_blink.png", every_s=0.04, n=12, start_s=0.48, crop=face_box,
+                height=160)
     lines += ["## 3. Animate", "", f"- `out.mp4`: {anim.duration_s:.1f} s at 50 fps, HMCM mouth from the held-out "
               "speech, a blink, a wink and brow movements from keyframes, pasted on the training video, "
-              f"rendered in {timings['animate']:.1f} s", "", "![frames](strip.png)", ""]
+              f"rendered in {timings['animate']:.1f} s", "", "![frames](strip.png)", "",
+              "Frames around the keyframed blink (every 40 ms):", "", "![blink](strip_blink.png)", ""]
 
     # 5. evaluate -----------------------------------------------------------------
     t = time.perf_counter()

@@ -286,7 +286,6 @@ def test_chunked_merged_texture_pca_matches_batch_on_real_data(corpus_dir, model
 
 
 def _run(argv: list[str]) -> int:
-    from hierface.cli import _configure_logging
     from hierface.commands import modes_cmd, train_cmd
 
     parser = argparse.ArgumentParser(prog="hierface")
@@ -295,10 +294,7 @@ def _run(argv: list[str]) -> int:
     train_cmd.register(sub)
     modes_cmd.register(sub)
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except HierfaceError as exc:
-        raise exc
+    return int(args.func(args) or 0)  # HierfaceError propagates to the test
 
 
 def test_cli_train_summary_up_to_date_and_refusals(corpus_dir, tmp_path, capsys):

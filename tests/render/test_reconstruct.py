@@ -67,8 +67,10 @@ def test_owners_follow_precedence_then_depth():
     m1 = load_spec("model1")
     own1 = shape_owners(m1)
     assert all(own1[i] == "mouth" for i in range(48, 68))  # mouth over the lower face's mouth points
-    assert all(own1[i] == "right_eyebrow" for i in range(36, 42))  # eyebrow over eye
-    assert all(own1[i] == "left_eyebrow" for i in range(42, 48))
+    # model1 gives the eye node its own landmarks (a deliberate change from 9.1.1; docs/hierarchy.md)
+    assert all(own1[i] == "right_eye" for i in range(36, 42))
+    assert all(own1[i] == "left_eye" for i in range(42, 48))
+    assert all(own1[i] == "right_eyebrow" for i in range(17, 22))
     assert own1[30] == "lower_face"
 
 
@@ -183,9 +185,11 @@ def test_combined_shape_on_real_model_keeps_anchors(model1):
         np.testing.assert_allclose(r.landmarks[a], rec.mean_landmarks[a])
     moved = np.linalg.norm(r.landmarks - rec.mean_landmarks, axis=1)
     assert moved[48:68].max() > 0.1  # the mouth moved
-    # eye landmarks follow the eyebrow node, not the eye node
+    # the eye landmarks follow the eye node (model1's precedence), and nothing else moves
     eye_only = rec.frame({"right_eye": cs["right_eye"]})
-    np.testing.assert_allclose(eye_only.landmarks[36:42], rec.mean_landmarks[36:42])
+    assert np.abs(eye_only.landmarks[36:42] - rec.mean_landmarks[36:42]).max() > 0.01
+    np.testing.assert_allclose(np.delete(eye_only.landmarks, range(36, 42), axis=0),
+                               np.delete(rec.mean_landmarks, range(36, 42), axis=0))
 
 
 def test_parent_approximation_on_real_model_clamps(model1):

@@ -572,6 +572,8 @@ def plot_blinks(analysis: BlinkAnalysis, out_png: str | os.PathLike, *, start: i
     # aligned profiles
     pre, post = 8, 16
     lags = np.arange(-pre, post + 1)
+    n_prof = sum(b.kind == "blink" and b.complete for e in eyes for b in analysis.blinks[e])
+    thin = max(0.02, min(0.25, 15.0 / max(n_prof, 1)))
     for e in eyes:
         col = _COLOURS.get(e, "k")
         prof = []
@@ -589,20 +591,24 @@ def plot_blinks(analysis: BlinkAnalysis, out_png: str | os.PathLike, *, start: i
                         seg[(idx < a) | (idx >= z)] = np.nan
                         break
             prof.append(seg)
-            ax2.plot(lags, seg, color=col, lw=0.4, alpha=0.25)
+            ax2.plot(lags, seg, color=col, lw=0.4, alpha=thin)
         if prof:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns at observation edges
-                med = np.nanmedian(np.vstack(prof), axis=0)
+                stack = np.vstack(prof)
+                med = np.nanmedian(stack, axis=0)
+                q1, q3 = np.nanpercentile(stack, [25, 75], axis=0)
             s = analysis.summary[e]
-            ax2.plot(lags, med, color=col, lw=2.5,
+            ax2.fill_between(lags, q1, q3, color=col, alpha=0.15, lw=0)
+            ax2.plot(lags, med, color=col, lw=2.5, ls="-" if e == eyes[0] else "--",
                      label=f"{e}: median of {len(prof)} blinks; onset {s['median_onset']:g}, apex "
                            f"{s['median_apex']:g}, offset {s['median_offset']:g} frames")
     ax2.axvline(0, color="0.5", lw=0.6)
     ax2.axhline(0, color="0.8", lw=0.6)
     ax2.set_xlabel("frames from the first apex frame")
     ax2.set_ylabel("openness - open level (s.d.)")
-    ax2.set_title("Every complete blink aligned at its apex (thin), median profile (thick)", fontsize=9)
+    ax2.set_title("Every complete blink aligned at its first apex frame (thin), median (thick) and "
+                  "interquartile band", fontsize=9)
     if any(ax2.get_legend_handles_labels()[0]):
         ax2.legend(fontsize=8, loc="lower right")
     fig.tight_layout()

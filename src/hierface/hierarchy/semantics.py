@@ -36,7 +36,11 @@ For ``brow_raise`` and ``eye_widen`` the correlation is a *partial* one,
 given the mean eyelid aperture of both eyes (:func:`role_controls`): with
 real landmarks the eye corners drop when the lids close, so the brow height
 above the corners rises in every blink, and a plain correlation would take
-the eyebrow node's blink mode for its brow-raise mode. Roles with
+the eyebrow node's blink mode for its brow-raise mode. For the same reason a
+mode whose own |r| with the eyelid aperture is 0.7 or more is not a candidate
+for these two roles (on GRID s1 the eyebrow node's mode 1 follows the eye's
+open/close track with r = -0.95: it is the eye blinking inside the eyebrow
+region, and its peaks fall exactly on the blinks). Roles with
 ``|r| < 0.3`` are kept in the file but flagged ``reliable = False`` and left
 out of the keyframe :class:`~hierface.synthesis.keyframes.ModeMap`.
 
@@ -113,6 +117,8 @@ FORMAT_VERSION = 1
 DEFAULT_CANDIDATES = 4
 #: |r| below which a discovered mode is flagged as unreliable (logged, ``reliable=False``).
 MIN_RELIABLE_R = 0.3
+#: a mode correlated at least this much with a role's control (eyelid aperture) is not a candidate for it.
+CONTROL_R = 0.7
 
 #: role -> (what + does, what - does)
 ROLES: dict[str, tuple[str, str]] = {
@@ -309,7 +315,8 @@ class ModeRole:
     sign : +1 or -1; ``sign * c[mode]`` grows with the measure (+ = open / raised / wider)
     r : signed Pearson correlation of ``c[mode]`` with the measure over the training frames
     sd : the mode's standard deviation (sqrt of its eigenvalue), parameter units
-    candidate_r : signed r of every candidate mode 0..n-1 (NaN for a mode taken by another role)
+    candidate_r : signed r of every candidate mode 0..n-1 (NaN for a mode taken by another role of
+        the node, or one that follows the control - the eyelid aperture - with ``|r| >= 0.7``)
     n_frames : training frames the correlation used
     measure : what was measured
     reliable : ``|r| >= 0.3``
@@ -513,8 +520,15 @@ def discover_modes(
             z = np.asarray(z, dtype=np.float64)
             ok &= np.isfinite(z)
             z = z[ok]
-        rs = [pearson_r(c[ok, i], y[ok], z) if i not in taken.get(node, set()) else float("nan")
-              for i in range(n)]
+        skip = set(taken.get(node, set()))
+        if z is not None:
+            # a mode that *is* the control (e.g. the eye blinking inside the eyebrow region) is not this role
+            eaten = [i for i in range(n) if i not in skip and abs(pearson_r(c[ok, i], z)) >= CONTROL_R]
+            if eaten:
+                log.info("role %s%s: mode(s) %s of %r follow the eyelid aperture (|r| >= %.1f); not considered",
+                         role, "" if side is None else f" ({side})", eaten, node, CONTROL_R)
+            skip |= set(eaten)
+        rs = [pearson_r(c[ok, i], y[ok], z) if i not in skip else float("nan") for i in range(n)]
         finite = [i for i in range(n) if math.isfinite(rs[i])]
         if not finite:
             log.warning("role %s%s: no usable mode of node %r (constant measure or too few frames)", role,

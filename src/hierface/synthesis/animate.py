@@ -46,6 +46,38 @@ def load_mode_map(model):
     return semantics.mode_map_for(model)
 
 
+def data_limits(model, mode_map, *, percentile: float = 0.5, floor_sd: float = 3.0) -> list:
+    """Per-mode keyframe limits (s.d.) from the training data, like Table 10.1.
+
+    For every mode the mode map drives, the range the training frames
+    actually reach (``percentile`` .. ``100 - percentile`` of ``c / s.d.``),
+    widened to at least ``+-floor_sd``: a fully closed eye can sit 4-5 s.d.
+    from the mean when blinks are rare in the corpus, which the thesis's
+    +-3 s.d. would never reach.
+    """
+    from hierface.synthesis.keyframes import Limit
+
+    refs = []
+    for role in ("eye_close", "eye_widen", "brow_raise"):
+        refs += [r for r in (getattr(mode_map, role, None) or {}).values() if r is not None]
+    if getattr(mode_map, "smile", None) is not None:
+        refs.append(mode_map.smile)
+    limits, seen = [], set()
+    for ref in refs:
+        key = (ref.node, ref.mode)
+        if key in seen:
+            continue
+        seen.add(key)
+        c = model.params(ref.node)["c"][:, ref.mode]
+        sd = float(model.node_model(ref.node).appearance.std_[ref.mode])
+        z = c[np.isfinite(c)] / sd
+        if z.size < 10:
+            continue
+        lo, hi = np.percentile(z, [percentile, 100 - percentile])
+        limits.append(Limit(ref.node, int(ref.mode), float(min(lo, -floor_sd)), float(max(hi, floor_sd))))
+    return limits
+
+
 def animation_tracks(model, *, speech: str | os.PathLike | None = None, method: str = "hmcm",
                      keyframes: str | os.PathLike | None = None, seconds: float | None = None,
                      synth_options: dict | None = None) -> Animation:
@@ -80,7 +112,10 @@ def animation_tracks(model, *, speech: str | os.PathLike | None = None, method: 
         tracks[synth.node] = synth.predict(audio[: int(round(n * audio_rate / PARAM_RATE))], audio_rate,
                                            method=method, n_frames=n, **(synth_options or {}))
     if script is not None:
-        sd_tracks = script.render(rate=PARAM_RATE, n_frames=n, mode_map=load_mode_map(model), nodes=sds)
+        mode_map = load_mode_map(model)
+        given = {(lim.node, lim.mode) for lim in script.limits}
+        script.limits.extend(lim for lim in data_limits(model, mode_map) if (lim.node, lim.mode) not in given)
+        sd_tracks = script.render(rate=PARAM_RATE, n_frames=n, mode_map=mode_map, nodes=sds)
         for name, params in sd_to_params(sd_tracks, sds).items():
             if np.any(params):
                 tracks[name] = tracks[name] + params
