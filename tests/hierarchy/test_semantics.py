@@ -173,6 +173,7 @@ def test_partial_correlation_keeps_blinks_out_of_the_brow_role():
     assert plain["brow_raise.left"].mode == 0  # fooled by the blinks
     part = discover_modes(c, sds, role_measures(lm), nodes, controls=role_controls(lm))
     assert part["brow_raise.left"].mode == 1 and part["brow_raise.left"].r > 0.9
+    assert math.isnan(part["brow_raise.left"].candidate_r[0])  # the blink mode is not even a candidate
 
 
 def test_semantics_round_trip_mode_map_and_files(tmp_path):

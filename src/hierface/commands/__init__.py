@@ -16,4 +16,5 @@ COMMAND_MODULES = [
     "hierface.commands.animate_cmd",
     "hierface.commands.analyse_cmd",
     "hierface.commands.evaluate_cmd",
+    "hierface.commands.selectk_cmd",
 ]

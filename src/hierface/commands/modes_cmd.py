@@ -11,7 +11,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Draw the first modes of variation of one node of a trained model, like the thesis's "
                     "Figs. 4.13-4.21: one row per mode, columns -sd, mean, +sd standard deviations.")
     p.add_argument("model", metavar="MODEL", help="model directory (from `hierface train`)")
-    p.add_argument("--node", required=True, metavar="NAME", help="node name (see `hierface train` summary)")
+    p.add_argument("--node", metavar="NAME", help="node name (see `hierface train` summary)")
+    p.add_argument("--describe", action="store_true",
+                   help="print which mode does what (eye opening, brow raising, smile, mouth opening), found "
+                        "from landmark geometry on the training corpus, instead of drawing")
     p.add_argument("--modes", type=int, default=4, metavar="N", help="number of modes (default 4)")
     p.add_argument("--sd", type=float, default=2.0, metavar="K", help="standard deviations either side (default 2)")
     p.add_argument("--kind", choices=["appearance", "shape", "texture"], default="appearance",
@@ -21,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "lut = nearest training colours from the look-up table, grey = luminance only; "
                         "auto (default) = lut for child nodes, pca for the root")
     p.add_argument("--scale", type=int, default=3, metavar="N", help="upscaling of the image (default 3)")
-    p.add_argument("--out", required=True, metavar="PNG", help="output image")
+    p.add_argument("--out", metavar="PNG", help="output image (required unless --describe)")
     p.set_defaults(func=_modes)
 
 
@@ -31,6 +34,14 @@ def _modes(args: argparse.Namespace) -> int:
     from hierface.hierarchy.modes import mode_grid, write_mode_grid
 
     model = HierarchicalModel.load(args.model)
+    if args.describe:
+        from hierface.hierarchy.semantics import describe_modes, ensure_semantics
+
+        ensure_semantics(model)
+        print(describe_modes(model))
+        return 0
+    if not args.node or not args.out:
+        raise SpecError("give --node NAME and --out PNG to draw modes (or --describe)")
     if args.node not in model.node_names:
         raise SpecError(f"{args.model}: no node {args.node!r}; nodes are {', '.join(model.node_names)}")
     if args.modes < 1 or args.sd <= 0 or args.scale < 1:

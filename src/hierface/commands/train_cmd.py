@@ -46,6 +46,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--subsample", type=int, default=500, metavar="N",
                    help="frames for the photometric normalisation mean (default 500)")
     p.add_argument("--no-lut", action="store_true", help="skip the colour look-up tables")
+    p.add_argument("--synth", default="sam,hmcm", metavar="LIST",
+                   help="speech synthesisers for the speech node: sam, hmcm, both (default) or none")
+    p.add_argument("--states", type=int, default=120, metavar="K",
+                   help="HMM states of the HMCM and GMM clusters of the SAM (default 120, as in the thesis)")
+    p.add_argument("--synth-energy", type=float, default=0.65, metavar="P",
+                   help="appearance energy kept for clustering (default 0.65, Sec. 5.2.2)")
     p.add_argument("--force", action="store_true", help="replace an existing, different model at --out")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_train)
@@ -82,7 +88,8 @@ def _train(args: argparse.Namespace) -> int:
             manifest = {}
         if _same_model(manifest, spec.to_dict(), corpus_path, settings.to_dict()) and not args.force:
             model = HierarchicalModel.load(out)
-            print(f"{out} is up to date ({spec.name} from {corpus_path}); nothing to do")
+            print(f"{out}: hierarchy up to date ({spec.name} from {corpus_path})")
+            _train_speech(model, args)
             _print_summary(model, as_json=args.json)
             return 0
         if not args.force:
@@ -102,8 +109,36 @@ def _train(args: argparse.Namespace) -> int:
     t = model.manifest["timings"]
     print(f"trained {spec.name} into {out}: {len(spec.nodes)} nodes, {model.manifest['n_used']} of "
           f"{model.n_frames} frames, {t['total_s']:.1f} s")
+    _train_speech(HierarchicalModel.load(out), args)
     _print_summary(model, as_json=args.json)
     return 0
+
+
+def _train_speech(model, args: argparse.Namespace) -> None:
+    """The speech stage: speech model + SAM/HMCM for the speech node (skipped when up to date)."""
+    from hierface.errors import HierfaceError
+    from hierface.synthesis.stage import train_speech_stage
+
+    methods = [m.strip() for m in args.synth.split(",") if m.strip() and m.strip() != "none"]
+    bad = [m for m in methods if m not in ("sam", "hmcm")]
+    if bad:
+        raise HierfaceError(f"--synth: unknown synthesiser(s) {bad}; use sam, hmcm or none")
+    if not methods or not any(n.animation == "speech" for n in model.spec.nodes):
+        return
+    wanted = {"methods": methods, "n_states": args.states, "appearance_energy": args.synth_energy, "seed": args.seed}
+    done = model.manifest.get("stages", {}).get("speech")
+    if done and all(done.get(k) == v for k, v in wanted.items() if k != "n_states") and \
+            done.get("requested_states", done.get("n_states")) == args.states:
+        print("speech synthesisers up to date")
+        return
+    say = None if args.quiet else (lambda m: print(m, flush=True))
+    synth = train_speech_stage(model, methods=methods, n_states=args.states, n_clusters=args.states,
+                               appearance_energy=args.synth_energy, seed=args.seed, progress=say)
+    model.manifest["stages"]["speech"]["requested_states"] = args.states
+    model.add_stage("speech", model.manifest["stages"]["speech"])
+    print(f"trained {', '.join(m.upper() for m in methods)} on {synth.settings['n_observations']} observations "
+          f"({synth.settings['speech_components']} speech components, {synth.settings['n_states']} states) "
+          f"in {sum(synth.settings['timings'].values()):.0f} s")
 
 
 def _print_summary(model, *, as_json: bool) -> None:

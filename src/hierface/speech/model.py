@@ -153,7 +153,8 @@ class SpeechModel:
             x = resample(x, orig_rate=int(sample_rate), target_rate=int(self.sample_rate))
         if n_frames is not None:
             have = x.size * self.rate / self.sample_rate
-            if abs(have - n_frames) > 2:  # more than 40 ms at 50 Hz
+            # AAC adds ~46 ms of padding at the end; GRID's MP2 audio ends ~20 ms early
+            if abs(have - n_frames) > 5:  # more than 100 ms at 50 Hz
                 log.warning(
                     "audio lasts %.3f s but %d frames (%.3f s) were asked for; padding/trimming the tail",
                     x.size / self.sample_rate, n_frames, n_frames / self.rate,

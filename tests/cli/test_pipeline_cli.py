@@ -1,0 +1,77 @@
+"""The user-facing commands end to end on the synthetic speaker's corpus (small settings)."""
+
+from __future__ import annotations
+
+import json
+
+import av
+import numpy as np
+import pytest
+
+from hierface.cli import main
+
+
+@pytest.fixture(scope="module")
+def trained(synthetic_corpus, tmp_path_factory):
+    out = tmp_path_factory.mktemp("model") / "m2"
+    assert main(["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(out),
+                 "--states", "20", "--max-components", "150"]) == 0
+    return out
+
+
+def test_train_adds_speech_stage_and_is_idempotent(trained, synthetic_corpus, capsys):
+    manifest = json.loads((trained / "manifest.json").read_text())
+    assert manifest["stages"]["speech"]["methods"] == ["sam", "hmcm"]
+    assert (trained / "speech" / "hmcm.npz").exists() and (trained / "speech" / "sam.npz").exists()
+    capsys.readouterr()
+    assert main(["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(trained),
+                 "--states", "20", "--max-components", "150"]) == 0
+    out = capsys.readouterr().out
+    assert "up to date" in out and "speech synthesisers up to date" in out
+
+
+def test_animate_from_speech_writes_synced_mp4(trained, synthetic_speaker, tmp_path):
+    wav = synthetic_speaker / "clips" / "s001.mp4"  # any file with an audio track
+    mp4 = tmp_path / "a.mp4"
+    params = tmp_path / "p.npz"
+    assert main(["-q", "animate", str(trained), "--speech", str(wav), "--out", str(mp4), "--fps", "25",
+                 "--params-out", str(params)]) == 0
+    with av.open(str(mp4)) as c:
+        v, a = c.streams.video[0], c.streams.audio[0]
+        n = sum(1 for _ in c.decode(video=0))
+        assert v.average_rate == 25 and a.codec_context.name == "aac"
+    tracks = np.load(params)
+    assert abs(n / 25 - len(tracks["mouth.c"]) / 50) < 0.05
+    assert np.abs(tracks["mouth.c"]).max() > 0  # speech moved the mouth
+    assert not np.any(tracks["face.c"])
+
+
+def test_animate_errors_are_clear(trained, tmp_path, capsys):
+    silent = tmp_path / "silent.wav"
+    import soundfile as sf
+
+    sf.write(str(silent), np.zeros(16000, np.float32), 16000)
+    assert main(["animate", str(trained), "--speech", str(silent), "--out", str(tmp_path / "x.mp4")]) != 0
+    assert "silent" in capsys.readouterr().err
+    assert main(["animate", str(trained), "--out", str(tmp_path / "x.mp4")]) != 0
+    assert "nothing to animate" in capsys.readouterr().err
+
+
+def test_evaluate_and_select_k(trained, synthetic_corpus, tmp_path):
+    out = tmp_path / "eval"
+    assert main(["-q", "evaluate", str(synthetic_corpus.root), "--model", str(trained), "--folds", "4",
+                 "--max-folds", "1", "--states", "15", "--out", str(out),
+                 "--method", "hmcm,sam,hmcm_viterbi,mean_mouth,mismatched_audio,nearest_frame"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for method in ("hmcm", "sam", "mean_mouth", "mismatched_audio", "nearest_frame", "hmcm_viterbi"):
+        for key in ("rms_luminance", "rms_shape_px", "rms_shape_rel", "rms_b_l", "rms_b_x", "rms_c",
+                    "mouth_open_corr", "av_offset_frames"):
+            assert set(m[method][key]) == {"mean", "std"}
+        assert m[method]["n_observations"] >= 2
+    assert m["hmcm"]["mouth_open_corr"]["mean"] > m["mismatched_audio"]["mouth_open_corr"]["mean"]
+    assert m["hmcm"]["rms_shape_px"]["mean"] < m["mean_mouth"]["rms_shape_px"]["mean"]
+    assert (out / "trajectories.png").exists() and (out / "per_observation.csv").exists()
+    sk = tmp_path / "sk"
+    assert main(["-q", "select-k", str(trained), "--ks", "4,8", "--energies", "0.65", "--trials", "2",
+                 "--out", str(sk)]) == 0
+    assert len(json.loads((sk / "select_k.json").read_text())["table"]) == 2
