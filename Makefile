@@ -30,7 +30,7 @@ system-deps:
 	@true
 
 demo: install
-	$(BIN)/hierface demo --out $(DEMO_OUT) $(if $(VIDEO),--video $(VIDEO),)
+	$(BIN)/hierface demo --out $(DEMO_OUT) $(foreach v,$(VIDEO),--video $(v))
 
 test: install system-deps
 	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q $(PYTEST_ARGS)

@@ -153,24 +153,23 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     # 1. input ---------------------------------------------------------------------
     if videos:
         clips, align_dir, source = [Path(v) for v in videos], None, "your video(s)"
-        if len(clips) < 2:
-            raise HierfaceError("the demo holds one clip out for animation: give at least 2 clips (--video A --video B)")
     else:
         _say(progress, f"generating a {minutes:g}-minute synthetic speaker")
         clips, align_dir = _synthetic_clips(out, minutes=minutes, seed=seed, progress=progress)
         source = f"the built-in synthetic speaker ({minutes:g} min, seed {seed}; espeak-ng speech, astronaut photo)"
-    n_test = max(1, min(3, len(clips) // 8))
-    train_clips, test_clips = clips[:-n_test], clips[-n_test:]
+    n_test = max(1, min(3, len(clips) // 8)) if len(clips) > 1 else 0
+    train_clips, test_clips = (clips[:-n_test], clips[-n_test:]) if n_test else (clips, clips)
     timings["input"] = time.perf_counter() - t0
-    lines += [f"Input: {source}: {len(train_clips)} training clip(s), {len(test_clips)} held out "
-              f"({', '.join(c.stem for c in test_clips)}).", ""]
+    held = (f"{len(test_clips)} held out ({', '.join(c.stem for c in test_clips)})" if n_test else
+            "none held out (one clip only: the animation re-uses its own speech, and the evaluation is skipped)")
+    lines += [f"Input: {source}: {len(train_clips)} training clip(s), {held}.", ""]
 
     # 2. acquire -------------------------------------------------------------------
     t = time.perf_counter()
     _say(progress, "Acquire: building the corpus (landmarks on every frame)")
     corpus = build_corpus(train_clips, out / "corpus", align_dir=align_dir, jobs=jobs, progress=progress).corpus
-    test_corpus = build_corpus(test_clips, out / "test_corpus", align_dir=align_dir, jobs=jobs,
-                               progress=progress).corpus
+    test_corpus = (build_corpus(test_clips, out / "test_corpus", align_dir=align_dir, jobs=jobs,
+                                progress=progress).corpus if n_test else corpus)
     timings["acquire"] = time.perf_counter() - t
     info = corpus.info()
     lines += ["## 1. Acquire", "",
@@ -239,6 +238,11 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
               "Frames around the keyframed blink (every 40 ms):", "", "![blink](strip_blink.png)", ""]
 
     # 5. evaluate -----------------------------------------------------------------
+    if len(corpus.observations) < 4:
+        lines += ["## 4. Evaluate", "", "Skipped: cross-validation needs at least 4 observations (clips).", ""]
+        report_path = out / "report.md"
+        report_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        return report_path
     t = time.perf_counter()
     _say(progress, "Evaluate: HMCM, SAM and baselines on held-out observations")
     node = speech_node(model)
