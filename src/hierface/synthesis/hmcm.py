@@ -95,10 +95,12 @@ def fit_gaussian_hmm(
 
     Initial means: ``kmeans_iter`` iterations of k-means (k-means++ seed, one
     run, ``random_state``); initial covariances: the data covariance; uniform
-    start and transition probabilities (hmmlearn's defaults). ``reg_covar`` is
-    relative to the mean per-dimension variance and is used both as
-    hmmlearn's ``min_covar`` and as its inverse-Wishart ``covars_prior`` so the
-    regularisation does not depend on the units of ``X``.
+    start and transition probabilities (hmmlearn's defaults). The HMM is fitted
+    on standardised data (each dimension to zero mean, unit variance) and
+    mapped back, so ``reg_covar`` (hmmlearn's ``min_covar`` and inverse-Wishart
+    ``covars_prior``) is in units of each dimension's variance. Should a
+    covariance still lose positive-definiteness, training is retried with ten
+    times the regularisation (up to three times).
 
     Returns
     -------
@@ -110,32 +112,52 @@ def fit_gaussian_hmm(
     X = np.asarray(X, dtype=np.float64)
     if X.shape[0] < n_states:
         raise TrackError(f"cannot train {n_states} HMM states on {X.shape[0]} frames; use fewer states")
-    scale = max(float(X.var(axis=0).mean()), 1e-300)
-    reg = float(reg_covar) * scale
+    # Fit in standardised units (zero mean, unit variance per dimension): appearance
+    # parameters span several orders of magnitude, and hmmlearn's M-step loses
+    # positive-definiteness to cancellation on raw values. The model is mapped back
+    # to the data's units afterwards, so callers never see the standardisation.
+    mu = X.mean(axis=0)
+    sd = X.std(axis=0)
+    sd = np.where(sd > 1e-12, sd, 1.0)
+    Xs = (X - mu) / sd
     km = KMeans(n_clusters=n_states, init="k-means++", n_init=1, max_iter=int(kmeans_iter), random_state=random_state)
-    km.fit(X)
-    hmm = GaussianHMM(
-        n_components=n_states,
-        covariance_type="full",
-        min_covar=reg,
-        covars_prior=reg,
-        n_iter=int(n_iter),
-        tol=tol,
-        random_state=random_state,
-        implementation="scaling",
-        init_params="stc",
-        params="stmc",
-    )
-    hmm.means_ = np.asarray(km.cluster_centers_, dtype=np.float64)
+    km.fit(Xs)
     hl = logging.getLogger("hmmlearn")
     old_level = hl.level
     hl.setLevel(logging.ERROR)  # its "not converging" chatter; we log convergence ourselves
+    reg = float(reg_covar)
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            hmm.fit(X, lengths=list(lengths))
+        for attempt in range(4):
+            hmm = GaussianHMM(
+                n_components=n_states,
+                covariance_type="full",
+                min_covar=reg,
+                covars_prior=reg,
+                n_iter=int(n_iter),
+                tol=tol,
+                random_state=random_state,
+                implementation="scaling",
+                init_params="stc",
+                params="stmc",
+            )
+            hmm.means_ = np.asarray(km.cluster_centers_, dtype=np.float64)
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    hmm.fit(Xs, lengths=list(lengths))
+                break
+            except ValueError as exc:  # a state's covariance lost positive-definiteness
+                if attempt == 3:
+                    raise TrackError(f"HMM training failed even with regularisation {reg:g} ({exc}); "
+                                     "try fewer states") from None
+                reg *= 10.0
+                log.warning("HMM covariance not positive-definite; retrying with regularisation %g", reg)
     finally:
         hl.setLevel(old_level)
+    covs = np.asarray(hmm.covars_, dtype=np.float64) * np.outer(sd, sd)[None]
+    covs = 0.5 * (covs + np.transpose(covs, (0, 2, 1)))
+    hmm.means_ = np.asarray(hmm.means_, dtype=np.float64) * sd + mu
+    hmm.covars_ = covs
     mon = hmm.monitor_
     log.info("HMM: %d states, %d Baum-Welch iterations, converged=%s", n_states, mon.iter, mon.converged)
     return hmm
