@@ -22,10 +22,12 @@ def _correlated_training_set(seed=0, n=60):
 
 
 def test_r_formula():
-    assert_allclose(shape_weight([3.0, 1.0], [10.0, 6.0]), 0.5)
+    # the text's rule: r b_x gets the same total variance as b_g
+    assert_allclose(shape_weight([3.0, 1.0], [10.0, 6.0]), 2.0)
+    assert_allclose(shape_weight([3.0, 1.0], [10.0, 6.0], weighting="thesis_printed"), 0.5)  # (4.9) as printed
     shapes, textures, sp, tp = _correlated_training_set()
     am = AppearanceModel.fit(sp.project(shapes), tp.project(textures), shape_pca=sp, texture_pca=tp)
-    assert_allclose(am.r_, np.sqrt(sp.eigenvalues_.sum() / tp.eigenvalues_.sum()))
+    assert_allclose(am.r_, np.sqrt(tp.eigenvalues_.sum() / sp.eigenvalues_.sum()))
 
 
 def test_round_trip_within_span():

@@ -3,8 +3,15 @@
 Given shape parameters ``b_x`` (from a PDM) and texture parameters ``b_g``
 (from a grey-level model) of the same ``N`` training images:
 
-* ``W = r I`` with ``r = sqrt(sum lambda_x / sum lambda_g)`` (4.9), the sums
-  over the *retained* eigenvalues of the two models;
+* ``W = r I``, the sums over the *retained* eigenvalues of the two models.
+  The thesis's text says ``W`` "scales the parameters b_x to lie within the
+  same range as the parameters b_g", which needs ``r = sqrt(sum lambda_g /
+  sum lambda_x)`` (Cootes et al.'s definition: then ``W b_x`` and ``b_g``
+  carry equal total variance). Eq. (4.9) is printed the other way up,
+  ``r = sqrt(sum lambda_x / sum lambda_g)``, which on real data puts > 99.9 %
+  of the combined variance in the shape part and leaves a texture-blind
+  appearance model. The default follows the text (``weighting="balanced"``);
+  ``weighting="thesis_printed"`` reproduces (4.9) as printed;
 * PCA of ``b = [W b_x; b_g]`` (4.8) gives ``b = Q c`` (4.10) with
   ``Q = [Q_x; Q_g]`` (4.11). As the thesis notes, ``b`` has zero mean (both
   parameter sets are projections of their own training data), so this PCA has
@@ -25,13 +32,26 @@ from hierface.models.pca import PCAModel, n_components_for_energy, require_array
 __all__ = ["AppearanceModel", "shape_weight"]
 
 
-def shape_weight(shape_eigenvalues: np.ndarray, texture_eigenvalues: np.ndarray) -> float:
-    """``r = sqrt(sum lambda_x / sum lambda_g)`` (4.9)."""
+WEIGHTINGS = ("balanced", "thesis_printed")
+
+
+def shape_weight(shape_eigenvalues: np.ndarray, texture_eigenvalues: np.ndarray, *,
+                 weighting: str = "balanced") -> float:
+    """The shape weight ``r`` of ``W = r I`` (Sec. 4.1.3).
+
+    ``"balanced"``: ``r = sqrt(sum lambda_g / sum lambda_x)``, so ``r b_x`` has the
+    same total variance as ``b_g`` (what the thesis's text asks for);
+    ``"thesis_printed"``: ``r = sqrt(sum lambda_x / sum lambda_g)``, eq. (4.9) as printed.
+    """
     sx = float(np.sum(shape_eigenvalues))
     sg = float(np.sum(texture_eigenvalues))
     if sx <= 0 or sg <= 0:
         raise ValueError("shape and texture models need positive total variance to weight them (eq. 4.9)")
-    return float(np.sqrt(sx / sg))
+    if weighting == "balanced":
+        return float(np.sqrt(sg / sx))
+    if weighting == "thesis_printed":
+        return float(np.sqrt(sx / sg))
+    raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
 
 
 class AppearanceModel:
@@ -39,7 +59,7 @@ class AppearanceModel:
 
     Attributes
     ----------
-    r_ : float, the shape weight (4.9); ``W = r_ I``.
+    r_ : float, the shape weight (see :func:`shape_weight`); ``W = r_ I``.
     Q_ : (kx + kg, t) orthonormal columns; ``Q_x = Q_[:kx]``, ``Q_g = Q_[kx:]``.
     eigenvalues_ : (t,) variances of ``c`` (divisor ``N - 1``).
     n_samples_ : int
@@ -89,6 +109,7 @@ class AppearanceModel:
         texture_pca: PCAModel,
         energy: float | None = 0.98,
         n_components: int | None = None,
+        weighting: str = "balanced",
     ) -> "AppearanceModel":
         """Build the model from per-image parameters.
 
@@ -100,6 +121,7 @@ class AppearanceModel:
             eigenvalues give ``r``; kept for :meth:`decode_shape`/:meth:`decode_texture`).
         energy : fraction of the variance of ``b`` to retain (default 0.98).
         n_components : optional cap on the number of appearance parameters.
+        weighting : ``"balanced"`` (default) or ``"thesis_printed"``; see :func:`shape_weight`.
         """
         bx = np.asarray(shape_params, dtype=np.float64)
         bg = np.asarray(texture_params, dtype=np.float64)
@@ -113,7 +135,7 @@ class AppearanceModel:
         n = bx.shape[0]
         if n < 2:
             raise ValueError("need at least 2 training images")
-        r = shape_weight(shape_pca.eigenvalues_, texture_pca.eigenvalues_)
+        r = shape_weight(shape_pca.eigenvalues_, texture_pca.eigenvalues_, weighting=weighting)
         B = np.hstack([r * bx, bg])
         # PCA about the origin: b has zero mean by construction (Sec. 4.1.3)
         _, s, Vt = np.linalg.svd(B, full_matrices=False)

@@ -80,6 +80,34 @@ __all__ = [
 # ----------------------------------------------------------------------------
 # HMM pieces
 # ----------------------------------------------------------------------------
+class StandardisedHMM:
+    """A Gaussian HMM fitted on standardised data, seen in the data's own units.
+
+    ``means_`` and ``covars_`` are in the units of the data; :meth:`score` and
+    :meth:`predict_proba` take raw data (the log-likelihood includes the
+    Jacobian of the standardisation, so it is the raw data's likelihood).
+    """
+
+    def __init__(self, hmm: Any, mu: np.ndarray, sd: np.ndarray) -> None:
+        self._hmm, self._mu, self._sd = hmm, mu, sd
+        self.startprob_ = np.asarray(hmm.startprob_, dtype=np.float64)
+        self.transmat_ = np.asarray(hmm.transmat_, dtype=np.float64)
+        self.means_ = np.asarray(hmm.means_, dtype=np.float64) * sd + mu
+        covs = np.asarray(hmm.covars_, dtype=np.float64) * np.outer(sd, sd)[None]
+        self.covars_ = 0.5 * (covs + np.transpose(covs, (0, 2, 1)))
+        self.monitor_ = hmm.monitor_
+
+    def _std(self, X: np.ndarray) -> np.ndarray:
+        return (np.asarray(X, dtype=np.float64) - self._mu) / self._sd
+
+    def score(self, X: np.ndarray, lengths: Sequence[int] | None = None) -> float:
+        X = np.asarray(X, dtype=np.float64)
+        return float(self._hmm.score(self._std(X), lengths)) - X.shape[0] * float(np.log(self._sd).sum())
+
+    def predict_proba(self, X: np.ndarray, lengths: Sequence[int] | None = None) -> np.ndarray:
+        return self._hmm.predict_proba(self._std(X), lengths)
+
+
 def fit_gaussian_hmm(
     X: np.ndarray,
     lengths: Sequence[int],
@@ -104,7 +132,8 @@ def fit_gaussian_hmm(
 
     Returns
     -------
-    hmmlearn.hmm.GaussianHMM
+    StandardisedHMM
+        The fitted hmmlearn model, seen in the data's units.
     """
     from hmmlearn.hmm import GaussianHMM
     from sklearn.cluster import KMeans
@@ -154,13 +183,9 @@ def fit_gaussian_hmm(
                 log.warning("HMM covariance not positive-definite; retrying with regularisation %g", reg)
     finally:
         hl.setLevel(old_level)
-    covs = np.asarray(hmm.covars_, dtype=np.float64) * np.outer(sd, sd)[None]
-    covs = 0.5 * (covs + np.transpose(covs, (0, 2, 1)))
-    hmm.means_ = np.asarray(hmm.means_, dtype=np.float64) * sd + mu
-    hmm.covars_ = covs
     mon = hmm.monitor_
     log.info("HMM: %d states, %d Baum-Welch iterations, converged=%s", n_states, mon.iter, mon.converged)
-    return hmm
+    return StandardisedHMM(hmm, mu, sd)
 
 
 def gaussian_log_emissions(X: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
