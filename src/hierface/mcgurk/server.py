@@ -437,6 +437,8 @@ class _Handler(BaseHTTPRequestHandler):
         url = urlsplit(self.path)
         path, query = url.path, parse_qs(url.query)
         store = self.server.store
+        if path == "/favicon.ico":
+            return self._send(204, b"", "image/x-icon", cache="max-age=86400")
         if path in ("/", "/index.html"):
             return self._static("index.html")
         if path.startswith("/static/"):

@@ -45,6 +45,8 @@
   function render(s) {
     state = s;
     remember(s.participant_id);
+    // where the participant is, for styling and automated checks: "trial-3", "questions", "done"
+    document.body.dataset.step = s.position === null || s.position === undefined ? s.phase : s.phase + "-" + s.position;
     if (s.phase === "example" || s.phase === "trial") return showTrial(s);
     if (s.phase === "questions") return showQuestions(s);
     show("done");
