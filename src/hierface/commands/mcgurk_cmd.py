@@ -75,7 +75,7 @@ def _build(args: argparse.Namespace) -> int:
     m = build_stimuli(tuples, args.out, model=args.model, corpus=args.corpus, clips=args.clips,
                       sizes=parse_sizes(args.sizes), context_s=args.context, lead_in_s=args.lead_in,
                       tail_s=args.tail, method=args.method, fit=args.fit, real_only=args.real_only,
-                      progress=not args.quiet)
+                      progress=not getattr(args, "quiet", False))
     summary = {"out": args.out, "n_stimuli": len(m["stimuli"]), "n_examples": len(m["examples"]),
                "sizes": m["sizes"], "types": m["types"], "seconds": m["build_seconds"]}
     if args.json:

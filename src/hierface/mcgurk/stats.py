@@ -35,8 +35,10 @@ class Effect:
 
     def apa(self) -> str:
         """``F(1, 19) = 315.81, p < .001`` style text."""
-        if not np.isfinite(self.F):
-            return f"F({self.df:g}, {self.df_error:g}) undefined (no within-subject error variance)"
+        if np.isnan(self.F):
+            return f"F({self.df:g}, {self.df_error:g}) undefined (no effect and no error variance)"
+        if np.isinf(self.F):
+            return f"F({self.df:g}, {self.df_error:g}) = inf (no within-subject error variance), p = 0"
         p = "p < .001" if self.p < 0.001 else f"p = {self.p:.3f}".replace("0.", ".", 1)
         return f"F({self.df:g}, {self.df_error:g}) = {self.F:.2f}, {p}"
 

@@ -6,8 +6,8 @@ For every tuple (audio word A, video word V, expected McGurk word M):
 * the **synthetic** stimulus is video of V *synthesised by the model from V's own audio* (the
   mouth node driven by the speech synthesiser, pasted onto V's real frames), dubbed with A.
 
-Both share one audio track and one timeline: the word onsets of A and V coincide (exactly, on a
-video-frame boundary), each word keeps ``context_s`` of context either side, a ``lead_in_s``
+Both share one audio track and one timeline: the word onsets of A and V coincide (exactly: the
+video is shifted by whole frames and the audio placed to the sample), each word keeps ``context_s`` of context either side, a ``lead_in_s``
 still of the first frame lets the viewer settle before the word and a silent ``tail_s`` hold of
 the last frame ends it. Each stimulus is written at every
 requested size as a browser-playable MP4 (H.264 yuv420p + AAC, ``+faststart``), and

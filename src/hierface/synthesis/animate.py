@@ -40,10 +40,24 @@ def _node_sds(model) -> dict[str, np.ndarray]:
 
 
 def load_mode_map(model):
-    """The model's semantic modes (which mode closes an eye, raises a brow); computed once and cached."""
+    """The model's semantic modes (which mode closes an eye, raises a brow); computed once and cached.
+
+    Roles whose best mode correlates only weakly with its landmark measure are
+    included (the best the data offers) with a warning, rather than refusing
+    the keyframe file.
+    """
     from hierface.hierarchy import semantics
 
-    return semantics.mode_map_for(model)
+    strict = semantics.mode_map_for(model)
+    loose = semantics.mode_map_for(model, include_weak=True)
+    for role in ("eye_close", "eye_widen", "brow_raise"):
+        weak = sorted(set(getattr(loose, role)) - set(getattr(strict, role)))
+        if weak:
+            log.warning("the model's %s mode for %s is only weakly identified; keyframes using it may look subtle "
+                        "(see `hierface modes MODEL --describe`)", role, "/".join(weak))
+    if loose.smile is not None and strict.smile is None:
+        log.warning("the model's smile mode is only weakly identified")
+    return loose
 
 
 def data_limits(model, mode_map, *, percentile: float = 0.5, floor_sd: float = 3.0) -> list:
