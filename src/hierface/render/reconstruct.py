@@ -313,7 +313,7 @@ class _NodeLinear:
     is with a (t, .) matrix, t = the node's few appearance parameters.
     """
 
-    def __init__(self, node, lut) -> None:
+    def __init__(self, node, lut, exclude: np.ndarray | None = None) -> None:
         app = node.appearance
         kx = app.n_shape_
         Q = app.Q_  # (kx + kg, t): b = c @ Q.T
@@ -336,6 +336,8 @@ class _NodeLinear:
             self.keys = np.ascontiguousarray(lut.keys, dtype=np.float32)
             k64 = self.keys.astype(np.float64)
             self.key_sq = np.einsum("ij,ij->i", k64, k64)
+            if exclude is not None and exclude.any() and not exclude.all():
+                self.key_sq[exclude] = np.inf  # never the nearest match
             self.k_lut = self.keys.shape[1]
 
     def decode(self, C: np.ndarray, alpha: np.ndarray, beta: np.ndarray):
@@ -413,6 +415,12 @@ class Reconstructor:
     lut_smoothing : bool, keyword-only
         Temporal inverse-s.d. filter on the children's looked-up H, S in
         :meth:`stream` (default on).
+    lut_outlier_sd : float or None, keyword-only
+        Look-up-table rows whose training hue or saturation lies beyond this
+        many s.d. on any mode of the node's hue/saturation PCA are never
+        matched (default 6; ``None`` keeps every row). A few GRID frames carry a
+        colour cast (mouth rows with mean hue 0.26 against 0.16, ~7 s.d. out);
+        a nearest-luminance match on one tints a single frame orange.
 
     Examples
     --------
@@ -423,7 +431,7 @@ class Reconstructor:
 
     def __init__(self, model, *, parent_approximation: bool = True, clamp_sd: float = 2.0,
                  unsharp: bool | None = None, unsharp_alpha: float | None = None,
-                 lut_smoothing: bool = True) -> None:
+                 lut_smoothing: bool = True, lut_outlier_sd: float | None = 6.0) -> None:
         if clamp_sd <= 0:
             raise HierfaceError(f"clamp_sd must be positive (the thesis uses 2), got {clamp_sd}")
         self.model = model
@@ -433,6 +441,7 @@ class Reconstructor:
         self.unsharp = bool(self.spec.unsharp_mask) if unsharp is None else bool(unsharp)
         self.unsharp_alpha = float(self.spec.unsharp_alpha if unsharp_alpha is None else unsharp_alpha)
         self.lut_smoothing = bool(lut_smoothing)
+        self.lut_outlier_sd = None if lut_outlier_sd is None else float(lut_outlier_sd)
         self.root_name = self.spec.root.name
         self.root = model.node_model(self.root_name)
         self.order = [n.name for n in self.spec.top_down() if n.parent is not None]
@@ -457,7 +466,7 @@ class Reconstructor:
         # float32 copies for the parent approximation (batched products)
         self._pa = [(p.mean_.astype(np.float32), np.ascontiguousarray(p.components_, dtype=np.float32),
                      (self.clamp_sd * p.std_).astype(np.float32)) for p in self.root_pcas]
-        self._lin = {n: _NodeLinear(self.nodes[n], self.luts.get(n)) for n in self.order}
+        self._lin = {n: _NodeLinear(self.nodes[n], self.luts.get(n), self._colour_outliers(n)) for n in self.order}
 
     # ------------------------------------------------------------------ stage 1: nodes
 
@@ -510,6 +519,24 @@ class Reconstructor:
                     h, sat = self.luts[n].row(row)
                 out[i][n] = NodeOutput(shapes[j], np.column_stack([lums[j], h, sat]), row, False)
         return out
+
+    def _colour_outliers(self, name: str) -> np.ndarray | None:
+        """Rows of node ``name``'s LUT whose training colour is an outlier (see ``lut_outlier_sd``)."""
+        lut = self.luts.get(name)
+        if lut is None or self.lut_outlier_sd is None:
+            return None
+        node = self.nodes[name]
+        params = self.model.params(name)
+        frames = np.asarray(lut.frames)
+        z = np.zeros(len(frames))
+        for key, pca in (("b_h", node.hue), ("b_s", node.saturation)):
+            b = np.asarray(params[key][frames], dtype=np.float64)
+            z = np.maximum(z, np.nanmax(np.abs(b) / pca.std_, axis=1))
+        bad = z > self.lut_outlier_sd
+        if bad.any():
+            log.info("%s: %d of %d look-up rows have an outlier colour (> %g s.d.) and are not matched",
+                     name, int(bad.sum()), len(bad), self.lut_outlier_sd)
+        return bad
 
     def node_output(self, name: str, c: np.ndarray | None, *, alpha: float | None = None,
                     beta: float | None = None) -> NodeOutput:
