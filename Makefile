@@ -24,10 +24,17 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# System packages the tests need (Debian). Nothing yet beyond Python wheels;
-# kept as the one place to add them (e.g. chromium for the browser tests).
+# System packages the tests need (Debian): chromium for the McGurk browser
+# tests (Playwright drives /usr/bin/chromium; it never downloads a browser).
 system-deps:
-	@true
+	@if ! command -v chromium >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing chromium (Debian) for the browser tests"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	  else \
+	    echo "chromium not found and not root: the browser tests will be skipped (sudo apt-get install chromium)"; \
+	  fi; \
+	fi
 
 demo: install
 	$(BIN)/hierface demo --out $(DEMO_OUT) $(foreach v,$(VIDEO),--video $(v))

@@ -17,4 +17,5 @@ COMMAND_MODULES = [
     "hierface.commands.analyse_cmd",
     "hierface.commands.evaluate_cmd",
     "hierface.commands.selectk_cmd",
+    "hierface.commands.mcgurk_cmd",
 ]
