@@ -47,6 +47,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {g.out_dir}/")
         print(f"  speaker.mp4    {g.n_frames} frames, {g.duration:.1f} s at {g.fps} fps (H.264 + AAC)")
         print(f"  clips/         {len(g.clips)} clips (.mp4) with GRID-style word alignments (.align)")
-        print(f"  truth.npz      true landmarks (F, 68, 2), visemes, phonemes, blinks, brow raises")
-        print(f"  manifest.json  texts, timings, seed and provenance")
+        print("  truth.npz      true landmarks (F, 68, 2), visemes, phonemes, blinks, brow raises")
+        print("  manifest.json  texts, timings, seed and provenance")
     return 0

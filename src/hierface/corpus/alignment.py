@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from hierface.errors import AlignmentError
+from hierface.io.files import read_text
 
 ALIGN_TICKS_PER_SECOND = 25_000
 NON_WORDS = frozenset({"sil", "sp"})
@@ -42,12 +43,7 @@ class AlignedWord:
 def parse_align(path: str | os.PathLike) -> list[AlignedWord]:
     """Read a ``.align`` file; raise :class:`AlignmentError` naming the line on bad input."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise AlignmentError(f"{path}: alignment file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise AlignmentError(f"{path}: cannot be read as text ({exc})") from None
+    text = read_text(path, what="alignment file", error=AlignmentError)
     words: list[AlignedWord] = []
     previous_end = 0
     for lineno, line in enumerate(text.splitlines(), start=1):

@@ -35,7 +35,7 @@ import numpy as np
 from hierface import __version__
 from hierface.corpus.alignment import AlignedWord, check_fits, parse_align, transcript
 from hierface.corpus.store import FORMAT_NAME, FORMAT_VERSION, Corpus, Observation, Source
-from hierface.errors import CorpusError, HierfaceError, MediaError
+from hierface.errors import CorpusError, MediaError
 from hierface.io import media
 from hierface.io.files import read_json, read_npz, sha1_of_file, write_json, write_npz
 

@@ -33,14 +33,13 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
 from hierface.evaluation import metrics as M
 from hierface.synthesis.interpolate import downsample_tracks
-from hierface.synthesis.pipeline import PARAM_RATE, Observation, SpeechSynthesiser, build_training_set, to_param_rate
+from hierface.synthesis.pipeline import PARAM_RATE, Observation, SpeechSynthesiser, build_training_set
 
 log = logging.getLogger(__name__)
 

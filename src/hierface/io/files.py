@@ -65,6 +65,22 @@ def read_json(path: str | os.PathLike) -> Any:
         raise InputFileError(f"{path}: not a readable JSON file ({exc})") from None
 
 
+def read_text(path: str | os.PathLike, *, what: str = "file", error: type[Exception] = InputFileError,
+              hint: str = "") -> str:
+    """Read a UTF-8 text file; a missing or unreadable file raises ``error`` naming it.
+
+    ``what`` names the kind of file in the message ("alignment file", ...);
+    ``hint`` is appended to the not-found message (e.g. where to find an example).
+    """
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: {what} not found{'; ' + hint if hint else ''}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot read the {what} as text ({exc})") from None
+
+
 def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], *, compress: bool = True) -> None:
     """Write named arrays to ``path`` (``.npz``) atomically. Object arrays are refused."""
     for name, arr in arrays.items():

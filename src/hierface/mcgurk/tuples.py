@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from hierface.errors import SpecError
+from hierface.io.files import read_text
 
 log = logging.getLogger(__name__)
 
@@ -297,10 +298,6 @@ def load_tuples(path: str | os.PathLike) -> TupleSet:
         If the file is missing, not TOML, or any tuple is malformed (with the line of the tuple).
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SpecError(f"{p}: tuple file not found; see examples/mcgurk_thesis_tuples.toml for the format") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(f"{p}: cannot read the tuple file ({exc})") from None
+    text = read_text(p, what="tuple file", error=SpecError,
+                     hint="see examples/mcgurk_thesis_tuples.toml for the format")
     return parse_tuples(text, path=str(p))

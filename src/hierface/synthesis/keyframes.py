@@ -56,7 +56,8 @@ from typing import Any
 
 import numpy as np
 
-from hierface.errors import InputFileError, SpecError
+from hierface.errors import SpecError
+from hierface.io.files import read_text
 
 __all__ = [
     "BEHAVIOURS",
@@ -1033,10 +1034,5 @@ def load_keyframes(path: str | os.PathLike) -> KeyframeScript:
         The file is not a valid keyframe file (message names file and line).
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputFileError(f"{p}: keyframe file not found; check the path") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(f"{p}: cannot read the keyframe file ({exc})") from None
+    text = read_text(p, what="keyframe file", hint="check the path")
     return parse_keyframes(text, source=str(p))
