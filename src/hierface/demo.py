@@ -195,7 +195,9 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     model = HierarchicalModel.load(model_dir)
     if "speech" not in model.manifest.get("stages", {}):
         _say(progress, "Learn: speech model, SAM and HMCM")
-        train_speech_stage(model, n_states=40, n_clusters=40, seed=seed)
+        # 90 % appearance energy for the clustering: with the balanced shape weight, 65 % (the
+        # thesis's value) keeps mostly texture noise of the small synthetic corpus (r 0.74 vs 0.78)
+        train_speech_stage(model, n_states=40, n_clusters=40, appearance_energy=0.9, seed=seed)
         model = HierarchicalModel.load(model_dir)
     ensure_semantics(model)
     timings["learn"] = time.perf_counter() - t
@@ -248,7 +250,7 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     node = speech_node(model)
     result = cross_validate(model, corpus, node=node, methods=["hmcm", "sam", "nearest_frame", "mean_mouth",
                                                                "mismatched_audio"],
-                            folds=4, max_folds=1, n_states=40, n_clusters=40, seed=seed)
+                            folds=4, max_folds=1, n_states=40, n_clusters=40, appearance_energy=0.9, seed=seed)
     geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks))
     doc = write_evaluation(result, out / "evaluation", geom=geom)
     if not videos and truth_path.exists():

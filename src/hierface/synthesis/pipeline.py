@@ -146,8 +146,9 @@ class SpeechSynthesiser:
         t0 = time.perf_counter()
         data, speech_model = build_training_set(observations, energy=speech_energy)
         n_frames = sum(len(a) for a in data.appearance)
-        # with little data, fewer clusters/states than the thesis's 120
-        cap = max(2, n_frames // 40)
+        # with little data, fewer clusters/states than the thesis's 120: at least ~100
+        # 50 Hz frames per state (Baum-Welch leaves starved states NaN below that)
+        cap = max(2, n_frames // 100)
         timings = {"speech_s": round(time.perf_counter() - t0, 2)}
         synths: dict = {}
         for m in methods:
