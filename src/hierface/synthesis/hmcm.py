@@ -126,9 +126,9 @@ def fit_gaussian_hmm(
     start and transition probabilities (hmmlearn's defaults). The HMM is fitted
     on standardised data (each dimension to zero mean, unit variance) and
     mapped back, so ``reg_covar`` (hmmlearn's ``min_covar`` and inverse-Wishart
-    ``covars_prior``) is in units of each dimension's variance. Should a
-    covariance still lose positive-definiteness, training is retried with ten
-    times the regularisation (up to three times).
+    ``covars_prior``) is in units of each dimension's variance. Baum-Welch runs
+    one iteration at a time and keeps the last valid model should a state
+    degenerate (a non-positive-definite or NaN update).
 
     Returns
     -------
@@ -155,36 +155,56 @@ def fit_gaussian_hmm(
     old_level = hl.level
     hl.setLevel(logging.ERROR)  # its "not converging" chatter; we log convergence ourselves
     reg = float(reg_covar)
+    hmm = GaussianHMM(
+        n_components=n_states,
+        covariance_type="full",
+        min_covar=reg,
+        covars_prior=reg,
+        n_iter=1,
+        tol=tol,
+        random_state=random_state,
+        implementation="scaling",
+        init_params="stc",
+        params="stmc",
+    )
+    hmm.means_ = np.asarray(km.cluster_centers_, dtype=np.float64)
+    keys = ("startprob_", "transmat_", "means_", "_covars_")
+    # Baum-Welch one iteration at a time, keeping the last valid model: a state that
+    # loses (almost) all its frames can make hmmlearn's next M-step non-positive-definite
+    # or NaN; then training stops at the previous iteration instead of failing.
+    good = None
+    last = -np.inf
+    iters, converged = 0, False
     try:
-        for attempt in range(4):
-            hmm = GaussianHMM(
-                n_components=n_states,
-                covariance_type="full",
-                min_covar=reg,
-                covars_prior=reg,
-                n_iter=int(n_iter),
-                tol=tol,
-                random_state=random_state,
-                implementation="scaling",
-                init_params="stc",
-                params="stmc",
-            )
-            hmm.means_ = np.asarray(km.cluster_centers_, dtype=np.float64)
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for it in range(max(1, int(n_iter))):
+                try:
                     hmm.fit(Xs, lengths=list(lengths))
-                break
-            except ValueError as exc:  # a state's covariance lost positive-definiteness
-                if attempt == 3:
-                    raise TrackError(f"HMM training failed even with regularisation {reg:g} ({exc}); "
-                                     "try fewer states") from None
-                reg *= 10.0
-                log.warning("HMM covariance not positive-definite; retrying with regularisation %g", reg)
+                    ok = all(np.all(np.isfinite(getattr(hmm, k))) for k in keys)
+                    if ok:
+                        np.linalg.cholesky(hmm.covars_)  # the next E-step needs positive-definite covariances
+                except (ValueError, np.linalg.LinAlgError):
+                    ok = False
+                if not ok:
+                    if good is None:
+                        raise TrackError(f"HMM training failed at its first iteration with {n_states} states; "
+                                         "use fewer states (--states)")
+                    for k, v in good.items():
+                        setattr(hmm, k, v)
+                    log.warning("HMM: a state degenerated at iteration %d; keeping iteration %d", it + 1, it)
+                    break
+                good = {k: np.array(getattr(hmm, k), copy=True) for k in keys}
+                iters = it + 1
+                hmm.init_params = ""  # continue from the current parameters
+                score = float(hmm.monitor_.history[-1]) if hmm.monitor_.history else -np.inf
+                if np.isfinite(last) and score - last < tol:
+                    converged = True
+                    break
+                last = score
     finally:
         hl.setLevel(old_level)
-    mon = hmm.monitor_
-    log.info("HMM: %d states, %d Baum-Welch iterations, converged=%s", n_states, mon.iter, mon.converged)
+    log.info("HMM: %d states, %d Baum-Welch iterations, converged=%s", n_states, iters, converged)
     return StandardisedHMM(hmm, mu, sd)
 
 
