@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from hierface.errors import ModelFileError
 from hierface.io.files import read_npz, write_npz
 from hierface.models.pca import PCAModel, n_components_for_energy
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+from tests.conftest import SHARED_DATA as DATA  # noqa: E402  (the one place that knows where the data is)
 
 
 def _assert_same_model(a: PCAModel, b: PCAModel, *, rtol: float = 1e-8, k: int | None = None) -> None:

@@ -24,7 +24,7 @@ from hierface.synthesis.interpolate import frame_centres, upsample_tracks
 
 FPS = 25
 RATE = 50
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+from tests.conftest import SHARED_DATA as DATA  # noqa: E402  (the one place that knows where the data is)
 GRID = DATA / "grid_s1" / "train"
 
 

@@ -22,7 +22,7 @@ from hierface.speech.audio import (
     to_mono,
 )
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+from tests.conftest import SHARED_DATA as DATA  # noqa: E402  (the one place that knows where the data is)
 
 
 def _need(path: Path) -> Path:

@@ -21,7 +21,7 @@ from hierface.speech.mfcc import (
     n_frames_for_video,
 )
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+from tests.conftest import SHARED_DATA as DATA  # noqa: E402  (the one place that knows where the data is)
 LIBRIVOX = DATA / "speech" / "librivox"
 
 

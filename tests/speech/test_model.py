@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-from pathlib import Path
 
 import av
 import numpy as np
@@ -17,7 +16,7 @@ from hierface.speech.audio import load_speech
 from hierface.speech.mfcc import mfcc, n_frames_for_video
 from hierface.speech.model import SpeechModel
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+from tests.conftest import SHARED_DATA as DATA  # noqa: E402  (the one place that knows where the data is)
 GRID = DATA / "grid_s1" / "train"
 log = logging.getLogger(__name__)
 
