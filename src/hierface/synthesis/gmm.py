@@ -120,6 +120,17 @@ def scalar(arrays: Mapping[str, np.ndarray], name: str, *, source: str) -> Any:
     return arr.item()
 
 
+def check_format(arrays: Mapping[str, np.ndarray], kind: str, *, version: int = 1, source: str) -> None:
+    """Raise ModelFileError unless ``arrays`` hold a ``hierface.<kind>`` model of ``version``."""
+    from hierface.errors import ModelFileError
+
+    fmt = scalar(arrays, "format", source=source)
+    if fmt != f"hierface.{kind}":
+        raise ModelFileError(f"{source}: format {fmt!r} is not a hierface {kind}")
+    if int(scalar(arrays, "version", source=source)) != version:
+        raise ModelFileError(f"{source}: unsupported {kind} version; re-train the model")
+
+
 # ----------------------------------------------------------------------------
 # PCA to an energy fraction
 # ----------------------------------------------------------------------------

@@ -52,6 +52,7 @@ from scipy.linalg import solve_triangular
 from scipy.spatial.distance import cdist
 
 from .gmm import (
+    check_format,
     EnergyPCA,
     TrackError,
     as_track_list,
@@ -687,11 +688,7 @@ class HMCM:
         """Rebuild a fitted HMCM from :meth:`to_arrays` output; raises ModelFileError on any mismatch."""
         from hierface.errors import ModelFileError
 
-        fmt = scalar(arrays, "format", source=source)
-        if fmt != "hierface.HMCM":
-            raise ModelFileError(f"{source}: format {fmt!r} is not a hierface HMCM")
-        if int(scalar(arrays, "version", source=source)) != 1:
-            raise ModelFileError(f"{source}: unsupported HMCM version; re-train the model")
+        check_format(arrays, "HMCM", source=source)
         kw: dict[str, Any] = {}
         for n in cls._HP_INT:
             kw[n] = int(scalar(arrays, f"hp_{n}", source=source))

@@ -43,6 +43,7 @@ import numpy as np
 from hierface.errors import ModelFileError
 
 from .gmm import (
+    check_format,
     GMM,
     EnergyPCA,
     TrackError,
@@ -476,11 +477,7 @@ class SAM:
     @classmethod
     def from_arrays(cls, arrays: Mapping[str, np.ndarray], *, source: str = "") -> SAM:
         """Rebuild a fitted SAM from :meth:`to_arrays` output; raises ModelFileError on any mismatch."""
-        fmt = scalar(arrays, "format", source=source)
-        if fmt != "hierface.SAM":
-            raise ModelFileError(f"{source}: format {fmt!r} is not a hierface SAM")
-        if int(scalar(arrays, "version", source=source)) != 1:
-            raise ModelFileError(f"{source}: unsupported SAM version; re-train the model")
+        check_format(arrays, "SAM", source=source)
         sw = str(scalar(arrays, "hp_speech_weight", source=source))
         obj = cls(
             n_clusters=int(scalar(arrays, "hp_n_clusters", source=source)),
