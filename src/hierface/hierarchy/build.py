@@ -251,6 +251,30 @@ def _iter_used(corpus: Corpus, used_idx: np.ndarray, wanted: np.ndarray | None =
                 return
 
 
+def _texture_chunks(corpus: Corpus, used_idx: np.ndarray, states: dict, bufs: dict, chunk: int, *, desc: str,
+                    progress: bool, on_texture=None):
+    """Decode the used frames once, sampling every node's YIQ texture into ``bufs``.
+
+    Yields ``(n_rows, first_row)`` each time ``chunk`` rows (or the last, shorter
+    run) are in the buffers; ``on_texture(node, row, texture)`` sees every texture.
+    """
+    fill = first = 0
+    for row, _i, frame in _progress(_iter_used(corpus, used_idx), total=len(used_idx), desc=desc, enabled=progress):
+        f = frame_to_float(frame)
+        for name, st in states.items():
+            tex = st.sampler.sample(f, st.points[row])
+            bufs[name][fill] = tex
+            if on_texture is not None:
+                on_texture(name, row, tex)
+        fill += 1
+        if fill == chunk:
+            yield fill, first
+            first += fill
+            fill = 0
+    if fill:
+        yield fill, first
+
+
 def _progress(iterable, *, total: int, desc: str, enabled: bool):
     if not enabled:
         return iterable
@@ -378,21 +402,13 @@ def train_hierarchy(
             list(pool.map(run, tasks))
 
     try:
-        fill, first = 0, 0
-        for row, _i, frame in _progress(_iter_used(corpus, used_idx), total=n_used, desc="textures", enabled=progress):
-            f = frame_to_float(frame)
-            for name, st in states.items():
-                tex = st.sampler.sample(f, st.points[row])
-                bufs[name][fill] = tex
-                if st.lut_writer is not None:
-                    st.lut_writer.write(row, tex[:, 1:])
-            fill += 1
-            if fill == cs:
-                flush(fill, first)
-                first += fill
-                fill = 0
-        if fill:
-            flush(fill, first)
+        def keep_lut_row(name: str, row: int, tex: np.ndarray) -> None:
+            if states[name].lut_writer is not None:
+                states[name].lut_writer.write(row, tex[:, 1:])
+
+        for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="textures",
+                                                 progress=progress, on_texture=keep_lut_row):
+            flush(n_rows, first_row)
         for st in states.values():
             if st.lut_writer is not None:
                 st.lut_writer.close()
@@ -442,18 +458,8 @@ def train_hierarchy(
             e["b_h"][sl] = md["hue"].project(B[:, :, 1])
             e["b_s"][sl] = md["sat"].project(B[:, :, 2])
 
-    fill, first = 0, 0
-    for row, _i, frame in _progress(_iter_used(corpus, used_idx), total=n_used, desc="encoding", enabled=progress):
-        f = frame_to_float(frame)
-        for name, st in states.items():
-            bufs[name][fill] = st.sampler.sample(f, st.points[row])
-        fill += 1
-        if fill == cs:
-            encode_chunk(fill, first)
-            first += fill
-            fill = 0
-    if fill:
-        encode_chunk(fill, first)
+    for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="encoding", progress=progress):
+        encode_chunk(n_rows, first_row)
     del bufs
 
     # appearance models and c
