@@ -304,3 +304,15 @@ def test_insert_face_places_face_on_rotated_background():
     plain = insert_face(render_face, FACE, (np.zeros((h, w, 3), np.uint8), None), band=3)
     assert_allclose(seen["shape"], FACE)
     assert plain[36, 40, 0] == 250
+
+
+def test_blend_weights_equal_the_scipy_distance_transform_on_random_masks():
+    """The OpenCV distance transform used for speed = scipy's exact EDT (image border not an edge)."""
+    from scipy.ndimage import binary_opening, distance_transform_edt
+
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        mask = binary_opening(rng.random((60, 70)) < 0.8, iterations=2)
+        mask[:, :3] = True  # touching the image border
+        want = np.clip((distance_transform_edt(mask) - 1.0) / 10.0, 0.0, 1.0) * mask
+        np.testing.assert_allclose(blend_weights(mask, band=10), want, atol=1e-6)

@@ -73,3 +73,15 @@ def test_bad_input():
         unsharp_mask(np.zeros(4))
     with pytest.raises(TypeError):
         unsharp_mask(np.zeros((3, 3), dtype=np.int32))
+
+
+@pytest.mark.parametrize("shape", [(9, 11), (9, 11, 3), (7, 8, 6)])
+def test_unsharp_mask_equals_scipy_correlation(shape):
+    """The OpenCV filter used for speed = eq. (9.7) by scipy's correlate with repeated borders."""
+    from scipy.ndimage import correlate
+
+    img = np.random.default_rng(1).random(shape) * 255.0
+    k = unsharp_kernel(0.1)
+    want = correlate(img, k if img.ndim == 2 else k[:, :, None], mode="nearest")
+    np.testing.assert_allclose(unsharp_mask(img, alpha=0.1), want, atol=1e-9)
+    np.testing.assert_allclose(unsharp_mask(img.astype(np.float32), alpha=0.1), want, atol=2e-3)

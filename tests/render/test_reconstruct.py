@@ -254,3 +254,50 @@ def test_batched_decode_equals_node_decode(model1):
             shape, lum = rec.nodes[n].decode(c, **kw)
             np.testing.assert_allclose(outs[i][n].shape, shape, atol=1e-8)
             np.testing.assert_allclose(outs[i][n].texture[:, 0], lum, atol=1e-8)
+
+
+def test_batched_cached_parent_approximation_equals_the_plain_one(model1):
+    """Region sums with reused terms (nodes held still) = eqs 9.1-9.6 by one product per channel."""
+    rec = Reconstructor(model1)
+    rng = np.random.default_rng(3)
+    k = {n: model1.node_model(n).appearance.n_components for n in rec.order}
+    frames = []
+    for t in range(20):
+        f = {"mouth": rng.normal(size=k["mouth"]) * (0 if t in (4, 5, 6) else 1)}  # mouth still for 3 frames
+        if t >= 10:
+            f["right_eye"] = np.full(k["right_eye"], 0.5)  # held still once it moves
+        frames.append(f)
+    frames += [frames[-1]] * 5  # a face held completely still: the reconstruction itself is reused
+    got = [r for r in rec.stream(iter(frames), batch=4)]
+    plain = Reconstructor(model1)
+    for t, r in enumerate(got):
+        want, params = parent_approximation(r.merged, plain.root_pcas, clamp_sd=2.0)
+        np.testing.assert_allclose(r.texture, want, atol=2e-4, err_msg=f"frame {t}")
+        for b, w in zip(r.approx_params, params):
+            np.testing.assert_allclose(b, w, atol=2e-3 * max(1.0, np.abs(w).max()), err_msg=f"frame {t}")
+
+
+def test_lut_files_store_the_colour_outlier_scores(model1):
+    """Training writes each table row's colour z-score; the renderer's outlier rows come from it."""
+    from hierface.hierarchy.lut import colour_outlier_scores
+
+    for n in Reconstructor(model1).order:
+        lut, node, p = model1.lut(n), model1.node_model(n), model1.params(n)
+        assert lut.colour_z is not None and lut.colour_z.shape == (lut.n_rows,)
+        want = colour_outlier_scores(p["b_h"][lut.frames], p["b_s"][lut.frames], node.hue.std_,
+                                     node.saturation.std_)
+        np.testing.assert_allclose(lut.colour_z, want, rtol=1e-5)
+        assert want.max() > 1.0  # real rows, not zeros
+
+
+def test_node_params_are_read_lazily(model1):
+    from hierface.hierarchy.model import HierarchicalModel
+
+    fresh = HierarchicalModel.load(model1.root)
+    p = fresh.params("mouth")
+    assert set(p) == {"c", "b_x", "b_g", "b_l", "b_h", "b_s", "pose", "alpha", "beta"}
+    c = p["c"]
+    assert c.shape[0] == fresh.n_frames
+    assert set(fresh._params) == {"mouth.c"}  # the big b_h / b_s arrays were not decompressed
+    with pytest.raises(KeyError):
+        p["nope"]

@@ -42,7 +42,7 @@ import numpy as np
 
 from hierface.corpus.store import Corpus
 from hierface.errors import CorpusError, SpecError
-from hierface.hierarchy.lut import ColourLUT, LUTValueWriter, quantisation_range
+from hierface.hierarchy.lut import ColourLUT, LUTValueWriter, colour_outlier_scores, quantisation_range
 from hierface.hierarchy.node import DEFAULT_MARGIN, PARAM_KINDS, NodeModel, TextureSampler, frame_to_float
 from hierface.io.files import write_npz
 from hierface.hierarchy.spec import HierarchySpec, NodeSpec, check_geometry
@@ -480,7 +480,8 @@ def train_hierarchy(
             params[f"{name}.{kind}"] = full
         if name in children:
             lo, sc = st.lut_range
-            arrays = ColourLUT.key_arrays(e["b_l"], e["res2"], used_idx, lo, sc)
+            z = colour_outlier_scores(e["b_h"], e["b_s"], md["hue"].std_, md["sat"].std_)
+            arrays = ColourLUT.key_arrays(e["b_l"], e["res2"], used_idx, lo, sc, colour_z=z)
             write_npz(out / LUT_DIR / f"{name}.keys.npz", arrays)
             if st.lut_writer is not None and st.lut_writer.clipped:
                 log.info("node %s: %d I/Q values clipped to the look-up table's range", name, st.lut_writer.clipped)

@@ -38,7 +38,7 @@ from hierface.errors import ModelFileError
 from hierface.io.files import read_npz
 from hierface.models.pca import PCAModel, require_array
 
-__all__ = ["ColourLUT", "LUTValueWriter", "quantise", "dequantise", "quantisation_range"]
+__all__ = ["ColourLUT", "LUTValueWriter", "colour_outlier_scores", "quantise", "dequantise", "quantisation_range"]
 
 
 def quantisation_range(samples: np.ndarray, *, margin: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -54,6 +54,33 @@ def quantise(values: np.ndarray, lo: np.ndarray, scale: np.ndarray) -> np.ndarra
     """(…, 2) float -> uint8 codes (clipped)."""
     q = np.rint((np.asarray(values, dtype=np.float64) - lo) / scale)
     return np.clip(q, 0, 255).astype(np.uint8)
+
+
+def colour_outlier_scores(b_h: np.ndarray, b_s: np.ndarray, hue_sd: np.ndarray, sat_sd: np.ndarray) -> np.ndarray:
+    """Per table row, the largest ``|b| / s.d.`` over the hue and saturation PCA modes of its training colour.
+
+    A few training frames carry a colour cast (e.g. GRID mouth rows ~7 s.d. out
+    on a hue mode); the renderer never matches rows above a threshold
+    (``Reconstructor(lut_outlier_sd=...)``). NaN weights are ignored.
+
+    Parameters
+    ----------
+    b_h, b_s : (N, k_h), (N, k_s) the rows' hue and saturation PCA weights.
+    hue_sd, sat_sd : (k_h,), (k_s,) the models' standard deviations.
+
+    Returns
+    -------
+    (N,) float32
+    """
+    z = np.zeros(np.shape(b_h)[0])
+    for b, sd in ((b_h, hue_sd), (b_s, sat_sd)):
+        b = np.asarray(b, dtype=np.float64)
+        sd = np.asarray(sd, dtype=np.float64)
+        if b.shape[1] == 0:
+            continue
+        r = np.abs(b) / np.where(sd > 0, sd, np.inf)  # a zero-variance mode never flags a row
+        z = np.maximum(z, np.where(np.isnan(r), 0.0, r).max(axis=1))
+    return z.astype(np.float32)
 
 
 def dequantise(codes: np.ndarray, lo: np.ndarray, scale: np.ndarray) -> np.ndarray:
@@ -105,7 +132,8 @@ class ColourLUT:
     """
 
     def __init__(self, keys: np.ndarray, residual2: np.ndarray, frames: np.ndarray, values: np.ndarray,
-                 lo: np.ndarray, scale: np.ndarray, *, luminance: PCAModel | None = None) -> None:
+                 lo: np.ndarray, scale: np.ndarray, *, luminance: PCAModel | None = None,
+                 colour_z: np.ndarray | None = None) -> None:
         self.keys = np.asarray(keys, dtype=np.float32)
         self.residual2 = np.asarray(residual2, dtype=np.float32)
         self.frames = np.asarray(frames, dtype=np.int64)
@@ -113,6 +141,7 @@ class ColourLUT:
         self.lo = np.asarray(lo, dtype=np.float64)
         self.scale = np.asarray(scale, dtype=np.float64)
         self.luminance = luminance
+        self.colour_z = None if colour_z is None else np.asarray(colour_z, dtype=np.float32)
         self._key_sq = np.einsum("ij,ij->i", self.keys.astype(np.float64), self.keys.astype(np.float64))
 
     @property
@@ -193,10 +222,14 @@ class ColourLUT:
 
     @staticmethod
     def key_arrays(keys: np.ndarray, residual2: np.ndarray, frames: np.ndarray, lo: np.ndarray,
-                   scale: np.ndarray) -> dict[str, np.ndarray]:
-        return {"keys": np.asarray(keys, dtype=np.float32), "residual2": np.asarray(residual2, dtype=np.float32),
-                "frames": np.asarray(frames, dtype=np.int64), "lo": np.asarray(lo, dtype=np.float64),
-                "scale": np.asarray(scale, dtype=np.float64)}
+                   scale: np.ndarray, colour_z: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The arrays of the ``NODE.keys.npz`` file (``colour_z``: see :func:`colour_outlier_scores`)."""
+        arrays = {"keys": np.asarray(keys, dtype=np.float32), "residual2": np.asarray(residual2, dtype=np.float32),
+                  "frames": np.asarray(frames, dtype=np.int64), "lo": np.asarray(lo, dtype=np.float64),
+                  "scale": np.asarray(scale, dtype=np.float64)}
+        if colour_z is not None:
+            arrays["colour_z"] = np.asarray(colour_z, dtype=np.float32)
+        return arrays
 
     @classmethod
     def load(cls, keys_path: str | os.PathLike, values_path: str | os.PathLike, *, n_pixels: int,
@@ -215,6 +248,8 @@ class ColourLUT:
         frames = require_array(arrays, "frames", (n,), source=src, dtype_kind="iu")
         lo = require_array(arrays, "lo", (2,), source=src)
         scale = require_array(arrays, "scale", (2,), source=src)
+        # per-row colour outlier scores: absent from tables written before they were added
+        colour_z = require_array(arrays, "colour_z", (n,), source=src) if "colour_z" in arrays else None
         try:
             values = np.load(values_path, mmap_mode="r", allow_pickle=False)
         except FileNotFoundError:
@@ -226,4 +261,4 @@ class ColourLUT:
                 f"{values_path}: array 'values' has shape {values.shape} and dtype {values.dtype}, "
                 f"expected ({n}, {n_pixels}, 2) uint8"
             )
-        return cls(keys, res, frames, values, lo, scale, luminance=luminance)
+        return cls(keys, res, frames, values, lo, scale, luminance=luminance, colour_z=colour_z)

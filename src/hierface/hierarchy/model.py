@@ -29,6 +29,7 @@ import logging
 import os
 import shutil
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -347,11 +348,16 @@ class HierarchicalModel:
         """(F,) bool: the corpus frames the model was trained on."""
         return self._param("used").astype(bool)
 
-    def params(self, name: str) -> dict[str, np.ndarray]:
+    def params(self, name: str) -> "NodeParams":
         """Per-frame parameters of node ``name``: ``c, b_x, b_g, b_l, b_h, b_s`` (F, k), ``pose`` (F, 4),
-        ``alpha, beta`` (F,); NaN rows for unused frames."""
+        ``alpha, beta`` (F,); NaN rows for unused frames.
+
+        A read-only mapping: each array is read (decompressed) from ``params.npz``
+        the first time it is looked up, so ``model.params("mouth")["c"]`` does not
+        read the node's large ``b_h`` / ``b_s`` arrays.
+        """
         self.spec.node(name)
-        return {k: self._param(f"{name}.{k}") for k in PARAM_KINDS}
+        return NodeParams(self, name)
 
     def lut(self, name: str) -> ColourLUT:
         """The colour look-up table of child node ``name`` (values memory-mapped)."""
@@ -435,3 +441,25 @@ class HierarchicalModel:
 
     def __repr__(self) -> str:
         return f"HierarchicalModel({self.spec.name}, nodes={self.node_names}, root={self.root})"
+
+
+class NodeParams(Mapping):
+    """The per-frame parameter arrays of one node, read lazily (see :meth:`HierarchicalModel.params`)."""
+
+    def __init__(self, model: HierarchicalModel, name: str) -> None:
+        self._model = model
+        self._name = name
+
+    def __getitem__(self, kind: str) -> np.ndarray:
+        if kind not in PARAM_KINDS:
+            raise KeyError(kind)
+        return self._model._param(f"{self._name}.{kind}")
+
+    def __iter__(self):
+        return iter(PARAM_KINDS)
+
+    def __len__(self) -> int:
+        return len(PARAM_KINDS)
+
+    def __repr__(self) -> str:
+        return f"NodeParams({self._name!r}, kinds={list(PARAM_KINDS)})"

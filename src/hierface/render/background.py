@@ -29,8 +29,8 @@ import logging
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import NamedTuple
 
+import cv2
 import numpy as np
-from scipy.ndimage import distance_transform_edt
 from scipy.spatial import Delaunay
 
 from hierface.errors import InputFileError
@@ -215,7 +215,9 @@ def blend_weights(face_mask: np.ndarray, *, band: float = 10) -> np.ndarray:
         return mask.astype(np.float32)
     if mask.all():
         return np.ones(mask.shape, dtype=np.float32)
-    d = distance_transform_edt(mask)  # 1 at the outermost mask pixels, 0 outside
+    # exact Euclidean distance to the nearest non-mask pixel (1 at the outermost mask pixels, 0 outside;
+    # pixels beyond the image border do not count), as scipy's distance_transform_edt, ~4x faster
+    d = cv2.distanceTransform(np.ascontiguousarray(mask, dtype=np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     wgt = np.clip((d - 1.0) / float(band), 0.0, 1.0)
     wgt[~mask] = 0.0
     return wgt.astype(np.float32)

@@ -9,6 +9,7 @@ eq. (9.7) (the filter of MATLAB's ``fspecial('unsharp', alpha)``), with
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.ndimage import correlate
 
@@ -60,10 +61,15 @@ def unsharp_mask(image: np.ndarray, *, alpha: float = 0.1) -> np.ndarray:
     if img.dtype != np.uint8 and not np.issubdtype(img.dtype, np.floating):
         raise TypeError(f"image must be uint8 or float, got {img.dtype}")
     k = unsharp_kernel(alpha)
-    if img.ndim == 3:
-        k = k[:, :, None]  # a (3, 3, 1) kernel filters each channel on its own
     work = img.astype(np.float64 if img.dtype == np.float64 else np.float32, copy=False)
-    out = correlate(work, k.astype(work.dtype), mode="nearest")
+    if img.size == 0:
+        out = work.copy()
+    elif img.ndim == 2 or img.shape[2] <= 4:
+        # OpenCV's correlation filters each channel on its own; BORDER_REPLICATE = scipy's mode="nearest"
+        out = cv2.filter2D(np.ascontiguousarray(work), -1, k.astype(work.dtype), borderType=cv2.BORDER_REPLICATE)
+        out = out.reshape(work.shape)
+    else:
+        out = correlate(work, k[:, :, None].astype(work.dtype), mode="nearest")
     if img.dtype == np.uint8:
         return np.clip(np.rint(out), 0, 255).astype(np.uint8)
     return out.astype(img.dtype, copy=False)

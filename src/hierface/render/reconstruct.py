@@ -47,6 +47,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from hierface.errors import HierfaceError, ModelFileError
+from hierface.hierarchy.lut import colour_outlier_scores
 from hierface.hierarchy.spec import HierarchySpec
 from hierface.models.colour import YIQ_TO_RGB
 from hierface.models.warp import PiecewiseAffineWarp
@@ -254,6 +255,13 @@ class StreamingInverseSD:
         return np.std(np.stack(frames), axis=0)
 
     def _emit(self, window: list[np.ndarray], centre: int) -> np.ndarray:
+        x = window[centre]
+        if all(v is x or np.array_equal(v, x) for v in window):
+            # a constant window (a node held still, e.g. at its mean): s.d. 0, the output is x itself
+            if self._fixed is None:
+                self._lo = np.zeros_like(x) if self._lo is None else np.minimum(self._lo, 0.0)
+                self._hi = np.zeros_like(x) if self._hi is None else np.maximum(self._hi, 0.0)
+            return x.astype(np.float64, copy=True)
         sd = self._sd(window)
         if self._fixed is not None:
             lo, span = (np.asarray(a, dtype=np.float64) for a in self._fixed)
@@ -264,7 +272,6 @@ class StreamingInverseSD:
         with np.errstate(invalid="ignore", divide="ignore"):
             norm = np.where(span > 0, (sd - lo) / np.where(span > 0, span, 1.0), 0.0)
         sigma = 1.0 - norm
-        x = window[centre]
         num = x.astype(np.float64).copy()
         den = np.ones_like(num)
         for j, v in enumerate(window):
@@ -304,6 +311,20 @@ class StreamingInverseSD:
 # ----------------------------------------------------------------------------- reconstruction
 
 
+def _reuse_index(rows: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
+    """For each row of ``rows`` (B, ...), the row to take its result from: itself, or the last earlier row
+    it equals when it equals its predecessor (``B`` stands for ``previous``, the last row of the batch before).
+    """
+    B = rows.shape[0]
+    same = np.zeros(B, dtype=bool)
+    for i in range(B):
+        prev = rows[i - 1] if i else previous
+        same[i] = prev is not None and np.array_equal(rows[i], prev)
+    src = np.where(same, -1, np.arange(B))
+    src = np.maximum.accumulate(src)  # -1 before the first fresh row: the previous batch's last row
+    return np.where(src < 0, B, src)
+
+
 class _NodeLinear:
     """A node's appearance decoding and LUT key as small precomputed linear maps of ``c``.
 
@@ -333,12 +354,16 @@ class _NodeLinear:
             self.u = L @ self.g_bar
             self.v = L.sum(axis=1)
             self.w = L @ node.luminance.mean_
-            self.keys = np.ascontiguousarray(lut.keys, dtype=np.float32)
-            k64 = self.keys.astype(np.float64)
+            k64 = np.asarray(lut.keys, dtype=np.float64)
             self.key_sq = np.einsum("ij,ij->i", k64, k64)
             if exclude is not None and exclude.any() and not exclude.all():
                 self.key_sq[exclude] = np.inf  # never the nearest match
-            self.k_lut = self.keys.shape[1]
+            # b_l . key_j is affine in c: fold the keys through G once (a (rows, t) matrix, t << k);
+            # a query shorter than the keys is zero-padded, a longer one cut (ColourLUT.nearest)
+            m = min(k64.shape[1], self.G.shape[1])
+            km = k64[:, :m]
+            self.KG = np.ascontiguousarray((km @ self.G[:, :m].T).T, dtype=np.float32)  # (t, rows)
+            self.ku, self.kv, self.kw = km @ self.u[:m], km @ self.v[:m], km @ self.w[:m]
 
     def decode(self, C: np.ndarray, alpha: np.ndarray, beta: np.ndarray):
         """(B, t) parameters -> shapes (B, P, 2), luminances (B, n), LUT rows (B,) or None."""
@@ -349,11 +374,9 @@ class _NodeLinear:
             return shapes, lum, None
         # = ColourLUT.match(lum): an appearance-model luminance is not in the luminance PCA
         # subspace, so it is matched on its b_l alone
-        b_l = alpha[:, None] * (self.u + C @ self.G) + beta[:, None] * self.v - self.w
-        k = self.k_lut
-        if b_l.shape[1] < k:
-            b_l = np.hstack([b_l, np.zeros((len(b_l), k - b_l.shape[1]))])
-        d2 = self.key_sq[None, :] - 2.0 * (b_l[:, :k].astype(np.float32) @ self.keys.T).astype(np.float64)
+        # (b_l = alpha (u + c G) + beta v - w, and d2_j = |key_j|^2 - 2 b_l . key_j + const)
+        dots = alpha[:, None] * (self.ku + (C.astype(np.float32) @ self.KG)) + beta[:, None] * self.kv - self.kw
+        d2 = self.key_sq[None, :] - 2.0 * dots
         return shapes, lum, np.argmin(d2, axis=1)
 
 
@@ -466,6 +489,8 @@ class Reconstructor:
         # float32 copies for the parent approximation (batched products)
         self._pa = [(p.mean_.astype(np.float32), np.ascontiguousarray(p.components_, dtype=np.float32),
                      (self.clamp_sd * p.std_).astype(np.float32)) for p in self.root_pcas]
+        self._regions = self._painter_regions()
+        self._pa_cache: dict = {}
         self._lin = {n: _NodeLinear(self.nodes[n], self.luts.get(n), self._colour_outliers(n)) for n in self.order}
 
     # ------------------------------------------------------------------ stage 1: nodes
@@ -525,13 +550,13 @@ class Reconstructor:
         lut = self.luts.get(name)
         if lut is None or self.lut_outlier_sd is None:
             return None
-        node = self.nodes[name]
-        params = self.model.params(name)
-        frames = np.asarray(lut.frames)
-        z = np.zeros(len(frames))
-        for key, pca in (("b_h", node.hue), ("b_s", node.saturation)):
-            b = np.asarray(params[key][frames], dtype=np.float64)
-            z = np.maximum(z, np.nanmax(np.abs(b) / pca.std_, axis=1))
+        z = lut.colour_z
+        if z is None:  # a table written before the scores were stored with it: compute them (slow)
+            node = self.nodes[name]
+            params = self.model.params(name)
+            frames = np.asarray(lut.frames)
+            z = colour_outlier_scores(params["b_h"][frames], params["b_s"][frames], node.hue.std_,
+                                      node.saturation.std_)
         bad = z > self.lut_outlier_sd
         if bad.any():
             log.info("%s: %d of %d look-up rows have an outlier colour (> %g s.d.) and are not matched",
@@ -589,15 +614,75 @@ class Reconstructor:
                                {n: o.lut_row for n, o in outputs[i].items()})
                 for i, ((lm, shape), o) in enumerate(zip(shapes, outputs))]
 
+    def _painter_regions(self) -> list[np.ndarray]:
+        """Root texture elements grouped by the node painted last on them (the root's own first).
+
+        The merge order and the merge warps are fixed, so every element of the
+        merged texture always comes from the same node (or the root's mean).
+        """
+        owner = np.full(self.root.n_pixels, -1, dtype=np.intp)
+        for k, n in enumerate(self.order):
+            owner[self.merge_ops[n].rows] = k
+        return [idx for idx in (np.flatnonzero(owner == k) for k in range(-1, len(self.order))) if idx.size]
+
+    def _region_columns(self, r: int, ch: int) -> np.ndarray:
+        """(|region|, k) root components of painter region ``r``, channel ``ch``: gathered on each use,
+        kept once a region has changed twice (a moving node; static regions are projected once)."""
+        key = ("columns", r, ch)
+        cols = self._pa_cache.get(key)
+        if isinstance(cols, np.ndarray):
+            return cols
+        comps = self._pa[ch][1]
+        out = np.ascontiguousarray(comps[:, self._regions[r]].T)
+        self._pa_cache[key] = out if cols == "seen" else "seen"
+        return out
+
     def _approximate(self, merged: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-        """:func:`parent_approximation` of (B, n, 3) textures with the root's models, in float32."""
+        """:func:`parent_approximation` of (B, n, 3) textures with the root's models, in float32.
+
+        The projection ``b = (m - mean) C^T`` is a sum over the painter regions
+        (:meth:`_painter_regions`); a region whose merged values equal the
+        previous frame's (a node held still: eyes open, lower face at its mean)
+        reuses its term, and a frame whose clamped weights equal the previous
+        frame's reuses its reconstruction. Same result as one full product, up
+        to float32 rounding.
+        """
+        B = merged.shape[0]
+        m32 = merged.astype(np.float32)
+        b = [np.zeros((B, comps.shape[0]), dtype=np.float32) for _, comps, _ in self._pa]
+        for r, idx in enumerate(self._regions):
+            vals = m32[:, idx, :]
+            last = self._pa_cache.get(("region", r))  # (values, per-channel terms) of the last frame computed
+            src = _reuse_index(vals, None if last is None else last[0])
+            fresh = np.flatnonzero(src == np.arange(B))
+            terms = []
+            for ch, (mean, comps, _) in enumerate(self._pa):
+                t = np.empty((B + 1, comps.shape[0]), dtype=np.float32)  # row B: the cached last term
+                if last is not None:
+                    t[B] = last[1][ch]
+                if fresh.size:
+                    t[fresh] = (vals[fresh, :, ch] - mean[idx]) @ self._region_columns(r, ch)
+                t = t[src]
+                b[ch] += t
+                terms.append(t[-1].copy())
+            self._pa_cache[("region", r)] = (vals[-1].copy(), terms)
         out = np.empty(merged.shape, dtype=np.float64)
         params = []
         for ch, (mean, comps, lim) in enumerate(self._pa):
-            b = (merged[:, :, ch].astype(np.float32) - mean) @ comps.T  # (B, k)
-            np.clip(b, -lim, lim, out=b)
-            out[:, :, ch] = mean + b @ comps
-            params.append(b.astype(np.float64))
+            bc = b[ch]
+            np.clip(bc, -lim, lim, out=bc)
+            last = self._pa_cache.get(("weights", ch))
+            src = _reuse_index(bc, None if last is None else last[0])
+            fresh = np.flatnonzero(src == np.arange(B))
+            rec = np.empty((B + 1, comps.shape[1]), dtype=np.float32)
+            if last is not None:
+                rec[B] = last[1]
+            if fresh.size:
+                rec[fresh] = mean + bc[fresh] @ comps
+            rec = rec[src]
+            self._pa_cache[("weights", ch)] = (bc[-1].copy(), rec[-1].copy())
+            out[:, :, ch] = rec
+            params.append(bc.astype(np.float64))
         return out, params
 
     # ------------------------------------------------------------------ frames and streams

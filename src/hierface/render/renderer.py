@@ -254,16 +254,19 @@ class Renderer:
             return image.astype(np.float32)
         remap = TriangleRemap(src, tri)
         if self.background_step > 1:
-            map_x, map_y, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
+            maps, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
+            map_y = None  # maps holds (x, y) pairs
         else:
-            map_x, map_y, _, (x0, y0, x1, y1) = remap.maps(tgt, (h, w), identity_outside=True)
+            maps, map_y, _, (x0, y0, x1, y1) = remap.maps(tgt, (h, w), identity_outside=True)
         out = image.copy()
-        if map_x.size:
-            out[y0:y1, x0:x1] = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if maps.size:
+            out[y0:y1, x0:x1] = cv2.remap(image, maps, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return out
 
     def _coarse_maps(self, remap: TriangleRemap, tgt: np.ndarray, hw: tuple[int, int]):
         """Background maps computed every ``background_step`` pixels and interpolated bilinearly.
+
+        Returns ``((bh, bw, 2) float32 (x, y) source positions, bbox)``.
 
         The warp is piecewise affine and continuous, so the interpolation is exact inside triangles
         and off by at most (change of slope across an edge) x step / 2 in cells crossing an edge.
@@ -276,7 +279,7 @@ class Renderer:
         x0, y0, x1, y1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], w), min(hi[1], h)
         bw, bh = x1 - x0, y1 - y0
         if bw <= 0 or bh <= 0:
-            return np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), (x0, y0, x1, y1)
+            return np.zeros((0, 0, 2), np.float32), (x0, y0, x1, y1)
         cw, ch = (bw - 1) // st + 2, (bh - 1) // st + 2
         # the coarse grid point (i, j) is the fine pixel (x0 + i st, y0 + j st): scale the problem by 1/st
         small = remap
@@ -292,9 +295,9 @@ class Renderer:
             gy = np.arange(bh, dtype=np.float32) / st
             self._grid = {key: (np.broadcast_to(gx[None, :], (bh, bw)).copy(), np.broadcast_to(gy[:, None], (bh, bw)).copy())}
         fx, fy = self._grid[key]
-        map_x = cv2.remap(mx, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        map_y = cv2.remap(my, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return map_x, map_y, (x0, y0, x1, y1)
+        # both maps interpolated in one call: a 2-channel (x, y) map, which cv2.remap takes as it is
+        maps = cv2.remap(np.dstack([mx, my]), fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return maps, (x0, y0, x1, y1)
 
     def _face_shape(self, rec: Reconstruction, landmarks: np.ndarray | None) -> np.ndarray:
         """The combined shape (root reference frame) moved into the output frame."""
@@ -340,9 +343,17 @@ class Renderer:
     # ------------------------------------------------------------------ streams
 
     def frames(self, params: Iterator[Mapping[str, np.ndarray | None]], *,
-               photometric=None) -> Iterator[RenderedFrame]:
-        """Render a stream of ``{node: c}`` frames (at the output rate)."""
-        for i, rec in enumerate(self.rec.stream(params, photometric=photometric)):
+               photometric=None, prefetch: bool = True) -> Iterator[RenderedFrame]:
+        """Render a stream of ``{node: c}`` frames (at the output rate).
+
+        With ``prefetch`` the reconstruction (node decoding, merge, parent
+        approximation: mostly matrix products that release the GIL) runs in a
+        background thread a few frames ahead of the compositing (warps, blending).
+        """
+        recs = self.rec.stream(params, photometric=photometric)
+        if prefetch:
+            recs = prefetched(recs, depth=32, name="hierface-reconstruct")
+        for i, rec in enumerate(recs):
             if self.background is None:
                 yield self.composite(rec, self.plain, None)
                 continue
@@ -358,6 +369,51 @@ class Renderer:
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+def prefetched(items: Iterator, *, depth: int = 16, name: str = "hierface-prefetch") -> Iterator:
+    """Iterate ``items`` in a background thread, up to ``depth`` items ahead of the consumer.
+
+    An exception in the producer is re-raised in the consumer at the point it
+    happened; closing the returned generator early stops the producer.
+    """
+    q: queue.Queue = queue.Queue(maxsize=max(1, int(depth)))
+    stop = threading.Event()
+    done = object()
+
+    def produce() -> None:
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        q.put((True, item), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put((True, done))
+        except BaseException as exc:  # handed to the consumer
+            q.put((False, exc))
+
+    th = threading.Thread(target=produce, name=name, daemon=True)
+    th.start()
+    try:
+        while True:
+            ok, item = q.get()
+            if not ok:
+                raise item
+            if item is done:
+                return
+            yield item
+    finally:
+        stop.set()
+        while th.is_alive():  # unblock a producer waiting on a full queue
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                th.join(timeout=0.05)
+
 
 
 def prepare_tracks(model, tracks: Mapping[str, np.ndarray], *, rate: float, fps: float,
@@ -538,10 +594,11 @@ def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.Path
                  fps: float = 50, audio: np.ndarray | None = None, audio_rate: int | None = None,
                  background: str | BackgroundSequence | None = "corpus", background_observation: str | None = None,
                  background_mode: str = "loop", progress: bool = True, crf: int = 18, preset: str = "veryfast",
-                 **options) -> dict:
+                 renderer: Renderer | None = None, **options) -> dict:
     """Render tracks straight into an MP4 (H.264, AAC audio when given), streaming.
 
-    Parameters as :func:`render_frames`; ``audio`` (N,) samples at ``audio_rate`` Hz are muxed in.
+    Parameters as :func:`render_frames` (a prepared ``renderer`` replaces ``background`` and ``options``);
+    ``audio`` (N,) samples at ``audio_rate`` Hz are muxed in.
     ``crf`` and ``preset`` are x264's quality and speed settings (``"veryfast"``
     encodes ~2x faster than ``"medium"`` at 360x288 with a smaller file at the same crf).
 
@@ -552,8 +609,9 @@ def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.Path
     from hierface.io.encode import VideoWriter
 
     tr, n = prepare_tracks(model, tracks, rate=rate, fps=fps)
-    renderer = make_renderer(model, fps=fps, background=background, background_observation=background_observation,
-                             background_mode=background_mode, **options)
+    if renderer is None:
+        renderer = make_renderer(model, fps=fps, background=background, background_observation=background_observation,
+                                 background_mode=background_mode, **options)
     it = render_frames(model, tr, rate=fps, fps=fps, n_frames=n, renderer=renderer)
     if progress:
         from tqdm import tqdm

@@ -1,0 +1,127 @@
+"""Animation speed: renderer frames/s, render+encode vs encoding alone, and `hierface animate` vs real time.
+
+Usage::
+
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_animate.py \\
+        --model /tmp/grid_m1b [--speech clip.wav] [--keyframes examples/keyframes.toml] \\
+        --repeats 3 --json benchmarks/results/animate.json
+
+The animation is the animate use case: the eyes and brows from the keyframe
+file (8 s by default), the mouth from the model's speech stage driven by
+``--speech`` when the model has one, otherwise from the training corpus's own
+mouth parameters (a moving mouth every frame), everything else at its mean;
+rendered at ``--fps`` (50) with the corpus background.
+
+Measured in the same run, medians over ``--repeats``:
+
+* ``startup_s`` — preparing the renderer (model arrays, merge operators, look-up tables);
+* ``render_fps`` — :func:`render_frames` alone (reconstruct + composite, no encoding);
+* ``encode_fps`` — encoding the same frames alone (``VideoWriter``, x264 ``veryfast``, crf 18,
+  the renderer's settings);
+* ``render_video_s`` and ``ratio`` — :func:`render_video` with the prepared renderer
+  (render + encode, as ``animate`` runs it) over encoding alone (issue 4's goal: <= 1.5);
+* with ``--speech``: ``animate_s`` — the whole ``hierface animate`` command (a child process:
+  start-up, model load, speech features, synthesis, rendering, encoding) and ``x_real_time``
+  = speech duration / ``animate_s`` (issue 7's goal: >= 5 at 50 fps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _tracks(model, keyframes: str, speech: str | None):
+    from hierface.synthesis.animate import animation_tracks
+
+    if speech is not None and "speech" in model.manifest.get("stages", {}):
+        anim = animation_tracks(model, speech=speech, keyframes=keyframes)
+        return anim.tracks, "speech stage (HMCM)"
+    anim = animation_tracks(model, keyframes=keyframes)
+    tracks = dict(anim.tracks)
+    n = anim.n_frames
+    mouth = np.nan_to_num(np.asarray(model.params("mouth")["c"], dtype=np.float64))
+    mouth = mouth[np.any(mouth != 0, axis=1)]
+    tracks["mouth"] = np.resize(mouth, (n, mouth.shape[1]))
+    return tracks, "training mouth parameters"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", required=True, type=Path)
+    ap.add_argument("--speech", type=Path, help="drive the mouth (and time `hierface animate`) with this audio")
+    ap.add_argument("--keyframes", default="examples/keyframes.toml")
+    ap.add_argument("--fps", type=int, default=50)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.io.encode import VideoWriter
+    from hierface.render.renderer import make_renderer, render_frames, render_video
+
+    model = HierarchicalModel.load(args.model)
+    tracks, mouth_source = _tracks(model, args.keyframes, None if args.speech is None else str(args.speech))
+    n = next(iter(tracks.values())).shape[0]
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for rep in range(args.repeats):
+            t0 = time.perf_counter()
+            renderer = make_renderer(model, fps=args.fps)
+            startup = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            frames = list(render_frames(model, tracks, rate=50, fps=args.fps, renderer=renderer))
+            render_s = time.perf_counter() - t0
+            n_out = len(frames)
+            size = (frames[0].shape[1], frames[0].shape[0])
+            t0 = time.perf_counter()
+            with VideoWriter(Path(tmp) / "encode.mp4", fps=args.fps, size=size, crf=18, preset="veryfast") as vw:
+                for f in frames:
+                    vw.write(f)
+            encode_s = time.perf_counter() - t0
+            del frames
+            renderer = make_renderer(model, fps=args.fps)
+            t0 = time.perf_counter()
+            render_video(model, tracks, Path(tmp) / "video.mp4", rate=50, fps=args.fps, progress=False,
+                         renderer=renderer)
+            video_s = time.perf_counter() - t0
+            run = {"startup_s": startup, "render_fps": n_out / render_s, "encode_fps": n_out / encode_s, "encode_s": encode_s, "render_video_s": video_s,
+                   "ratio": video_s / encode_s}
+            if args.speech is not None and "speech" in model.manifest.get("stages", {}):
+                out = Path(tmp) / "animate.mp4"
+                cmd = [str(Path(sys.executable).parent / "hierface"), "-q", "animate", str(args.model), "--speech",
+                       str(args.speech), "--keyframes", args.keyframes, "--fps", str(args.fps), "--out", str(out)]
+                t0 = time.perf_counter()
+                subprocess.run(cmd, check=True)
+                run["animate_s"] = time.perf_counter() - t0
+                run["x_real_time"] = (n / 50) / run["animate_s"]
+            runs.append(run)
+            print(f"run {rep + 1}: " + ", ".join(f"{k} {v:.2f}" for k, v in run.items()), flush=True)
+    med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    result = {"machine": f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+              "date": time.strftime("%Y-%m-%d %H:%M"), "threads": os.environ.get("OMP_NUM_THREADS"),
+              "model": str(args.model), "hierarchy": model.spec.name, "n_frames": int(n * args.fps / 50),
+              "fps": args.fps, "mouth": mouth_source, "keyframes": args.keyframes, "median": med, "runs": runs,
+              "load_avg": os.getloadavg()}
+    print(f"{model.spec.name}: {result['n_frames']} frames at {args.fps} fps ({mouth_source}); startup "
+          f"{med['startup_s']:.2f} s; render {med['render_fps']:.1f} frames/s; encode alone {med['encode_fps']:.1f} "
+          f"frames/s; render_video / encode alone = {med['ratio']:.2f}"
+          + (f"; animate {med['animate_s']:.2f} s = {med['x_real_time']:.2f}x real time" if "animate_s" in med else ""))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
