@@ -331,7 +331,7 @@ class Renderer:
             m = np.zeros(face.shape[:2], dtype=bool)
             sub = (slice(y0 - cy0, y1 - cy0), slice(x0 - cx0, x1 - cx0))
             m[sub] = mask
-            face[sub][mask] = patch[mask]
+            np.copyto(face[sub], patch, where=mask[:, :, None])
             if self.rec.unsharp:
                 face = unsharp_mask(face, alpha=self.rec.unsharp_alpha)
             wgt = blend_weights(m, band=self.band)[:, :, None]
