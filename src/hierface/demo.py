@@ -62,6 +62,13 @@ intensity = 1.5
 """
 
 
+# Speech-stage settings of the demo (docs/synthesis.md, "Synthetic speaker"): 40 states for a
+# corpus of 1-2 minutes (the thesis's 120 need ~9 minutes), 90 % appearance energy for the
+# clustering (65 % kept mostly texture noise of the small synthetic corpus), and delta speech
+# features (option, not the thesis): +0.02-0.04 in the held-out correlation with the true opening.
+DEMO_SPEECH = {"n_states": 40, "n_clusters": 40, "appearance_energy": 0.9, "speech_deltas": 1}
+
+
 def _say(progress: bool, msg: str) -> None:
     log.info(msg)
     if progress:
@@ -135,7 +142,8 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     from hierface.corpus.build import build_corpus
     from hierface.corpus.show import show_frame
     from hierface.evaluation.report import markdown_table, write_evaluation
-    from hierface.evaluation.speech_eval import NodeGeometry, cross_validate
+    from hierface.evaluation.speech_eval import (NodeGeometry, cross_validate, synthetic_true_opening,
+                                                 truth_opening_correlation)
     from hierface.hierarchy.build import train_hierarchy
     from hierface.hierarchy.model import HierarchicalModel
     from hierface.hierarchy.semantics import describe_modes, ensure_semantics
@@ -195,9 +203,7 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     model = HierarchicalModel.load(model_dir)
     if "speech" not in model.manifest.get("stages", {}):
         _say(progress, "Learn: speech model, SAM and HMCM")
-        # 90 % appearance energy for the clustering: with the balanced shape weight, 65 % (the
-        # thesis's value) keeps mostly texture noise of the small synthetic corpus (r 0.74 vs 0.78)
-        train_speech_stage(model, n_states=40, n_clusters=40, appearance_energy=0.9, seed=seed)
+        train_speech_stage(model, **DEMO_SPEECH, seed=seed)
         model = HierarchicalModel.load(model_dir)
     ensure_semantics(model)
     timings["learn"] = time.perf_counter() - t
@@ -205,7 +211,8 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     lines += ["## 2. Learn", "", f"Hierarchical {hierarchy}, modes kept per model of each node:", "",
               *_model_table(model), "",
               f"- speech stage: {', '.join(speech.get('methods', []))} on the `{speech.get('node')}` node, "
-              f"{speech.get('speech_components')} speech PCA components, {speech.get('n_states')} HMM states",
+              f"{speech.get('speech_components')} speech PCA components"
+              f"{' + deltas' if speech.get('speech_deltas') else ''}, {speech.get('n_states')} HMM states",
               "", "Modes found from landmark geometry (used by the keyframes):", "",
               "```", describe_modes(model), "```", ""]
 
@@ -250,33 +257,20 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     node = speech_node(model)
     result = cross_validate(model, corpus, node=node, methods=["hmcm", "sam", "nearest_frame", "mean_mouth",
                                                                "mismatched_audio"],
-                            folds=4, max_folds=1, n_states=40, n_clusters=40, appearance_energy=0.9, seed=seed)
+                            folds=4, max_folds=1, n_states=DEMO_SPEECH["n_states"],
+                            n_clusters=DEMO_SPEECH["n_clusters"], appearance_energy=DEMO_SPEECH["appearance_energy"],
+                            seed=seed, fit_options={"speech_deltas": DEMO_SPEECH["speech_deltas"]})
     geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks))
     doc = write_evaluation(result, out / "evaluation", geom=geom)
     if not videos and truth_path.exists():
-        synth = load_speech_stage(model)
-        truth = np.load(truth_path)
-        from hierface.evaluation.metrics import correlation, inner_lip_height
-        from hierface.synthesis.interpolate import downsample_tracks
-
-        rs = []
-        for o in test_corpus.observations:
-            c50 = synth.predict(test_corpus.observation_audio(o.name), test_corpus.audio_sample_rate,
-                                n_frames=2 * o.n_frames)
-            c25 = downsample_tracks(c50, n_frames=o.n_frames)
-            shapes = np.stack([model.decode(node, c)[0] for c in c25])
-            ids = list(model.spec.node(node).landmarks)
-            pos = {lm: i for i, lm in enumerate(ids)}
-            top = shapes[:, [pos[i] for i in (61, 62, 63)]]
-            bottom = shapes[:, [pos[i] for i in (67, 66, 65)]]
-            opening = np.linalg.norm(top - bottom, axis=-1).mean(1)
-            k = int(np.flatnonzero(np.asarray([c.stem for c in clips]) == o.name)[0])
-            start = int(truth["clip_start"][k])
-            true_open = inner_lip_height(truth["landmarks"][start:start + o.n_frames])
-            rs.append(correlation(opening, true_open))
-        doc["held_out_vs_truth_mouth_open_corr"] = float(np.nanmean(rs))
-        lines.append(f"- HMCM on the held-out sentences vs the generator's true mouth opening: r = {np.nanmean(rs):.2f} "
-                     "(goal > 0.8)")
+        truth_r = truth_opening_correlation(model, load_speech_stage(model), test_corpus,
+                                            synthetic_true_opening(out / "speaker"))
+        doc["held_out_vs_truth_mouth_open_corr"] = truth_r["mean"]
+        doc["held_out_vs_truth_mouth_open_corr_pooled"] = truth_r["pooled"]
+        doc["held_out_vs_truth_mouth_open_corr_per_clip"] = truth_r["per_observation"]
+        per = ", ".join(f"{k} {v:.2f}" for k, v in truth_r["per_observation"].items())
+        lines.append(f"- HMCM on the held-out sentences vs the generator's true mouth opening: r = {truth_r['mean']:.3f} "
+                     f"(goal > 0.8; per sentence: {per}; all frames pooled: {truth_r['pooled']:.3f})")
     timings["evaluate"] = time.perf_counter() - t
     lines += ["## 4. Evaluate", "", markdown_table(result.summary()), "",
               "![trajectories](evaluation/trajectories.png)", ""]

@@ -43,3 +43,35 @@ def test_hmcm_follows_held_out_speech(synthetic_corpus, tmp_path):
             other.append(np.corrcoef(opening(pred_w), true)[0, 1])
         assert np.mean(own) > 0.6, (method, own)
         assert np.mean(own) > np.mean(other) + 0.3, (method, own, other)
+
+
+def test_speech_deltas_option_round_trip(synthetic_corpus, tmp_path):
+    from hierface.evaluation.speech_eval import NearestFrame
+    from hierface.speech.audio import SPEECH_RATE
+    from hierface.speech.context import append_deltas
+    from hierface.synthesis.pipeline import speech_signal
+
+    c = synthetic_corpus
+    mouth = c.landmarks[:, 48:68]
+    pdm = PointDistributionModel(energy=0.98).fit(mouth)
+    B = pdm.encode_many(mouth)[0]
+    obs = [Observation(o.name, B[o.frame_start:o.frame_stop], c.observation_audio(o.name), c.audio_sample_rate, c.fps)
+           for o in c.observations]
+    synth = SpeechSynthesiser.fit(obs[1:], node="mouth", n_states=10, n_clusters=10, speech_deltas=1, seed=0)
+    k = synth.speech_model.n_components_
+    assert synth.settings["speech_deltas"] == 1
+    for m in ("hmcm", "sam"):
+        d_s = synth.synths[m].speech_means_.shape[1]
+        assert d_s == 2 * k, (m, d_s, k)
+    o = obs[0]
+    S = synth.speech_params(o.audio, o.audio_rate, n_frames=2 * len(o.appearance))
+    plain = synth.speech_model.transform(speech_signal(o.audio, o.audio_rate), sample_rate=SPEECH_RATE,
+                                         n_frames=2 * len(o.appearance))
+    np.testing.assert_allclose(S, append_deltas(plain, order=1, window=2))
+    synth.save(tmp_path / "speech")
+    back = SpeechSynthesiser.load(tmp_path / "speech")
+    assert back.speech_deltas == 1 and back.delta_window == 2
+    for m in ("hmcm", "sam"):
+        np.testing.assert_array_equal(back.predict(o.audio, o.audio_rate, method=m, n_frames=len(S)),
+                                      synth.predict(o.audio, o.audio_rate, method=m, n_frames=len(S)))
+    assert NearestFrame(synth, obs[1:]).predict(o.audio, o.audio_rate, n_frames=len(S)).shape == (len(S), B.shape[1])

@@ -25,6 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--energy", type=float, default=0.65, help="appearance energy for clustering (default 0.65)")
     p.add_argument("--face-hmcm", action="store_true", help="also evaluate an HMCM on the face node (11.3)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--speech-deltas", type=int, default=0, metavar="N",
+                   help="cross-validation: append N orders of delta speech features (option; 0 = thesis). "
+                        "Held-out evaluation uses the model's own setting")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_run)
 
@@ -70,7 +73,8 @@ def _run(args: argparse.Namespace) -> int:
         node = speech_node(model)
         result = cross_validate(model, corpus, node=node, methods=methods, folds=folds, n_states=args.states,
                                 n_clusters=args.states, appearance_energy=args.energy, seed=args.seed,
-                                progress=say, max_folds=args.max_folds)
+                                progress=say, max_folds=args.max_folds,
+                                fit_options={"speech_deltas": args.speech_deltas} if args.speech_deltas else None)
     geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks))
     extra = {}
     if args.face_hmcm and not args.test_corpus:

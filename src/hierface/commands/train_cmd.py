@@ -52,6 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="HMM states of the HMCM and GMM clusters of the SAM (default 120, as in the thesis)")
     p.add_argument("--synth-energy", type=float, default=0.65, metavar="P",
                    help="appearance energy kept for clustering (default 0.65, Sec. 5.2.2)")
+    p.add_argument("--speech-deltas", type=int, default=0, metavar="N",
+                   help="append N orders of delta (regression) coefficients to the speech vectors (option; "
+                        "0 = the thesis's per-frame MFCC; 1 improved held-out accuracy, docs/synthesis.md)")
     p.add_argument("--force", action="store_true", help="replace an existing, different model at --out")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_train)
@@ -125,15 +128,18 @@ def _train_speech(model, args: argparse.Namespace) -> None:
         raise HierfaceError(f"--synth: unknown synthesiser(s) {bad}; use sam, hmcm or none")
     if not methods or not any(n.animation == "speech" for n in model.spec.nodes):
         return
-    wanted = {"methods": methods, "n_states": args.states, "appearance_energy": args.synth_energy, "seed": args.seed}
+    wanted = {"methods": methods, "n_states": args.states, "appearance_energy": args.synth_energy, "seed": args.seed,
+              "speech_deltas": args.speech_deltas}
     done = model.manifest.get("stages", {}).get("speech")
-    if done and all(done.get(k) == v for k, v in wanted.items() if k != "n_states") and \
+    if done and all(done.get(k, 0 if k == "speech_deltas" else None) == v for k, v in wanted.items()
+                    if k != "n_states") and \
             done.get("requested_states", done.get("n_states")) == args.states:
         print("speech synthesisers up to date")
         return
     say = None if args.quiet else (lambda m: print(m, flush=True))
     synth = train_speech_stage(model, methods=methods, n_states=args.states, n_clusters=args.states,
-                               appearance_energy=args.synth_energy, seed=args.seed, progress=say)
+                               appearance_energy=args.synth_energy, speech_deltas=args.speech_deltas,
+                               seed=args.seed, progress=say)
     model.manifest["stages"]["speech"]["requested_states"] = args.states
     model.add_stage("speech", model.manifest["stages"]["speech"])
     print(f"trained {', '.join(m.upper() for m in methods)} on {synth.settings['n_observations']} observations "

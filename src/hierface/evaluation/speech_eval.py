@@ -19,7 +19,9 @@ video rate (synthesised 50 Hz tracks are averaged to 25 fps):
 * ``av_offset_frames`` — the lag maximising that correlation (0 = in sync).
 
 Methods: ``hmcm`` and ``sam``; option variants (``hmcm_viterbi``,
-``hmcm_pathlet3``, ``hmcm_hybrid``); and baselines measured in the same run:
+``hmcm_pathlet3``, ``hmcm_hybrid``, ``hmcm_avg5`` = mean of the 5 best trellis
+candidates, ``hmcm_smooth`` = fixed 2-frame Gaussian instead of the Sec. 8.3
+filter, ``hmcm_avg5_smooth`` both); and baselines measured in the same run:
 ``mean_mouth`` (all parameters 0), ``nearest_frame`` (the training frame with
 the nearest speech vector, no HMM), ``mismatched_audio`` (HMCM driven by the
 speech of a *different* held-out observation, paired cyclically, cut or
@@ -51,6 +53,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "hmcm_viterbi": ("hmcm", {"trellis": "viterbi"}),
     "hmcm_pathlet3": ("hmcm", {"pathlet": 3}),
     "hmcm_hybrid": ("hmcm", {"hybrid": True}),
+    "hmcm_avg5": ("hmcm", {"average": 5}),
+    "hmcm_smooth": ("hmcm", {"postprocess": "gaussian"}),
+    "hmcm_avg5_smooth": ("hmcm", {"average": 5, "postprocess": "gaussian"}),
 }
 BASELINES = ("mean_mouth", "nearest_frame", "mismatched_audio")
 
@@ -115,7 +120,8 @@ class NearestFrame:
     def __init__(self, synth: SpeechSynthesiser, train: Sequence[Observation]) -> None:
         from scipy.spatial import cKDTree
 
-        data, _ = build_training_set(train, synth.speech_model)
+        data, _ = build_training_set(train, synth.speech_model, speech_deltas=synth.speech_deltas,
+                                     delta_window=synth.delta_window)
         self._app = np.concatenate(data.appearance)
         self._tree = cKDTree(np.concatenate(data.speech))
         self._synth = synth
@@ -208,12 +214,15 @@ def score_observations(geom: NodeGeometry, synth: SpeechSynthesiser, test: Seque
 def evaluate_fold(geom: NodeGeometry, train: Sequence[Observation], test: Sequence[Observation], *,
                   methods: Sequence[str], result: EvaluationResult, n_states: int, n_clusters: int,
                   appearance_energy: float, seed: int, keep_tracks: int = 0,
-                  progress: Callable[[str], None] | None = None) -> None:
-    """Train the synthesisers on ``train`` and score ``test``."""
+                  progress: Callable[[str], None] | None = None, fit_options: dict | None = None) -> None:
+    """Train the synthesisers on ``train`` and score ``test``.
+
+    ``fit_options``: further keyword arguments of :meth:`SpeechSynthesiser.fit` (e.g. ``speech_deltas=1``)."""
     base = sorted({VARIANTS[m][0] for m in methods if m in VARIANTS} | {"hmcm"})
     t0 = time.perf_counter()
     synth = SpeechSynthesiser.fit(train, node="eval", methods=base, n_states=n_states, n_clusters=n_clusters,
-                                  appearance_energy=appearance_energy, seed=seed, progress=progress)
+                                  appearance_energy=appearance_energy, seed=seed, progress=progress,
+                                  **(fit_options or {}))
     result.timings["fit_s"] = result.timings.get("fit_s", 0.0) + time.perf_counter() - t0
     nearest = NearestFrame(synth, train) if "nearest_frame" in methods else None
     score_observations(geom, synth, test, methods=methods, result=result, nearest=nearest, keep_tracks=keep_tracks)
@@ -222,8 +231,9 @@ def evaluate_fold(geom: NodeGeometry, train: Sequence[Observation], test: Sequen
 def cross_validate(model, corpus, *, node: str, methods: Sequence[str], folds: str | int = 10,
                    n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65, seed: int = 0,
                    keep_tracks: int = 4, progress: Callable[[str], None] | None = None,
-                   max_folds: int | None = None, focus: tuple[int, ...] | None = None) -> EvaluationResult:
-    """The 11.1 protocol on ``model``'s own corpus."""
+                   max_folds: int | None = None, focus: tuple[int, ...] | None = None,
+                   fit_options: dict | None = None) -> EvaluationResult:
+    """The 11.1 protocol on ``model``'s own corpus (``fit_options``: see :func:`evaluate_fold`)."""
     from hierface.synthesis.stage import node_observations
 
     obs = node_observations(model, corpus, node)
@@ -231,7 +241,7 @@ def cross_validate(model, corpus, *, node: str, methods: Sequence[str], folds: s
     geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks), focus)
     result = EvaluationResult(settings={"node": node, "folds": folds, "focus": list(focus) if focus else None, "n_states": n_states, "n_clusters": n_clusters,
                                         "appearance_energy": appearance_energy, "seed": seed,
-                                        "methods": list(methods)})
+                                        "methods": list(methods), "fit_options": dict(fit_options or {})})
     fold_sets = make_folds(list(by_name), folds, seed=seed)
     if max_folds is not None:
         fold_sets = fold_sets[:max_folds]
@@ -241,7 +251,8 @@ def cross_validate(model, corpus, *, node: str, methods: Sequence[str], folds: s
         test = [by_name[n] for n in test_names]
         train = [o for n, o in by_name.items() if n not in set(test_names)]
         evaluate_fold(geom, train, test, methods=methods, result=result, n_states=n_states, n_clusters=n_clusters,
-                      appearance_energy=appearance_energy, seed=seed, keep_tracks=keep_tracks, progress=progress)
+                      appearance_energy=appearance_energy, seed=seed, keep_tracks=keep_tracks, progress=progress,
+                      fit_options=fit_options)
     result.settings["n_folds_run"] = len(fold_sets)
     return result
 
@@ -279,3 +290,59 @@ def held_out(model, test_corpus, *, node: str, methods: Sequence[str], keep_trac
     nearest = NearestFrame(synth, train) if "nearest_frame" in methods else None
     score_observations(geom, synth, test, methods=methods, result=result, nearest=nearest, keep_tracks=keep_tracks)
     return result
+
+
+# ----------------------------------------------------------------------------
+# synthetic speaker: synthesised mouth opening vs the generator's truth
+# ----------------------------------------------------------------------------
+def synthetic_true_opening(speaker_dir) -> dict[str, np.ndarray]:
+    """The generator's true inner-lip height per clip of a synthetic speaker, ``{clip name: (N,)}``.
+
+    ``speaker_dir`` is what :func:`hierface.synthspeaker.generate.generate_speaker` wrote
+    (``manifest.json`` names each clip and its first frame on ``truth.npz``'s timeline).
+    """
+    import json
+    from pathlib import Path
+
+    d = Path(speaker_dir)
+    manifest = json.loads((d / "manifest.json").read_text(encoding="utf-8"))
+    with np.load(d / "truth.npz") as truth:
+        lm = np.asarray(truth["landmarks"], np.float64)
+    return {c["name"]: M.inner_lip_height(lm[c["start_frame"]:c["start_frame"] + c["n_frames"]])
+            for c in manifest["clips"]}
+
+
+def truth_opening_correlation(model, synth: SpeechSynthesiser, corpus, true_opening: dict[str, np.ndarray], *,
+                              method: str = "hmcm", names: Sequence[str] | None = None,
+                              **options) -> dict:
+    """Correlation of the synthesised mouth opening with the true one, per observation of ``corpus``.
+
+    Each observation's speech drives ``synth`` (``method`` and synthesis-time ``options`` as in
+    :meth:`SpeechSynthesiser.predict`); the 50 Hz output is averaged to the video rate, decoded
+    through ``model``'s node shape model and its inner-lip height (landmarks 61-63 vs 67-65)
+    compared with ``true_opening[name]`` (e.g. :func:`synthetic_true_opening`).
+
+    Returns ``{"per_observation": {name: r}, "mean": mean r, "pooled": r over all frames with
+    each observation's means removed}``.
+    """
+    node = synth.node
+    nm = model.node_model(node)
+    geom = NodeGeometry(nm, tuple(model.spec.node(node).landmarks))
+    wanted = None if names is None else set(names)
+    per, ps, ts = {}, [], []
+    for o in corpus.observations:
+        if (wanted is not None and o.name not in wanted) or o.name not in true_opening:
+            continue
+        truth = np.asarray(true_opening[o.name], np.float64)[:o.n_frames]
+        c50 = synth.predict(corpus.observation_audio(o.name), corpus.audio_sample_rate, method=method,
+                            n_frames=int(round(o.n_frames * PARAM_RATE / corpus.fps)), **options)
+        c25 = downsample_tracks(c50, src_rate=PARAM_RATE, dst_rate=corpus.fps, n_frames=o.n_frames)
+        shapes = np.stack([nm.appearance.decode_shape(c).reshape(-1, 2) for c in c25])
+        opening = geom.opening(shapes)[:len(truth)]
+        per[o.name] = M.correlation(opening, truth)
+        ps.append(opening - opening.mean())
+        ts.append(truth - truth.mean())
+    if not per:
+        raise ValueError("no observation of the corpus has a true mouth opening")
+    pooled = M.correlation(np.concatenate(ps), np.concatenate(ts))
+    return {"per_observation": per, "mean": float(np.nanmean(list(per.values()))), "pooled": float(pooled)}

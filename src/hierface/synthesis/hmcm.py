@@ -64,7 +64,7 @@ from .gmm import (
     scalar,
 )
 from .sam import LocalLinear, Projection, shrunk_speech_covs
-from .smoothing import inverse_sd_gaussian, median3
+from .smoothing import gaussian_smooth, inverse_sd_gaussian, median3
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +134,8 @@ def fit_gaussian_hmm(
     Returns
     -------
     StandardisedHMM
-        The fitted hmmlearn model, seen in the data's units.
+        The fitted hmmlearn model, seen in the data's units; ``n_iter_`` Baum-Welch
+        iterations were kept (``converged_`` when the gain fell below ``tol``).
     """
     from hmmlearn.hmm import GaussianHMM
     from sklearn.cluster import KMeans
@@ -156,11 +157,18 @@ def fit_gaussian_hmm(
     old_level = hl.level
     hl.setLevel(logging.ERROR)  # its "not converging" chatter; we log convergence ourselves
     reg = float(reg_covar)
+    d = Xs.shape[1]
+    # Inverse-Wishart prior worth one pseudo-frame of covariance ``reg * I`` per state: hmmlearn's
+    # full-covariance M-step is ``(covars_prior + S_j) / (covars_weight - d + sum_t gamma_t(j))``, so a
+    # *scalar* covars_prior (added to every entry: a rank-one matrix) with covars_weight = 1 is no ridge
+    # at all, and a state that loses its frames gets a singular covariance (Baum-Welch then stopped after
+    # 1-9 of its 20 iterations on the synthetic speaker). With this prior every update is positive definite.
     hmm = GaussianHMM(
         n_components=n_states,
         covariance_type="full",
         min_covar=reg,
-        covars_prior=reg,
+        covars_prior=reg * np.eye(d),
+        covars_weight=d + 1,
         n_iter=1,
         tol=tol,
         random_state=random_state,
@@ -185,7 +193,8 @@ def fit_gaussian_hmm(
                     ok = all(np.all(np.isfinite(getattr(hmm, k))) for k in keys)
                     if ok:
                         np.linalg.cholesky(hmm.covars_)  # the next E-step needs positive-definite covariances
-                except (ValueError, np.linalg.LinAlgError):
+                except (ValueError, np.linalg.LinAlgError) as exc:
+                    log.info("HMM update failed: %s", exc)
                     ok = False
                 if not ok:
                     if good is None:
@@ -206,7 +215,9 @@ def fit_gaussian_hmm(
     finally:
         hl.setLevel(old_level)
     log.info("HMM: %d states, %d Baum-Welch iterations, converged=%s", n_states, iters, converged)
-    return StandardisedHMM(hmm, mu, sd)
+    out = StandardisedHMM(hmm, mu, sd)
+    out.n_iter_, out.converged_ = iters, converged
+    return out
 
 
 def gaussian_log_emissions(X: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
@@ -308,6 +319,7 @@ def trellis_search(
     method: Literal["thesis", "viterbi"] = "thesis",
     pathlet: int = 1,
     smooth_weight: float = 1.0,
+    top_k: int = 1,
 ) -> np.ndarray:
     """Choose a training frame for every output frame from the state trellis.
 
@@ -329,16 +341,23 @@ def trellis_search(
     ``method="viterbi"``: the path minimising ``sum speech + smooth_weight * sum link``
     by dynamic programming.
 
+    ``top_k > 1`` (``method="thesis"`` only; an option, not the thesis) returns the ``k``
+    lowest-error candidates of every column, best first (fewer when a column is smaller:
+    the best is then repeated), for averaging.
+
     Returns
     -------
-    (T,) int64 indices into the training frames.
+    (T,) int64 indices into the training frames, or (T, top_k) with ``top_k > 1``.
     """
     T = states.shape[0]
     L = max(int(pathlet), 1)
     starts = list(range(0, T, L))
     chol_a = np.linalg.cholesky(app_covs)
     chol_s = np.linalg.cholesky(speech_covs)
-    out = np.empty(T, dtype=np.int64)
+    K = max(int(top_k), 1)
+    if K > 1 and method != "thesis":
+        raise ValueError("top_k > 1 needs method='thesis'")
+    out = np.empty((T, K) if K > 1 else T, dtype=np.int64)
 
     def frames_of(cands: np.ndarray, n: int) -> np.ndarray:  # (p, n) training indices
         idx = cands[:, None] + np.arange(n)[None, :]
@@ -369,6 +388,11 @@ def trellis_search(
     if method == "thesis":
         for c, t0 in enumerate(starts):
             E = speech_costs[c] if c == 0 else links(c).sum(axis=0) * speech_costs[c]
+            if K > 1:
+                order = np.argsort(E, kind="stable")[:K]
+                order = np.concatenate([order, np.full(K - order.size, order[0])])
+                out[t0 : t0 + cols[c].shape[1]] = cols[c][order].T
+                continue
             j = int(np.argmin(E))
             out[t0 : t0 + cols[c].shape[1]] = cols[c][j]
     elif method == "viterbi":
@@ -421,16 +445,22 @@ class HMCM:
         SAM-HMCM hybrid: per-state joint PCA + (6.4)/(6.2) instead of the trellis.
     joint_energy, projection, speech_weight :
         The hybrid's per-state joint PCA (see :class:`~.sam.LocalLinear`).
-    postprocess : {"auto", "inverse_sd", "median3", "none"}
+    postprocess : {"auto", "inverse_sd", "median3", "gaussian", "none"}
         ``"auto"``: inverse local-s.d. Gaussian (Sec. 8.3) for the trellis,
-        width-3 median (Sec. 6.3) for the hybrid.
+        width-3 median (Sec. 6.3) for the hybrid. ``"gaussian"`` (option): a fixed
+        Gaussian of ``smooth_sigma`` frames (:func:`~.smoothing.gaussian_smooth`).
     n_fallback : int
         Candidates given to states that receive no training frame by (7.3).
+    average : int
+        Option (1 = thesis): output the mean appearance of the ``average`` lowest-error
+        candidates of each column of the thesis trellis instead of the single best, an
+        estimate of the conditional mean that does not copy one training frame's
+        tracking jitter.
     random_state : int
         Seed of the k-means start and of hmmlearn.
 
     The synthesis-time options (``trellis``, ``pathlet``, ``smooth_weight``,
-    ``hybrid``, ``postprocess``) are not used by :meth:`fit` and may be changed
+    ``hybrid``, ``postprocess``, ``average``, ``smooth_sigma``) are not used by :meth:`fit` and may be changed
     on a fitted model to compare variants without re-training.
 
     Attributes
@@ -467,8 +497,10 @@ class HMCM:
         joint_energy: float = 0.9,
         projection: Projection = "transpose",
         speech_weight: float = 1.0,
-        postprocess: Literal["auto", "inverse_sd", "median3", "none"] = "auto",
+        postprocess: Literal["auto", "inverse_sd", "median3", "gaussian", "none"] = "auto",
         n_fallback: int = 5,
+        average: int = 1,
+        smooth_sigma: float = 2.0,
         random_state: int = 0,
     ) -> None:
         self.n_states = n_states
@@ -486,7 +518,22 @@ class HMCM:
         self.speech_weight = speech_weight
         self.postprocess = postprocess
         self.n_fallback = n_fallback
+        self.average = average
+        self.smooth_sigma = smooth_sigma
         self.random_state = random_state
+        self._local: LocalLinear | None = None
+
+    @property
+    def local_(self) -> LocalLinear:
+        """The hybrid's per-state joint PCA, fitted on first use (a loaded model that never runs the
+        hybrid does not pay for it)."""
+        if self._local is None:
+            self._fit_local()
+        return self._local
+
+    @local_.setter
+    def local_(self, value: LocalLinear) -> None:
+        self._local = value
 
     # -- learning ---------------------------------------------------------
     def fit(self, A_list: np.ndarray | Sequence[np.ndarray], S_list: np.ndarray | Sequence[np.ndarray]) -> HMCM:
@@ -578,8 +625,9 @@ class HMCM:
             lt = np.log(self.transmat_)
         return viterbi(ls, lt, gaussian_log_emissions(S, self.speech_means_, self.speech_covs_))
 
-    def trellis_path(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """States ``Q`` (T,) and chosen training-frame indices (T,) for speech ``S``."""
+    def trellis_path(self, S: np.ndarray, *, top_k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """States ``Q`` (T,) and chosen training-frame indices (T,) for speech ``S``
+        ((T, top_k), best first, with ``top_k > 1``; thesis trellis only)."""
         Q = self.decode_states(S)
         S = np.asarray(S, dtype=np.float64)
         src = trellis_search(
@@ -594,6 +642,7 @@ class HMCM:
             method=self.trellis,
             pathlet=self.pathlet,
             smooth_weight=self.smooth_weight,
+            top_k=top_k,
         )
         return Q, src
 
@@ -614,13 +663,16 @@ class HMCM:
         self._check_fitted()
         if self.trellis not in ("thesis", "viterbi"):
             raise ValueError(f"trellis must be 'thesis' or 'viterbi', got {self.trellis!r}")
-        if self.postprocess not in ("auto", "inverse_sd", "median3", "none"):
+        if self.postprocess not in ("auto", "inverse_sd", "median3", "gaussian", "none"):
             raise ValueError(f"unknown postprocess {self.postprocess!r}")
         (S,) = as_track_list(S, name="S")
         self._check_speech(S)
         if self.hybrid:
             Q = self.decode_states(S)
             A_hat = self.local_.predict(S, Q)
+        elif int(self.average) > 1:
+            Q, src = self.trellis_path(S, top_k=int(self.average))
+            A_hat = self.train_app_[src].mean(axis=1)
         else:
             Q, src = self.trellis_path(S)
             A_hat = self.train_app_[src].copy()
@@ -633,6 +685,8 @@ class HMCM:
             A_hat = inverse_sd_gaussian(A_hat)
         elif mode == "median3":
             A_hat = median3(A_hat)
+        elif mode == "gaussian":
+            A_hat = gaussian_smooth(A_hat, sigma=float(self.smooth_sigma))
         return (A_hat, Q) if return_states else A_hat
 
     def _check_fitted(self) -> None:
@@ -646,6 +700,8 @@ class HMCM:
 
     # -- serialisation ---------------------------------------------------
     _HP_INT = ("n_states", "n_iter", "kmeans_iter", "pathlet", "n_fallback", "random_state")
+    _HP_OPTIONAL = {"average": 1}  # later options: files written before them load with the default
+    _HP_OPTIONAL_FLOAT = {"smooth_sigma": 2.0}
     _HP_FLOAT = ("appearance_energy", "tol", "reg_covar", "smooth_weight", "joint_energy", "speech_weight")
     _HP_STR = ("trellis", "projection", "postprocess")
 
@@ -660,6 +716,10 @@ class HMCM:
         for n in self._HP_STR:
             out[f"hp_{n}"] = np.asarray(str(getattr(self, n)))
         out["hp_hybrid"] = np.asarray(bool(self.hybrid))
+        for n in self._HP_OPTIONAL:
+            out[f"hp_{n}"] = np.asarray(int(getattr(self, n)))
+        for n in self._HP_OPTIONAL_FLOAT:
+            out[f"hp_{n}"] = np.asarray(float(getattr(self, n)))
         sizes = np.array([m.size for m in self.members_], dtype=np.int64)
         out.update(
             {
@@ -697,6 +757,10 @@ class HMCM:
         for n in cls._HP_STR:
             kw[n] = str(scalar(arrays, f"hp_{n}", source=source))
         kw["hybrid"] = bool(scalar(arrays, "hp_hybrid", source=source))
+        for n, default in cls._HP_OPTIONAL.items():
+            kw[n] = int(scalar(arrays, f"hp_{n}", source=source)) if f"hp_{n}" in arrays else default
+        for n, default in cls._HP_OPTIONAL_FLOAT.items():
+            kw[n] = float(scalar(arrays, f"hp_{n}", source=source)) if f"hp_{n}" in arrays else default
         obj = cls(**kw)
         k = obj.n_states
         g = lambda name, shape: check_model_array(arrays, name, shape, source=source)  # noqa: E731
@@ -726,5 +790,5 @@ class HMCM:
         obj.members_ = np.split(idx, np.cumsum(sizes)[:-1])
         obj.seq_end_ = np.repeat(np.cumsum(obj.lengths_) - 1, obj.lengths_).astype(np.int64)
         obj.nll_ = float(scalar(arrays, "nll", source=source))
-        obj._fit_local()
+        obj._local = None  # the hybrid's local models are refitted from the members when first used
         return obj

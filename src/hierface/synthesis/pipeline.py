@@ -33,6 +33,7 @@ import numpy as np
 from hierface.errors import AudioError, ModelFileError
 from hierface.io.files import read_json, read_npz, write_json, write_npz
 from hierface.speech.audio import check_speech, resample, SPEECH_RATE
+from hierface.speech.context import append_deltas
 from hierface.speech.model import SpeechModel
 from hierface.synthesis.interpolate import resample_track
 
@@ -92,8 +93,12 @@ def speech_signal(audio: np.ndarray, audio_rate: int) -> np.ndarray:
 
 
 def build_training_set(observations: Sequence[Observation], speech_model: SpeechModel | None = None, *,
-                       max_missing: float = 0.2, energy: float = 0.98) -> tuple[TrainingSet, SpeechModel]:
-    """Fill gaps, interpolate to 50 Hz, fit the speech model (unless given) and transform the audio."""
+                       max_missing: float = 0.2, energy: float = 0.98, speech_deltas: int = 0,
+                       delta_window: int = 2) -> tuple[TrainingSet, SpeechModel]:
+    """Fill gaps, interpolate to 50 Hz, fit the speech model (unless given) and transform the audio.
+
+    ``speech_deltas`` > 0 appends that many orders of regression deltas over ``±delta_window``
+    frames to each speech track (:func:`hierface.speech.context.append_deltas`; 0 = the thesis)."""
     kept: list[tuple[str, np.ndarray, np.ndarray, int]] = []
     skipped: dict[str, str] = {}
     for obs in observations:
@@ -116,7 +121,8 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
     if speech_model is None:
         speech_model = SpeechModel(energy=energy).fit([k[2] for k in kept], sample_rate=SPEECH_RATE,
                                                      n_frames=[k[3] for k in kept])
-    speech = [speech_model.transform(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]) for k in kept]
+    speech = [append_deltas(speech_model.transform(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]),
+                            order=speech_deltas, window=delta_window) for k in kept]
     return TrainingSet([k[0] for k in kept], [k[1] for k in kept], speech, skipped), speech_model
 
 
@@ -136,7 +142,13 @@ class SpeechSynthesiser:
     @classmethod
     def fit(cls, observations: Sequence[Observation], *, node: str, methods: Sequence[str] = METHODS,
             n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65,
-            speech_energy: float = 0.98, seed: int = 0, progress=None) -> "SpeechSynthesiser":
+            speech_energy: float = 0.98, speech_deltas: int = 0, delta_window: int = 2, seed: int = 0,
+            progress=None) -> "SpeechSynthesiser":
+        """Fit the speech model and the synthesisers on ``observations``.
+
+        ``speech_deltas`` (option, 0 = thesis): append delta (1) or delta and delta-delta (2)
+        coefficients over ``±delta_window`` 50 Hz frames to the speech vectors the synthesisers
+        see (stored in ``settings`` and applied again by :meth:`speech_params`)."""
         from hierface.synthesis.hmcm import HMCM
         from hierface.synthesis.sam import SAM
 
@@ -144,7 +156,8 @@ class SpeechSynthesiser:
         if unknown:
             raise ValueError(f"unknown synthesis method(s) {unknown}; choose from {', '.join(METHODS)}")
         t0 = time.perf_counter()
-        data, speech_model = build_training_set(observations, energy=speech_energy)
+        data, speech_model = build_training_set(observations, energy=speech_energy, speech_deltas=speech_deltas,
+                                                delta_window=delta_window)
         n_frames = sum(len(a) for a in data.appearance)
         # with little data, fewer clusters/states than the thesis's 120: at least ~100
         # 50 Hz frames per state (Baum-Welch leaves starved states NaN below that)
@@ -163,7 +176,8 @@ class SpeechSynthesiser:
                                  random_state=seed).fit(data.appearance, data.speech)
             timings[f"{m}_s"] = round(time.perf_counter() - t, 2)
         settings = {"n_states": min(n_states, cap), "n_clusters": min(n_clusters, cap),
-                    "appearance_energy": appearance_energy, "speech_energy": speech_energy, "seed": seed,
+                    "appearance_energy": appearance_energy, "speech_energy": speech_energy,
+                    "speech_deltas": int(speech_deltas), "delta_window": int(delta_window), "seed": seed,
                     "n_observations": len(data.names), "n_frames_50hz": n_frames,
                     "skipped_observations": data.skipped, "speech_components": int(speech_model.n_components_),
                     "timings": timings}
@@ -173,7 +187,16 @@ class SpeechSynthesiser:
     def speech_params(self, audio: np.ndarray, audio_rate: int, *, n_frames: int | None = None) -> np.ndarray:
         sig = speech_signal(audio, audio_rate)
         check_speech(sig, sample_rate=SPEECH_RATE, source="speech")
-        return self.speech_model.transform(sig, sample_rate=SPEECH_RATE, n_frames=n_frames)
+        b = self.speech_model.transform(sig, sample_rate=SPEECH_RATE, n_frames=n_frames)
+        return append_deltas(b, order=self.speech_deltas, window=self.delta_window)
+
+    @property
+    def speech_deltas(self) -> int:
+        return int(self.settings.get("speech_deltas", 0))
+
+    @property
+    def delta_window(self) -> int:
+        return int(self.settings.get("delta_window", 2))
 
     def predict(self, audio: np.ndarray, audio_rate: int, *, method: str = "hmcm",
                 n_frames: int | None = None, **options) -> np.ndarray:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["median3", "local_sd", "inverse_sd_gaussian"]
+__all__ = ["median3", "local_sd", "inverse_sd_gaussian", "gaussian_smooth"]
 
 
 def _as_2d(track: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -138,5 +138,35 @@ def inverse_sd_gaussian(track: np.ndarray, *, window: int = 3, mask_width: int =
         w = w * valid[:, None]
         num += w * src
         den += w
+    y = num / den
+    return y[:, 0] if flat else y
+
+
+def gaussian_smooth(track: np.ndarray, *, sigma: float = 2.0) -> np.ndarray:
+    """Fixed Gaussian smoothing of each column (an option, not the thesis).
+
+    ``y_t = sum_k w_k x_{t+k} / sum_k w_k``, ``w_k = exp(-k^2 / (2 sigma^2))``,
+    ``k = -h..h`` with ``h = ceil(3 sigma)``; the mask is truncated at the ends
+    and renormalised (as :func:`inverse_sd_gaussian`). ``sigma = 0`` returns
+    the track unchanged. At 50 Hz, ``sigma = 2`` frames is 40 ms: the trellis's
+    frame-to-frame jumps between training frames are removed while syllable-rate
+    mouth movement (~4-5 Hz) is kept.
+    """
+    if not sigma >= 0:
+        raise ValueError(f"sigma must be >= 0, got {sigma}")
+    x, flat = _as_2d(track)
+    if sigma == 0 or x.shape[0] < 2:
+        y = x.copy()
+        return y[:, 0] if flat else y
+    T = x.shape[0]
+    h = int(np.ceil(3.0 * sigma))
+    num = np.zeros_like(x)
+    den = np.zeros((T, 1))
+    for k in range(-h, h + 1):
+        w = float(np.exp(-(k * k) / (2.0 * sigma * sigma)))
+        idx = np.arange(T) + k
+        valid = (idx >= 0) & (idx < T)
+        num[valid] += w * x[idx[valid]]
+        den[valid, 0] += w
     y = num / den
     return y[:, 0] if flat else y
