@@ -44,10 +44,12 @@ import numpy as np
 def _tracks(model, keyframes: str, speech: str | None):
     from hierface.synthesis.animate import animation_tracks
 
+    if keyframes == "none":
+        keyframes = None
     if speech is not None and "speech" in model.manifest.get("stages", {}):
         anim = animation_tracks(model, speech=speech, keyframes=keyframes)
         return anim.tracks, "speech stage (HMCM)"
-    anim = animation_tracks(model, keyframes=keyframes)
+    anim = animation_tracks(model, keyframes=keyframes, seconds=None if keyframes else 8.0)
     tracks = dict(anim.tracks)
     n = anim.n_frames
     mouth = np.nan_to_num(np.asarray(model.params("mouth")["c"], dtype=np.float64))
@@ -60,7 +62,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", required=True, type=Path)
     ap.add_argument("--speech", type=Path, help="drive the mouth (and time `hierface animate`) with this audio")
-    ap.add_argument("--keyframes", default="examples/keyframes.toml")
+    ap.add_argument("--keyframes", default="examples/keyframes.toml",
+                    help="keyframe file for the eyes and brows ('none' for a model without those nodes, e.g. model2)")
     ap.add_argument("--fps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path)
@@ -100,7 +103,9 @@ def main(argv=None) -> int:
             if args.speech is not None and "speech" in model.manifest.get("stages", {}):
                 out = Path(tmp) / "animate.mp4"
                 cmd = [str(Path(sys.executable).parent / "hierface"), "-q", "animate", str(args.model), "--speech",
-                       str(args.speech), "--keyframes", args.keyframes, "--fps", str(args.fps), "--out", str(out)]
+                       str(args.speech), "--fps", str(args.fps), "--out", str(out)]
+                if args.keyframes != "none":
+                    cmd[-2:-2] = ["--keyframes", args.keyframes]
                 t0 = time.perf_counter()
                 subprocess.run(cmd, check=True)
                 run["animate_s"] = time.perf_counter() - t0
