@@ -92,3 +92,19 @@ def test_wrong_frame_shape_is_refused(tmp_path):
 def test_audio_needs_a_rate():
     with pytest.raises(MediaError, match="audio_rate"):
         VideoWriter("x.mp4", fps=25, size=(32, 32), audio=np.zeros(100, np.int16))
+
+
+def test_single_thread_encoding_is_a_function_of_the_frames(tmp_path):
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(12)]
+    paths = []
+    for k in range(2):
+        paths.append(tmp_path / f"t{k}.mp4")
+        with VideoWriter(paths[-1], fps=25, size=(64, 48), threads=1) as vw:
+            for f in frames:
+                vw.write(f)
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    with av.open(str(paths[0])) as c:
+        assert sum(1 for _ in c.decode(video=0)) == 12
+    with pytest.raises(ValueError, match="threads"):
+        VideoWriter(tmp_path / "bad.mp4", fps=25, size=(64, 48), threads=0)

@@ -17,32 +17,41 @@ def test_fill_gaps_and_rate():
 
 
 def test_hmcm_follows_held_out_speech(synthetic_corpus, tmp_path):
+    """Held-out speech drives the mouth: 4 folds by clip (every clip held out once), the mouth opening
+    synthesised from a clip's own speech vs from another held-out clip's speech."""
     c = synthetic_corpus
     mouth = c.landmarks[:, 48:68]
     pdm = PointDistributionModel(energy=0.98).fit(mouth)
     B = pdm.encode_many(mouth)[0]
     obs = [Observation(o.name, B[o.frame_start:o.frame_stop], c.observation_audio(o.name), c.audio_sample_rate, c.fps)
            for o in c.observations]
-    test, train = obs[::4], [o for i, o in enumerate(obs) if i % 4]
-    synth = SpeechSynthesiser.fit(train, node="mouth", n_states=20, n_clusters=20, seed=0)
-    synth.save(tmp_path / "speech")
-    synth = SpeechSynthesiser.load(tmp_path / "speech")
 
     def opening(b):
         pts = np.stack([pdm.decode(x) for x in b])
         return np.linalg.norm(pts[:, 18] - pts[:, 14], axis=1)  # inner lips 66 vs 62
 
+    own = {"hmcm": [], "sam": []}
+    other = {"hmcm": [], "sam": []}
+    for fold in range(4):
+        test, train = obs[fold::4], [o for i, o in enumerate(obs) if i % 4 != fold]
+        synth = SpeechSynthesiser.fit(train, node="mouth", n_states=20, n_clusters=20, seed=0)
+        if fold == 0:  # the saved synthesiser predicts the same as the fitted one
+            synth.save(tmp_path / "speech")
+            synth = SpeechSynthesiser.load(tmp_path / "speech")
+        for method in ("hmcm", "sam"):
+            for i, o in enumerate(test):
+                true = opening(to_param_rate(o.appearance, fps=o.fps))
+                pred = synth.predict(o.audio, o.audio_rate, method=method, n_frames=len(true))
+                own[method].append(np.corrcoef(opening(pred), true)[0, 1])
+                wrong = test[(i + 1) % len(test)]
+                pred_w = synth.predict(wrong.audio, wrong.audio_rate, method=method, n_frames=len(true))
+                other[method].append(np.corrcoef(opening(pred_w), true)[0, 1])
     for method in ("hmcm", "sam"):
-        own, other = [], []
-        for i, o in enumerate(test):
-            true = opening(to_param_rate(o.appearance, fps=o.fps))
-            pred = synth.predict(o.audio, o.audio_rate, method=method, n_frames=len(true))
-            own.append(np.corrcoef(opening(pred), true)[0, 1])
-            wrong = test[(i + 1) % len(test)]
-            pred_w = synth.predict(wrong.audio, wrong.audio_rate, method=method, n_frames=len(true))
-            other.append(np.corrcoef(opening(pred_w), true)[0, 1])
-        assert np.mean(own) > 0.6, (method, own)
-        assert np.mean(own) > np.mean(other) + 0.3, (method, own, other)
+        print(f"{method}: own speech {np.mean(own[method]):.3f}, other clip's speech {np.mean(other[method]):.3f} "
+              f"({len(own[method])} held-out clips)")
+        assert len(own[method]) == len(obs)
+        assert np.mean(own[method]) > 0.6, (method, own[method])
+        assert np.mean(own[method]) > np.mean(other[method]) + 0.3, (method, own[method], other[method])
 
 
 def test_speech_deltas_option_round_trip(synthetic_corpus, tmp_path):

@@ -72,6 +72,11 @@ class VideoWriter:
         x264 speed preset (``"ultrafast"`` .. ``"veryslow"``).
     audio_bitrate
         AAC bit rate in bits per second.
+    threads
+        x264 encoder threads (default: x264's own choice, ~1.5 per core). With
+        several threads x264's output can differ from run to run when the
+        machine is busy (a few macroblocks, then everything predicted from
+        them); ``threads=1`` makes a file a function of its frames alone.
 
     Raises
     ------
@@ -90,6 +95,7 @@ class VideoWriter:
         crf: int = 18,
         preset: str = "medium",
         audio_bitrate: int = 96_000,
+        threads: int | None = None,
     ) -> None:
         self.path = Path(path)
         self.fps = _as_fraction(fps)
@@ -103,6 +109,9 @@ class VideoWriter:
         self.crf = int(crf)
         self.preset = preset
         self.audio_bitrate = int(audio_bitrate)
+        if threads is not None and int(threads) < 1:
+            raise ValueError(f"threads must be >= 1 (or None for x264's default), got {threads}")
+        self.threads = None if threads is None else int(threads)
         self._audio = self._prepare_audio(audio, audio_rate)
         self.audio_rate = int(audio_rate) if audio is not None else None
         self.frames_written = 0
@@ -158,6 +167,8 @@ class VideoWriter:
             vs.pix_fmt = "yuv420p"
             vs.codec_context.time_base = 1 / self.fps
             vs.options = {"crf": str(self.crf), "preset": self.preset}
+            if self.threads is not None:
+                vs.options = {**vs.options, "threads": str(self.threads)}
             self._vstream = vs
             if self._audio is not None:
                 layout = "mono" if self._audio.shape[0] == 1 else "stereo"

@@ -371,7 +371,11 @@ def generate_speaker(
     show = sys.stderr.isatty() if progress is None else bool(progress)
     bar = tqdm(total=total_frames, unit="frame", desc="synth-speaker", disable=not show)
     f0 = 0
-    with VideoWriter(out / "speaker.mp4", fps=fps, size=(w, h), audio=full_audio, audio_rate=sr, crf=crf) as joined:
+    # one x264 thread: multi-threaded x264 output varies from run to run on a busy machine, and a
+    # seed must give the same corpus bit for bit (tests compare against it); it costs nothing here,
+    # the face rendering dominates
+    with VideoWriter(out / "speaker.mp4", fps=fps, size=(w, h), audio=full_audio, audio_rate=sr, crf=crf,
+                     threads=1) as joined:
         for ci, clip in enumerate(clips):
             n = clip.n_frames
             sl = slice(f0, f0 + n)
@@ -394,7 +398,8 @@ def generate_speaker(
             name = f"s{ci:03d}"
             vpath = out / "clips" / f"{name}.mp4"
             apath = out / "clips" / f"{name}.align"
-            with VideoWriter(vpath, fps=fps, size=(w, h), audio=clip.audio, audio_rate=sr, crf=crf) as vw:
+            with VideoWriter(vpath, fps=fps, size=(w, h), audio=clip.audio, audio_rate=sr, crf=crf,
+                             threads=1) as vw:
                 for k in range(n):
                     frame = renderer.render(lm[k])
                     vw.write(frame)
