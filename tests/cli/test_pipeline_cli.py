@@ -75,3 +75,27 @@ def test_evaluate_and_select_k(trained, synthetic_corpus, tmp_path):
     assert main(["-q", "select-k", str(trained), "--ks", "4,8", "--energies", "0.65", "--trials", "2",
                  "--out", str(sk)]) == 0
     assert len(json.loads((sk / "select_k.json").read_text())["table"]) == 2
+
+
+def test_train_speech_deltas_retrains_only_the_speech_stage(trained, synthetic_corpus, tmp_path, capsys):
+    import shutil
+
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.synthesis.stage import load_speech_stage
+
+    model_dir = tmp_path / "m2"
+    shutil.copytree(trained, model_dir)
+    argv = ["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(model_dir),
+            "--states", "20", "--max-components", "150", "--speech-deltas", "1"]
+    capsys.readouterr()
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "hierarchy up to date" in out and "trained SAM, HMCM" in out
+    model = HierarchicalModel.load(model_dir)
+    assert model.manifest["stages"]["speech"]["speech_deltas"] == 1
+    synth = load_speech_stage(model)
+    n_static = synth.speech_model.n_components_
+    audio = synthetic_corpus.observation_audio(synthetic_corpus.observations[0].name)
+    assert synth.speech_params(audio, synthetic_corpus.audio_sample_rate).shape[1] == 2 * n_static
+    assert main(argv) == 0
+    assert "speech synthesisers up to date" in capsys.readouterr().out
