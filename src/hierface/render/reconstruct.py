@@ -490,7 +490,11 @@ class Reconstructor:
         self._pa = [(p.mean_.astype(np.float32), np.ascontiguousarray(p.components_, dtype=np.float32),
                      (self.clamp_sd * p.std_).astype(np.float32)) for p in self.root_pcas]
         self._regions = self._painter_regions()
-        self._pa_cache: dict = {}
+        # parent-approximation state carried from one batch to the next (see _approximate)
+        self._last_region: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}  # region -> (values, terms)
+        self._last_weights: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # channel -> (weights, texture)
+        self._columns: dict[tuple[int, int], np.ndarray] = {}  # (region, channel) -> kept column block
+        self._columns_seen: set[tuple[int, int]] = set()
         self._lin = {n: _NodeLinear(self.nodes[n], self.luts.get(n), self._colour_outliers(n)) for n in self.order}
 
     # ------------------------------------------------------------------ stage 1: nodes
@@ -628,13 +632,13 @@ class Reconstructor:
     def _region_columns(self, r: int, ch: int) -> np.ndarray:
         """(|region|, k) root components of painter region ``r``, channel ``ch``: gathered on each use,
         kept once a region has changed twice (a moving node; static regions are projected once)."""
-        key = ("columns", r, ch)
-        cols = self._pa_cache.get(key)
-        if isinstance(cols, np.ndarray):
-            return cols
-        comps = self._pa[ch][1]
-        out = np.ascontiguousarray(comps[:, self._regions[r]].T)
-        self._pa_cache[key] = out if cols == "seen" else "seen"
+        key = (r, ch)
+        if key in self._columns:
+            return self._columns[key]
+        out = np.ascontiguousarray(self._pa[ch][1][:, self._regions[r]].T)
+        if key in self._columns_seen:
+            self._columns[key] = out
+        self._columns_seen.add(key)
         return out
 
     def _approximate(self, merged: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -652,7 +656,7 @@ class Reconstructor:
         b = [np.zeros((B, comps.shape[0]), dtype=np.float32) for _, comps, _ in self._pa]
         for r, idx in enumerate(self._regions):
             vals = m32[:, idx, :]
-            last = self._pa_cache.get(("region", r))  # (values, per-channel terms) of the last frame computed
+            last = self._last_region.get(r)  # (values, per-channel terms) of the last frame computed
             src = _reuse_index(vals, None if last is None else last[0])
             fresh = np.flatnonzero(src == np.arange(B))
             terms = []
@@ -665,13 +669,13 @@ class Reconstructor:
                 t = t[src]
                 b[ch] += t
                 terms.append(t[-1].copy())
-            self._pa_cache[("region", r)] = (vals[-1].copy(), terms)
+            self._last_region[r] = (vals[-1].copy(), terms)
         out = np.empty(merged.shape, dtype=np.float64)
         params = []
         for ch, (mean, comps, lim) in enumerate(self._pa):
             bc = b[ch]
             np.clip(bc, -lim, lim, out=bc)
-            last = self._pa_cache.get(("weights", ch))
+            last = self._last_weights.get(ch)
             src = _reuse_index(bc, None if last is None else last[0])
             fresh = np.flatnonzero(src == np.arange(B))
             rec = np.empty((B + 1, comps.shape[1]), dtype=np.float32)
@@ -680,7 +684,7 @@ class Reconstructor:
             if fresh.size:
                 rec[fresh] = mean + bc[fresh] @ comps
             rec = rec[src]
-            self._pa_cache[("weights", ch)] = (bc[-1].copy(), rec[-1].copy())
+            self._last_weights[ch] = (bc[-1].copy(), rec[-1].copy())
             out[:, :, ch] = rec
             params.append(bc.astype(np.float64))
         return out, params

@@ -253,14 +253,15 @@ class Renderer:
         if tri.size == 0:
             return image.astype(np.float32)
         remap = TriangleRemap(src, tri)
+        # cv2.remap's (map1, map2): x and y maps, or one 2-channel (x, y) map and None
         if self.background_step > 1:
-            maps, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
-            map_y = None  # maps holds (x, y) pairs
+            map1, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
+            map2 = None
         else:
-            maps, map_y, _, (x0, y0, x1, y1) = remap.maps(tgt, (h, w), identity_outside=True)
+            map1, map2, _, (x0, y0, x1, y1) = remap.maps(tgt, (h, w), identity_outside=True)
         out = image.copy()
-        if maps.size:
-            out[y0:y1, x0:x1] = cv2.remap(image, maps, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if map1.size:
+            out[y0:y1, x0:x1] = cv2.remap(image, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return out
 
     def _coarse_maps(self, remap: TriangleRemap, tgt: np.ndarray, hw: tuple[int, int]):
