@@ -700,8 +700,8 @@ class HMCM:
 
     # -- serialisation ---------------------------------------------------
     _HP_INT = ("n_states", "n_iter", "kmeans_iter", "pathlet", "n_fallback", "random_state")
-    _HP_OPTIONAL = {"average": 1}  # later options: files written before them load with the default
-    _HP_OPTIONAL_FLOAT = {"smooth_sigma": 2.0}
+    # later options (type = the default's type): files written before them load with the default
+    _HP_OPTIONAL = {"average": 1, "smooth_sigma": 2.0}
     _HP_FLOAT = ("appearance_energy", "tol", "reg_covar", "smooth_weight", "joint_energy", "speech_weight")
     _HP_STR = ("trellis", "projection", "postprocess")
 
@@ -716,10 +716,8 @@ class HMCM:
         for n in self._HP_STR:
             out[f"hp_{n}"] = np.asarray(str(getattr(self, n)))
         out["hp_hybrid"] = np.asarray(bool(self.hybrid))
-        for n in self._HP_OPTIONAL:
-            out[f"hp_{n}"] = np.asarray(int(getattr(self, n)))
-        for n in self._HP_OPTIONAL_FLOAT:
-            out[f"hp_{n}"] = np.asarray(float(getattr(self, n)))
+        for n, default in self._HP_OPTIONAL.items():
+            out[f"hp_{n}"] = np.asarray(type(default)(getattr(self, n)))
         sizes = np.array([m.size for m in self.members_], dtype=np.int64)
         out.update(
             {
@@ -758,9 +756,7 @@ class HMCM:
             kw[n] = str(scalar(arrays, f"hp_{n}", source=source))
         kw["hybrid"] = bool(scalar(arrays, "hp_hybrid", source=source))
         for n, default in cls._HP_OPTIONAL.items():
-            kw[n] = int(scalar(arrays, f"hp_{n}", source=source)) if f"hp_{n}" in arrays else default
-        for n, default in cls._HP_OPTIONAL_FLOAT.items():
-            kw[n] = float(scalar(arrays, f"hp_{n}", source=source)) if f"hp_{n}" in arrays else default
+            kw[n] = type(default)(scalar(arrays, f"hp_{n}", source=source)) if f"hp_{n}" in arrays else default
         obj = cls(**kw)
         k = obj.n_states
         g = lambda name, shape: check_model_array(arrays, name, shape, source=source)  # noqa: E731
