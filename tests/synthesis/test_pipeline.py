@@ -8,6 +8,16 @@ from hierface.models.pdm import PointDistributionModel
 from hierface.synthesis.pipeline import Observation, SpeechSynthesiser, fill_gaps, to_param_rate
 
 
+def _mouth_shape_observations(c):
+    """The corpus's mouth landmarks as PDM parameters (the appearance proxy), one Observation per clip."""
+    mouth = c.landmarks[:, 48:68]
+    pdm = PointDistributionModel(energy=0.98).fit(mouth)
+    B = pdm.encode_many(mouth)[0]
+    obs = [Observation(o.name, B[o.frame_start:o.frame_stop], c.observation_audio(o.name), c.audio_sample_rate, c.fps)
+           for o in c.observations]
+    return pdm, B, obs
+
+
 def test_fill_gaps_and_rate():
     x = np.array([[0.0], [np.nan], [2.0], [np.nan]])
     filled, frac = fill_gaps(x)
@@ -19,12 +29,7 @@ def test_fill_gaps_and_rate():
 def test_hmcm_follows_held_out_speech(synthetic_corpus, tmp_path):
     """Held-out speech drives the mouth: 4 folds by clip (every clip held out once), the mouth opening
     synthesised from a clip's own speech vs from another held-out clip's speech."""
-    c = synthetic_corpus
-    mouth = c.landmarks[:, 48:68]
-    pdm = PointDistributionModel(energy=0.98).fit(mouth)
-    B = pdm.encode_many(mouth)[0]
-    obs = [Observation(o.name, B[o.frame_start:o.frame_stop], c.observation_audio(o.name), c.audio_sample_rate, c.fps)
-           for o in c.observations]
+    pdm, B, obs = _mouth_shape_observations(synthetic_corpus)
 
     def opening(b):
         pts = np.stack([pdm.decode(x) for x in b])
@@ -60,12 +65,7 @@ def test_speech_deltas_option_round_trip(synthetic_corpus, tmp_path):
     from hierface.speech.context import append_deltas
     from hierface.synthesis.pipeline import speech_signal
 
-    c = synthetic_corpus
-    mouth = c.landmarks[:, 48:68]
-    pdm = PointDistributionModel(energy=0.98).fit(mouth)
-    B = pdm.encode_many(mouth)[0]
-    obs = [Observation(o.name, B[o.frame_start:o.frame_stop], c.observation_audio(o.name), c.audio_sample_rate, c.fps)
-           for o in c.observations]
+    pdm, B, obs = _mouth_shape_observations(synthetic_corpus)
     synth = SpeechSynthesiser.fit(obs[1:], node="mouth", n_states=10, n_clusters=10, speech_deltas=1, seed=0)
     k = synth.speech_model.n_components_
     assert synth.settings["speech_deltas"] == 1

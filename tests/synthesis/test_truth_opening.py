@@ -56,11 +56,11 @@ def world(tmp_path_factory):
 
 
 def _opening(model, c25):
+    from hierface.evaluation.speech_eval import NodeGeometry
+
     nm = model.node_model("mouth")
-    ids = list(model.spec.node("mouth").landmarks)
-    top, bot = [ids.index(i) for i in (61, 62, 63)], [ids.index(i) for i in (67, 66, 65)]
     sh = np.stack([nm.appearance.decode_shape(c).reshape(-1, 2) for c in c25])
-    return np.linalg.norm(sh[:, top] - sh[:, bot], axis=-1).mean(1)
+    return NodeGeometry(nm, tuple(model.spec.node("mouth").landmarks)).opening(sh)
 
 
 def _cv(world, **fit):
