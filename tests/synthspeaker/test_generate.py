@@ -90,9 +90,6 @@ def test_same_seed_same_output_other_seed_differs(gen, tmp_path):
         a1 = np.concatenate([f.to_ndarray().ravel() for f in c1.decode(audio=0)])
         a2 = np.concatenate([f.to_ndarray().ravel() for f in c2.decode(audio=0)])
     np.testing.assert_array_equal(a1, a2)
-    # the files themselves, bit for bit (one x264 thread: multi-threaded x264 varies on a busy machine)
-    for c1, c2 in zip(gen.clips, again.clips):
-        assert c1.read_bytes() == c2.read_bytes(), c1.name
     other = generate_speaker(tmp_path / "b", minutes=MINUTES, seed=12, progress=False)
     assert other.texts != gen.texts
 

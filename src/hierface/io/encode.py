@@ -76,7 +76,7 @@ class VideoWriter:
         x264 encoder threads (default: x264's own choice, ~1.5 per core). With
         several threads x264's output can differ from run to run when the
         machine is busy (a few macroblocks, then everything predicted from
-        them); ``threads=1`` makes a file a function of its frames alone.
+        them); ``threads=1`` removes that source of variation.
 
     Raises
     ------

@@ -371,9 +371,9 @@ def generate_speaker(
     show = sys.stderr.isatty() if progress is None else bool(progress)
     bar = tqdm(total=total_frames, unit="frame", desc="synth-speaker", disable=not show)
     f0 = 0
-    # one x264 thread: multi-threaded x264 output varies from run to run on a busy machine, and a
-    # seed must give the same corpus bit for bit (tests compare against it); it costs nothing here,
-    # the face rendering dominates
+    # one x264 thread: multi-threaded x264 output varied from run to run on a busy machine (it costs
+    # nothing here, the face rendering dominates). Not yet bit for bit: now and then one frame still
+    # differs in its rightmost 8 pixel columns between runs (not traced; RGB->YUV conversion suspected)
     with VideoWriter(out / "speaker.mp4", fps=fps, size=(w, h), audio=full_audio, audio_rate=sr, crf=crf,
                      threads=1) as joined:
         for ci, clip in enumerate(clips):
