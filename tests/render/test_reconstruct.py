@@ -196,6 +196,7 @@ def test_parent_approximation_on_real_model_clamps(model1):
     rec = Reconstructor(model1, clamp_sd=2.0)
     outs = rec.node_outputs({})
     outs["mouth"].texture[:] = 5.0  # far outside anything seen
+    outs["mouth"].luminance = None  # changed by hand: the approximation must read the texture
     r = rec.assemble(outs)
     for pca, b in zip(rec.root_pcas, r.approx_params):
         assert np.all(np.abs(b) <= 2.0 * pca.std_ * (1 + 1e-5) + 1e-7)
@@ -257,7 +258,8 @@ def test_batched_decode_equals_node_decode(model1):
 
 
 def test_batched_cached_parent_approximation_equals_the_plain_one(model1):
-    """Region sums with reused terms (nodes held still) = eqs 9.1-9.6 by one product per channel."""
+    """Region sums with reused terms (nodes held still), and the luminance folded through the nodes'
+    parameters (per-frame photometric values included) = eqs 9.1-9.6 by one product per channel."""
     rec = Reconstructor(model1)
     rng = np.random.default_rng(3)
     k = {n: model1.node_model(n).appearance.n_components for n in rec.order}
@@ -268,7 +270,8 @@ def test_batched_cached_parent_approximation_equals_the_plain_one(model1):
             f["right_eye"] = np.full(k["right_eye"], 0.5)  # held still once it moves
         frames.append(f)
     frames += [frames[-1]] * 5  # a face held completely still: the reconstruction itself is reused
-    got = [r for r in rec.stream(iter(frames), batch=4)]
+    photometric = [{"mouth": (1.05, -0.01)} if t % 3 == 0 else None for t in range(len(frames))]
+    got = [r for r in rec.stream(iter(frames), batch=4, photometric=iter(photometric))]
     plain = Reconstructor(model1)
     for t, r in enumerate(got):
         want, params = parent_approximation(r.merged, plain.root_pcas, clamp_sd=2.0)
@@ -301,3 +304,19 @@ def test_node_params_are_read_lazily(model1):
     assert set(fresh._params) == {"mouth.c"}  # the big b_h / b_s arrays were not decompressed
     with pytest.raises(KeyError):
         p["nope"]
+
+
+def test_hand_made_outputs_use_their_texture(model1):
+    """Without NodeOutput.luminance the approximation projects the merged texture as it is."""
+    rec = Reconstructor(model1)
+    c = model1.params("mouth")["c"][int(np.flatnonzero(model1.used)[5])]
+    outs = rec.node_outputs({"mouth": c})
+    folded = rec.assemble(outs)
+    assert outs["mouth"].luminance is not None
+    plain = {n: NodeOutput(o.shape, o.texture.copy(), o.lut_row, o.at_mean) for n, o in outs.items()}
+    plain["mouth"].texture[:, 0] += 0.05
+    brighter = Reconstructor(model1).assemble(plain)
+    want, _ = parent_approximation(brighter.merged, rec.root_pcas)
+    np.testing.assert_allclose(brighter.texture, want, atol=2e-4)
+    rows = rec.merge_ops["mouth"].rows
+    assert brighter.texture[rows, 0].mean() > folded.texture[rows, 0].mean() + 0.02

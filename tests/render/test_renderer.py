@@ -9,6 +9,7 @@ import shutil
 import av
 import numpy as np
 import pytest
+from scipy.spatial import Delaunay
 
 from hierface.errors import CorpusError, HierfaceError
 from hierface.models.warp import PiecewiseAffineWarp
@@ -187,6 +188,22 @@ def test_reconstruct_command_without_corpus(model_dir, tmp_path):
     a = _parse(["-q", "reconstruct", str(moved), "--observation", "x", "--out", str(tmp_path / "o.mp4")])
     with pytest.raises(CorpusError, match="not there any more"):
         a.func(a)
+
+
+def test_coarse_background_maps_are_exact_for_an_affine_warp(model1):
+    """cv2.resize's half-pixel grid is accounted for: an affine warp is interpolated exactly, edges included."""
+    rng = np.random.default_rng(7)
+    h, w = 288, 360
+    src = np.vstack([[[-40, -40], [w + 40, -40], [w + 40, h + 40], [-40, h + 40]], rng.uniform([20, 20], [w - 20, h - 20], (15, 2))])
+    A = np.array([[1.01, 0.02], [-0.015, 0.99]])
+    tgt = src @ A.T + [1.5, -2.25]
+    remap = TriangleRemap(src, Delaunay(src).simplices)
+    full, inside, _ = remap.maps(tgt, (h, w), bbox=(0, 0, w, h), identity_outside=True)
+    assert inside.all()
+    for step in (2, 3, 4):
+        coarse, bbox = Renderer(model1, fps=25, background_step=step)._coarse_maps(remap, tgt, (h, w))
+        assert bbox == (0, 0, w, h)
+        np.testing.assert_allclose(coarse, full, atol=2e-3, err_msg=f"step {step}")
 
 
 def test_coarse_background_maps_match_full_resolution(model1):

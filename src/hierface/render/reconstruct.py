@@ -316,13 +316,32 @@ def _reuse_index(rows: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
     it equals when it equals its predecessor (``B`` stands for ``previous``, the last row of the batch before).
     """
     B = rows.shape[0]
+    flat = rows.reshape(B, -1)
     same = np.zeros(B, dtype=bool)
-    for i in range(B):
-        prev = rows[i - 1] if i else previous
-        same[i] = prev is not None and np.array_equal(rows[i], prev)
+    if B > 1:
+        same[1:] = (flat[1:] == flat[:-1]).all(axis=1)
+    same[0] = previous is not None and np.array_equal(flat[0], np.asarray(previous).reshape(-1))
     src = np.where(same, -1, np.arange(B))
     src = np.maximum.accumulate(src)  # -1 before the first fresh row: the previous batch's last row
     return np.where(src < 0, B, src)
+
+
+def _gather_rows(fresh_rows: np.ndarray, src: np.ndarray, last: np.ndarray | None, compute) -> np.ndarray:
+    """Rows ``compute(fresh)`` for the fresh rows of a batch, the others copied per ``src`` (see :func:`_reuse_index`).
+
+    ``last`` is the previous batch's last row (index ``B`` in ``src``).
+    """
+    B = src.shape[0]
+    if fresh_rows.size == B:
+        return compute(fresh_rows)
+    if fresh_rows.size == 0:
+        return np.broadcast_to(last, (B,) + last.shape)
+    fresh_vals = compute(fresh_rows)
+    out = np.empty((B + 1,) + fresh_vals.shape[1:], dtype=fresh_vals.dtype)
+    if last is not None:
+        out[B] = last
+    out[fresh_rows] = fresh_vals
+    return out[src]
 
 
 class _NodeLinear:
@@ -380,6 +399,80 @@ class _NodeLinear:
         return shapes, lum, np.argmin(d2, axis=1)
 
 
+class _LuminanceFold:
+    """The parent approximation's luminance terms of one painter region, folded through its node's model.
+
+    On region ``r`` (owned by child ``n``) the merged luminance is ``S l`` (``S`` the rows of
+    ``n``'s merge operator that land on ``r``) with ``l = alpha (g_bar + c A_g) + beta`` the node's
+    appearance-model luminance, or its mean luminance ``l_m``. The region's share of the
+    projection (eq. 9.1) ``C_r (S l - mean_r)`` and of the reconstruction (eq. 9.4) are therefore
+    affine in ``(alpha c, alpha, beta)``: with ``G = C_r S A_g^T`` (k, t) and ``W = G^T C`` (t, n),
+
+        b_r   = alpha (c G^T + g1) + beta g2 - g3        (mean node: gm - g3)
+        rec_r = alpha (c W + w1) + beta w2 - w3          (mean node: wm - w3)
+
+    so a frame costs a (t, n) product per moving node (t = the node's few appearance
+    parameters) instead of (k, n) for the whole texture (k = the root's hundreds of modes).
+    """
+
+    def __init__(self, mean: np.ndarray, comps: np.ndarray, idx: np.ndarray, merge_op: MergeOperator,
+                 lin: _NodeLinear, node_mean_l: np.ndarray, n_root: int) -> None:
+        where = np.full(n_root, -1, dtype=np.intp)
+        where[merge_op.rows] = np.arange(merge_op.n_rows)
+        self._S = merge_op.matrix[where[idx]]  # (|r|, n_node)
+        self._Cr = comps[:, idx].astype(np.float64)  # (k, |r|)
+        self._comps = comps
+        self._lin = lin
+        S, Cr = self._S, self._Cr
+        g3 = Cr @ mean[idx].astype(np.float64)
+        gm = Cr @ (S @ node_mean_l)
+        self.b_mean = gm - g3  # the node at its mean
+        self.rec_mean = (self.b_mean.astype(np.float32) @ comps).astype(np.float32)
+        self._g3 = g3
+        self.G = None  # the moving-node maps, built on the node's first non-mean frame
+        self.last: tuple[np.ndarray, np.ndarray] | None = None  # (key, rec term) of the last frame
+
+    def _build(self) -> None:
+        S, Cr, lin, comps = self._S, self._Cr, self._lin, self._comps
+        self.G = Cr @ (S @ lin.Ag.T)  # (k, t)
+        vecs = np.stack([Cr @ (S @ lin.g_bar), Cr @ (S @ np.ones(S.shape[1])), self._g3])  # g1, g2, g3
+        self.g1, self.g2, self.g3 = vecs
+        self.W = np.ascontiguousarray(self.G.T.astype(np.float32) @ comps)  # (t, n)
+        self.w1, self.w2, self.w3 = vecs.astype(np.float32) @ comps
+
+    def terms(self, C: np.ndarray, alpha: np.ndarray, beta: np.ndarray, live: np.ndarray):
+        """Per-frame (B, k) projection terms and (B, n) reconstruction terms (rows of dead frames: the mean)."""
+        B = len(C)
+        if not live.any():
+            return np.broadcast_to(self.b_mean, (B,) + self.b_mean.shape), np.broadcast_to(
+                self.rec_mean, (B,) + self.rec_mean.shape)
+        if self.G is None:
+            self._build()
+        b = np.empty((B, self.b_mean.size))
+        b[~live] = self.b_mean
+        li = np.flatnonzero(live)
+        b[li] = alpha[li, None] * (C[li] @ self.G.T + self.g1) + beta[li, None] * self.g2 - self.g3
+        key = np.column_stack([live, C, alpha, beta])
+        src = _reuse_index(key, None if self.last is None else self.last[0])
+        fresh = np.flatnonzero(src == np.arange(B))
+
+        def reconstruct(rows):
+            # alpha (c W + w1) + beta w2 - w3, in place (these are (rows, n) arrays)
+            r = C[rows].astype(np.float32) @ self.W
+            r += self.w1
+            r *= alpha[rows, None].astype(np.float32)
+            r += beta[rows, None].astype(np.float32) * self.w2
+            r -= self.w3
+            dead = ~live[rows]
+            if dead.any():
+                r[dead] = self.rec_mean
+            return r
+
+        rec = _gather_rows(fresh, src, None if self.last is None else self.last[1], reconstruct)
+        self.last = (key[-1].copy(), np.array(rec[-1], copy=True))
+        return b, rec
+
+
 @dataclass
 class NodeOutput:
     """One node's outputs for one frame, before merging.
@@ -390,12 +483,18 @@ class NodeOutput:
     texture : (n_pixels, 3) YIQ shape-free texture (H and S from the LUT, possibly smoothed).
     lut_row : look-up table row used (-1: none, the node's mean colour).
     at_mean : whether the node was absent / all-zero.
+    luminance : where ``texture[:, 0]`` came from, when the reconstructor made it: ``(c, alpha,
+        beta)`` (the appearance-model luminance ``alpha (g_bar + c A_g) + beta``), or ``(None, None,
+        None)`` (the node's mean luminance). The parent approximation then works from these
+        parameters instead of the texture (the same result, faster). None (the default, e.g. a
+        hand-made output or one whose luminance was changed): the texture is used as it is.
     """
 
     shape: np.ndarray
     texture: np.ndarray
     lut_row: int = -1
     at_mean: bool = False
+    luminance: tuple | None = None
 
 
 @dataclass
@@ -489,7 +588,8 @@ class Reconstructor:
         # float32 copies for the parent approximation (batched products)
         self._pa = [(p.mean_.astype(np.float32), np.ascontiguousarray(p.components_, dtype=np.float32),
                      (self.clamp_sd * p.std_).astype(np.float32)) for p in self.root_pcas]
-        self._regions = self._painter_regions()
+        self._region_owner, self._regions = self._painter_regions()
+        self._lum_folds: dict[int, _LuminanceFold] = {}  # region -> its folded luminance maps (built on first use)
         # parent-approximation state carried from one batch to the next (see _approximate)
         self._last_region: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}  # region -> (values, terms)
         self._last_weights: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # channel -> (weights, texture)
@@ -539,14 +639,16 @@ class Reconstructor:
             node = self.nodes[n]
             for i in range(B):
                 if not live[i]:
-                    out[i][n] = NodeOutput(node.mean_shape.copy(), lin.mean_colour.copy(), -1, True)
+                    out[i][n] = NodeOutput(node.mean_shape.copy(), lin.mean_colour.copy(), -1, True,
+                                           (None, None, None))
             for j, i in enumerate(idx):
                 if rows is None:
                     h, sat, row = node.hue.mean_, node.saturation.mean_, -1
                 else:
                     row = int(rows[j])
                     h, sat = self.luts[n].row(row)
-                out[i][n] = NodeOutput(shapes[j], np.column_stack([lums[j], h, sat]), row, False)
+                out[i][n] = NodeOutput(shapes[j], np.column_stack([lums[j], h, sat]), row, False,
+                                       (C[i], float(alpha[i]), float(beta[i])))
         return out
 
     def _colour_outliers(self, name: str) -> np.ndarray | None:
@@ -611,23 +713,30 @@ class Reconstructor:
         merged = np.stack([self.merge(o) for o in outputs])  # (B, n, 3)
         shapes = [self.combined_shape(o) for o in outputs]
         if self.parent_approximation:
-            tex, params = self._approximate(merged)
+            tex, params = self._approximate(merged, outputs)
         else:
             tex, params = merged, None
         return [Reconstruction(lm, shape, merged[i], tex[i], None if params is None else [p[i] for p in params],
                                {n: o.lut_row for n, o in outputs[i].items()})
                 for i, ((lm, shape), o) in enumerate(zip(shapes, outputs))]
 
-    def _painter_regions(self) -> list[np.ndarray]:
+    def _painter_regions(self) -> tuple[list[str | None], list[np.ndarray]]:
         """Root texture elements grouped by the node painted last on them (the root's own first).
 
         The merge order and the merge warps are fixed, so every element of the
         merged texture always comes from the same node (or the root's mean).
+        Returns the owner of each region (a child's name, None for the root) and its elements.
         """
         owner = np.full(self.root.n_pixels, -1, dtype=np.intp)
         for k, n in enumerate(self.order):
             owner[self.merge_ops[n].rows] = k
-        return [idx for idx in (np.flatnonzero(owner == k) for k in range(-1, len(self.order))) if idx.size]
+        owners, regions = [], []
+        for k in range(-1, len(self.order)):
+            idx = np.flatnonzero(owner == k)
+            if idx.size:
+                owners.append(None if k < 0 else self.order[k])
+                regions.append(idx)
+        return owners, regions
 
     def _region_columns(self, r: int, ch: int) -> np.ndarray:
         """(|region|, k) root components of painter region ``r``, channel ``ch``: gathered on each use,
@@ -641,53 +750,106 @@ class Reconstructor:
         self._columns_seen.add(key)
         return out
 
-    def _approximate(self, merged: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    def _approximate(self, merged: np.ndarray, outputs: list[Mapping[str, NodeOutput]] | None = None,
+                     ) -> tuple[np.ndarray, list[np.ndarray]]:
         """:func:`parent_approximation` of (B, n, 3) textures with the root's models, in float32.
 
         The projection ``b = (m - mean) C^T`` is a sum over the painter regions
         (:meth:`_painter_regions`); a region whose merged values equal the
         previous frame's (a node held still: eyes open, lower face at its mean)
         reuses its term, and a frame whose clamped weights equal the previous
-        frame's reuses its reconstruction. Same result as one full product, up
-        to float32 rounding.
+        frame's reuses its reconstruction. When every node output of the batch
+        says where its luminance came from (``NodeOutput.luminance``), the
+        luminance channel is computed from the nodes' parameters
+        (:class:`_LuminanceFold`) and the clamp's corrections. Same result as one
+        full product, up to float32 rounding.
+
+        Returns the (B, n, 3) float32 textures (a view of one channel-major (3, B, n) array, so each
+        frame's ``texture.T`` is contiguous) and the three (B, k) float64 clamped weights.
         """
         B = merged.shape[0]
+        folded = outputs is not None and all(o.get(n) is not None and o[n].luminance is not None
+                                             for o in outputs for n in self.order)
+        channels = (1, 2) if folded else (0, 1, 2)
         m32 = merged.astype(np.float32)
         b = [np.zeros((B, comps.shape[0]), dtype=np.float32) for _, comps, _ in self._pa]
         for r, idx in enumerate(self._regions):
             vals = m32[:, idx, :]
             last = self._last_region.get(r)  # (values, per-channel terms) of the last frame computed
+            if last is not None and any(last[1][ch] is None for ch in channels):
+                last = None  # the luminance was folded last time: no term to reuse
             src = _reuse_index(vals, None if last is None else last[0])
             fresh = np.flatnonzero(src == np.arange(B))
-            terms = []
-            for ch, (mean, comps, _) in enumerate(self._pa):
-                t = np.empty((B + 1, comps.shape[0]), dtype=np.float32)  # row B: the cached last term
-                if last is not None:
-                    t[B] = last[1][ch]
-                if fresh.size:
-                    t[fresh] = (vals[fresh, :, ch] - mean[idx]) @ self._region_columns(r, ch)
-                t = t[src]
+            terms = [None, None, None]
+            for ch in channels:
+                mean = self._pa[ch][0]
+
+                def project(rows, ch=ch, mean=mean):
+                    x = vals[rows, :, ch] if rows.size < B else vals[:, :, ch]
+                    return (x - mean[idx]) @ self._region_columns(r, ch)
+                t = _gather_rows(fresh, src, None if last is None else last[1][ch], project)
                 b[ch] += t
-                terms.append(t[-1].copy())
+                terms[ch] = t[-1].copy()
             self._last_region[r] = (vals[-1].copy(), terms)
-        out = np.empty(merged.shape, dtype=np.float64)
-        params = []
-        for ch, (mean, comps, lim) in enumerate(self._pa):
+        out = np.empty((3, B, merged.shape[1]), dtype=np.float32)
+        params = [None, None, None]
+        if folded:
+            params[0] = self._approximate_luminance(outputs, out[0])
+        for ch in channels:
+            mean, comps, lim = self._pa[ch]
             bc = b[ch]
             np.clip(bc, -lim, lim, out=bc)
             last = self._last_weights.get(ch)
             src = _reuse_index(bc, None if last is None else last[0])
             fresh = np.flatnonzero(src == np.arange(B))
-            rec = np.empty((B + 1, comps.shape[1]), dtype=np.float32)
-            if last is not None:
-                rec[B] = last[1]
-            if fresh.size:
-                rec[fresh] = mean + bc[fresh] @ comps
-            rec = rec[src]
-            self._last_weights[ch] = (bc[-1].copy(), rec[-1].copy())
-            out[:, :, ch] = rec
-            params.append(bc.astype(np.float64))
-        return out, params
+            if fresh.size == B:
+                np.matmul(bc, comps, out=out[ch])
+                out[ch] += mean
+            else:
+                def reconstruct(rows, comps=comps, mean=mean, bc=bc):
+                    return mean + bc[rows] @ comps
+                out[ch] = _gather_rows(fresh, src, None if last is None else last[1], reconstruct)
+            self._last_weights[ch] = (bc[-1].copy(), out[ch, -1].copy())
+            params[ch] = bc.astype(np.float64)
+        return out.transpose(1, 2, 0), params
+
+    def _approximate_luminance(self, outputs: list[Mapping[str, NodeOutput]], out: np.ndarray) -> np.ndarray:
+        """The luminance channel of :meth:`_approximate` from the nodes' parameters, into ``out`` (B, n).
+
+        ``mean + sum_r rec_r`` (:class:`_LuminanceFold`) is the unclamped reconstruction; the weights
+        ``b = sum_r b_r`` are clamped and only the clamped modes' corrections are added. The root's
+        own region holds the root mean, which contributes nothing. Returns the clamped (B, k) weights.
+        """
+        B = len(outputs)
+        mean, comps, lim = self._pa[0]
+        b = np.zeros((B, comps.shape[0]))
+        out[:] = mean
+        for r, owner in enumerate(self._region_owner):
+            if owner is None:
+                continue
+            fold = self._lum_folds.get(r)
+            if fold is None:
+                lin = self._lin[owner]
+                fold = self._lum_folds[r] = _LuminanceFold(mean, comps, self._regions[r], self.merge_ops[owner], lin,
+                                                           lin.mean_colour[:, 0], self.root.n_pixels)
+            lin = self._lin[owner]
+            C = np.zeros((B, lin.n_params))
+            alpha = np.zeros(B)
+            beta = np.zeros(B)
+            live = np.zeros(B, dtype=bool)
+            for i, o in enumerate(outputs):
+                c, a, be = o[owner].luminance
+                if c is not None:
+                    C[i], alpha[i], beta[i], live[i] = c, a, be, True
+            bt, rt = fold.terms(C, alpha, beta, live)
+            b += bt
+            out += rt
+        clamped = np.clip(b, -lim, lim)
+        excess = clamped - b
+        J = np.flatnonzero(np.any(excess != 0, axis=0))
+        if J.size:
+            out += excess[:, J].astype(np.float32) @ comps[J]
+        return clamped
 
     # ------------------------------------------------------------------ frames and streams
 
@@ -717,7 +879,7 @@ class Reconstructor:
             for n, o in outs.items():
                 tex = o.texture.copy()
                 tex[:, 1:] = values[n].reshape(-1, 2)
-                new[n] = NodeOutput(o.shape, tex, o.lut_row, o.at_mean)
+                new[n] = NodeOutput(o.shape, tex, o.lut_row, o.at_mean, o.luminance)
             return new
 
         def take(outs_list):

@@ -40,6 +40,7 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 from hierface.errors import CorpusError, HierfaceError, ModelFileError
+from hierface.models.colour import YIQ_TO_RGB
 from hierface.models.pdm import Pose
 from hierface.render.background import (
     BackgroundSequence,
@@ -48,6 +49,7 @@ from hierface.render.background import (
     blend_weights,
     border_points,
 )
+from hierface.render.kernels import blend_face, sample_texture_rgb, triangle_inverse_map
 from hierface.render.postprocess import unsharp_mask
 from hierface.render.reconstruct import Reconstruction, Reconstructor
 
@@ -56,11 +58,12 @@ __all__ = ["TriangleRemap", "Renderer", "RenderedFrame", "render_frames", "rende
 
 log = logging.getLogger(__name__)
 
-_SHIFT = 4  # fixed-point bits for cv2.fillConvexPoly vertex coordinates
-
-
 class TriangleRemap:
     """Piecewise-affine warp of a source image from ``source_points`` onto a per-call target shape.
+
+    The inverse map (target pixel -> source position) is computed by a compiled kernel
+    (:func:`hierface.render.kernels.triangle_inverse_map`) with the pixel rule of
+    :meth:`PiecewiseAffineWarp.render`; the sampling is ``cv2.remap`` (bilinear, border replicated).
 
     Parameters
     ----------
@@ -69,60 +72,42 @@ class TriangleRemap:
     """
 
     def __init__(self, source_points: np.ndarray, triangles: np.ndarray) -> None:
-        self.source = np.asarray(source_points, dtype=np.float64)
-        self.triangles = np.asarray(triangles, dtype=np.intp)
-        src = self.source[self.triangles]  # (M, 3, 2)
-        self._src_h = np.concatenate([src, np.ones(src.shape[:2] + (1,))], axis=2)  # (M, 3, 3)
+        self.source = np.ascontiguousarray(source_points, dtype=np.float64)
+        self.triangles = np.ascontiguousarray(triangles, dtype=np.intp)
+
+    @staticmethod
+    def bbox(target: np.ndarray, out_hw: tuple[int, int], triangles: np.ndarray) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1) (exclusive end) of the pixels the ``triangles`` of ``target`` can cover."""
+        used = np.asarray(target)[np.unique(triangles)]
+        lo = np.floor(used.min(axis=0)).astype(int)
+        hi = np.ceil(used.max(axis=0)).astype(int) + 1
+        return max(lo[0], 0), max(lo[1], 0), min(hi[0], int(out_hw[1])), min(hi[1], int(out_hw[0]))
 
     def maps(self, target: np.ndarray, out_hw: tuple[int, int], *, bbox: tuple[int, int, int, int] | None = None,
              triangles: np.ndarray | None = None, identity_outside: bool = False):
-        """Inverse maps for the pixels of ``bbox`` = (x0, y0, x1, y1) (exclusive end; default the targets' box).
+        """Inverse map for the pixels of ``bbox`` = (x0, y0, x1, y1) (exclusive end; default the targets' box).
 
-        Returns ``(map_x, map_y, mask, bbox)``; ``mask`` marks the pixels inside a
-        (non-degenerate) target triangle; map values outside it are -1, or the
-        pixel itself with ``identity_outside``.
+        Returns ``(map_xy, mask, bbox)``: ``map_xy`` (bh, bw, 2) float32 source (x, y) of each
+        pixel (cv2.remap's one-array map), ``mask`` (bh, bw) bool the pixels inside a
+        (non-degenerate) target triangle. Map values outside the mask are -1, or the pixel itself
+        with ``identity_outside``.
         """
-        tgt = np.asarray(target, dtype=np.float64)
-        tri = self.triangles if triangles is None else np.asarray(triangles, dtype=np.intp)
-        h, w = int(out_hw[0]), int(out_hw[1])
+        tgt = np.ascontiguousarray(target, dtype=np.float64)
+        tri = self.triangles if triangles is None else np.ascontiguousarray(triangles, dtype=np.intp)
         if bbox is None:
-            used = tgt[np.unique(tri)]
-            lo = np.floor(used.min(axis=0)).astype(int)
-            hi = np.ceil(used.max(axis=0)).astype(int) + 1
-            bbox = (max(lo[0], 0), max(lo[1], 0), min(hi[0], w), min(hi[1], h))
+            bbox = self.bbox(tgt, out_hw, tri)
         x0, y0, x1, y1 = bbox
-        bw, bh = x1 - x0, y1 - y0
-        if bw <= 0 or bh <= 0:
-            return (np.full((max(bh, 0), max(bw, 0)), -1, np.float32),) * 2 + (np.zeros((max(bh, 0), max(bw, 0)), bool), bbox)
-        T = tgt[tri]  # (M, 3, 2)
-        Th = np.concatenate([T, np.ones(T.shape[:2] + (1,))], axis=2)  # (M, 3, 3)
-        det = np.linalg.det(Th)
-        ok = np.abs(det) > 1e-9
-        # per triangle the affine A (2 x 3) with A @ [x_t, y_t, 1] = source point; row 0 (id 0, no
-        # triangle) maps every pixel to (-1, -1)
-        S = self.source[tri]
-        A = np.zeros((len(tri) + 1, 2, 3))
+        bw, bh = max(x1 - x0, 0), max(y1 - y0, 0)
         if identity_outside:
-            A[0] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+            map_xy = np.empty((bh, bw, 2), dtype=np.float32)
+            map_xy[:, :, 0] = np.arange(x0, x0 + bw, dtype=np.float32)[None, :]
+            map_xy[:, :, 1] = np.arange(y0, y0 + bh, dtype=np.float32)[:, None]
         else:
-            A[0, :, 2] = -1.0
-        if ok.any():
-            X = np.linalg.solve(Th[ok], S[ok])  # Th @ X = S: [x, y, 1] @ X = source
-            A[1:][ok] = np.transpose(X, (0, 2, 1))
-        # express in bbox-local pixel coordinates: source = A[:, :, :2] @ (x_l + x0, y_l + y0) + A[:, :, 2]
-        A[:, :, 2] += A[:, :, 0] * x0 + A[:, :, 1] * y0
-        coef = A.reshape(len(tri) + 1, 6).astype(np.float32)
-        ids = np.zeros((bh, bw), dtype=np.int32)
-        pts = np.rint((T - [x0, y0]) * (1 << _SHIFT)).astype(np.int32)
-        for k in np.flatnonzero(ok):
-            cv2.fillConvexPoly(ids, pts[k], int(k) + 1, lineType=cv2.LINE_8, shift=_SHIFT)
-        mask = ids > 0
-        c = coef[ids]  # (bh, bw, 6)
-        gx = np.arange(bw, dtype=np.float32)[None, :]
-        gy = np.arange(bh, dtype=np.float32)[:, None]
-        map_x = c[..., 0] * gx + c[..., 1] * gy + c[..., 2]
-        map_y = c[..., 3] * gx + c[..., 4] * gy + c[..., 5]
-        return map_x, map_y, mask, bbox
+            map_xy = np.full((bh, bw, 2), -1.0, dtype=np.float32)
+        covered = np.zeros((bh, bw), dtype=np.uint8)
+        if bh and bw:
+            triangle_inverse_map(self.source, tgt, tri, int(x0), int(y0), map_xy, covered)
+        return map_xy, covered.view(bool), bbox
 
     def warp(self, image: np.ndarray, target: np.ndarray, out_hw: tuple[int, int], *,
              bbox: tuple[int, int, int, int] | None = None,
@@ -131,10 +116,10 @@ class TriangleRemap:
 
         Bilinear, border-replicated; pixels outside the mask hold samples at -1 (edge replicas).
         """
-        map_x, map_y, mask, bbox = self.maps(target, out_hw, bbox=bbox, triangles=triangles)
-        if map_x.size == 0:
-            return np.zeros(map_x.shape + image.shape[2:], np.float32), mask, bbox
-        patch = cv2.remap(np.ascontiguousarray(image, dtype=np.float32), map_x, map_y, cv2.INTER_LINEAR,
+        map_xy, mask, bbox = self.maps(target, out_hw, bbox=bbox, triangles=triangles)
+        if map_xy.size == 0:
+            return np.zeros(map_xy.shape[:2] + image.shape[2:], np.float32), mask, bbox
+        patch = cv2.remap(np.ascontiguousarray(image, dtype=np.float32), map_xy, None, cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_REPLICATE)
         return patch, mask, bbox
 
@@ -215,6 +200,11 @@ class Renderer:
         self.n_lm = len(self.root_spec.landmarks)
         self.align_points = None if align_points is None else np.asarray(align_points, dtype=np.intp)
         self.face_warp = TriangleRemap(root.warp.reference, root.warp.triangles)
+        # texture element of every reference-frame pixel, extended past the hull (= warp.paint(fill=None))
+        self._paint_index = root.warp.paint(np.arange(root.n_pixels, dtype=np.float64), fill=None,
+                                            dtype=np.float64).ravel().astype(np.int32)
+        self._ref_hw = (int(root.warp.frame_shape[0]), int(root.warp.frame_shape[1]))
+        self._yiq_to_rgb = np.ascontiguousarray(YIQ_TO_RGB * 255.0, dtype=np.float32)
         if size is None:
             fs = model.manifest.get("corpus", {}).get("frame_size")
             if fs is None:
@@ -253,15 +243,13 @@ class Renderer:
         if tri.size == 0:
             return image.astype(np.float32)
         remap = TriangleRemap(src, tri)
-        # cv2.remap's (map1, map2): x and y maps, or one 2-channel (x, y) map and None
         if self.background_step > 1:
-            map1, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
-            map2 = None
+            maps, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
         else:
-            map1, map2, _, (x0, y0, x1, y1) = remap.maps(tgt, (h, w), identity_outside=True)
+            maps, _, (x0, y0, x1, y1) = remap.maps(tgt, (h, w), identity_outside=True)
         out = image.copy()
-        if map1.size:
-            out[y0:y1, x0:x1] = cv2.remap(image, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if maps.size:
+            out[y0:y1, x0:x1] = cv2.remap(image, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return out
 
     def _coarse_maps(self, remap: TriangleRemap, tgt: np.ndarray, hw: tuple[int, int]):
@@ -271,34 +259,44 @@ class Renderer:
 
         The warp is piecewise affine and continuous, so the interpolation is exact inside triangles
         and off by at most (change of slope across an edge) x step / 2 in cells crossing an edge.
+        The interpolation is ``cv2.resize`` by the integer factor ``st``, which samples the coarse
+        grid at ``(x + 0.5) / st - 0.5``: so the coarse point ``i`` sits at the fine position
+        ``x0 + (i - 0.5) st - 0.5`` (one cell before the box, so no fine pixel is extrapolated).
         """
-        h, w = hw
         st = self.background_step
-        used = tgt[np.unique(remap.triangles)]
-        lo = np.floor(used.min(axis=0)).astype(int)
-        hi = np.ceil(used.max(axis=0)).astype(int) + 1
-        x0, y0, x1, y1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], w), min(hi[1], h)
+        x0, y0, x1, y1 = remap.bbox(tgt, hw, remap.triangles)
         bw, bh = x1 - x0, y1 - y0
         if bw <= 0 or bh <= 0:
             return np.zeros((0, 0, 2), np.float32), (x0, y0, x1, y1)
-        cw, ch = (bw - 1) // st + 2, (bh - 1) // st + 2
-        # the coarse grid point (i, j) is the fine pixel (x0 + i st, y0 + j st): scale the problem by 1/st
-        small = remap
-        scaled = (tgt - [x0, y0]) / st
-        mx, my, inside, _ = small.maps(scaled, (ch, cw), bbox=(0, 0, cw, ch))
-        # outside every moved triangle the warp is the identity (in full-resolution pixels)
-        jj, ii = np.nonzero(~inside)
-        mx[jj, ii] = x0 + ii * st
-        my[jj, ii] = y0 + jj * st
-        key = (bw, bh, st)
+        cw, ch = -(-(bw - 1) // st) + 2, -(-(bh - 1) // st) + 2
+        key = (x0, y0, bw, bh, st)
         if key not in self._grid:
-            gx = np.arange(bw, dtype=np.float32) / st
-            gy = np.arange(bh, dtype=np.float32) / st
-            self._grid = {key: (np.broadcast_to(gx[None, :], (bh, bw)).copy(), np.broadcast_to(gy[:, None], (bh, bw)).copy())}
-        fx, fy = self._grid[key]
-        # both maps interpolated in one call: a 2-channel (x, y) map, which cv2.remap takes as it is
-        maps = cv2.remap(np.dstack([mx, my]), fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return maps, (x0, y0, x1, y1)
+            # outside every moved triangle the warp is the identity
+            ident = np.empty((ch, cw, 2), dtype=np.float32)
+            ident[:, :, 0] = (x0 + (np.arange(cw) - 0.5) * st - 0.5)[None, :]
+            ident[:, :, 1] = (y0 + (np.arange(ch) - 0.5) * st - 0.5)[:, None]
+            self._grid = {key: ident}
+        coarse = self._grid[key].copy()
+        covered = np.zeros((ch, cw), dtype=np.uint8)
+        # the targets in coarse-grid units (the point i above is at i), the sources at full resolution
+        scaled = (tgt - [x0 - 0.5, y0 - 0.5]) / st + 0.5
+        triangle_inverse_map(remap.source, np.ascontiguousarray(scaled), remap.triangles, 0, 0, coarse, covered)
+        # both channels at once: cv2 resizes a 2-channel (x, y) map as it is
+        fine = cv2.resize(coarse, (cw * st, ch * st), interpolation=cv2.INTER_LINEAR)
+        return fine[st:st + bh, st:st + bw], (x0, y0, x1, y1)
+
+    def _warp_face(self, texture: np.ndarray, shape: np.ndarray, hw: tuple[int, int]):
+        """The root-frame YIQ ``texture`` warped onto ``shape``, as RGB: (patch (bh, bw, 3) float32, mask, bbox).
+
+        Same as ``face_warp.warp(rec.reference_image(texture), shape, hw)`` (the painted reference
+        image is never built: the kernel reads the texture through the paint index).
+        """
+        map_xy, mask, bbox = self.face_warp.maps(shape, hw)
+        patch = np.zeros(map_xy.shape[:2] + (3,), dtype=np.float32)
+        if map_xy.size:
+            sample_texture_rgb(np.ascontiguousarray(texture.T, dtype=np.float32), self._paint_index, self._ref_hw[0],
+                               self._ref_hw[1], self._yiq_to_rgb, map_xy, mask.view(np.uint8), patch)
+        return patch, mask, bbox
 
     def _face_shape(self, rec: Reconstruction, landmarks: np.ndarray | None) -> np.ndarray:
         """The combined shape (root reference frame) moved into the output frame."""
@@ -321,23 +319,26 @@ class Renderer:
                                        shape[: self.n_lm], index)
         else:
             bg = np.array(background, dtype=np.uint8, copy=True)
-        ref_img = self.rec.reference_image(rec.texture)
-        patch, mask, (x0, y0, x1, y1) = self.face_warp.warp(ref_img, shape, (h, w))
+        patch, mask, (x0, y0, x1, y1) = self._warp_face(rec.texture, shape, (h, w))
         full_mask = np.zeros((h, w), dtype=bool)
         if patch.size:
             # crop with a 2-px margin so the blend weights equal the full-frame ones
             cx0, cy0, cx1, cy1 = max(x0 - 2, 0), max(y0 - 2, 0), min(x1 + 2, w), min(y1 + 2, h)
-            region = bg[cy0:cy1, cx0:cx1].astype(np.float32)
-            face = region.copy()
+            region = bg[cy0:cy1, cx0:cx1]  # a view: blended in place
+            face = region.astype(np.float32)
             m = np.zeros(face.shape[:2], dtype=bool)
             sub = (slice(y0 - cy0, y1 - cy0), slice(x0 - cx0, x1 - cx0))
             m[sub] = mask
             np.copyto(face[sub], patch, where=mask[:, :, None])
             if self.rec.unsharp:
                 face = unsharp_mask(face, alpha=self.rec.unsharp_alpha)
-            wgt = blend_weights(m, band=self.band)[:, :, None]
-            blended = wgt * face + (1.0 - wgt) * region
-            bg[cy0:cy1, cx0:cx1] = np.clip(np.rint(blended), 0, 255).astype(np.uint8)
+            if self.band > 0 and not m.all():
+                # blend_weights' distances, the weights and the blend in one pass
+                dist = cv2.distanceTransform(m.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+                blend_face(region, face, dist, m, self.band)
+            else:
+                wgt = blend_weights(m, band=self.band)[:, :, None]
+                region[:] = np.clip(np.rint(wgt * face + (1.0 - wgt) * region), 0, 255).astype(np.uint8)
             full_mask[cy0:cy1, cx0:cx1] = m
         return RenderedFrame(bg, full_mask, shape, rec, index)
 
@@ -351,9 +352,9 @@ class Renderer:
         approximation: mostly matrix products that release the GIL) runs in a
         background thread a few frames ahead of the compositing (warps, blending).
         """
-        recs = self.rec.stream(params, photometric=photometric)
+        recs = self.rec.stream(params, photometric=photometric, batch=32)  # the root models are streamed once per batch
         if prefetch:
-            recs = prefetched(recs, depth=32, name="hierface-reconstruct")
+            recs = prefetched(recs, depth=48, name="hierface-reconstruct")
         for i, rec in enumerate(recs):
             if self.background is None:
                 yield self.composite(rec, self.plain, None)
@@ -595,13 +596,16 @@ def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.Path
                  fps: float = 50, audio: np.ndarray | None = None, audio_rate: int | None = None,
                  background: str | BackgroundSequence | None = "corpus", background_observation: str | None = None,
                  background_mode: str = "loop", progress: bool = True, crf: int = 18, preset: str = "veryfast",
-                 renderer: Renderer | None = None, **options) -> dict:
+                 encoder_threads: int | None = 1, renderer: Renderer | None = None, **options) -> dict:
     """Render tracks straight into an MP4 (H.264, AAC audio when given), streaming.
 
     Parameters as :func:`render_frames` (a prepared ``renderer`` replaces ``background`` and ``options``);
     ``audio`` (N,) samples at ``audio_rate`` Hz are muxed in.
     ``crf`` and ``preset`` are x264's quality and speed settings (``"veryfast"``
     encodes ~2x faster than ``"medium"`` at 360x288 with a smaller file at the same crf).
+    ``encoder_threads`` is x264's thread count (None: x264's default, ~1.5 per core). The default 1
+    suits rendering: the renderer's own threads keep the other core busy, one x264 thread needs
+    about a quarter less CPU per frame than several, and its output is the same on every run.
 
     Returns
     -------
@@ -638,7 +642,8 @@ def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.Path
             while q.get() is not None:  # drain so the producer never blocks
                 pass
 
-    with VideoWriter(out_mp4, fps=fps, size=size, audio=audio, audio_rate=audio_rate, crf=crf, preset=preset) as vw:
+    with VideoWriter(out_mp4, fps=fps, size=size, audio=audio, audio_rate=audio_rate, crf=crf, preset=preset,
+                     threads=encoder_threads) as vw:
         th = threading.Thread(target=writer, args=(vw,), name="hierface-encode", daemon=True)
         th.start()
         try:

@@ -1,0 +1,186 @@
+"""Compiled (numba) kernels for the per-frame warps of the renderer.
+
+The renderer warps two images every frame onto a shape that changes every
+frame: the background footage (Sec. 9.4) and the reconstructed face (9.2 end).
+Both are piecewise-affine warps. Done with numpy and OpenCV they cost a Python
+call per triangle plus several full-size temporary arrays; here each is one
+pass over the target pixels of each triangle.
+
+The pixel rule is :func:`hierface.models.warp._rasterise`'s, so the result
+equals :meth:`PiecewiseAffineWarp.render` up to float32 rounding: pixel
+centres at integer coordinates, a pixel belongs to a triangle when all three
+barycentric coordinates are >= -1e-9, the first triangle (in the given order)
+wins a pixel on a shared edge, degenerate triangles (|det| < 1e-12) cover
+nothing, and the barycentric coordinates are clipped to [0, 1]. Sampling is
+:func:`hierface.models.warp.bilinear_sample`'s (coordinates clamped to the
+image, border replicated).
+
+Every kernel releases the GIL (``nogil``), so the renderer's threads overlap,
+and is cached on disk after its first compilation (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["triangle_inverse_map", "sample_texture_rgb", "sample_image", "blend_face"]
+
+_EPS = 1e-9
+
+
+@njit(cache=True, nogil=True)
+def triangle_inverse_map(src_pts, dst_pts, tris, x0, y0, map_xy, covered):
+    """Source position of every target pixel inside a triangle of ``dst_pts``.
+
+    Parameters
+    ----------
+    src_pts, dst_pts : (P, 2) float64 vertex positions (x, y) in the source and target images.
+    tris : (M, 3) integer triangles (indices into the points).
+    x0, y0 : target coordinates of ``map_xy[0, 0]``.
+    map_xy : (bh, bw, 2) float32, written for the covered pixels only (the caller initialises the rest).
+    covered : (bh, bw) uint8, zero on entry for the pixels to fill; set to 1 where a triangle covers
+        the pixel. A pixel already non-zero is left alone (so the first triangle wins).
+    """
+    bh, bw = covered.shape
+    for t in range(tris.shape[0]):
+        i, j, k = tris[t, 0], tris[t, 1], tris[t, 2]
+        ax, ay = dst_pts[i, 0], dst_pts[i, 1]
+        bx, by = dst_pts[j, 0], dst_pts[j, 1]
+        cx, cy = dst_pts[k, 0], dst_pts[k, 1]
+        det = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
+        if abs(det) < 1e-12:
+            continue
+        xlo = max(int(np.ceil(min(ax, bx, cx) - _EPS)), x0)
+        xhi = min(int(np.floor(max(ax, bx, cx) + _EPS)), x0 + bw - 1)
+        ylo = max(int(np.ceil(min(ay, by, cy) - _EPS)), y0)
+        yhi = min(int(np.floor(max(ay, by, cy) + _EPS)), y0 + bh - 1)
+        if xlo > xhi or ylo > yhi:
+            continue
+        sax, say = src_pts[i, 0], src_pts[i, 1]
+        sbx, sby = src_pts[j, 0], src_pts[j, 1]
+        scx, scy = src_pts[k, 0], src_pts[k, 1]
+        inv = 1.0 / det
+        for y in range(ylo, yhi + 1):
+            dy = y - ay
+            for x in range(xlo, xhi + 1):
+                if covered[y - y0, x - x0]:
+                    continue
+                dx = x - ax
+                l1 = (dx * (cy - ay) - (cx - ax) * dy) * inv
+                l2 = ((bx - ax) * dy - dx * (by - ay)) * inv
+                l0 = 1.0 - l1 - l2
+                if l0 < -_EPS or l1 < -_EPS or l2 < -_EPS:
+                    continue
+                l0 = min(max(l0, 0.0), 1.0)
+                l1 = min(max(l1, 0.0), 1.0)
+                l2 = min(max(l2, 0.0), 1.0)
+                map_xy[y - y0, x - x0, 0] = l0 * sax + l1 * sbx + l2 * scx
+                map_xy[y - y0, x - x0, 1] = l0 * say + l1 * sby + l2 * scy
+                covered[y - y0, x - x0] = 1
+
+
+@njit(cache=True, nogil=True)
+def sample_texture_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, map_xy, covered, out):
+    """Bilinear samples of a shape-free YIQ texture, as RGB, at the covered pixels of ``map_xy``.
+
+    The texture is read as the reference-frame image ``PiecewiseAffineWarp.paint(texture,
+    fill=None)`` (each pixel outside the mask takes its nearest texture element), without
+    building that image: ``index`` (ref_h * ref_w,) gives the texture element of every
+    reference pixel. The YIQ -> RGB conversion (``rgb = yiq_to_rgb @ yiq``, already scaled to
+    0..255) is applied after the interpolation (it is linear, so the order does not matter).
+
+    Parameters
+    ----------
+    texture : (3, n) float32 YIQ, channel-major (``texture_n3.T``).
+    index : (ref_h * ref_w,) integer.
+    yiq_to_rgb : (3, 3) float32.
+    map_xy, covered : from :func:`triangle_inverse_map`.
+    out : (bh, bw, 3) float32, written at the covered pixels.
+    """
+    bh, bw = covered.shape
+    for r in range(bh):
+        for q in range(bw):
+            if not covered[r, q]:
+                continue
+            x = min(max(np.float64(map_xy[r, q, 0]), 0.0), ref_w - 1.0)
+            y = min(max(np.float64(map_xy[r, q, 1]), 0.0), ref_h - 1.0)
+            xi = min(int(np.floor(x)), max(ref_w - 2, 0))
+            yi = min(int(np.floor(y)), max(ref_h - 2, 0))
+            xj = min(xi + 1, ref_w - 1)
+            yj = min(yi + 1, ref_h - 1)
+            fx = x - xi
+            fy = y - yi
+            w00 = (1.0 - fx) * (1.0 - fy)
+            w01 = fx * (1.0 - fy)
+            w10 = (1.0 - fx) * fy
+            w11 = fx * fy
+            e00 = index[yi * ref_w + xi]
+            e01 = index[yi * ref_w + xj]
+            e10 = index[yj * ref_w + xi]
+            e11 = index[yj * ref_w + xj]
+            v0 = w00 * texture[0, e00] + w01 * texture[0, e01] + w10 * texture[0, e10] + w11 * texture[0, e11]
+            v1 = w00 * texture[1, e00] + w01 * texture[1, e01] + w10 * texture[1, e10] + w11 * texture[1, e11]
+            v2 = w00 * texture[2, e00] + w01 * texture[2, e01] + w10 * texture[2, e10] + w11 * texture[2, e11]
+            for c in range(3):
+                out[r, q, c] = yiq_to_rgb[c, 0] * v0 + yiq_to_rgb[c, 1] * v1 + yiq_to_rgb[c, 2] * v2
+
+
+@njit(cache=True, nogil=True)
+def sample_image(image, map_xy, covered, out, rounding):
+    """Bilinear samples of ``image`` (H, W, C) at the covered pixels of ``map_xy`` into ``out`` (bh, bw, C).
+
+    With ``rounding`` (for an integer ``out``) the samples are rounded to nearest and clipped to 0..255.
+    """
+    h, w, nc = image.shape
+    bh, bw = covered.shape
+    for r in range(bh):
+        for q in range(bw):
+            if not covered[r, q]:
+                continue
+            x = min(max(np.float64(map_xy[r, q, 0]), 0.0), w - 1.0)
+            y = min(max(np.float64(map_xy[r, q, 1]), 0.0), h - 1.0)
+            xi = min(int(np.floor(x)), max(w - 2, 0))
+            yi = min(int(np.floor(y)), max(h - 2, 0))
+            xj = min(xi + 1, w - 1)
+            yj = min(yi + 1, h - 1)
+            fx = x - xi
+            fy = y - yi
+            for c in range(nc):
+                top = image[yi, xi, c] * (1.0 - fx) + image[yi, xj, c] * fx
+                bot = image[yj, xi, c] * (1.0 - fx) + image[yj, xj, c] * fx
+                v = top * (1.0 - fy) + bot * fy
+                if rounding:
+                    out[r, q, c] = min(max(np.floor(v + 0.5), 0.0), 255.0)
+                else:
+                    out[r, q, c] = v
+
+
+@njit(cache=True, nogil=True)
+def blend_face(region, face, distance, mask, band):
+    """Paste ``face`` over ``region`` (in place) with the Sec. 9.4 border blend.
+
+    The weight of a mask pixel at Euclidean ``distance`` d from the nearest non-mask pixel (1 at
+    the outermost mask pixels) is ``clip((d - 1) / band, 0, 1)``, outside the mask 0 (as
+    :func:`hierface.render.background.blend_weights`); the result is
+    ``rint(w face + (1 - w) region)`` clipped to 0..255.
+
+    Parameters
+    ----------
+    region : (h, w, C) uint8, modified in place.
+    face : (h, w, C) float32 on the 0..255 scale.
+    distance : (h, w) float32 (``cv2.distanceTransform`` of the mask).
+    mask : (h, w) bool or uint8.
+    band : blend width in pixels (> 0).
+    """
+    h, w, nc = region.shape
+    for r in range(h):
+        for q in range(w):
+            if not mask[r, q]:
+                continue
+            wt = min(max((distance[r, q] - 1.0) / band, 0.0), 1.0)
+            if wt == 0.0:
+                continue
+            for c in range(nc):
+                v = np.rint(wt * face[r, q, c] + (1.0 - wt) * region[r, q, c])
+                region[r, q, c] = min(max(v, 0.0), 255.0)
