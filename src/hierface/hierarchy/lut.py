@@ -179,6 +179,10 @@ class ColourLUT:
         v = dequantise(np.asarray(self.values[int(index)]), self.lo, self.scale)
         return v[:, 0], v[:, 1]
 
+    def rows(self, indices: np.ndarray) -> np.ndarray:
+        """Dequantised (hue, saturation) textures of several rows: (len(indices), n_pixels, 2) float32."""
+        return dequantise(np.asarray(self.values[np.asarray(indices, dtype=np.intp)]), self.lo, self.scale)
+
     def match(self, l_vectors: np.ndarray) -> np.ndarray:
         """Row indices for raw luminance texture(s) (n_pixels,) or (Q, n_pixels).
 

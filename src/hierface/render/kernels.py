@@ -24,9 +24,63 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["triangle_inverse_map", "sample_texture_rgb", "sample_image", "blend_face"]
+__all__ = ["triangle_inverse_map", "sample_texture_rgb", "warp_texture_rgb", "blend_face"]
 
 _EPS = 1e-9
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _row_span(y, ax, ay, bx, by, cx, cy, inv, xlo, xhi):
+    """Pixels ``x`` of row ``y`` that can lie in the triangle: [xs, xe], widened by one pixel each side.
+
+    The barycentric coordinates are affine in x along a row (``l = A x + B``); each
+    ``l >= -eps`` bounds x on one side. The caller still tests every pixel of the span (the
+    widening keeps floating-point rounding from dropping an edge pixel).
+    """
+    dy = y - ay
+    a1 = (cy - ay) * inv
+    b1 = (-ax * (cy - ay) - (cx - ax) * dy) * inv
+    a2 = -(by - ay) * inv
+    b2 = ((bx - ax) * dy + ax * (by - ay)) * inv
+    a0 = -a1 - a2
+    b0 = 1.0 - b1 - b2
+    lo = float(xlo)
+    hi = float(xhi)
+    for a, b in ((a0, b0), (a1, b1), (a2, b2)):
+        if a > 0.0:
+            lo = max(lo, (-_EPS - b) / a)
+        elif a < 0.0:
+            hi = min(hi, (-_EPS - b) / a)
+        elif b < -_EPS:
+            return 1, 0
+    if lo > hi + 2.0:
+        return 1, 0
+    return max(int(np.floor(lo)) - 1, xlo), min(int(np.ceil(hi)) + 1, xhi)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sample_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, sx, sy, out, r, q):
+    x = min(max(sx, 0.0), ref_w - 1.0)
+    y = min(max(sy, 0.0), ref_h - 1.0)
+    xi = min(int(np.floor(x)), max(ref_w - 2, 0))
+    yi = min(int(np.floor(y)), max(ref_h - 2, 0))
+    xj = min(xi + 1, ref_w - 1)
+    yj = min(yi + 1, ref_h - 1)
+    fx = x - xi
+    fy = y - yi
+    w00 = (1.0 - fx) * (1.0 - fy)
+    w01 = fx * (1.0 - fy)
+    w10 = (1.0 - fx) * fy
+    w11 = fx * fy
+    e00 = index[yi * ref_w + xi]
+    e01 = index[yi * ref_w + xj]
+    e10 = index[yj * ref_w + xi]
+    e11 = index[yj * ref_w + xj]
+    v0 = w00 * texture[0, e00] + w01 * texture[0, e01] + w10 * texture[0, e10] + w11 * texture[0, e11]
+    v1 = w00 * texture[1, e00] + w01 * texture[1, e01] + w10 * texture[1, e10] + w11 * texture[1, e11]
+    v2 = w00 * texture[2, e00] + w01 * texture[2, e01] + w10 * texture[2, e10] + w11 * texture[2, e11]
+    for c in range(3):
+        out[r, q, c] = yiq_to_rgb[c, 0] * v0 + yiq_to_rgb[c, 1] * v1 + yiq_to_rgb[c, 2] * v2
 
 
 @njit(cache=True, nogil=True)
@@ -63,7 +117,8 @@ def triangle_inverse_map(src_pts, dst_pts, tris, x0, y0, map_xy, covered):
         inv = 1.0 / det
         for y in range(ylo, yhi + 1):
             dy = y - ay
-            for x in range(xlo, xhi + 1):
+            xs, xe = _row_span(y, ax, ay, bx, by, cx, cy, inv, xlo, xhi)
+            for x in range(xs, xe + 1):
                 if covered[y - y0, x - x0]:
                     continue
                 dx = x - ax
@@ -101,59 +156,57 @@ def sample_texture_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, map_xy, covered
     bh, bw = covered.shape
     for r in range(bh):
         for q in range(bw):
-            if not covered[r, q]:
-                continue
-            x = min(max(np.float64(map_xy[r, q, 0]), 0.0), ref_w - 1.0)
-            y = min(max(np.float64(map_xy[r, q, 1]), 0.0), ref_h - 1.0)
-            xi = min(int(np.floor(x)), max(ref_w - 2, 0))
-            yi = min(int(np.floor(y)), max(ref_h - 2, 0))
-            xj = min(xi + 1, ref_w - 1)
-            yj = min(yi + 1, ref_h - 1)
-            fx = x - xi
-            fy = y - yi
-            w00 = (1.0 - fx) * (1.0 - fy)
-            w01 = fx * (1.0 - fy)
-            w10 = (1.0 - fx) * fy
-            w11 = fx * fy
-            e00 = index[yi * ref_w + xi]
-            e01 = index[yi * ref_w + xj]
-            e10 = index[yj * ref_w + xi]
-            e11 = index[yj * ref_w + xj]
-            v0 = w00 * texture[0, e00] + w01 * texture[0, e01] + w10 * texture[0, e10] + w11 * texture[0, e11]
-            v1 = w00 * texture[1, e00] + w01 * texture[1, e01] + w10 * texture[1, e10] + w11 * texture[1, e11]
-            v2 = w00 * texture[2, e00] + w01 * texture[2, e01] + w10 * texture[2, e10] + w11 * texture[2, e11]
-            for c in range(3):
-                out[r, q, c] = yiq_to_rgb[c, 0] * v0 + yiq_to_rgb[c, 1] * v1 + yiq_to_rgb[c, 2] * v2
+            if covered[r, q]:
+                _sample_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, np.float64(map_xy[r, q, 0]),
+                            np.float64(map_xy[r, q, 1]), out, r, q)
 
 
 @njit(cache=True, nogil=True)
-def sample_image(image, map_xy, covered, out, rounding):
-    """Bilinear samples of ``image`` (H, W, C) at the covered pixels of ``map_xy`` into ``out`` (bh, bw, C).
+def warp_texture_rgb(src_pts, dst_pts, tris, x0, y0, texture, index, ref_h, ref_w, yiq_to_rgb, out, covered):
+    """:func:`triangle_inverse_map` and :func:`sample_texture_rgb` in one pass (no map array).
 
-    With ``rounding`` (for an integer ``out``) the samples are rounded to nearest and clipped to 0..255.
+    Writes ``out`` (bh, bw, 3) float32 RGB and ``covered`` at the target pixels of the triangles;
+    see those two functions for the parameters and the rules.
     """
-    h, w, nc = image.shape
     bh, bw = covered.shape
-    for r in range(bh):
-        for q in range(bw):
-            if not covered[r, q]:
-                continue
-            x = min(max(np.float64(map_xy[r, q, 0]), 0.0), w - 1.0)
-            y = min(max(np.float64(map_xy[r, q, 1]), 0.0), h - 1.0)
-            xi = min(int(np.floor(x)), max(w - 2, 0))
-            yi = min(int(np.floor(y)), max(h - 2, 0))
-            xj = min(xi + 1, w - 1)
-            yj = min(yi + 1, h - 1)
-            fx = x - xi
-            fy = y - yi
-            for c in range(nc):
-                top = image[yi, xi, c] * (1.0 - fx) + image[yi, xj, c] * fx
-                bot = image[yj, xi, c] * (1.0 - fx) + image[yj, xj, c] * fx
-                v = top * (1.0 - fy) + bot * fy
-                if rounding:
-                    out[r, q, c] = min(max(np.floor(v + 0.5), 0.0), 255.0)
-                else:
-                    out[r, q, c] = v
+    for t in range(tris.shape[0]):
+        i, j, k = tris[t, 0], tris[t, 1], tris[t, 2]
+        ax, ay = dst_pts[i, 0], dst_pts[i, 1]
+        bx, by = dst_pts[j, 0], dst_pts[j, 1]
+        cx, cy = dst_pts[k, 0], dst_pts[k, 1]
+        det = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
+        if abs(det) < 1e-12:
+            continue
+        xlo = max(int(np.ceil(min(ax, bx, cx) - _EPS)), x0)
+        xhi = min(int(np.floor(max(ax, bx, cx) + _EPS)), x0 + bw - 1)
+        ylo = max(int(np.ceil(min(ay, by, cy) - _EPS)), y0)
+        yhi = min(int(np.floor(max(ay, by, cy) + _EPS)), y0 + bh - 1)
+        if xlo > xhi or ylo > yhi:
+            continue
+        sax, say = src_pts[i, 0], src_pts[i, 1]
+        sbx, sby = src_pts[j, 0], src_pts[j, 1]
+        scx, scy = src_pts[k, 0], src_pts[k, 1]
+        inv = 1.0 / det
+        for y in range(ylo, yhi + 1):
+            dy = y - ay
+            xs, xe = _row_span(y, ax, ay, bx, by, cx, cy, inv, xlo, xhi)
+            for x in range(xs, xe + 1):
+                if covered[y - y0, x - x0]:
+                    continue
+                dx = x - ax
+                l1 = (dx * (cy - ay) - (cx - ax) * dy) * inv
+                l2 = ((bx - ax) * dy - dx * (by - ay)) * inv
+                l0 = 1.0 - l1 - l2
+                if l0 < -_EPS or l1 < -_EPS or l2 < -_EPS:
+                    continue
+                l0 = min(max(l0, 0.0), 1.0)
+                l1 = min(max(l1, 0.0), 1.0)
+                l2 = min(max(l2, 0.0), 1.0)
+                # the source position, rounded to float32 as a map would hold it
+                sx = np.float64(np.float32(l0 * sax + l1 * sbx + l2 * scx))
+                sy = np.float64(np.float32(l0 * say + l1 * sby + l2 * scy))
+                covered[y - y0, x - x0] = 1
+                _sample_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, sx, sy, out, y - y0, x - x0)
 
 
 @njit(cache=True, nogil=True)

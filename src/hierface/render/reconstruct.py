@@ -296,6 +296,61 @@ class StreamingInverseSD:
         self._t += 1
         return out
 
+    def push_batch(self, X: np.ndarray) -> np.ndarray:
+        """:meth:`push` every row of ``X`` (m, d) in turn; returns the filtered frames emitted, (k, d).
+
+        k = m, or m - 1 on the first call (a stream runs one frame behind). The
+        full 3-frame windows are filtered together (same arithmetic as :meth:`push`).
+        """
+        X = np.asarray(X, dtype=np.float64)
+        outs = []
+        i = 0
+        while i < len(X) and len(self._buf) < 2:  # the first frames: truncated windows, one at a time
+            o = self.push(X[i])
+            i += 1
+            if o is not None:
+                outs.append(o[None])
+        if i < len(X):
+            # the buffer is [previous, pending]: windows centred on the pending frame and the new ones
+            S = np.concatenate([np.stack(self._buf), X[i:]])
+            outs.append(self._emit_windows(S[:-2], S[1:-1], S[2:]))
+            self._buf = [S[-2], S[-1]]
+            self._t += len(S) - 2
+        return np.concatenate(outs) if outs else np.empty((0,) + X.shape[1:])
+
+    def _emit_windows(self, P: np.ndarray, X: np.ndarray, N: np.ndarray) -> np.ndarray:
+        """:meth:`_emit` of the full windows ``(P[j], X[j], N[j])`` centred on ``X[j]``, in order."""
+        const = np.all(P == X, axis=1) & np.all(N == X, axis=1)
+        if const.all():  # a node held still (e.g. at its mean): s.d. 0, the output is the input
+            if self._fixed is None:
+                self._lo = np.zeros(X.shape[1]) if self._lo is None else np.minimum(self._lo, 0.0)
+                self._hi = np.zeros(X.shape[1]) if self._hi is None else np.maximum(self._hi, 0.0)
+            return X.copy()
+        sd = np.std(np.stack([P, X, N]), axis=0)
+        sd[const] = 0.0
+        if self._fixed is not None:
+            lo, span = (np.asarray(a, dtype=np.float64) for a in self._fixed)
+        else:
+            d = X.shape[1]
+            lo0 = np.full(d, np.inf) if self._lo is None else self._lo
+            hi0 = np.full(d, -np.inf) if self._hi is None else self._hi
+            lo = np.minimum.accumulate(np.vstack([lo0[None], sd]), axis=0)[1:]
+            hi = np.maximum.accumulate(np.vstack([hi0[None], sd]), axis=0)[1:]
+            self._lo, self._hi = lo[-1].copy(), hi[-1].copy()
+            span = hi - lo
+        with np.errstate(invalid="ignore", divide="ignore"):
+            norm = np.where(span > 0, (sd - lo) / np.where(span > 0, span, 1.0), 0.0)
+        sigma = 1.0 - norm
+        with np.errstate(divide="ignore", over="ignore", under="ignore"):
+            w = np.where(sigma > 0, np.exp(-1.0 / (2.0 * np.maximum(sigma, 1e-300) ** 2)), 0.0)
+        num = X + w * P
+        num += w * N
+        den = 1.0 + w
+        den += w
+        out = num / den
+        out[const] = X[const]
+        return out
+
     def flush(self) -> np.ndarray | None:
         """Filtered last frame (window truncated at the end); None if nothing is pending."""
         if not self._buf:
@@ -498,6 +553,60 @@ class NodeOutput:
 
 
 @dataclass
+class _NodeFrames:
+    """One child's outputs for a batch of B frames, as arrays (the stream's working form of :class:`NodeOutput`).
+
+    ``shapes`` (B, P, 2), ``texture`` (B, n_node, 3) YIQ, ``rows`` (B,) LUT rows (-1: mean colour),
+    ``live`` (B,) False for a node at its mean, and the luminance's source ``C`` (B, t), ``alpha``,
+    ``beta`` (B,) (see ``NodeOutput.luminance``; ``known`` False when it is not known).
+    """
+
+    shapes: np.ndarray
+    texture: np.ndarray
+    rows: np.ndarray
+    live: np.ndarray
+    C: np.ndarray
+    alpha: np.ndarray
+    beta: np.ndarray
+    known: bool = True
+
+    def __len__(self) -> int:
+        return len(self.live)
+
+    def take(self, sl: slice) -> "_NodeFrames":
+        return _NodeFrames(self.shapes[sl], self.texture[sl], self.rows[sl], self.live[sl], self.C[sl],
+                           self.alpha[sl], self.beta[sl], self.known)
+
+    @staticmethod
+    def concat(a: "_NodeFrames", b: "_NodeFrames") -> "_NodeFrames":
+        return _NodeFrames(*(np.concatenate([x, y]) for x, y in zip(
+            (a.shapes, a.texture, a.rows, a.live, a.C, a.alpha, a.beta),
+            (b.shapes, b.texture, b.rows, b.live, b.C, b.alpha, b.beta))), a.known and b.known)
+
+    def output(self, i: int) -> NodeOutput:
+        lum = (self.C[i], float(self.alpha[i]), float(self.beta[i])) if self.live[i] else (None, None, None)
+        return NodeOutput(self.shapes[i], self.texture[i], int(self.rows[i]), not bool(self.live[i]),
+                          lum if self.known else None)
+
+    @staticmethod
+    def from_outputs(outs: list[NodeOutput], n_params: int) -> "_NodeFrames":
+        B = len(outs)
+        C = np.zeros((B, n_params))
+        alpha = np.zeros(B)
+        beta = np.zeros(B)
+        live = np.array([not o.at_mean for o in outs], dtype=bool)
+        known = all(o.luminance is not None for o in outs)
+        if known:
+            for i, o in enumerate(outs):
+                c, a, be = o.luminance
+                live[i] = c is not None
+                if c is not None:
+                    C[i], alpha[i], beta[i] = c, a, be
+        return _NodeFrames(np.stack([o.shape for o in outs]), np.stack([o.texture for o in outs]),
+                           np.array([o.lut_row for o in outs], dtype=np.intp), live, C, alpha, beta, known)
+
+
+@dataclass
 class Reconstruction:
     """One reconstructed frame (root reference frame).
 
@@ -589,6 +698,14 @@ class Reconstructor:
         self._pa = [(p.mean_.astype(np.float32), np.ascontiguousarray(p.components_, dtype=np.float32),
                      (self.clamp_sd * p.std_).astype(np.float32)) for p in self.root_pcas]
         self._region_owner, self._regions = self._painter_regions()
+        owners = shape_owners(self.spec)
+        anchors = {a for nd in self.spec.nodes for a in nd.anchors}
+        self._owned: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # node -> (its point indices, landmarks) it sets
+        for n in self.order:
+            pairs = [(j, lm) for j, lm in enumerate(self.spec.node(n).landmarks)
+                     if owners.get(lm) == n and lm not in anchors]
+            self._owned[n] = (np.array([j for j, _ in pairs], dtype=np.intp),
+                              np.array([lm for _, lm in pairs], dtype=np.intp))
         self._lum_folds: dict[int, _LuminanceFold] = {}  # region -> its folded luminance maps (built on first use)
         # parent-approximation state carried from one batch to the next (see _approximate)
         self._last_region: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}  # region -> (values, terms)
@@ -603,13 +720,19 @@ class Reconstructor:
                            photometric: list[Mapping[str, tuple[float, float]] | None] | None = None,
                            ) -> list[dict[str, NodeOutput]]:
         """:meth:`node_outputs` of several frames at once (the decoding and LUT products are batched)."""
+        frames = self._decode(params, photometric)
+        return [{n: frames[n].output(i) for n in self.order} for i in range(len(params))]
+
+    def _decode(self, params: list[Mapping[str, np.ndarray | None]],
+                photometric: list[Mapping[str, tuple[float, float]] | None] | None = None) -> dict[str, _NodeFrames]:
+        """Every child's shapes, L, H, S and LUT rows for a batch of frames (Sec. 9.1), as arrays."""
         B = len(params)
         for p in params:
             for k in p:
                 self.spec.node(k)
             if self.root_name in p and p[self.root_name] is not None and np.any(p[self.root_name]):
                 log.debug("the root node %s is a driven node: its own parameters are not used", self.root_name)
-        out: list[dict[str, NodeOutput]] = [{} for _ in range(B)]
+        out: dict[str, _NodeFrames] = {}
         for n in self.order:
             lin = self._lin[n]
             t = lin.n_params
@@ -633,22 +756,19 @@ class Reconstructor:
                 if ph is not None:
                     alpha[i] = lin.alpha if ph[0] is None else ph[0]
                     beta[i] = lin.beta if ph[1] is None else ph[1]
+            node = self.nodes[n]
+            shapes = np.broadcast_to(node.mean_shape, (B,) + node.mean_shape.shape).copy()
+            texture = np.broadcast_to(lin.mean_colour, (B,) + lin.mean_colour.shape).copy()
+            rows = np.full(B, -1, dtype=np.intp)
             idx = np.flatnonzero(live)
             if idx.size:
-                shapes, lums, rows = lin.decode(C[idx], alpha[idx], beta[idx])
-            node = self.nodes[n]
-            for i in range(B):
-                if not live[i]:
-                    out[i][n] = NodeOutput(node.mean_shape.copy(), lin.mean_colour.copy(), -1, True,
-                                           (None, None, None))
-            for j, i in enumerate(idx):
-                if rows is None:
-                    h, sat, row = node.hue.mean_, node.saturation.mean_, -1
-                else:
-                    row = int(rows[j])
-                    h, sat = self.luts[n].row(row)
-                out[i][n] = NodeOutput(shapes[j], np.column_stack([lums[j], h, sat]), row, False,
-                                       (C[i], float(alpha[i]), float(beta[i])))
+                sh, lums, lut_rows = lin.decode(C[idx], alpha[idx], beta[idx])
+                shapes[idx] = sh
+                texture[idx, :, 0] = lums
+                if lut_rows is not None:  # (without a table: the mean hue and saturation, as set above)
+                    rows[idx] = lut_rows
+                    texture[idx, :, 1:] = self.luts[n].rows(lut_rows)
+            out[n] = _NodeFrames(shapes, texture, rows, live, C, alpha, beta)
         return out
 
     def _colour_outliers(self, name: str) -> np.ndarray | None:
@@ -686,10 +806,19 @@ class Reconstructor:
 
     def merge(self, outputs: Mapping[str, NodeOutput]) -> np.ndarray:
         """Top-down merge of the children's shape-free textures over the root's mean texture (Sec. 9.1.1)."""
-        merged = self.root_mean_texture.astype(np.float64, copy=True)
+        return self._merge_batch({n: o.texture[None] for n, o in outputs.items() if n in self.merge_ops}, 1)[0]
+
+    def _merge_batch(self, textures: Mapping[str, np.ndarray], B: int) -> np.ndarray:
+        """(B, n, 3) :meth:`merge` of ``textures[node]`` (B, n_node, 3); nodes left out are not painted."""
+        merged = np.empty((B,) + self.root_mean_texture.shape)
+        merged[:] = self.root_mean_texture
         for n in self.order:
-            if n in outputs:
-                self.merge_ops[n].apply(merged, outputs[n].texture)
+            tex = textures.get(n)
+            if tex is None:
+                continue
+            op = self.merge_ops[n]
+            flat = np.asarray(tex, dtype=np.float64).transpose(1, 0, 2).reshape(tex.shape[1], -1)  # (n_node, B*3)
+            merged[:, op.rows, :] = (op.matrix @ flat).reshape(op.n_rows, B, 3).transpose(1, 0, 2)
         return merged
 
     def combined_shape(self, outputs: Mapping[str, NodeOutput]) -> tuple[np.ndarray, np.ndarray]:
@@ -704,21 +833,53 @@ class Reconstructor:
         shape = self.root.warp.reference + self.spec.root.points(delta)
         return lm, shape
 
+    def _combined_shapes(self, shapes: Mapping[str, np.ndarray], B: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`combined_shape` of B frames from ``shapes[node]`` (B, P, 2): (B, 68, 2) and (B, P_root, 2)."""
+        lm = np.empty((B, 68, 2))
+        lm[:] = self.mean_landmarks
+        for n, sh in shapes.items():
+            js, lms = self._owned[n]
+            if js.size:
+                d = sh[:, js] - self.nodes[n].mean_shape[js]
+                lm[:, lms] = self.mean_landmarks[lms] + d @ self.to_root[n].T
+        delta = np.nan_to_num(lm - self.mean_landmarks)
+        return lm, self.root.warp.reference + self.spec.root.points(delta)
+
     def assemble(self, outputs: Mapping[str, NodeOutput]) -> Reconstruction:
         """Merge, combine shapes and (optionally) parent-approximate a frame's node outputs."""
         return self.assemble_batch([outputs])[0]
 
     def assemble_batch(self, outputs: list[Mapping[str, NodeOutput]]) -> list[Reconstruction]:
         """:meth:`assemble` of several frames (the parent approximation is one matrix product per channel)."""
+        if all(set(o) >= set(self.order) for o in outputs):
+            frames = {n: _NodeFrames.from_outputs([o[n] for o in outputs], self._lin[n].n_params) for n in self.order}
+            return self._assemble_frames(frames)
+        # frames that leave nodes out: those are not painted and keep the mean face's shape
         merged = np.stack([self.merge(o) for o in outputs])  # (B, n, 3)
         shapes = [self.combined_shape(o) for o in outputs]
         if self.parent_approximation:
-            tex, params = self._approximate(merged, outputs)
+            tex, params = self._approximate(merged)
         else:
             tex, params = merged, None
         return [Reconstruction(lm, shape, merged[i], tex[i], None if params is None else [p[i] for p in params],
                                {n: o.lut_row for n, o in outputs[i].items()})
                 for i, ((lm, shape), o) in enumerate(zip(shapes, outputs))]
+
+    def _assemble_frames(self, frames: Mapping[str, _NodeFrames]) -> list[Reconstruction]:
+        """:meth:`assemble_batch` of every child's outputs for a batch of frames, as arrays."""
+        B = len(frames[self.order[0]])
+        merged = self._merge_batch({n: f.texture for n, f in frames.items()}, B)
+        lms, shapes = self._combined_shapes({n: f.shapes for n, f in frames.items()}, B)
+        if self.parent_approximation:
+            lum = {n: (f.C, f.alpha, f.beta, f.live) for n, f in frames.items()} \
+                if all(f.known for f in frames.values()) else None
+            tex, params = self._approximate(merged, lum)
+        else:
+            tex, params = merged, None
+        return [Reconstruction(lms[i], shapes[i], merged[i], tex[i],
+                               None if params is None else [p[i] for p in params],
+                               {n: int(f.rows[i]) for n, f in frames.items()})
+                for i in range(B)]
 
     def _painter_regions(self) -> tuple[list[str | None], list[np.ndarray]]:
         """Root texture elements grouped by the node painted last on them (the root's own first).
@@ -750,7 +911,8 @@ class Reconstructor:
         self._columns_seen.add(key)
         return out
 
-    def _approximate(self, merged: np.ndarray, outputs: list[Mapping[str, NodeOutput]] | None = None,
+    def _approximate(self, merged: np.ndarray,
+                     luminance: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None,
                      ) -> tuple[np.ndarray, list[np.ndarray]]:
         """:func:`parent_approximation` of (B, n, 3) textures with the root's models, in float32.
 
@@ -758,18 +920,17 @@ class Reconstructor:
         (:meth:`_painter_regions`); a region whose merged values equal the
         previous frame's (a node held still: eyes open, lower face at its mean)
         reuses its term, and a frame whose clamped weights equal the previous
-        frame's reuses its reconstruction. When every node output of the batch
-        says where its luminance came from (``NodeOutput.luminance``), the
-        luminance channel is computed from the nodes' parameters
-        (:class:`_LuminanceFold`) and the clamp's corrections. Same result as one
-        full product, up to float32 rounding.
+        frame's reuses its reconstruction. Given ``luminance`` (every child's
+        (C, alpha, beta, live) arrays: where its luminance came from, see
+        ``NodeOutput.luminance``), the luminance channel is computed from the
+        nodes' parameters (:class:`_LuminanceFold`) and the clamp's corrections.
+        Same result as one full product, up to float32 rounding.
 
         Returns the (B, n, 3) float32 textures (a view of one channel-major (3, B, n) array, so each
         frame's ``texture.T`` is contiguous) and the three (B, k) float64 clamped weights.
         """
         B = merged.shape[0]
-        folded = outputs is not None and all(o.get(n) is not None and o[n].luminance is not None
-                                             for o in outputs for n in self.order)
+        folded = luminance is not None
         channels = (1, 2) if folded else (0, 1, 2)
         m32 = merged.astype(np.float32)
         b = [np.zeros((B, comps.shape[0]), dtype=np.float32) for _, comps, _ in self._pa]
@@ -794,7 +955,7 @@ class Reconstructor:
         out = np.empty((3, B, merged.shape[1]), dtype=np.float32)
         params = [None, None, None]
         if folded:
-            params[0] = self._approximate_luminance(outputs, out[0])
+            params[0] = self._approximate_luminance(luminance, out[0])
         for ch in channels:
             mean, comps, lim = self._pa[ch]
             bc = b[ch]
@@ -813,15 +974,15 @@ class Reconstructor:
             params[ch] = bc.astype(np.float64)
         return out.transpose(1, 2, 0), params
 
-    def _approximate_luminance(self, outputs: list[Mapping[str, NodeOutput]], out: np.ndarray) -> np.ndarray:
+    def _approximate_luminance(self, luminance: Mapping[str, tuple[np.ndarray, ...]], out: np.ndarray) -> np.ndarray:
         """The luminance channel of :meth:`_approximate` from the nodes' parameters, into ``out`` (B, n).
 
         ``mean + sum_r rec_r`` (:class:`_LuminanceFold`) is the unclamped reconstruction; the weights
         ``b = sum_r b_r`` are clamped and only the clamped modes' corrections are added. The root's
         own region holds the root mean, which contributes nothing. Returns the clamped (B, k) weights.
         """
-        B = len(outputs)
         mean, comps, lim = self._pa[0]
+        B = out.shape[0]
         b = np.zeros((B, comps.shape[0]))
         out[:] = mean
         for r, owner in enumerate(self._region_owner):
@@ -832,15 +993,7 @@ class Reconstructor:
                 lin = self._lin[owner]
                 fold = self._lum_folds[r] = _LuminanceFold(mean, comps, self._regions[r], self.merge_ops[owner], lin,
                                                            lin.mean_colour[:, 0], self.root.n_pixels)
-            lin = self._lin[owner]
-            C = np.zeros((B, lin.n_params))
-            alpha = np.zeros(B)
-            beta = np.zeros(B)
-            live = np.zeros(B, dtype=bool)
-            for i, o in enumerate(outputs):
-                c, a, be = o[owner].luminance
-                if c is not None:
-                    C[i], alpha[i], beta[i], live[i] = c, a, be, True
+            C, alpha, beta, live = luminance[owner]
             bt, rt = fold.terms(C, alpha, beta, live)
             b += bt
             out += rt
@@ -863,34 +1016,35 @@ class Reconstructor:
                batch: int = 16) -> Iterator[Reconstruction]:
         """Reconstruct a sequence of ``{node: c}`` frames, yielding one :class:`Reconstruction` per frame.
 
-        Frames are read ``batch`` at a time (batched matrix products; memory
-        stays a few frames). With ``lut_smoothing`` the children's H and S are
-        filtered over time (Sec. 8.3), which needs one frame of look-ahead.
+        Frames are read ``batch`` at a time and go through every step as arrays
+        (batched matrix products; memory stays a few frames). With
+        ``lut_smoothing`` the children's H and S are filtered over time (Sec. 8.3),
+        which needs one frame of look-ahead.
         """
         if batch < 1:
             raise ValueError("batch must be >= 1")
         photo = iter(photometric) if photometric is not None else None
         filters = {n: StreamingInverseSD() for n in self.order} if self.lut_smoothing else None
-        waiting: list[dict[str, NodeOutput]] = []  # read, not yet filtered
-        ready: list[dict[str, NodeOutput]] = []  # filtered, not yet assembled
+        pending: dict[str, _NodeFrames] | None = None  # decoded, not yet filtered and assembled
 
-        def smoothed(outs: dict[str, NodeOutput], values: dict[str, np.ndarray]) -> dict[str, NodeOutput]:
-            new = {}
-            for n, o in outs.items():
-                tex = o.texture.copy()
-                tex[:, 1:] = values[n].reshape(-1, 2)
-                new[n] = NodeOutput(o.shape, tex, o.lut_row, o.at_mean, o.luminance)
-            return new
-
-        def take(outs_list):
-            for outs in outs_list:
-                if filters is None:
-                    ready.append(outs)
-                    continue
-                waiting.append(outs)
-                vals = {n: filters[n].push(outs[n].texture[:, 1:].ravel()) for n in self.order}
-                if vals[self.order[0]] is not None:
-                    ready.append(smoothed(waiting.pop(0), vals))
+        def filtered(new: dict[str, _NodeFrames]) -> dict[str, _NodeFrames] | None:
+            """Push ``new`` through the filters; the frames now filtered (oldest first), None if none."""
+            nonlocal pending
+            pending = new if pending is None else {n: _NodeFrames.concat(pending[n], new[n]) for n in self.order}
+            if filters is None:
+                ready, pending = pending, None
+                return ready
+            ready = {}
+            for n in self.order:
+                f = new[n]
+                hs = filters[n].push_batch(f.texture[:, :, 1:].reshape(len(f), -1))
+                k = len(hs)
+                done = pending[n].take(slice(0, k))
+                done.texture = done.texture.copy()
+                done.texture[:, :, 1:] = hs.reshape(k, -1, 2)
+                ready[n] = done
+                pending[n] = pending[n].take(slice(k, None))
+            return ready if k else None
 
         chunk: list = []
         pchunk: list = []
@@ -898,19 +1052,22 @@ class Reconstructor:
             chunk.append(p)
             pchunk.append(next(photo) if photo else None)
             if len(chunk) == batch:
-                take(self.node_outputs_batch(chunk, photometric=pchunk))
+                ready = filtered(self._decode(chunk, pchunk))
                 chunk, pchunk = [], []
-                while len(ready) >= batch:
-                    yield from self.assemble_batch(ready[:batch])
-                    del ready[:batch]
+                if ready is not None:
+                    yield from self._assemble_frames(ready)
         if chunk:
-            take(self.node_outputs_batch(chunk, photometric=pchunk))
-        if filters is not None and waiting:
-            vals = {n: filters[n].flush() for n in self.order}
-            ready.append(smoothed(waiting.pop(0), vals))
-        while ready:
-            yield from self.assemble_batch(ready[:batch])
-            del ready[:batch]
+            ready = filtered(self._decode(chunk, pchunk))
+            if ready is not None:
+                yield from self._assemble_frames(ready)
+        if filters is not None and pending is not None and len(pending[self.order[0]]):
+            last = {}
+            for n in self.order:
+                f = pending[n]
+                f.texture = f.texture.copy()
+                f.texture[:, :, 1:] = filters[n].flush().reshape(1, -1, 2)
+                last[n] = f
+            yield from self._assemble_frames(last)
 
     # ------------------------------------------------------------------ images in the reference frame
 

@@ -49,7 +49,7 @@ from hierface.render.background import (
     blend_weights,
     border_points,
 )
-from hierface.render.kernels import blend_face, sample_texture_rgb, triangle_inverse_map
+from hierface.render.kernels import blend_face, triangle_inverse_map, warp_texture_rgb
 from hierface.render.postprocess import unsharp_mask
 from hierface.render.reconstruct import Reconstruction, Reconstructor
 
@@ -204,6 +204,8 @@ class Renderer:
         self._paint_index = root.warp.paint(np.arange(root.n_pixels, dtype=np.float64), fill=None,
                                             dtype=np.float64).ravel().astype(np.int32)
         self._ref_hw = (int(root.warp.frame_shape[0]), int(root.warp.frame_shape[1]))
+        self._n_texture = int(root.n_pixels)
+        self._face_vertices = np.unique(root.warp.triangles)
         self._yiq_to_rgb = np.ascontiguousarray(YIQ_TO_RGB * 255.0, dtype=np.float32)
         if size is None:
             fs = model.manifest.get("corpus", {}).get("frame_size")
@@ -291,12 +293,21 @@ class Renderer:
         Same as ``face_warp.warp(rec.reference_image(texture), shape, hw)`` (the painted reference
         image is never built: the kernel reads the texture through the paint index).
         """
-        map_xy, mask, bbox = self.face_warp.maps(shape, hw)
-        patch = np.zeros(map_xy.shape[:2] + (3,), dtype=np.float32)
-        if map_xy.size:
-            sample_texture_rgb(np.ascontiguousarray(texture.T, dtype=np.float32), self._paint_index, self._ref_hw[0],
-                               self._ref_hw[1], self._yiq_to_rgb, map_xy, mask.view(np.uint8), patch)
-        return patch, mask, bbox
+        if texture.shape != (self._n_texture, 3):  # the kernel reads it without bounds checks
+            raise HierfaceError(f"the face texture must be ({self._n_texture}, 3), got {texture.shape}")
+        used = shape[self._face_vertices]
+        lo = np.floor(used.min(axis=0)).astype(int)
+        hi = np.ceil(used.max(axis=0)).astype(int) + 1
+        bbox = x0, y0, x1, y1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], int(hw[1])), min(hi[1], int(hw[0]))
+        bw, bh = max(x1 - x0, 0), max(y1 - y0, 0)
+        patch = np.zeros((bh, bw, 3), dtype=np.float32)
+        covered = np.zeros((bh, bw), dtype=np.uint8)
+        if bh and bw:
+            warp_texture_rgb(self.face_warp.source, np.ascontiguousarray(shape, dtype=np.float64),
+                             self.face_warp.triangles, int(x0), int(y0),
+                             np.ascontiguousarray(texture.T, dtype=np.float32), self._paint_index,
+                             self._ref_hw[0], self._ref_hw[1], self._yiq_to_rgb, patch, covered)
+        return patch, covered.view(bool), bbox
 
     def _face_shape(self, rec: Reconstruction, landmarks: np.ndarray | None) -> np.ndarray:
         """The combined shape (root reference frame) moved into the output frame."""
