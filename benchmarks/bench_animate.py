@@ -17,7 +17,8 @@ Measured in the same run, medians over ``--repeats``:
 * ``startup_s`` — preparing the renderer (model arrays, merge operators, look-up tables);
 * ``render_fps`` — :func:`render_frames` alone (reconstruct + composite, no encoding);
 * ``encode_fps`` — encoding the same frames alone (``VideoWriter``, x264 ``veryfast``, crf 18,
-  the renderer's settings);
+  the renderer's settings), the faster of one x264 thread (render_video's default) and x264's
+  own thread count (both are recorded);
 * ``render_video_s`` and ``ratio`` — :func:`render_video` with the prepared renderer
   (render + encode, as ``animate`` runs it) over encoding alone (issue 4's goal: <= 1.5);
 * with ``--speech``: ``animate_s`` — the whole ``hierface animate`` command (a child process:
@@ -87,19 +88,26 @@ def main(argv=None) -> int:
             render_s = time.perf_counter() - t0
             n_out = len(frames)
             size = (frames[0].shape[1], frames[0].shape[0])
-            t0 = time.perf_counter()
-            with VideoWriter(Path(tmp) / "encode.mp4", fps=args.fps, size=size, crf=18, preset="veryfast") as vw:
-                for f in frames:
-                    vw.write(f)
-            encode_s = time.perf_counter() - t0
+            # encoding alone, with render_video's settings: one x264 thread (its default) and x264's own
+            # thread count; the ratio is taken against the faster of the two
+            enc = {}
+            for threads in (1, None):
+                t0 = time.perf_counter()
+                with VideoWriter(Path(tmp) / "encode.mp4", fps=args.fps, size=size, crf=18, preset="veryfast",
+                                 threads=threads) as vw:
+                    for f in frames:
+                        vw.write(f)
+                enc[threads] = time.perf_counter() - t0
+            encode_s = min(enc.values())
             del frames
             renderer = make_renderer(model, fps=args.fps)
             t0 = time.perf_counter()
             render_video(model, tracks, Path(tmp) / "video.mp4", rate=50, fps=args.fps, progress=False,
                          renderer=renderer)
             video_s = time.perf_counter() - t0
-            run = {"startup_s": startup, "render_fps": n_out / render_s, "encode_fps": n_out / encode_s, "encode_s": encode_s, "render_video_s": video_s,
-                   "ratio": video_s / encode_s}
+            run = {"startup_s": startup, "render_fps": n_out / render_s, "encode_fps": n_out / encode_s,
+                   "encode_s": encode_s, "encode_1thread_s": enc[1], "encode_auto_threads_s": enc[None],
+                   "render_video_s": video_s, "render_video_fps": n_out / video_s, "ratio": video_s / encode_s}
             if args.speech is not None and "speech" in model.manifest.get("stages", {}):
                 out = Path(tmp) / "animate.mp4"
                 cmd = [str(Path(sys.executable).parent / "hierface"), "-q", "animate", str(args.model), "--speech",

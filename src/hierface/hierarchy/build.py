@@ -482,7 +482,7 @@ def train_hierarchy(
             lo, sc = st.lut_range
             z = colour_outlier_scores(e["b_h"], e["b_s"], md["hue"].std_, md["sat"].std_)
             arrays = ColourLUT.key_arrays(e["b_l"], e["res2"], used_idx, lo, sc, colour_z=z)
-            write_npz(out / LUT_DIR / f"{name}.keys.npz", arrays)
+            write_npz(out / LUT_DIR / f"{name}.keys.npz", arrays, compress=False)  # read at every render
             if st.lut_writer is not None and st.lut_writer.clipped:
                 log.info("node %s: %d I/Q values clipped to the look-up table's range", name, st.lut_writer.clipped)
     timings["encode_s"] = time.perf_counter() - t0

@@ -33,7 +33,6 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import resample_poly
 
 from hierface.errors import AudioError
 
@@ -99,6 +98,8 @@ def resample(signal: np.ndarray, *, orig_rate: int, target_rate: int = SPEECH_RA
     if int(orig_rate) == int(target_rate):
         return x
     ratio = Fraction(int(target_rate), int(orig_rate))
+    from scipy.signal import resample_poly  # imported here: scipy.signal takes ~0.4 s to import
+
     y = resample_poly(x.astype(np.float64), ratio.numerator, ratio.denominator)
     return y.astype(np.float32)
 

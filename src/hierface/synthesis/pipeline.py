@@ -26,6 +26,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Sequence
 
 import numpy as np
@@ -222,7 +223,7 @@ class SpeechSynthesiser:
         d.mkdir(parents=True, exist_ok=True)
         write_npz(d / "speech_model.npz", self.speech_model.to_arrays())
         for m, s in self.synths.items():
-            write_npz(d / f"{m}.npz", s.to_arrays())
+            write_npz(d / f"{m}.npz", s.to_arrays(), compress=False)  # read at every animate: fast to load
         write_json(d / "synth.json", {"format": FORMAT, "version": VERSION, "node": self.node,
                                        "methods": self.methods, "settings": self.settings})
 
@@ -240,9 +241,29 @@ class SpeechSynthesiser:
                                  f"{FORMAT} v{VERSION}; retrain the model")
         speech = SpeechModel.from_arrays(read_npz(d / "speech_model.npz"), source=str(d / "speech_model.npz"))
         classes = {"sam": SAM, "hmcm": HMCM}
-        synths = {m: classes[m].from_arrays(read_npz(d / f"{m}.npz"), source=str(d / f"{m}.npz"))
-                  for m in meta["methods"]}
+        synths = _LazySynths({m: (lambda m=m: classes[m].from_arrays(read_npz(d / f"{m}.npz"),
+                                                                   source=str(d / f"{m}.npz")))
+                              for m in meta["methods"]})
         return cls(node=meta["node"], speech_model=speech, synths=synths, settings=meta["settings"])
+
+
+class _LazySynths(Mapping):
+    """method -> synthesiser, each read from its file on first use (an HMCM file is tens of MB)."""
+
+    def __init__(self, loaders: dict) -> None:
+        self._loaders = loaders
+        self._loaded: dict = {}
+
+    def __getitem__(self, method):
+        if method not in self._loaded:
+            self._loaded[method] = self._loaders[method]()  # KeyError for an unknown method
+        return self._loaded[method]
+
+    def __iter__(self):
+        return iter(self._loaders)
+
+    def __len__(self) -> int:
+        return len(self._loaders)
 
 
 def describe(s: SpeechSynthesiser) -> str:
