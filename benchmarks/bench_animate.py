@@ -62,7 +62,9 @@ def _tracks(model, keyframes: str, speech: str | None):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", required=True, type=Path)
-    ap.add_argument("--speech", type=Path, help="drive the mouth (and time `hierface animate`) with this audio")
+    ap.add_argument("--speech", type=Path, nargs="+",
+                    help="drive the mouth (and time `hierface animate`) with this audio (several files: their "
+                         "concatenation, e.g. for a long input)")
     ap.add_argument("--keyframes", default="examples/keyframes.toml",
                     help="keyframe file for the eyes and brows ('none' for a model without those nodes, e.g. model2)")
     ap.add_argument("--fps", type=int, default=50)
@@ -75,6 +77,19 @@ def main(argv=None) -> int:
     from hierface.render.renderer import make_renderer, render_frames, render_video
 
     model = HierarchicalModel.load(args.model)
+    keep = tempfile.TemporaryDirectory()
+    if args.speech is not None and len(args.speech) > 1:
+        import soundfile as sf
+
+        from hierface.speech.audio import load_speech
+
+        parts = [load_speech(p) for p in args.speech]
+        rate = parts[0][1]
+        joined = Path(keep.name) / "speech.wav"
+        sf.write(joined, np.concatenate([a for a, r in parts if r == rate]), rate)
+        args.speech = joined
+    elif args.speech is not None:
+        args.speech = args.speech[0]
     tracks, mouth_source = _tracks(model, args.keyframes, None if args.speech is None else str(args.speech))
     n = next(iter(tracks.values())).shape[0]
     runs = []
