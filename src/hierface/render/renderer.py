@@ -16,11 +16,12 @@ for the LUT flicker filter), then, with background footage (Sec. 9.4):
    (:func:`~hierface.render.background.blend_weights`).
 
 Steps 2 and 3 are piecewise-affine warps onto a shape that changes every
-frame; :class:`TriangleRemap` does them with OpenCV (triangle ids rasterised
-by ``cv2.fillConvexPoly``, one affine map per triangle, one ``cv2.remap``)
-restricted to the bounding box of the moving triangles, which is several
-times faster than the pure-numpy :meth:`PiecewiseAffineWarp.render`. The
-tests check the two agree.
+frame. Their inverse maps come from compiled kernels
+(:mod:`hierface.render.kernels`) with :meth:`PiecewiseAffineWarp.render`'s
+pixel rule, restricted to the bounding box of the moving triangles; the face
+is sampled in the same pass from the shape-free texture, the background with
+``cv2.remap`` (:class:`TriangleRemap`, maps every ``background_step`` pixels
+interpolated). The tests check them against the numpy reference.
 
 :func:`render_video` streams the frames into an H.264 MP4 with optional audio.
 """
