@@ -16,7 +16,9 @@ nothing, and the barycentric coordinates are clipped to [0, 1]. Sampling is
 image, border replicated).
 
 Every kernel releases the GIL (``nogil``), so the renderer's threads overlap,
-and is cached on disk after its first compilation (``cache=True``).
+and is cached on disk after its first compilation (``cache=True``). The two
+warps share one compiled scan (:func:`_scan_triangles`); the kernels read
+their arrays without bounds checks, so callers pass the shapes documented.
 """
 
 from __future__ import annotations
@@ -27,6 +29,12 @@ from numba import njit
 __all__ = ["triangle_inverse_map", "sample_texture_rgb", "warp_texture_rgb", "blend_face"]
 
 _EPS = 1e-9
+# placeholders for the arguments a scan does not use (passed in: numba needs typed, writable arrays)
+_NO_MAP = np.zeros((1, 1, 2), dtype=np.float32)
+_NO_TEXTURE = np.zeros((3, 1), dtype=np.float32)
+_NO_INDEX = np.zeros(1, dtype=np.int32)
+_NO_MATRIX = np.zeros((3, 3), dtype=np.float32)
+_NO_OUT = np.zeros((1, 1, 3), dtype=np.float32)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -84,18 +92,10 @@ def _sample_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, sx, sy, out, r, q):
 
 
 @njit(cache=True, nogil=True)
-def triangle_inverse_map(src_pts, dst_pts, tris, x0, y0, map_xy, covered):
-    """Source position of every target pixel inside a triangle of ``dst_pts``.
-
-    Parameters
-    ----------
-    src_pts, dst_pts : (P, 2) float64 vertex positions (x, y) in the source and target images.
-    tris : (M, 3) integer triangles (indices into the points).
-    x0, y0 : target coordinates of ``map_xy[0, 0]``.
-    map_xy : (bh, bw, 2) float32, written for the covered pixels only (the caller initialises the rest).
-    covered : (bh, bw) uint8, zero on entry for the pixels to fill; set to 1 where a triangle covers
-        the pixel. A pixel already non-zero is left alone (so the first triangle wins).
-    """
+def _scan_triangles(src_pts, dst_pts, tris, x0, y0, covered, map_xy, texture, index, ref_h, ref_w, yiq_to_rgb,
+                    out, sample):
+    """The pixel scan shared by the warps: each target pixel's source position goes into ``map_xy``
+    or, with ``sample``, straight into a texture sample written to ``out`` (then ``map_xy`` is unused)."""
     bh, bw = covered.shape
     for t in range(tris.shape[0]):
         i, j, k = tris[t, 0], tris[t, 1], tris[t, 2]
@@ -130,9 +130,32 @@ def triangle_inverse_map(src_pts, dst_pts, tris, x0, y0, map_xy, covered):
                 l0 = min(max(l0, 0.0), 1.0)
                 l1 = min(max(l1, 0.0), 1.0)
                 l2 = min(max(l2, 0.0), 1.0)
-                map_xy[y - y0, x - x0, 0] = l0 * sax + l1 * sbx + l2 * scx
-                map_xy[y - y0, x - x0, 1] = l0 * say + l1 * sby + l2 * scy
                 covered[y - y0, x - x0] = 1
+                # the source position, rounded to float32 as a map holds it
+                sx = np.float32(l0 * sax + l1 * sbx + l2 * scx)
+                sy = np.float32(l0 * say + l1 * sby + l2 * scy)
+                if sample:
+                    _sample_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, np.float64(sx), np.float64(sy), out,
+                                y - y0, x - x0)
+                else:
+                    map_xy[y - y0, x - x0, 0] = sx
+                    map_xy[y - y0, x - x0, 1] = sy
+
+
+def triangle_inverse_map(src_pts, dst_pts, tris, x0, y0, map_xy, covered):
+    """Source position of every target pixel inside a triangle of ``dst_pts``.
+
+    Parameters
+    ----------
+    src_pts, dst_pts : (P, 2) float64 vertex positions (x, y) in the source and target images.
+    tris : (M, 3) integer triangles (indices into the points).
+    x0, y0 : target coordinates of ``map_xy[0, 0]``.
+    map_xy : (bh, bw, 2) float32, written for the covered pixels only (the caller initialises the rest).
+    covered : (bh, bw) uint8, zero on entry for the pixels to fill; set to 1 where a triangle covers
+        the pixel. A pixel already non-zero is left alone (so the first triangle wins).
+    """
+    _scan_triangles(src_pts, dst_pts, tris, x0, y0, covered, map_xy, _NO_TEXTURE, _NO_INDEX, 1, 1, _NO_MATRIX,
+                    _NO_OUT, False)
 
 
 @njit(cache=True, nogil=True)
@@ -161,52 +184,14 @@ def sample_texture_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, map_xy, covered
                             np.float64(map_xy[r, q, 1]), out, r, q)
 
 
-@njit(cache=True, nogil=True)
 def warp_texture_rgb(src_pts, dst_pts, tris, x0, y0, texture, index, ref_h, ref_w, yiq_to_rgb, out, covered):
     """:func:`triangle_inverse_map` and :func:`sample_texture_rgb` in one pass (no map array).
 
     Writes ``out`` (bh, bw, 3) float32 RGB and ``covered`` at the target pixels of the triangles;
     see those two functions for the parameters and the rules.
     """
-    bh, bw = covered.shape
-    for t in range(tris.shape[0]):
-        i, j, k = tris[t, 0], tris[t, 1], tris[t, 2]
-        ax, ay = dst_pts[i, 0], dst_pts[i, 1]
-        bx, by = dst_pts[j, 0], dst_pts[j, 1]
-        cx, cy = dst_pts[k, 0], dst_pts[k, 1]
-        det = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
-        if abs(det) < 1e-12:
-            continue
-        xlo = max(int(np.ceil(min(ax, bx, cx) - _EPS)), x0)
-        xhi = min(int(np.floor(max(ax, bx, cx) + _EPS)), x0 + bw - 1)
-        ylo = max(int(np.ceil(min(ay, by, cy) - _EPS)), y0)
-        yhi = min(int(np.floor(max(ay, by, cy) + _EPS)), y0 + bh - 1)
-        if xlo > xhi or ylo > yhi:
-            continue
-        sax, say = src_pts[i, 0], src_pts[i, 1]
-        sbx, sby = src_pts[j, 0], src_pts[j, 1]
-        scx, scy = src_pts[k, 0], src_pts[k, 1]
-        inv = 1.0 / det
-        for y in range(ylo, yhi + 1):
-            dy = y - ay
-            xs, xe = _row_span(y, ax, ay, bx, by, cx, cy, inv, xlo, xhi)
-            for x in range(xs, xe + 1):
-                if covered[y - y0, x - x0]:
-                    continue
-                dx = x - ax
-                l1 = (dx * (cy - ay) - (cx - ax) * dy) * inv
-                l2 = ((bx - ax) * dy - dx * (by - ay)) * inv
-                l0 = 1.0 - l1 - l2
-                if l0 < -_EPS or l1 < -_EPS or l2 < -_EPS:
-                    continue
-                l0 = min(max(l0, 0.0), 1.0)
-                l1 = min(max(l1, 0.0), 1.0)
-                l2 = min(max(l2, 0.0), 1.0)
-                # the source position, rounded to float32 as a map would hold it
-                sx = np.float64(np.float32(l0 * sax + l1 * sbx + l2 * scx))
-                sy = np.float64(np.float32(l0 * say + l1 * sby + l2 * scy))
-                covered[y - y0, x - x0] = 1
-                _sample_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, sx, sy, out, y - y0, x - x0)
+    _scan_triangles(src_pts, dst_pts, tris, x0, y0, covered, _NO_MAP, texture, index, ref_h, ref_w, yiq_to_rgb,
+                    out, True)
 
 
 @njit(cache=True, nogil=True)
