@@ -438,6 +438,8 @@ class _NodeLinear:
             km = k64[:, :m]
             self.KG = np.ascontiguousarray((km @ self.G[:, :m].T).T, dtype=np.float32)  # (t, rows)
             self.ku, self.kv, self.kw = km @ self.u[:m], km @ self.v[:m], km @ self.w[:m]
+            self._base = self.key_sq + 2.0 * self.kw
+            self._kv2 = 2.0 * self.kv
 
     def decode(self, C: np.ndarray, alpha: np.ndarray, beta: np.ndarray):
         """(B, t) parameters -> shapes (B, P, 2), luminances (B, n), LUT rows (B,) or None."""
@@ -449,9 +451,17 @@ class _NodeLinear:
         # = ColourLUT.match(lum): an appearance-model luminance is not in the luminance PCA
         # subspace, so it is matched on its b_l alone
         # (b_l = alpha (u + c G) + beta v - w, and d2_j = |key_j|^2 - 2 b_l . key_j + const)
-        dots = alpha[:, None] * (self.ku + (C.astype(np.float32) @ self.KG)) + beta[:, None] * self.kv - self.kw
-        d2 = self.key_sq[None, :] - 2.0 * dots
-        return shapes, lum, np.argmin(d2, axis=1)
+        # d2 = |key|^2 + 2 w - 2 alpha (u' + c KG) - 2 beta v', row by row (each row stays in cache)
+        P = C.astype(np.float32) @ self.KG
+        rows = np.empty(len(C), dtype=np.intp)
+        d2 = np.empty(P.shape[1])
+        for i in range(len(C)):
+            np.add(self.ku, P[i], out=d2)
+            d2 *= -2.0 * alpha[i]
+            d2 += self._base
+            d2 -= beta[i] * self._kv2
+            rows[i] = np.argmin(d2)
+        return shapes, lum, rows
 
 
 class _LuminanceFold:
