@@ -93,7 +93,10 @@ def _speed(model, corpus, obs_names, n_frames, repeats, fps):
                          background_observation=obs_names[0], progress=False)
             t_video = time.perf_counter() - t
             t = time.perf_counter()
-            with VideoWriter(Path(td) / "b.mp4", fps=fps, size=(frames[0].shape[1], frames[0].shape[0])) as vw:
+            # the encoder settings render_video uses (x264 veryfast, crf 18, one thread); the default
+            # preset (medium) would be a slower baseline and flatter the ratio
+            with VideoWriter(Path(td) / "b.mp4", fps=fps, size=(frames[0].shape[1], frames[0].shape[0]), crf=18,
+                             preset="veryfast", threads=1) as vw:
                 for f in frames:
                     vw.write(f)
             t_enc = time.perf_counter() - t
