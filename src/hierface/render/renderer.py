@@ -49,8 +49,8 @@ from hierface.render.background import (
     BackgroundSequence,
     align_to_background,
     apply_rigid,
-    blend_weights,
     border_points,
+    paste,
 )
 from hierface.render.kernels import blend_face, triangle_inverse_map, warp_texture_rgb
 from hierface.render.postprocess import unsharp_mask
@@ -60,6 +60,7 @@ __all__ = ["TriangleRemap", "Renderer", "RenderedFrame", "render_frames", "rende
            "make_renderer", "corpus_background", "prepare_tracks"]
 
 log = logging.getLogger(__name__)
+
 
 class TriangleRemap:
     """Piecewise-affine warp of a source image from ``source_points`` onto a per-call target shape.
@@ -77,11 +78,12 @@ class TriangleRemap:
     def __init__(self, source_points: np.ndarray, triangles: np.ndarray) -> None:
         self.source = np.ascontiguousarray(source_points, dtype=np.float64)
         self.triangles = np.ascontiguousarray(triangles, dtype=np.intp)
+        self._vertices = np.unique(self.triangles)
 
-    @staticmethod
-    def bbox(target: np.ndarray, out_hw: tuple[int, int], triangles: np.ndarray) -> tuple[int, int, int, int]:
-        """(x0, y0, x1, y1) (exclusive end) of the pixels the ``triangles`` of ``target`` can cover."""
-        used = np.asarray(target)[np.unique(triangles)]
+    def bbox(self, target: np.ndarray, out_hw: tuple[int, int],
+             triangles: np.ndarray | None = None) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1) (exclusive end) of the pixels the ``triangles`` (default all) of ``target`` can cover."""
+        used = np.asarray(target)[self._vertices if triangles is None else np.unique(triangles)]
         lo = np.floor(used.min(axis=0)).astype(int)
         hi = np.ceil(used.max(axis=0)).astype(int) + 1
         return max(lo[0], 0), max(lo[1], 0), min(hi[0], int(out_hw[1])), min(hi[1], int(out_hw[0]))
@@ -98,7 +100,7 @@ class TriangleRemap:
         tgt = np.ascontiguousarray(target, dtype=np.float64)
         tri = self.triangles if triangles is None else np.ascontiguousarray(triangles, dtype=np.intp)
         if bbox is None:
-            bbox = self.bbox(tgt, out_hw, tri)
+            bbox = self.bbox(tgt, out_hw, triangles)
         x0, y0, x1, y1 = bbox
         bw, bh = max(x1 - x0, 0), max(y1 - y0, 0)
         if identity_outside:
@@ -208,7 +210,6 @@ class Renderer:
                                             dtype=np.float64).ravel().astype(np.int32)
         self._ref_hw = (int(root.warp.frame_shape[0]), int(root.warp.frame_shape[1]))
         self._n_texture = int(root.n_pixels)
-        self._face_vertices = np.unique(root.warp.triangles)
         self._yiq_to_rgb = np.ascontiguousarray(YIQ_TO_RGB * 255.0, dtype=np.float32)
         if size is None:
             fs = model.manifest.get("corpus", {}).get("frame_size")
@@ -269,7 +270,7 @@ class Renderer:
         ``x0 + (i - 0.5) st - 0.5`` (one cell before the box, so no fine pixel is extrapolated).
         """
         st = self.background_step
-        x0, y0, x1, y1 = remap.bbox(tgt, hw, remap.triangles)
+        x0, y0, x1, y1 = remap.bbox(tgt, hw)
         bw, bh = x1 - x0, y1 - y0
         if bw <= 0 or bh <= 0:
             return np.zeros((0, 0, 2), np.float32), (x0, y0, x1, y1)
@@ -298,10 +299,7 @@ class Renderer:
         """
         if texture.shape != (self._n_texture, 3):  # the kernel reads it without bounds checks
             raise HierfaceError(f"the face texture must be ({self._n_texture}, 3), got {texture.shape}")
-        used = shape[self._face_vertices]
-        lo = np.floor(used.min(axis=0)).astype(int)
-        hi = np.ceil(used.max(axis=0)).astype(int) + 1
-        bbox = x0, y0, x1, y1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], int(hw[1])), min(hi[1], int(hw[0]))
+        bbox = x0, y0, x1, y1 = self.face_warp.bbox(shape, hw)
         bw, bh = max(x1 - x0, 0), max(y1 - y0, 0)
         patch = np.zeros((bh, bw, 3), dtype=np.float32)
         covered = np.zeros((bh, bw), dtype=np.uint8)
@@ -351,8 +349,7 @@ class Renderer:
                 dist = cv2.distanceTransform(m.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
                 blend_face(region, face, dist, m, self.band)
             else:
-                wgt = blend_weights(m, band=self.band)[:, :, None]
-                region[:] = np.clip(np.rint(wgt * face + (1.0 - wgt) * region), 0, 255).astype(np.uint8)
+                region[:] = paste(face, m, region, band=self.band)
             full_mask[cy0:cy1, cx0:cx1] = m
         return RenderedFrame(bg, full_mask, shape, rec, index)
 
