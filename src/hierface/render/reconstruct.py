@@ -59,6 +59,7 @@ __all__ = [
     "MergeOperator",
     "StreamingInverseSD",
     "combine_shapes",
+    "owned_landmarks",
     "shape_owners",
     "parent_approximation",
     "texture_to_rgb_image",
@@ -116,16 +117,30 @@ def combine_shapes(
     if mean.shape != (68, 2):
         raise ValueError(f"mean_landmarks must be (68, 2), got {mean.shape}")
     out = mean.copy()
-    owners = shape_owners(spec)
-    anchors = {a for n in spec.nodes for a in n.anchors}
+    owned = owned_landmarks(spec)
     for name, off in offsets.items():
         node = spec.node(name)
         off = np.asarray(off, dtype=np.float64)
         if off.shape != (len(node.landmarks), 2):
             raise ValueError(f"offsets[{name!r}] must be ({len(node.landmarks)}, 2), got {off.shape}")
-        for j, lm in enumerate(node.landmarks):
-            if owners.get(lm) == name and lm not in anchors:
-                out[lm] = mean[lm] + off[j]
+        js, lms = owned[name]
+        out[lms] = mean[lms] + off[js]
+    return out
+
+
+def owned_landmarks(spec: HierarchySpec) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per child node, the landmarks its shape sets in the combined shape: (indices into the node's
+    ``landmarks``, landmark numbers). A landmark is set by its owner (:func:`shape_owners`) unless
+    some node lists it as an anchor (then it keeps the mean face's position)."""
+    owners = shape_owners(spec)
+    anchors = {a for n in spec.nodes for a in n.anchors}
+    out = {}
+    for node in spec.nodes:
+        if node.parent is None:
+            continue
+        pairs = [(j, lm) for j, lm in enumerate(node.landmarks) if owners.get(lm) == node.name and lm not in anchors]
+        out[node.name] = (np.array([j for j, _ in pairs], dtype=np.intp),
+                          np.array([lm for _, lm in pairs], dtype=np.intp))
     return out
 
 
@@ -489,19 +504,17 @@ class _LuminanceFold:
         self._comps = comps
         self._lin = lin
         S, Cr = self._S, self._Cr
-        g3 = Cr @ mean[idx].astype(np.float64)
-        gm = Cr @ (S @ node_mean_l)
-        self.b_mean = gm - g3  # the node at its mean
-        self.rec_mean = (self.b_mean.astype(np.float32) @ comps).astype(np.float32)
-        self._g3 = g3
+        self.g3 = Cr @ mean[idx].astype(np.float64)
+        self.b_mean = Cr @ (S @ node_mean_l) - self.g3  # the node at its mean
+        self.rec_mean = self.b_mean.astype(np.float32) @ comps
         self.G = None  # the moving-node maps, built on the node's first non-mean frame
         self.last: tuple[np.ndarray, np.ndarray] | None = None  # (key, rec term) of the last frame
 
     def _build(self) -> None:
         S, Cr, lin, comps = self._S, self._Cr, self._lin, self._comps
         self.G = Cr @ (S @ lin.Ag.T)  # (k, t)
-        vecs = np.stack([Cr @ (S @ lin.g_bar), Cr @ (S @ np.ones(S.shape[1])), self._g3])  # g1, g2, g3
-        self.g1, self.g2, self.g3 = vecs
+        vecs = np.stack([Cr @ (S @ lin.g_bar), Cr @ (S @ np.ones(S.shape[1])), self.g3])  # g1, g2, g3
+        self.g1, self.g2 = vecs[:2]
         self.W = np.ascontiguousarray(self.G.T.astype(np.float32) @ comps)  # (t, n)
         self.w1, self.w2, self.w3 = vecs.astype(np.float32) @ comps
 
@@ -592,6 +605,12 @@ class _NodeFrames:
         return _NodeFrames(*(np.concatenate([x, y]) for x, y in zip(
             (a.shapes, a.texture, a.rows, a.live, a.C, a.alpha, a.beta),
             (b.shapes, b.texture, b.rows, b.live, b.C, b.alpha, b.beta))), a.known and b.known)
+
+    def with_colour(self, hs: np.ndarray) -> "_NodeFrames":
+        """These frames with their hue and saturation replaced by ``hs`` (B, n_node * 2), e.g. filtered."""
+        texture = self.texture.copy()
+        texture[:, :, 1:] = hs.reshape(len(self), -1, 2)
+        return _NodeFrames(self.shapes, texture, self.rows, self.live, self.C, self.alpha, self.beta, self.known)
 
     def output(self, i: int) -> NodeOutput:
         lum = (self.C[i], float(self.alpha[i]), float(self.beta[i])) if self.live[i] else (None, None, None)
@@ -708,14 +727,7 @@ class Reconstructor:
         self._pa = [(p.mean_.astype(np.float32), np.ascontiguousarray(p.components_, dtype=np.float32),
                      (self.clamp_sd * p.std_).astype(np.float32)) for p in self.root_pcas]
         self._region_owner, self._regions = self._painter_regions()
-        owners = shape_owners(self.spec)
-        anchors = {a for nd in self.spec.nodes for a in nd.anchors}
-        self._owned: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # node -> (its point indices, landmarks) it sets
-        for n in self.order:
-            pairs = [(j, lm) for j, lm in enumerate(self.spec.node(n).landmarks)
-                     if owners.get(lm) == n and lm not in anchors]
-            self._owned[n] = (np.array([j for j, _ in pairs], dtype=np.intp),
-                              np.array([lm for _, lm in pairs], dtype=np.intp))
+        self._owned = owned_landmarks(self.spec)
         self._lum_folds: dict[int, _LuminanceFold] = {}  # region -> its folded luminance maps (built on first use)
         # parent-approximation state carried from one batch to the next (see _approximate)
         self._last_region: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}  # region -> (values, terms)
@@ -833,18 +845,15 @@ class Reconstructor:
 
     def combined_shape(self, outputs: Mapping[str, NodeOutput]) -> tuple[np.ndarray, np.ndarray]:
         """(68, 2) combined landmarks and the root's (P_root, 2) points of them (root reference frame)."""
-        offsets = {}
-        for n, o in outputs.items():
-            k = len(self.spec.node(n).landmarks)
-            d = o.shape[:k] - self.nodes[n].mean_shape[:k]
-            offsets[n] = d @ self.to_root[n].T
-        lm = combine_shapes(self.spec, self.mean_landmarks, offsets)
-        delta = np.nan_to_num(lm - self.mean_landmarks)  # landmarks the root lacks stay NaN: no offset
-        shape = self.root.warp.reference + self.spec.root.points(delta)
-        return lm, shape
+        lm, shape = self._combined_shapes({n: o.shape[None] for n, o in outputs.items()}, 1)
+        return lm[0], shape[0]
 
     def _combined_shapes(self, shapes: Mapping[str, np.ndarray], B: int) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`combined_shape` of B frames from ``shapes[node]`` (B, P, 2): (B, 68, 2) and (B, P_root, 2)."""
+        """:meth:`combined_shape` of B frames from ``shapes[node]`` (B, P, 2): (B, 68, 2) and (B, P_root, 2).
+
+        Each node's offset from its mean shape is rotated into the root frame and added to the mean
+        face at the landmarks it sets (:func:`combine_shapes`'s rule, :func:`owned_landmarks`).
+        """
         lm = np.empty((B, 68, 2))
         lm[:] = self.mean_landmarks
         for n, sh in shapes.items():
@@ -852,7 +861,7 @@ class Reconstructor:
             if js.size:
                 d = sh[:, js] - self.nodes[n].mean_shape[js]
                 lm[:, lms] = self.mean_landmarks[lms] + d @ self.to_root[n].T
-        delta = np.nan_to_num(lm - self.mean_landmarks)
+        delta = np.nan_to_num(lm - self.mean_landmarks)  # landmarks the root lacks stay NaN: no offset
         return lm, self.root.warp.reference + self.spec.root.points(delta)
 
     def assemble(self, outputs: Mapping[str, NodeOutput]) -> Reconstruction:
@@ -1049,10 +1058,7 @@ class Reconstructor:
                 f = new[n]
                 hs = filters[n].push_batch(f.texture[:, :, 1:].reshape(len(f), -1))
                 k = len(hs)
-                done = pending[n].take(slice(0, k))
-                done.texture = done.texture.copy()
-                done.texture[:, :, 1:] = hs.reshape(k, -1, 2)
-                ready[n] = done
+                ready[n] = pending[n].take(slice(0, k)).with_colour(hs)
                 pending[n] = pending[n].take(slice(k, None))
             return ready if k else None
 
@@ -1071,13 +1077,7 @@ class Reconstructor:
             if ready is not None:
                 yield from self._assemble_frames(ready)
         if filters is not None and pending is not None and len(pending[self.order[0]]):
-            last = {}
-            for n in self.order:
-                f = pending[n]
-                f.texture = f.texture.copy()
-                f.texture[:, :, 1:] = filters[n].flush().reshape(1, -1, 2)
-                last[n] = f
-            yield from self._assemble_frames(last)
+            yield from self._assemble_frames({n: pending[n].with_colour(filters[n].flush()) for n in self.order})
 
     # ------------------------------------------------------------------ images in the reference frame
 
