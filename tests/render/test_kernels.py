@@ -9,7 +9,7 @@ from scipy.spatial import Delaunay
 from hierface.models.colour import YIQ_TO_RGB
 from hierface.models.warp import PiecewiseAffineWarp, _rasterise
 from hierface.render.background import blend_weights
-from hierface.render.kernels import blend_face, sample_texture_rgb, triangle_inverse_map
+from hierface.render.kernels import blend_face, triangle_inverse_map, warp_texture_rgb
 
 
 def _mesh(rng, n=12, size=(40, 50)):
@@ -59,12 +59,10 @@ def test_texture_sampling_equals_paint_render_and_rgb():
     img, mask = warp.render(texture, target, hw, dtype=np.float64)
     want = img @ (YIQ_TO_RGB.T * 255.0)
     index = warp.paint(np.arange(warp.n_pixels, dtype=np.float64), fill=None, dtype=np.float64).ravel().astype(np.int32)
-    map_xy = np.zeros(hw + (2,), np.float32)
     covered = np.zeros(hw, np.uint8)
-    triangle_inverse_map(warp.reference, target, warp.triangles, 0, 0, map_xy, covered)
     out = np.zeros(hw + (3,), np.float32)
-    sample_texture_rgb(np.ascontiguousarray(texture.T, dtype=np.float32), index, 30, 34,
-                       (YIQ_TO_RGB * 255.0).astype(np.float32), map_xy, covered, out)
+    warp_texture_rgb(warp.reference, target, warp.triangles, 0, 0, np.ascontiguousarray(texture.T, dtype=np.float32),
+                     index, 30, 34, (YIQ_TO_RGB * 255.0).astype(np.float32), out, covered)
     np.testing.assert_array_equal(covered.astype(bool), mask)
     np.testing.assert_allclose(out[mask], want[mask], atol=2e-3)
     assert (out[~mask] == 0).all()
@@ -88,25 +86,3 @@ def test_blend_equals_blend_weights(band):
     assert diff.max() <= 1 and (diff > 0).mean() < 1e-3  # float64 vs float32 rounding at .5 only
     np.testing.assert_array_equal(got[~mask], region[~mask])
 
-
-def test_fused_face_warp_equals_map_then_sample():
-    from hierface.render.kernels import warp_texture_rgb
-
-    rng = np.random.default_rng(8)
-    ref, tri = _mesh(rng, size=(30, 34))
-    warp = PiecewiseAffineWarp(ref, frame_shape=(30, 34), triangles=tri)
-    texture = np.ascontiguousarray(rng.uniform(0, 1, (3, warp.n_pixels)), dtype=np.float32)
-    index = warp.paint(np.arange(warp.n_pixels, dtype=np.float64), fill=None, dtype=np.float64).ravel().astype(np.int32)
-    M = (YIQ_TO_RGB * 255.0).astype(np.float32)
-    target = ref * 1.2 + [6, 4] + rng.normal(0, 0.8, ref.shape)
-    x0, y0, hw = 3, 2, (45, 50)
-    map_xy = np.zeros(hw + (2,), np.float32)
-    cov1 = np.zeros(hw, np.uint8)
-    triangle_inverse_map(warp.reference, target, warp.triangles, x0, y0, map_xy, cov1)
-    want = np.zeros(hw + (3,), np.float32)
-    sample_texture_rgb(texture, index, 30, 34, M, map_xy, cov1, want)
-    got = np.zeros(hw + (3,), np.float32)
-    cov2 = np.zeros(hw, np.uint8)
-    warp_texture_rgb(warp.reference, target, warp.triangles, x0, y0, texture, index, 30, 34, M, got, cov2)
-    np.testing.assert_array_equal(cov2, cov1)
-    np.testing.assert_array_equal(got, want)

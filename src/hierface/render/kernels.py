@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["triangle_inverse_map", "sample_texture_rgb", "warp_texture_rgb", "blend_face"]
+__all__ = ["triangle_inverse_map", "warp_texture_rgb", "blend_face"]
 
 _EPS = 1e-9
 # placeholders for the arguments a scan does not use (passed in: numba needs typed, writable arrays)
@@ -158,9 +158,8 @@ def triangle_inverse_map(src_pts, dst_pts, tris, x0, y0, map_xy, covered):
                     _NO_OUT, False)
 
 
-@njit(cache=True, nogil=True)
-def sample_texture_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, map_xy, covered, out):
-    """Bilinear samples of a shape-free YIQ texture, as RGB, at the covered pixels of ``map_xy``.
+def warp_texture_rgb(src_pts, dst_pts, tris, x0, y0, texture, index, ref_h, ref_w, yiq_to_rgb, out, covered):
+    """A shape-free YIQ texture warped onto ``dst_pts`` and converted to RGB, in one pass.
 
     The texture is read as the reference-frame image ``PiecewiseAffineWarp.paint(texture,
     fill=None)`` (each pixel outside the mask takes its nearest texture element), without
@@ -170,25 +169,11 @@ def sample_texture_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, map_xy, covered
 
     Parameters
     ----------
+    src_pts, dst_pts, tris, x0, y0, covered : as :func:`triangle_inverse_map`.
     texture : (3, n) float32 YIQ, channel-major (``texture_n3.T``).
-    index : (ref_h * ref_w,) integer.
+    index : (ref_h * ref_w,) int32.
     yiq_to_rgb : (3, 3) float32.
-    map_xy, covered : from :func:`triangle_inverse_map`.
     out : (bh, bw, 3) float32, written at the covered pixels.
-    """
-    bh, bw = covered.shape
-    for r in range(bh):
-        for q in range(bw):
-            if covered[r, q]:
-                _sample_rgb(texture, index, ref_h, ref_w, yiq_to_rgb, np.float64(map_xy[r, q, 0]),
-                            np.float64(map_xy[r, q, 1]), out, r, q)
-
-
-def warp_texture_rgb(src_pts, dst_pts, tris, x0, y0, texture, index, ref_h, ref_w, yiq_to_rgb, out, covered):
-    """:func:`triangle_inverse_map` and :func:`sample_texture_rgb` in one pass (no map array).
-
-    Writes ``out`` (bh, bw, 3) float32 RGB and ``covered`` at the target pixels of the triangles;
-    see those two functions for the parameters and the rules.
     """
     _scan_triangles(src_pts, dst_pts, tris, x0, y0, covered, _NO_MAP, texture, index, ref_h, ref_w, yiq_to_rgb,
                     out, True)
