@@ -140,6 +140,46 @@ def test_streaming_filter_reduces_flicker():
     np.testing.assert_array_equal(g.flush(), np.ones(3))
 
 
+def test_streaming_filter_batches_equal_frame_by_frame():
+    rng = np.random.default_rng(3)
+    x = np.cumsum(rng.standard_normal((50, 7)), axis=0)
+    x[10:20, :3] = x[10, :3]  # elements held still for a while (s.d. 0, passed through)
+    x[30:34] = x[30]  # a whole frame held
+    for norm in (None, (np.full(7, 0.1), np.full(7, 2.0))):
+        one = StreamingInverseSD(normalisation=norm)
+        want = [y for y in (one.push(v) for v in x) if y is not None] + [one.flush()]
+        many = StreamingInverseSD(normalisation=norm)
+        got = [many.push_batch(x[a:b]) for a, b in ((0, 1), (1, 9), (9, 10), (10, 41), (41, 50))]
+        got = np.concatenate(got + [many.flush()[None]])
+        np.testing.assert_array_equal(got, np.array(want))
+        held = got[11:19, :3] == x[11:19, :3]
+        assert held.all()  # a constant window comes out exactly
+    # by hand, one full window with the running normalisation after a truncated first window
+    f = StreamingInverseSD()
+    f.push(np.array([0.0]))
+    first = f.push(np.array([1.0]))  # window (0, 1): s.d. 0.5, lo = hi = 0.5: sigma 1
+    w = np.exp(-0.5)
+    np.testing.assert_allclose(first, (0.0 + w * 1.0) / (1.0 + w))
+    second = f.push(np.array([3.0]))  # window (0, 1, 3): s.d. 1.247 = the new max, sigma 0: no smoothing
+    np.testing.assert_allclose(second, [1.0])
+
+
+def test_merge_kernel_equals_the_sparse_product(model1):
+    rec = Reconstructor(model1, parent_approximation=False)
+    rng = np.random.default_rng(4)
+    textures = {n: rng.random((3, rec.nodes[n].n_pixels, 3)) for n in rec.order}
+    got = rec._merge_batch(textures, 3)
+    assert got.dtype == np.float32
+    want = np.broadcast_to(rec.root_mean_texture, got.shape).copy()
+    for n in rec.order:
+        op = rec.merge_ops[n]
+        for b in range(3):
+            want[b, op.rows] = op.matrix @ textures[n][b]
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+    with pytest.raises(Exception, match="texture must be"):
+        rec._merge_batch({rec.order[0]: np.zeros((3, 5, 3))}, 3)
+
+
 # ------------------------------------------------------------------ real small model
 
 

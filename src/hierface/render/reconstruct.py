@@ -51,6 +51,7 @@ from hierface.hierarchy.lut import colour_outlier_scores
 from hierface.hierarchy.spec import HierarchySpec
 from hierface.models.colour import YIQ_TO_RGB
 from hierface.models.warp import PiecewiseAffineWarp
+from hierface.render.batch_kernels import inverse_sd_windows, merge_textures
 
 __all__ = [
     "Reconstructor",
@@ -298,6 +299,20 @@ class StreamingInverseSD:
             den += w
         return num / den
 
+    def _filter_full(self, S: np.ndarray) -> np.ndarray:
+        """Filtered full windows of the (m + 2, d) frames ``S``: (m, d), the running s.d. range updated."""
+        S = np.ascontiguousarray(S, dtype=np.float64)
+        d = S.shape[1]
+        out = np.empty((S.shape[0] - 2, d))
+        if self._fixed is not None:
+            lo, span = (np.array(np.broadcast_to(np.asarray(a, dtype=np.float64), (d,))) for a in self._fixed)
+            inverse_sd_windows(S, lo, span, True, lo, span, out)  # lo and span are only read
+        else:
+            if self._lo is None:
+                self._lo, self._hi = np.full(d, np.inf), np.full(d, -np.inf)
+            inverse_sd_windows(S, self._lo, self._hi, False, self._lo, self._hi, out)
+        return out
+
     def push(self, x: np.ndarray) -> np.ndarray | None:
         """Add the next frame's vector; return the filtered previous frame (None on the first call)."""
         self._buf.append(np.asarray(x, dtype=np.float64))
@@ -306,7 +321,7 @@ class StreamingInverseSD:
         if len(self._buf) == 2:  # first frame: window (0, 1), truncated
             out = self._emit(self._buf, 0)
         else:
-            out = self._emit(self._buf, 1)
+            out = self._filter_full(np.stack(self._buf))[0]
             self._buf.pop(0)
         self._t += 1
         return out
@@ -328,43 +343,10 @@ class StreamingInverseSD:
         if i < len(X):
             # the buffer is [previous, pending]: windows centred on the pending frame and the new ones
             S = np.concatenate([np.stack(self._buf), X[i:]])
-            outs.append(self._emit_windows(S[:-2], S[1:-1], S[2:]))
+            outs.append(self._filter_full(S))
             self._buf = [S[-2], S[-1]]
             self._t += len(S) - 2
-        return np.concatenate(outs) if outs else np.empty((0,) + X.shape[1:])
-
-    def _emit_windows(self, P: np.ndarray, X: np.ndarray, N: np.ndarray) -> np.ndarray:
-        """:meth:`_emit` of the full windows ``(P[j], X[j], N[j])`` centred on ``X[j]``, in order."""
-        const = np.all(P == X, axis=1) & np.all(N == X, axis=1)
-        if const.all():  # a node held still (e.g. at its mean): s.d. 0, the output is the input
-            if self._fixed is None:
-                self._lo = np.zeros(X.shape[1]) if self._lo is None else np.minimum(self._lo, 0.0)
-                self._hi = np.zeros(X.shape[1]) if self._hi is None else np.maximum(self._hi, 0.0)
-            return X.copy()
-        sd = np.std(np.stack([P, X, N]), axis=0)
-        sd[const] = 0.0
-        if self._fixed is not None:
-            lo, span = (np.asarray(a, dtype=np.float64) for a in self._fixed)
-        else:
-            d = X.shape[1]
-            lo0 = np.full(d, np.inf) if self._lo is None else self._lo
-            hi0 = np.full(d, -np.inf) if self._hi is None else self._hi
-            lo = np.minimum.accumulate(np.vstack([lo0[None], sd]), axis=0)[1:]
-            hi = np.maximum.accumulate(np.vstack([hi0[None], sd]), axis=0)[1:]
-            self._lo, self._hi = lo[-1].copy(), hi[-1].copy()
-            span = hi - lo
-        with np.errstate(invalid="ignore", divide="ignore"):
-            norm = np.where(span > 0, (sd - lo) / np.where(span > 0, span, 1.0), 0.0)
-        sigma = 1.0 - norm
-        with np.errstate(divide="ignore", over="ignore", under="ignore"):
-            w = np.where(sigma > 0, np.exp(-1.0 / (2.0 * np.maximum(sigma, 1e-300) ** 2)), 0.0)
-        num = X + w * P
-        num += w * N
-        den = 1.0 + w
-        den += w
-        out = num / den
-        out[const] = X[const]
-        return out
+        return np.concatenate(outs) if len(outs) > 1 else outs[0] if outs else np.empty((0,) + X.shape[1:])
 
     def flush(self) -> np.ndarray | None:
         """Filtered last frame (window truncated at the end); None if nothing is pending."""
@@ -643,7 +625,7 @@ class Reconstruction:
     ----------
     landmarks : (68, 2) combined shape ``x_final`` (landmarks).
     shape : (P_root, 2) the root's points of ``x_final`` (landmarks then padding): the warp target.
-    merged : (n_root_pixels, 3) YIQ merged texture before parent approximation.
+    merged : (n_root_pixels, 3) float32 YIQ merged texture before parent approximation.
     texture : (n_root_pixels, 3) YIQ texture after parent approximation (= ``merged`` when it is off).
     approx_params : clamped ``b_l, b_h, b_s`` of the parent approximation (None when off).
     lut_rows : node -> LUT row used.
@@ -831,16 +813,18 @@ class Reconstructor:
         return self._merge_batch({n: o.texture[None] for n, o in outputs.items() if n in self.merge_ops}, 1)[0]
 
     def _merge_batch(self, textures: Mapping[str, np.ndarray], B: int) -> np.ndarray:
-        """(B, n, 3) :meth:`merge` of ``textures[node]`` (B, n_node, 3); nodes left out are not painted."""
-        merged = np.empty((B,) + self.root_mean_texture.shape)
+        """(B, n, 3) float32 :meth:`merge` of ``textures[node]`` (B, n_node, 3); nodes left out are not painted."""
+        merged = np.empty((B,) + self.root_mean_texture.shape, dtype=np.float32)
         merged[:] = self.root_mean_texture
         for n in self.order:
             tex = textures.get(n)
             if tex is None:
                 continue
             op = self.merge_ops[n]
-            flat = np.asarray(tex, dtype=np.float64).transpose(1, 0, 2).reshape(tex.shape[1], -1)  # (n_node, B*3)
-            merged[:, op.rows, :] = (op.matrix @ flat).reshape(op.n_rows, B, 3).transpose(1, 0, 2)
+            m = op.matrix
+            if tex.shape != (B, m.shape[1], 3):  # the kernel reads it without bounds checks
+                raise HierfaceError(f"node {n!r}: its texture must be ({m.shape[1]}, 3) per frame, got {tex.shape[1:]}")
+            merge_textures(m.indptr, m.indices, m.data, op.rows, np.ascontiguousarray(tex, dtype=np.float64), merged)
         return merged
 
     def combined_shape(self, outputs: Mapping[str, NodeOutput]) -> tuple[np.ndarray, np.ndarray]:
@@ -951,7 +935,7 @@ class Reconstructor:
         B = merged.shape[0]
         folded = luminance is not None
         channels = (1, 2) if folded else (0, 1, 2)
-        m32 = merged.astype(np.float32)
+        m32 = np.asarray(merged, dtype=np.float32)
         b = [np.zeros((B, comps.shape[0]), dtype=np.float32) for _, comps, _ in self._pa]
         for r, idx in enumerate(self._regions):
             vals = m32[:, idx, :]
