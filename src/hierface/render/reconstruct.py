@@ -433,7 +433,9 @@ class _NodeLinear:
             # a query shorter than the keys is zero-padded, a longer one cut (ColourLUT.nearest)
             m = min(k64.shape[1], self.G.shape[1])
             km = k64[:, :m]
-            self.KG = np.ascontiguousarray((km @ self.G[:, :m].T).T, dtype=np.float32)  # (t, rows)
+            # (the largest product of start-up, rows x k x t: in float32, as the keys are stored and P is used)
+            G32 = np.ascontiguousarray(self.G[:, :m], dtype=np.float32)
+            self.KG = np.ascontiguousarray(G32 @ np.asarray(lut.keys, dtype=np.float32)[:, :m].T)  # (t, rows)
             self.ku, self.kv, self.kw = km @ self.u[:m], km @ self.v[:m], km @ self.w[:m]
             self._base = self.key_sq + 2.0 * self.kw
             self._kv2 = 2.0 * self.kv
@@ -977,6 +979,28 @@ class Reconstructor:
             params[ch] = bc.astype(np.float64)
         return out.transpose(1, 2, 0), params
 
+    def _fold(self, r: int) -> _LuminanceFold:
+        """Painter region ``r``'s :class:`_LuminanceFold` (made on first use)."""
+        fold = self._lum_folds.get(r)
+        if fold is None:
+            mean, comps, _ = self._pa[0]
+            owner = self._region_owner[r]
+            lin = self._lin[owner]
+            fold = self._lum_folds[r] = _LuminanceFold(mean, comps, self._regions[r], self.merge_ops[owner], lin,
+                                                       lin.mean_colour[:, 0], self.root.n_pixels)
+        return fold
+
+    def prepare(self) -> None:
+        """Build now the operators :meth:`stream` otherwise builds on first use: every child region's
+        luminance fold, moving-node maps included (a renderer calls this once, at start-up)."""
+        if not self.parent_approximation:
+            return
+        for r, owner in enumerate(self._region_owner):
+            if owner is not None:
+                fold = self._fold(r)
+                if fold.G is None:
+                    fold._build()
+
     def _approximate_luminance(self, luminance: Mapping[str, tuple[np.ndarray, ...]], out: np.ndarray) -> np.ndarray:
         """The luminance channel of :meth:`_approximate` from the nodes' parameters, into ``out`` (B, n).
 
@@ -991,13 +1015,8 @@ class Reconstructor:
         for r, owner in enumerate(self._region_owner):
             if owner is None:
                 continue
-            fold = self._lum_folds.get(r)
-            if fold is None:
-                lin = self._lin[owner]
-                fold = self._lum_folds[r] = _LuminanceFold(mean, comps, self._regions[r], self.merge_ops[owner], lin,
-                                                           lin.mean_colour[:, 0], self.root.n_pixels)
             C, alpha, beta, live = luminance[owner]
-            bt, rt = fold.terms(C, alpha, beta, live)
+            bt, rt = self._fold(r).terms(C, alpha, beta, live)
             b += bt
             out += rt
         clamped = np.clip(b, -lim, lim)

@@ -191,6 +191,7 @@ class Renderer:
                  **reconstruct_options) -> None:
         self.model = model
         self.rec = reconstructor if reconstructor is not None else Reconstructor(model, **reconstruct_options)
+        self.rec.prepare()
         self.background = background
         self.band = float(band)
         self.fps = float(fps)
@@ -363,9 +364,10 @@ class Renderer:
         approximation: mostly matrix products that release the GIL) runs in a
         background thread a few frames ahead of the compositing (warps, blending).
         """
-        recs = self.rec.stream(params, photometric=photometric, batch=32)  # the root models are streamed once per batch
+        # the root models are streamed from memory once per batch: 64 frames make their products ~25 % cheaper than 32
+        recs = self.rec.stream(params, photometric=photometric, batch=64)
         if prefetch:
-            recs = prefetched(recs, depth=48, name="hierface-reconstruct")
+            recs = prefetched(recs, depth=96, name="hierface-reconstruct")
         for i, rec in enumerate(recs):
             if self.background is None:
                 yield self.composite(rec, self.plain, None)
@@ -443,6 +445,22 @@ def _switch_interval(seconds: float):
         yield
     finally:
         sys.setswitchinterval(old)
+
+
+@contextlib.contextmanager
+def _opencv_threads(n: int):
+    """OpenCV's own thread pool limited to ``n`` threads for the block (restored after).
+
+    ``render_video`` already runs three threads on what are usually few cores; OpenCV splitting each
+    full-frame remap and resize across its pool as well only adds synchronisation (~10 % more CPU
+    per frame on 2 cores).
+    """
+    old = cv2.getNumThreads()
+    cv2.setNumThreads(int(n))
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(old)
 
 
 def prepare_tracks(model, tracks: Mapping[str, np.ndarray], *, rate: float, fps: float,
@@ -670,7 +688,7 @@ def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.Path
                 pass
 
     with VideoWriter(out_mp4, fps=fps, size=size, audio=audio, audio_rate=audio_rate, crf=crf, preset=preset,
-                     threads=encoder_threads) as vw, _switch_interval(0.001):
+                     threads=encoder_threads) as vw, _switch_interval(0.001), _opencv_threads(1):
         th = threading.Thread(target=writer, args=(vw,), name="hierface-encode", daemon=True)
         th.start()
         try:
