@@ -125,3 +125,37 @@ def test_viterbi_respects_forbidden_transitions():
         lt = np.log(np.array([[0.0, 1.0], [0.0, 1.0]]))
     le = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 0.0]])  # emissions prefer state 0 later, but 1 -> 0 is impossible
     assert_array_equal(viterbi(ls, lt, le), [0, 1, 1])
+
+
+def test_link_sums_equal_the_distance_table():
+    from scipy.spatial.distance import cdist
+
+    from hierface.synthesis.hmcm import _link_sums
+
+    rng = np.random.default_rng(5)
+    prev = rng.standard_normal((40, 6)) * 3.0 + 50.0  # far from the origin: no cancellation either
+    cur = rng.standard_normal((25, 6)) + 50.0
+    assert_allclose(_link_sums(prev, cur), cdist(prev, cur, "sqeuclidean").sum(axis=0), rtol=1e-12)
+
+
+def test_thesis_trellis_equals_column_errors_on_random_data():
+    """trellis_search(method="thesis") = argmin of thesis_column_errors (8.1)/(8.2), column by column."""
+    rng = np.random.default_rng(6)
+    n_train, d_a, d_s, n_states, T = 60, 3, 2, 4, 25
+    app = rng.standard_normal((n_train, d_a))
+    sp = rng.standard_normal((n_train, d_s))
+    members = [np.flatnonzero(np.arange(n_train) % n_states == q) for q in range(n_states)]
+    seq_end = np.full(n_train, n_train - 1)
+    A = rng.standard_normal((n_states, d_a, d_a))
+    app_covs = A @ A.transpose(0, 2, 1) + 0.5 * np.eye(d_a)
+    S = rng.standard_normal((n_states, d_s, d_s))
+    sp_covs = S @ S.transpose(0, 2, 1) + 0.5 * np.eye(d_s)
+    Q = rng.integers(0, n_states, T)
+    S_in = rng.standard_normal((T, d_s))
+    out = trellis_search(Q, S_in, members, app, sp, seq_end, app_covs, sp_covs, method="thesis")
+    prev = None
+    for t in range(T):
+        cand = members[Q[t]]
+        E = thesis_column_errors(prev, app[cand], sp[cand], S_in[t], app_covs[Q[t]], sp_covs[Q[t]])
+        assert out[t] == cand[np.argmin(E)]
+        prev = app[cand]

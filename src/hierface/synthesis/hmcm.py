@@ -264,6 +264,19 @@ def _whiten(X: np.ndarray, chol: np.ndarray) -> np.ndarray:
     return solve_triangular(chol, np.atleast_2d(X).T, lower=True, check_finite=False).T
 
 
+def _link_sums(prev_w: np.ndarray, cur_w: np.ndarray) -> np.ndarray:
+    """``sum_i |prev_w[i] - cur_w[j]|^2`` for every ``j`` (= ``cdist(prev_w, cur_w, "sqeuclidean").sum(axis=0)``).
+
+    Centred on the previous points' mean ``m``: ``sum_i |p_i - m|^2 + r |c_j - m|^2``, an identity
+    that costs O((r + p) d) instead of the (r, p) distance table, and keeps the rounding of the
+    distances' scale (no large squared norms cancel).
+    """
+    mu = prev_w.mean(axis=0)
+    dp = prev_w - mu
+    dc = cur_w - mu
+    return np.einsum("ij,ij->", dp, dp) + prev_w.shape[0] * np.einsum("ij,ij->i", dc, dc)
+
+
 def thesis_column_errors(
     prev_app: np.ndarray | None,
     cur_app: np.ndarray,
@@ -352,8 +365,9 @@ def trellis_search(
     T = states.shape[0]
     L = max(int(pathlet), 1)
     starts = list(range(0, T, L))
-    chol_a = np.linalg.cholesky(app_covs)
-    chol_s = np.linalg.cholesky(speech_covs)
+    # whitening by the inverse Cholesky factors: x L^-T, one small matrix product per column
+    white_a = np.linalg.inv(np.linalg.cholesky(app_covs)).transpose(0, 2, 1)
+    white_s = np.linalg.inv(np.linalg.cholesky(speech_covs)).transpose(0, 2, 1)
     K = max(int(top_k), 1)
     if K > 1 and method != "thesis":
         raise ValueError("top_k > 1 needs method='thesis'")
@@ -372,22 +386,21 @@ def trellis_search(
         sc = np.zeros(cands.shape[0])
         for u in range(n):
             q = int(states[t0 + u])
-            w = _whiten(train_speech[fr[:, u]] - speech_in[t0 + u], chol_s[q])
+            w = (train_speech[fr[:, u]] - speech_in[t0 + u]) @ white_s[q]
             sc += np.einsum("ij,ij->i", w, w)
         cols.append(fr)
         speech_costs.append(sc)
 
+    def whitened_ends(c: int) -> tuple[np.ndarray, np.ndarray]:  # previous column's last, this column's first
+        W = white_a[int(states[starts[c]])]
+        return train_app[cols[c - 1][:, -1]] @ W, train_app[cols[c][:, 0]] @ W
+
     def links(c: int) -> np.ndarray:  # (r, p) link costs into column c
-        q = int(states[starts[c]])
-        prev_last = cols[c - 1][:, -1]
-        cur_first = cols[c][:, 0]
-        return cdist(
-            _whiten(train_app[prev_last], chol_a[q]), _whiten(train_app[cur_first], chol_a[q]), "sqeuclidean"
-        )
+        return cdist(*whitened_ends(c), "sqeuclidean")
 
     if method == "thesis":
         for c, t0 in enumerate(starts):
-            E = speech_costs[c] if c == 0 else links(c).sum(axis=0) * speech_costs[c]
+            E = speech_costs[c] if c == 0 else _link_sums(*whitened_ends(c)) * speech_costs[c]
             if K > 1:
                 order = np.argsort(E, kind="stable")[:K]
                 order = np.concatenate([order, np.full(K - order.size, order[0])])
