@@ -315,7 +315,7 @@ class HierarchicalModel:
                 raise ModelFileError(f"node {name!r} is not in memory and the model has no directory")
             path = self.root / NODE_DIR / f"{name}.npz"
             try:
-                arrays = read_npz(path)
+                arrays = read_npz(path, mmap=True)  # (node files are written uncompressed: mapped, not copied)
             except HierfaceError as exc:
                 raise ModelFileError(str(exc)) from None
             node = NodeModel.from_arrays(spec, arrays, source=str(path))

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import mmap
 import os
 import tempfile
+import zipfile
 from collections.abc import Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -91,16 +93,65 @@ def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], *, comp
             (np.savez_compressed if compress else np.savez)(fh, **{k: np.asarray(v) for k, v in arrays.items()})
 
 
-def read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Load every array of an ``.npz`` file into memory, never unpickling."""
+def read_npz(path: str | os.PathLike, *, mmap: bool = False) -> dict[str, np.ndarray]:
+    """Load every array of an ``.npz`` file, never unpickling.
+
+    With ``mmap``, members stored uncompressed (``write_npz(..., compress=False)``) are
+    memory-mapped copy-on-write instead of read: nothing is copied and pages are read when
+    first touched (a model's large PCA bases, of which a renderer uses a part). The zip's CRC
+    is then not checked (the ``.npy`` headers and the array sizes are); compressed members are
+    read as usual.
+    """
     path = Path(path)
     try:
+        if mmap:
+            return _read_npz_mapped(path)
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
     except FileNotFoundError:
         raise InputFileError(f"{path}: file not found") from None
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise InputFileError(f"{path}: not a readable .npz array file ({exc})") from None
+
+
+def _read_npz_mapped(path: Path) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    mapped = None  # one copy-on-write map of the whole file (one file descriptor), shared by its arrays
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as fh:
+        for info in zf.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            name = info.filename[:-4]
+            if info.compress_type != zipfile.ZIP_STORED or info.flag_bits & 0x1:  # compressed or encrypted
+                with zf.open(info) as member:
+                    out[name] = np.lib.format.read_array(member, allow_pickle=False)
+                continue
+            # the local header (30 bytes + name + extra) precedes the member's bytes
+            fh.seek(info.header_offset)
+            local = fh.read(30)
+            if len(local) != 30 or local[:4] != b"PK\x03\x04":
+                raise ValueError(f"bad local header for {info.filename}")
+            start = info.header_offset + 30 + int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30], "little")
+            fh.seek(start)
+            version = np.lib.format.read_magic(fh)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = read_header(fh)
+            if dtype.hasobject:
+                raise ValueError(f"{info.filename} holds Python objects, which would need pickle")
+            offset = fh.tell()
+            n_bytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            if offset - start + n_bytes != info.file_size:
+                raise ValueError(f"{info.filename}: {info.file_size} bytes stored, the header describes {offset - start + n_bytes}")
+            order = "F" if fortran else "C"
+            if n_bytes == 0:
+                out[name] = np.zeros(shape, dtype=dtype, order=order)
+                continue
+            if mapped is None:
+                mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_COPY)
+            flat = np.frombuffer(mapped, dtype=dtype, count=n_bytes // dtype.itemsize, offset=offset)
+            out[name] = flat.reshape(shape, order=order)
+    return out
 
 
 def check_array(name: str, arr: np.ndarray, shape: tuple[int | None, ...], *, source: str) -> np.ndarray:
