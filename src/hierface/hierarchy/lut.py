@@ -142,7 +142,7 @@ class ColourLUT:
         self.scale = np.asarray(scale, dtype=np.float64)
         self.luminance = luminance
         self.colour_z = None if colour_z is None else np.asarray(colour_z, dtype=np.float32)
-        self._key_sq = np.einsum("ij,ij->i", self.keys.astype(np.float64), self.keys.astype(np.float64))
+        self._key_sq = np.einsum("ij,ij->i", self.keys, self.keys, dtype=np.float64)
 
     @property
     def n_rows(self) -> int:
@@ -242,7 +242,7 @@ class ColourLUT:
         keys_path, values_path = Path(keys_path), Path(values_path)
         src = str(keys_path)
         try:
-            arrays = read_npz(keys_path)
+            arrays = read_npz(keys_path, mmap=True)  # (written uncompressed by now: mapped, not copied)
         except Exception as exc:  # InputFileError or worse: the file is the problem
             raise ModelFileError(f"{keys_path}: cannot read the look-up table keys ({exc}); retrain the model") from None
         k = None if luminance is None else luminance.n_components
