@@ -306,13 +306,18 @@ def test_insert_face_places_face_on_rotated_background():
     assert plain[36, 40, 0] == 250
 
 
-def test_blend_weights_equal_the_scipy_distance_transform_on_random_masks():
-    """The OpenCV distance transform used for speed = scipy's exact EDT (image border not an edge)."""
+def test_blend_weights_follow_the_scipy_distance_transform_on_random_masks():
+    """The chamfer distance used for speed is within 2 % of scipy's exact EDT (image border not an edge)."""
     from scipy.ndimage import binary_opening, distance_transform_edt
 
     rng = np.random.default_rng(0)
     for _ in range(10):
         mask = binary_opening(rng.random((60, 70)) < 0.8, iterations=2)
         mask[:, :3] = True  # touching the image border
-        want = np.clip((distance_transform_edt(mask) - 1.0) / 10.0, 0.0, 1.0) * mask
-        np.testing.assert_allclose(blend_weights(mask, band=10), want, atol=1e-6)
+        d = distance_transform_edt(mask)
+        want = np.clip((d - 1.0) / 10.0, 0.0, 1.0) * mask
+        got = blend_weights(mask, band=10)
+        # the weight is off by at most 2 % of the distance over the band
+        assert np.all(np.abs(got - want) <= 0.02 * np.minimum(d, 11.0) / 10.0 + 1e-6)
+        np.testing.assert_array_equal(got == 0, want == 0)  # the same pixels outside / at the edge
+        np.testing.assert_array_equal(got[d >= 12] == 1, True)  # full weight past the band

@@ -7,8 +7,8 @@ import pytest
 from scipy.spatial import Delaunay
 
 from hierface.models.colour import YIQ_TO_RGB
-from hierface.models.warp import PiecewiseAffineWarp, _rasterise
-from hierface.render.background import blend_weights
+from hierface.models.warp import PiecewiseAffineWarp, _rasterise, bilinear_sample
+from hierface.render.background import BAND_DISTANCE, blend_weights
 from hierface.render.kernels import blend_face, triangle_inverse_map, warp_texture_rgb
 
 
@@ -68,6 +68,137 @@ def test_texture_sampling_equals_paint_render_and_rgb():
     assert (out[~mask] == 0).all()
 
 
+
+# ------------------------------------------------------------------ the scan against a per-pixel reference
+
+_EPS = 1e-9
+
+
+def _reference_scan(src, dst, tris, x0, y0, covered):
+    """The pixel rule applied pixel by pixel: every pixel of each triangle's bounding box is tested
+    (no row spans), in triangle order, the first triangle winning; same arithmetic as the kernel."""
+    bh, bw = covered.shape
+    covered = covered.copy()
+    free = covered == 0
+    map_xy = np.full((bh, bw, 2), -7.0, np.float32)
+    for i, j, k in tris:
+        (ax, ay), (bx, by), (cx, cy) = dst[i], dst[j], dst[k]
+        det = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
+        if abs(det) < 1e-12:
+            continue
+        inv = 1.0 / det
+        xlo = max(int(np.ceil(min(ax, bx, cx) - _EPS)), x0)
+        xhi = min(int(np.floor(max(ax, bx, cx) + _EPS)), x0 + bw - 1)
+        ylo = max(int(np.ceil(min(ay, by, cy) - _EPS)), y0)
+        yhi = min(int(np.floor(max(ay, by, cy) + _EPS)), y0 + bh - 1)
+        for y in range(ylo, yhi + 1):
+            for x in range(xlo, xhi + 1):
+                if not free[y - y0, x - x0]:
+                    continue
+                dx, dy = x - ax, y - ay
+                l1 = (dx * (cy - ay) - (cx - ax) * dy) * inv
+                l2 = ((bx - ax) * dy - dx * (by - ay)) * inv
+                l0 = 1.0 - l1 - l2
+                if l0 < -_EPS or l1 < -_EPS or l2 < -_EPS:
+                    continue
+                l0, l1, l2 = (min(max(v, 0.0), 1.0) for v in (l0, l1, l2))
+                free[y - y0, x - x0] = False
+                covered[y - y0, x - x0] = 1
+                map_xy[y - y0, x - x0] = (np.float32(l0 * src[i, 0] + l1 * src[j, 0] + l2 * src[k, 0]),
+                                          np.float32(l0 * src[i, 1] + l1 * src[j, 1] + l2 * src[k, 1]))
+    return covered, map_xy
+
+
+def _hard_mesh(rng, kind):
+    """Target vertices and triangles that stress the row spans: pixel centres on edges and vertices
+    (integer and half-integer vertices, shared, horizontal and vertical edges), folds (overlapping
+    triangles), slivers thinner than a pixel, degenerate and nearly degenerate triangles."""
+    if kind in ("integer", "half"):
+        grid = np.stack(np.meshgrid(np.arange(0, 45, 3), np.arange(0, 33, 3)), -1).reshape(-1, 2).astype(float)
+        pts = np.unique(np.vstack([grid[rng.random(len(grid)) < 0.5], grid[[0, -1]],
+                                   rng.integers(0, 45, (15, 2))]), axis=0).astype(float)
+        pts = pts * (0.5 if kind == "half" else 1.0) + (7.5 if kind == "half" else 0.0)
+    else:
+        pts = np.vstack([[[0, 0], [44, 0], [44, 32], [0, 32]], rng.uniform(0, [44, 32], (20, 2))])
+    tri = Delaunay(pts).simplices
+    if kind == "folded":
+        pts = pts + rng.normal(0, 4.0, pts.shape)  # overlapping triangles: first one wins
+    n = len(pts)
+    extra = [pts[rng.integers(0, n)] + [[0, 0], [d, 0], [2 * d, 1e-7]] for d in (5.0, 11.0)]  # collinear-ish
+    a = pts[rng.integers(0, n)]
+    extra += [
+        np.array([a, a, a + [3, 4]]),  # repeated vertex
+        np.array([a, a + [4, 2], a + [8, 4]]),  # exactly collinear
+        np.array([[2, 3.0], [40, 3.4], [41, 3.0]]),  # sliver thinner than a pixel along a row
+        np.array([[5.0, 1], [5.3, 30], [5.0, 31]]),  # sliver along a column
+        np.array([[10.0, 10], [30, 10], [20, 10 + 1e-11]]),  # |det| just above the degenerate limit
+        np.array([[3.0, -2], [30, -2], [16.5, -2 + 1e-14]]),  # just below it, on a pixel row outside the mesh
+        np.array([[3.0, 3], [30, 3], [30, 3]]),  # zero area on a pixel row
+    ]
+    for t in extra:
+        pts = np.vstack([pts, t])
+        tri = np.vstack([tri, [[len(pts) - 3, len(pts) - 2, len(pts) - 1]]])
+    tri = tri[rng.permutation(len(tri))]  # any order; first wins
+    flip = rng.random(len(tri)) < 0.5
+    tri[flip] = tri[flip][:, ::-1]  # both orientations
+    return pts, np.ascontiguousarray(tri, dtype=np.intp)
+
+
+@pytest.mark.parametrize("kind", ["integer", "half", "random", "folded"])
+@pytest.mark.parametrize("seed", range(6))
+def test_scan_equals_the_per_pixel_reference(kind, seed):
+    rng = np.random.default_rng(100 + seed)
+    dst, tri = _hard_mesh(rng, kind)
+    src = dst @ rng.normal([[1.1, 0.1], [-0.1, 0.9]], 0.05) + rng.normal(0, 0.5, dst.shape) + [2.0, -1.0]
+    # a box cutting through the mesh (triangles cross all four sides), a few pixels covered on entry
+    x0, y0 = int(rng.integers(-4, 6)), int(rng.integers(-4, 6))
+    bh, bw = int(rng.integers(12, 40)), int(rng.integers(10, 50))
+    covered = np.where(rng.random((bh, bw)) < 0.05, rng.integers(1, 256, (bh, bw)), 0).astype(np.uint8)
+    want_cov, want_map = _reference_scan(src, dst, tri, x0, y0, covered)
+    map_xy = np.full((bh, bw, 2), -7.0, np.float32)
+    got_cov = covered.copy()
+    triangle_inverse_map(src, dst, tri, x0, y0, map_xy, got_cov)
+    np.testing.assert_array_equal(got_cov, want_cov)  # same pixels; pixels covered on entry kept as they were
+    np.testing.assert_array_equal(map_xy, want_map)  # same float32 positions; the rest untouched
+
+    # the face warp scans the same pixels and samples bilinear_sample's way (reference image 29 x 38)
+    ref_h, ref_w = 29, 38
+    n_tex = 700
+    texture = rng.uniform(-1, 1, (3, n_tex)).astype(np.float32)
+    index = rng.integers(0, n_tex, ref_h * ref_w).astype(np.int32)
+    m = (YIQ_TO_RGB * 255.0).astype(np.float32)
+    out = np.full((bh, bw, 3), -5.0, np.float32)
+    warp_cov = covered.copy()
+    warp_texture_rgb(src, dst, tri, x0, y0, texture, index, ref_h, ref_w, m, out, warp_cov)
+    np.testing.assert_array_equal(warp_cov, want_cov)
+    new = (want_cov != covered)
+    img = texture.T[index].reshape(ref_h, ref_w, 3).astype(np.float64)
+    want = bilinear_sample(img, want_map[new][:, 0], want_map[new][:, 1]) @ m.astype(np.float64).T
+    np.testing.assert_allclose(out[new], want, rtol=0, atol=2e-4)  # float32 rounding
+    assert (out[~new] == -5.0).all()
+
+
+@pytest.mark.parametrize("ref_hw", [(1, 6), (5, 1), (1, 1), (2, 2)])
+def test_warp_samples_tiny_reference_images(ref_hw):
+    """bilinear_sample's neighbours are clamped in a 1-pixel-wide or -high reference image."""
+    rng = np.random.default_rng(7)
+    ref_h, ref_w = ref_hw
+    dst, tri = _mesh(rng, n=6, size=(20, 24))
+    src = rng.uniform(-1.5, [ref_w + 0.5, ref_h + 0.5], dst.shape)  # inside and outside the image
+    texture = rng.uniform(-1, 1, (3, ref_h * ref_w)).astype(np.float32)
+    index = rng.permutation(ref_h * ref_w).astype(np.int32)
+    m = (YIQ_TO_RGB * 255.0).astype(np.float32)
+    want_cov, want_map = _reference_scan(src, dst, tri, 0, 0, np.zeros((20, 24), np.uint8))
+    out = np.zeros((20, 24, 3), np.float32)
+    cov = np.zeros((20, 24), np.uint8)
+    warp_texture_rgb(src, dst, tri, 0, 0, texture, index, ref_h, ref_w, m, out, cov)
+    np.testing.assert_array_equal(cov, want_cov)
+    sel = cov == 1
+    img = texture.T[index].reshape(ref_h, ref_w, 3).astype(np.float64)
+    want = bilinear_sample(img, want_map[sel][:, 0], want_map[sel][:, 1]) @ m.astype(np.float64).T
+    np.testing.assert_allclose(out[sel], want, rtol=0, atol=2e-4)
+
+
 @pytest.mark.parametrize("band", [10.0, 3.5])
 def test_blend_equals_blend_weights(band):
     import cv2
@@ -80,7 +211,7 @@ def test_blend_equals_blend_weights(band):
     w = blend_weights(mask, band=band)[:, :, None]
     want = np.clip(np.rint(w * face + (1.0 - w) * region.astype(np.float32)), 0, 255).astype(np.uint8)
     got = region.copy()
-    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, BAND_DISTANCE)  # blend_weights' distance
     blend_face(got, face, dist, mask, band)
     diff = np.abs(got.astype(int) - want.astype(int))
     assert diff.max() <= 1 and (diff > 0).mean() < 1e-3  # float64 vs float32 rounding at .5 only

@@ -72,6 +72,10 @@ def test_background_warp_matches_reference(model1):
     got = r._warp_background(img, lm, new, 0).astype(float)
     assert np.abs(got - want).mean() < 0.2
     assert np.abs(got - img).max() > 20  # it did warp
+    # a shape equal to the background's own landmarks leaves the frame as it is (and uint8, like a warp)
+    same = r._warp_background(img, lm, lm.copy(), 0)
+    assert same.dtype == np.uint8
+    np.testing.assert_array_equal(same, img)
 
 
 # ------------------------------------------------------------------ blending
@@ -88,7 +92,7 @@ def test_border_blend_is_used(model1):
 
     d = distance_transform_edt(hard.mask)
     edge = hard.mask & (d <= 1.0)
-    deep = hard.mask & (d > 11.0)
+    deep = hard.mask & (d > 11.5)  # (the band distance is a chamfer, within 2 % of d)
     band = hard.mask & (d > 3) & (d < 8)
     np.testing.assert_array_equal(soft.image[edge], plain[edge])  # weight 0 at the mask edge
     np.testing.assert_array_equal(soft.image[deep], hard.image[deep])  # untouched 10 px in

@@ -196,11 +196,17 @@ def warp_background(
 # --------------------------------------------------------------------------- blending
 
 
+# OpenCV's 5x5 chamfer distance for the border band: 2.5x faster than its exact (DIST_MASK_PRECISE)
+# transform, within 2 % of the Euclidean distance (0.17 px at most inside a 10-px band, so a blend
+# weight moves by <= 0.02)
+BAND_DISTANCE = cv2.DIST_MASK_5
+
+
 def blend_weights(face_mask: np.ndarray, *, band: float = 10) -> np.ndarray:
     """Face weight for :func:`paste`: 0 at the mask's edge, rising linearly to 1 at ``band`` pixels in.
 
-    A mask pixel ``k`` pixels (Euclidean, by distance transform) inside the
-    outermost mask pixels gets ``min(k / band, 1)``; outside the mask the
+    A mask pixel ``k`` pixels (by a 5x5 chamfer distance transform, within 2 % of the
+    Euclidean distance) inside the outermost mask pixels gets ``min(k / band, 1)``; outside the mask the
     weight is 0. The image border is not treated as a mask edge (a face cut
     by the frame edge is not blended there).
 
@@ -215,9 +221,9 @@ def blend_weights(face_mask: np.ndarray, *, band: float = 10) -> np.ndarray:
         return mask.astype(np.float32)
     if mask.all():
         return np.ones(mask.shape, dtype=np.float32)
-    # exact Euclidean distance to the nearest non-mask pixel (1 at the outermost mask pixels, 0 outside;
-    # pixels beyond the image border do not count), as scipy's distance_transform_edt, ~4x faster
-    d = cv2.distanceTransform(np.ascontiguousarray(mask, dtype=np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    # distance to the nearest non-mask pixel (1 at the outermost mask pixels, 0 outside; pixels beyond
+    # the image border do not count): BAND_DISTANCE's 5x5 chamfer, within 2 % of Euclidean
+    d = cv2.distanceTransform(np.ascontiguousarray(mask, dtype=np.uint8), cv2.DIST_L2, BAND_DISTANCE)
     wgt = np.clip((d - 1.0) / float(band), 0.0, 1.0)
     wgt[~mask] = 0.0
     return wgt.astype(np.float32)

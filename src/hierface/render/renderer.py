@@ -46,6 +46,7 @@ from hierface.errors import CorpusError, HierfaceError, ModelFileError
 from hierface.models.colour import YIQ_TO_RGB
 from hierface.models.pdm import Pose
 from hierface.render.background import (
+    BAND_DISTANCE,
     BackgroundSequence,
     align_to_background,
     apply_rigid,
@@ -60,6 +61,8 @@ __all__ = ["TriangleRemap", "Renderer", "RenderedFrame", "render_frames", "rende
            "make_renderer", "corpus_background", "prepare_tracks"]
 
 log = logging.getLogger(__name__)
+
+_ENCODE_QUEUE = 16  # frames rendered ahead of the encoder thread (~0.3 MB each at 360x288)
 
 
 class TriangleRemap:
@@ -248,12 +251,14 @@ class Renderer:
         moved = np.any(np.abs(tgt - src) > 1e-9, axis=1)
         tri = tri[moved[tri].any(axis=1)]
         if tri.size == 0:
-            return image.astype(np.float32)
+            return np.array(image, dtype=np.uint8, copy=True)  # nothing moved (composite blends into a uint8 frame)
         remap = TriangleRemap(src, tri)
         if self.background_step > 1:
             maps, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
         else:
             maps, _, (x0, y0, x1, y1) = remap.maps(tgt, (h, w), identity_outside=True)
+        if (x0, y0, x1, y1) == (0, 0, w, h):  # the usual case: the border points' triangles span the frame
+            return cv2.remap(image, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         out = image.copy()
         if maps.size:
             out[y0:y1, x0:x1] = cv2.remap(image, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -347,7 +352,7 @@ class Renderer:
                 face = unsharp_mask(face, alpha=self.rec.unsharp_alpha)
             if self.band > 0 and not m.all():
                 # blend_weights' distances, the weights and the blend in one pass
-                dist = cv2.distanceTransform(m.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+                dist = cv2.distanceTransform(m.view(np.uint8), cv2.DIST_L2, BAND_DISTANCE)
                 blend_face(region, face, dist, m, self.band)
             else:
                 region[:] = paste(face, m, region, band=self.band)
@@ -675,7 +680,7 @@ def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.Path
     size = (first.shape[1], first.shape[0])
     count = 0
     # encode in a second thread (PyAV/x264 release the GIL) while the next frames are rendered
-    q: queue.Queue = queue.Queue(maxsize=4)
+    q: queue.Queue = queue.Queue(maxsize=_ENCODE_QUEUE)
     failure: list[BaseException] = []
 
     def writer(vw) -> None:
