@@ -223,3 +223,24 @@ def test_coarse_background_maps_match_full_resolution(model1):
     assert np.abs(full - img).max() > 10
     assert np.abs(coarse - full).mean() < 0.3
     assert np.percentile(np.abs(coarse - full), 99) < 8
+
+
+def test_face_is_painted_into_its_box_as_the_reference_warp(model1):
+    rec = Reconstructor(model1)
+    r = Renderer(model1, reconstructor=rec, fps=25)
+    frame = rec.frame({})
+    shape = frame.shape + np.array([30.0, 20.0])  # somewhere in a 288 x 360 frame
+    want, want_mask = rec.root.warp.render(rec.reference_image(frame.texture), shape, (288, 360))
+    x0, y0, x1, y1 = r.face_warp.bbox(shape, (288, 360))
+    box = np.full((y1 - y0 + 6, x1 - x0 + 6, 3), -7.0, dtype=np.float32)  # 3 px of margin around the face
+    covered = np.zeros(box.shape[:2], dtype=np.uint8)
+    r._paint_face(frame.texture, shape, x0 - 3, y0 - 3, box, covered)
+    sl = (slice(y0 - 3, y1 + 3), slice(x0 - 3, x1 + 3))
+    np.testing.assert_array_equal(covered.view(bool), want_mask[sl])
+    m = covered.view(bool)
+    np.testing.assert_allclose(box[m], want[sl][m], atol=1e-3)
+    assert np.all(box[~m] == -7.0)  # the rest of the box is left alone
+    with pytest.raises(Exception, match="texture must be"):
+        r._paint_face(frame.texture[:10], shape, x0, y0, box, covered)
+    with pytest.raises(Exception, match="C-contiguous"):
+        r._paint_face(frame.texture, shape, x0, y0, box[:, ::2], covered[:, ::2])

@@ -297,24 +297,28 @@ class Renderer:
         fine = cv2.resize(coarse, (cw * st, ch * st), interpolation=cv2.INTER_LINEAR)
         return fine[st:st + bh, st:st + bw], (x0, y0, x1, y1)
 
-    def _warp_face(self, texture: np.ndarray, shape: np.ndarray, hw: tuple[int, int]):
-        """The root-frame YIQ ``texture`` warped onto ``shape``, as RGB: (patch (bh, bw, 3) float32, mask, bbox).
+    def _paint_face(self, texture: np.ndarray, shape: np.ndarray, x0: int, y0: int, out: np.ndarray,
+                    covered: np.ndarray) -> None:
+        """Paint the root-frame YIQ ``texture`` warped onto ``shape`` as RGB into ``out`` (in place).
 
-        Same as ``face_warp.warp(rec.reference_image(texture), shape, hw)`` (the painted reference
-        image is never built: the kernel reads the texture through the paint index).
+        ``out`` (bh, bw, 3) float32 and ``covered`` (bh, bw) uint8 (zero on entry) are the frame's
+        box whose top-left pixel is (``x0``, ``y0``); the face's pixels in the box are written and
+        marked in ``covered``, the others left alone. Same as ``face_warp.warp(rec.reference_image(
+        texture), shape, hw)`` pasted where it covers (the painted reference image is never built:
+        the kernel reads the texture through the paint index).
         """
-        if texture.shape != (self._n_texture, 3):  # the kernel reads it without bounds checks
+        # the kernel reads its arrays without bounds checks
+        if texture.shape != (self._n_texture, 3):
             raise HierfaceError(f"the face texture must be ({self._n_texture}, 3), got {texture.shape}")
-        bbox = x0, y0, x1, y1 = self.face_warp.bbox(shape, hw)
-        bw, bh = max(x1 - x0, 0), max(y1 - y0, 0)
-        patch = np.zeros((bh, bw, 3), dtype=np.float32)
-        covered = np.zeros((bh, bw), dtype=np.uint8)
-        if bh and bw:
+        if out.dtype != np.float32 or out.ndim != 3 or out.shape[2] != 3 or not out.flags.c_contiguous \
+                or covered.shape != out.shape[:2] or covered.dtype != np.uint8 or not covered.flags.c_contiguous:
+            raise HierfaceError("the face is painted into a C-contiguous (h, w, 3) float32 box with an (h, w) "
+                                "uint8 coverage mask")
+        if out.size:
             warp_texture_rgb(self.face_warp.source, np.ascontiguousarray(shape, dtype=np.float64),
                              self.face_warp.triangles, int(x0), int(y0),
                              np.ascontiguousarray(texture.T, dtype=np.float32), self._paint_index,
-                             self._ref_hw[0], self._ref_hw[1], self._yiq_to_rgb, patch, covered)
-        return patch, covered.view(bool), bbox
+                             self._ref_hw[0], self._ref_hw[1], self._yiq_to_rgb, out, covered)
 
     def _face_shape(self, rec: Reconstruction, landmarks: np.ndarray | None) -> np.ndarray:
         """The combined shape (root reference frame) moved into the output frame."""
@@ -337,17 +341,16 @@ class Renderer:
                                        shape[: self.n_lm], index)
         else:
             bg = np.array(background, dtype=np.uint8, copy=True)
-        patch, mask, (x0, y0, x1, y1) = self._warp_face(rec.texture, shape, (h, w))
+        x0, y0, x1, y1 = self.face_warp.bbox(shape, (h, w))
         full_mask = np.zeros((h, w), dtype=bool)
-        if patch.size:
-            # crop with a 2-px margin so the blend weights equal the full-frame ones
+        if x1 > x0 and y1 > y0:
+            # the face's box with a 2-px margin, so the blend weights equal the full-frame ones
             cx0, cy0, cx1, cy1 = max(x0 - 2, 0), max(y0 - 2, 0), min(x1 + 2, w), min(y1 + 2, h)
             region = bg[cy0:cy1, cx0:cx1]  # a view: blended in place
-            face = region.astype(np.float32)
-            m = np.zeros(face.shape[:2], dtype=bool)
-            sub = (slice(y0 - cy0, y1 - cy0), slice(x0 - cx0, x1 - cx0))
-            m[sub] = mask
-            np.copyto(face[sub], patch, where=mask[:, :, None])
+            face = region.astype(np.float32)  # the background where the face does not reach
+            covered = np.zeros(face.shape[:2], dtype=np.uint8)
+            self._paint_face(rec.texture, shape, cx0, cy0, face, covered)
+            m = covered.view(bool)
             if self.rec.unsharp:
                 face = unsharp_mask(face, alpha=self.rec.unsharp_alpha)
             if self.band > 0 and not m.all():
