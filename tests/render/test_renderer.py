@@ -125,6 +125,17 @@ def test_render_frames_is_lazy_and_loops_the_background(model1):
     assert first.background_index == 0
     rest = [f.background_index for f in gen]
     assert rest == [1, 2, 1, 0, 1, 2, 1]
+    # stopping early stops the threads that read ahead (reconstruction, background frames)
+    import threading
+    import time
+
+    gen = render_stream(model1, _tracks(model1, 40), rate=25, fps=25, background=seq)
+    next(gen)
+    gen.close()
+    deadline = time.monotonic() + 5.0
+    while any(t.name.startswith("hierface-") for t in threading.enumerate()) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("hierface-")]
 
 
 def test_render_video_writes_playable_mp4_with_audio(model1, tmp_path):
