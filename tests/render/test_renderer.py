@@ -125,7 +125,7 @@ def test_render_frames_is_lazy_and_loops_the_background(model1):
     assert first.background_index == 0
     rest = [f.background_index for f in gen]
     assert rest == [1, 2, 1, 0, 1, 2, 1]
-    # stopping early stops the threads that read ahead (reconstruction, background frames)
+    # stopping early stops the thread that reads ahead (the reconstruction)
     import threading
     import time
 

@@ -373,36 +373,23 @@ class Renderer:
         background thread a few frames ahead of the compositing (warps, blending).
         """
         # the root models are streamed from memory once per batch: 64 frames make their products ~25 % cheaper
-        # than 32; the first batches are smaller, so compositing (and encoding) start sooner
-        recs = self.rec.stream(params, photometric=photometric, batch=64, first_batch=8)
+        # than 32 (a background-decoding thread and smaller first batches were tried: no faster on 2 cores)
+        recs = self.rec.stream(params, photometric=photometric, batch=64)
         if prefetch:
             recs = prefetched(recs, depth=96, name="hierface-reconstruct")
-        if self.background is None:
-            for rec in recs:
+        for i, rec in enumerate(recs):
+            if self.background is None:
                 yield self.composite(rec, self.plain, None)
-            return
-        # background frames are decoded ahead in a thread of their own (the decoder releases the GIL)
-        bgs = self._background_frames()
-        if prefetch:
-            bgs = prefetched(bgs, depth=32, name="hierface-background")
-        try:
-            for rec, bgf in zip(recs, bgs):
-                if bgf.landmarks is None:
-                    img = bgf.image
-                    if img.shape[:2] != (self.size[1], self.size[0]):
-                        img = np.broadcast_to(img[:1, :1], (self.size[1], self.size[0], 3))
-                    yield self.composite(rec, np.asarray(img), None)
-                else:
-                    yield self.composite(rec, bgf.image, bgf.landmarks, index=bgf.index)
-        finally:
-            bgs.close()
-
-    def _background_frames(self) -> Iterator:
-        """The background frame of every output frame ``i = 0, 1, ...`` (endless: looped or ping-ponged)."""
-        i = 0
-        while True:
-            yield self.background[int(np.floor(i * self.background_fps / self.fps + 1e-9))]
-            i += 1
+                continue
+            k = int(np.floor(i * self.background_fps / self.fps + 1e-9))
+            bgf = self.background[k]
+            if bgf.landmarks is None:
+                img = bgf.image
+                if img.shape[:2] != (self.size[1], self.size[0]):
+                    img = np.broadcast_to(img[:1, :1], (self.size[1], self.size[0], 3))
+                yield self.composite(rec, np.asarray(img), None)
+            else:
+                yield self.composite(rec, bgf.image, bgf.landmarks, index=bgf.index)
 
 
 # ----------------------------------------------------------------------------- helpers
