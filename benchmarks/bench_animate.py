@@ -3,7 +3,7 @@
 Usage::
 
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_animate.py \\
-        --model /tmp/grid_m1b [--speech clip.wav] [--keyframes examples/keyframes.toml] \\
+        --model /tmp/grid_m1b [--speech clip.wav] [--keyframes examples/keyframes.toml] [--loops N] \\
         --repeats 3 --json benchmarks/results/animate.json
 
 The animation is the animate use case: the eyes and brows from the keyframe
@@ -67,6 +67,9 @@ def main(argv=None) -> int:
                          "concatenation, e.g. for a long input)")
     ap.add_argument("--keyframes", default="examples/keyframes.toml",
                     help="keyframe file for the eyes and brows ('none' for a model without those nodes, e.g. model2)")
+    ap.add_argument("--loops", type=int, default=1,
+                    help="play the animation this many times over (a longer run with the same per-frame work; "
+                         "without --speech)")
     ap.add_argument("--fps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path)
@@ -91,6 +94,11 @@ def main(argv=None) -> int:
     elif args.speech is not None:
         args.speech = args.speech[0]
     tracks, mouth_source = _tracks(model, args.keyframes, None if args.speech is None else str(args.speech))
+    if args.loops > 1:
+        if args.speech is not None:
+            ap.error("--loops is for animations without --speech (give a longer recording instead)")
+        tracks = {k: np.tile(v, (args.loops, 1)) for k, v in tracks.items()}
+        mouth_source += f", the animation played {args.loops} times"
     n = next(iter(tracks.values())).shape[0]
     runs = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -472,67 +472,43 @@ class _LuminanceFold:
     projection (eq. 9.1) ``C_r (S l - mean_r)`` and of the reconstruction (eq. 9.4) are therefore
     affine in ``(alpha c, alpha, beta)``: with ``G = C_r S A_g^T`` (k, t) and ``W = G^T C`` (t, n),
 
-        b_r   = alpha (c G^T + g1) + beta g2 - g3        (mean node: gm - g3)
-        rec_r = alpha (c W + w1) + beta w2 - w3          (mean node: wm - w3)
+        b_r   = alpha (c G^T + g1) + beta g2 - g3        (mean node: b_mean)
+        rec_r = alpha (c W + w1) + beta w2 - w3          (mean node: rec_mean)
 
-    so a frame costs a (t, n) product per moving node (t = the node's few appearance
-    parameters) instead of (k, n) for the whole texture (k = the root's hundreds of modes).
+    i.e. ``x G_s`` and ``x W_s`` with the coefficients ``x = [alpha c, alpha, beta, 1, 0]`` of a
+    moving frame or ``[0, ..., 0, 1]`` of a frame at the mean (:meth:`coefficients`) and the
+    stacked maps ``G_s = [G^T; g1; g2; -g3; b_mean]`` (t + 4, k), ``W_s = [W; w1; w2; -w3;
+    rec_mean]`` (t + 4, n). A frame costs (t + 4) x n multiply-adds per node (t = the node's few
+    appearance parameters) instead of k x n for the whole texture (k = the root's hundreds of modes).
     """
 
     def __init__(self, mean: np.ndarray, comps: np.ndarray, idx: np.ndarray, merge_op: MergeOperator,
                  lin: _NodeLinear, node_mean_l: np.ndarray, n_root: int) -> None:
         where = np.full(n_root, -1, dtype=np.intp)
         where[merge_op.rows] = np.arange(merge_op.n_rows)
-        self._S = merge_op.matrix[where[idx]]  # (|r|, n_node)
-        self._Cr = comps[:, idx].astype(np.float64)  # (k, |r|)
-        self._comps = comps
-        self._lin = lin
-        S, Cr = self._S, self._Cr
-        self.g3 = Cr @ mean[idx].astype(np.float64)
-        self.b_mean = Cr @ (S @ node_mean_l) - self.g3  # the node at its mean
-        self.rec_mean = self.b_mean.astype(np.float32) @ comps
-        self.G = None  # the moving-node maps, built on the node's first non-mean frame
-        self.last: tuple[np.ndarray, np.ndarray] | None = None  # (key, rec term) of the last frame
+        S = merge_op.matrix[where[idx]]  # (|r|, n_node)
+        Cr = comps[:, idx].astype(np.float64)  # (k, |r|)
+        g3 = Cr @ mean[idx].astype(np.float64)
+        b_mean = Cr @ (S @ node_mean_l) - g3  # the node at its mean
+        G = Cr @ (S @ lin.Ag.T)  # (k, t)
+        g1, g2 = Cr @ (S @ lin.g_bar), Cr @ (S @ np.ones(S.shape[1]))
+        self.n_params = int(G.shape[1])
+        self.Gs = np.vstack([G.T, g1, g2, -g3, b_mean])  # (t + 4, k) float64
+        # the reconstruction's rows, each the projection's row through the (float32) basis
+        self.Ws = np.ascontiguousarray(self.Gs.astype(np.float32) @ comps)  # (t + 4, n)
 
-    def _build(self) -> None:
-        S, Cr, lin, comps = self._S, self._Cr, self._lin, self._comps
-        self.G = Cr @ (S @ lin.Ag.T)  # (k, t)
-        vecs = np.stack([Cr @ (S @ lin.g_bar), Cr @ (S @ np.ones(S.shape[1])), self.g3])  # g1, g2, g3
-        self.g1, self.g2 = vecs[:2]
-        self.W = np.ascontiguousarray(self.G.T.astype(np.float32) @ comps)  # (t, n)
-        self.w1, self.w2, self.w3 = vecs.astype(np.float32) @ comps
-
-    def terms(self, C: np.ndarray, alpha: np.ndarray, beta: np.ndarray, live: np.ndarray):
-        """Per-frame (B, k) projection terms and (B, n) reconstruction terms (rows of dead frames: the mean)."""
-        B = len(C)
-        if not live.any():
-            return np.broadcast_to(self.b_mean, (B,) + self.b_mean.shape), np.broadcast_to(
-                self.rec_mean, (B,) + self.rec_mean.shape)
-        if self.G is None:
-            self._build()
-        b = np.empty((B, self.b_mean.size))
-        b[~live] = self.b_mean
+    @staticmethod
+    def coefficients(C: np.ndarray, alpha: np.ndarray, beta: np.ndarray, live: np.ndarray) -> np.ndarray:
+        """(B, t + 4) coefficients of the stacked maps for frames with parameters ``C`` (B, t)."""
+        B, t = C.shape
+        x = np.zeros((B, t + 4))
         li = np.flatnonzero(live)
-        b[li] = alpha[li, None] * (C[li] @ self.G.T + self.g1) + beta[li, None] * self.g2 - self.g3
-        key = np.column_stack([live, C, alpha, beta])
-        src = _reuse_index(key, None if self.last is None else self.last[0])
-        fresh = np.flatnonzero(src == np.arange(B))
-
-        def reconstruct(rows):
-            # alpha (c W + w1) + beta w2 - w3, in place (these are (rows, n) arrays)
-            r = C[rows].astype(np.float32) @ self.W
-            r += self.w1
-            r *= alpha[rows, None].astype(np.float32)
-            r += beta[rows, None].astype(np.float32) * self.w2
-            r -= self.w3
-            dead = ~live[rows]
-            if dead.any():
-                r[dead] = self.rec_mean
-            return r
-
-        rec = _gather_rows(fresh, src, None if self.last is None else self.last[1], reconstruct)
-        self.last = (key[-1].copy(), np.array(rec[-1], copy=True))
-        return b, rec
+        x[li, :t] = alpha[li, None] * C[li]
+        x[li, t] = alpha[li]
+        x[li, t + 1] = beta[li]
+        x[li, t + 2] = 1.0
+        x[~live, t + 3] = 1.0
+        return x
 
 
 @dataclass
@@ -712,7 +688,7 @@ class Reconstructor:
                      (self.clamp_sd * p.std_).astype(np.float32)) for p in self.root_pcas]
         self._region_owner, self._regions = self._painter_regions()
         self._owned = owned_landmarks(self.spec)
-        self._lum_folds: dict[int, _LuminanceFold] = {}  # region -> its folded luminance maps (built on first use)
+        self._lum_stack: list | None = None  # the regions' luminance folds (built on first use)
         # parent-approximation state carried from one batch to the next (see _approximate)
         self._last_region: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}  # region -> (values, terms)
         self._last_weights: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # channel -> (weights, texture)
@@ -980,45 +956,50 @@ class Reconstructor:
         return out.transpose(1, 2, 0), params
 
     def _fold(self, r: int) -> _LuminanceFold:
-        """Painter region ``r``'s :class:`_LuminanceFold` (made on first use)."""
-        fold = self._lum_folds.get(r)
-        if fold is None:
-            mean, comps, _ = self._pa[0]
-            owner = self._region_owner[r]
-            lin = self._lin[owner]
-            fold = self._lum_folds[r] = _LuminanceFold(mean, comps, self._regions[r], self.merge_ops[owner], lin,
-                                                       lin.mean_colour[:, 0], self.root.n_pixels)
-        return fold
+        """Painter region ``r``'s :class:`_LuminanceFold`."""
+        mean, comps, _ = self._pa[0]
+        owner = self._region_owner[r]
+        lin = self._lin[owner]
+        return _LuminanceFold(mean, comps, self._regions[r], self.merge_ops[owner], lin, lin.mean_colour[:, 0],
+                              self.root.n_pixels)
 
     def prepare(self) -> None:
         """Build now the operators :meth:`stream` otherwise builds on first use: every child region's
-        luminance fold, moving-node maps included (a renderer calls this once, at start-up)."""
-        if not self.parent_approximation:
-            return
-        for r, owner in enumerate(self._region_owner):
-            if owner is not None:
-                fold = self._fold(r)
-                if fold.G is None:
-                    fold._build()
+        luminance fold (a renderer calls this once, at start-up)."""
+        if self.parent_approximation:
+            self._luminance_stack()
+
+    def _luminance_stack(self) -> list[tuple[str, _LuminanceFold]]:
+        """Every child region's (owner, :class:`_LuminanceFold`), built on first use."""
+        if self._lum_stack is None:
+            self._lum_stack = [(owner, self._fold(r)) for r, owner in enumerate(self._region_owner) if owner is not None]
+        return self._lum_stack
 
     def _approximate_luminance(self, luminance: Mapping[str, tuple[np.ndarray, ...]], out: np.ndarray) -> np.ndarray:
         """The luminance channel of :meth:`_approximate` from the nodes' parameters, into ``out`` (B, n).
 
-        ``mean + sum_r rec_r`` (:class:`_LuminanceFold`) is the unclamped reconstruction; the weights
-        ``b = sum_r b_r`` are clamped and only the clamped modes' corrections are added. The root's
-        own region holds the root mean, which contributes nothing. Returns the clamped (B, k) weights.
+        ``mean + sum_r rec_r`` (:class:`_LuminanceFold`: one product per moving node, a constant per
+        node at its mean) is the unclamped reconstruction; the weights ``b = sum_r b_r`` are clamped
+        and only the clamped modes' corrections are added. The root's own region holds the root
+        mean, which contributes nothing. Returns the clamped (B, k) weights.
         """
         mean, comps, lim = self._pa[0]
         B = out.shape[0]
+        base_b = np.zeros(comps.shape[0])
+        base = mean.copy()
         b = np.zeros((B, comps.shape[0]))
-        out[:] = mean
-        for r, owner in enumerate(self._region_owner):
-            if owner is None:
+        out[:] = 0.0
+        for owner, fold in self._luminance_stack():
+            C, alpha, beta, live = luminance[owner][:4]
+            if not live.any():  # the node at its mean all batch: a constant
+                base_b += fold.Gs[-1]
+                base += fold.Ws[-1]
                 continue
-            C, alpha, beta, live = luminance[owner]
-            bt, rt = self._fold(r).terms(C, alpha, beta, live)
-            b += bt
-            out += rt
+            x = _LuminanceFold.coefficients(C, alpha, beta, live)
+            b += x @ fold.Gs
+            out += x.astype(np.float32) @ fold.Ws
+        b += base_b
+        out += base
         clamped = np.clip(b, -lim, lim)
         excess = clamped - b
         J = np.flatnonzero(np.any(excess != 0, axis=0))
