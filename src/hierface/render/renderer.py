@@ -472,6 +472,21 @@ def _opencv_threads(n: int):
         cv2.setNumThreads(old)
 
 
+@contextlib.contextmanager
+def _blas_threads(n: int):
+    """The BLAS libraries' thread pools limited to ``n`` threads for the block (restored after).
+
+    The reconstruction's matrix products run in one of ``render_video``'s three threads; with
+    BLAS's default of a thread per core they fight the compositing and the encoder for the same
+    cores (``hierface animate`` on 49.5 s of speech, 2 cores: 11.6-12.3 s with the default,
+    8.8 s with one BLAS thread).
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=int(n), user_api="blas"):
+        yield
+
+
 def prepare_tracks(model, tracks: Mapping[str, np.ndarray], *, rate: float, fps: float,
                    n_frames: int | None = None) -> tuple[dict[str, np.ndarray], int]:
     """Check per-node ``(T, k)`` tracks at ``rate`` and resample them to ``fps``; NaN rows become the mean (0).
@@ -646,31 +661,11 @@ def render_stream(model, tracks: Mapping[str, np.ndarray], *, rate: float = 50, 
     yield from renderer.frames(params, photometric=photometric)
 
 
-def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.PathLike, *, rate: float = 50,
-                 fps: float = 50, audio: np.ndarray | None = None, audio_rate: int | None = None,
-                 background: str | BackgroundSequence | None = "corpus", background_observation: str | None = None,
-                 background_mode: str = "loop", progress: bool = True, crf: int = 18, preset: str = "veryfast",
-                 encoder_threads: int | None = 1, renderer: Renderer | None = None, **options) -> dict:
-    """Render tracks straight into an MP4 (H.264, AAC audio when given), streaming.
-
-    Parameters as :func:`render_frames` (a prepared ``renderer`` replaces ``background`` and ``options``);
-    ``audio`` (N,) samples at ``audio_rate`` Hz are muxed in.
-    ``crf`` and ``preset`` are x264's quality and speed settings (``"veryfast"``
-    encodes ~2x faster than ``"medium"`` at 360x288 with a smaller file at the same crf).
-    ``encoder_threads`` is x264's thread count (None: x264's default, ~1.5 per core). The default 1
-    suits rendering: the renderer's own threads keep the other core busy, one x264 thread needs
-    about a quarter less CPU per frame than several, and its output is the same on every run.
-
-    Returns
-    -------
-    dict with ``path``, ``n_frames``, ``fps``, ``size`` (W, H).
-    """
+def _encode_frames(model, tr, n, out_mp4, *, renderer, fps, audio, audio_rate, crf, preset, encoder_threads,
+                   progress) -> tuple[int, tuple[int, int]]:
+    """:func:`render_video`'s pipeline: render ``tr`` into ``out_mp4``, encoding in a second thread."""
     from hierface.io.encode import VideoWriter
 
-    tr, n = prepare_tracks(model, tracks, rate=rate, fps=fps)
-    if renderer is None:
-        renderer = make_renderer(model, fps=fps, background=background, background_observation=background_observation,
-                                 background_mode=background_mode, **options)
     it = render_frames(model, tr, rate=fps, fps=fps, n_frames=n, renderer=renderer)
     if progress:
         from tqdm import tqdm
@@ -697,7 +692,7 @@ def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.Path
                 pass
 
     with VideoWriter(out_mp4, fps=fps, size=size, audio=audio, audio_rate=audio_rate, crf=crf, preset=preset,
-                     threads=encoder_threads) as vw, _switch_interval(0.001), _opencv_threads(1):
+                     threads=encoder_threads) as vw:
         th = threading.Thread(target=writer, args=(vw,), name="hierface-encode", daemon=True)
         th.start()
         try:
@@ -713,5 +708,41 @@ def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.Path
             th.join()
         if failure:
             raise failure[0]
+    return count, size
+
+
+def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.PathLike, *, rate: float = 50,
+                 fps: float = 50, audio: np.ndarray | None = None, audio_rate: int | None = None,
+                 background: str | BackgroundSequence | None = "corpus", background_observation: str | None = None,
+                 background_mode: str = "loop", progress: bool = True, crf: int = 18, preset: str = "veryfast",
+                 encoder_threads: int | None = 1, renderer: Renderer | None = None, **options) -> dict:
+    """Render tracks straight into an MP4 (H.264, AAC audio when given), streaming.
+
+    Parameters as :func:`render_frames` (a prepared ``renderer`` replaces ``background`` and ``options``);
+    ``audio`` (N,) samples at ``audio_rate`` Hz are muxed in.
+    ``crf`` and ``preset`` are x264's quality and speed settings (``"veryfast"``
+    encodes ~2x faster than ``"medium"`` at 360x288 with a smaller file at the same crf).
+    ``encoder_threads`` is x264's thread count (None: x264's default, ~1.5 per core). The default 1
+    suits rendering: the renderer's own threads keep the other core busy, one x264 thread needs
+    about a quarter less CPU per frame than several, and its output is the same on every run.
+    While it runs, BLAS and OpenCV keep to one thread each (process-wide; restored after): its own
+    three threads already use the cores.
+
+    Returns
+    -------
+    dict with ``path``, ``n_frames``, ``fps``, ``size`` (W, H).
+    """
+    tr, n = prepare_tracks(model, tracks, rate=rate, fps=fps)
+    if renderer is None:
+        renderer = make_renderer(model, fps=fps, background=background, background_observation=background_observation,
+                                 background_mode=background_mode, **options)
+    # the renderer's threads (reconstruction, compositing, encoding) share the cores: one BLAS and one
+    # OpenCV thread each, and a short GIL switch interval
+    with contextlib.ExitStack() as limits:
+        for ctx in (_switch_interval(0.001), _opencv_threads(1), _blas_threads(1)):
+            limits.enter_context(ctx)
+        count, size = _encode_frames(model, tr, n, out_mp4, renderer=renderer, fps=fps, audio=audio,
+                                     audio_rate=audio_rate, crf=crf, preset=preset, encoder_threads=encoder_threads,
+                                     progress=progress)
     log.info("wrote %s: %d frames at %g fps", out_mp4, count, fps)
     return {"path": str(out_mp4), "n_frames": count, "fps": fps, "size": size}
