@@ -226,6 +226,7 @@ class Renderer:
         self.plain_pose = _mean_root_pose(model)
         self._ref_offset = root.ref_offset
         self._bg_tri: dict[int, np.ndarray] = {}
+        self._bg_remap: dict[int, TriangleRemap] = {}
         self._border: dict[tuple[int, int], np.ndarray] = {}
 
     # ------------------------------------------------------------------ pieces
@@ -238,6 +239,18 @@ class Renderer:
                 self._bg_tri[index] = tri
         return tri
 
+    def _background_remap(self, index: int, src: np.ndarray, n_landmarks: int) -> TriangleRemap:
+        """Background frame ``index``'s warp over the triangles that have a landmark (the first
+        ``n_landmarks`` points of ``src``; they all move when every landmark does), kept per frame
+        like its triangulation."""
+        remap = self._bg_remap.get(index)
+        if remap is None or not np.array_equal(remap.source, src):
+            tri = self._background_tri(index, src)
+            remap = TriangleRemap(src, tri[(tri < n_landmarks).any(axis=1)])
+            if len(self._bg_remap) < 4096:
+                self._bg_remap[index] = remap
+        return remap
+
     def _warp_background(self, image: np.ndarray, landmarks: np.ndarray, new: np.ndarray, index: int) -> np.ndarray:
         """The Sec. 9.4 background warp (landmarks + fixed border points), on the moving triangles' box only."""
         h, w = image.shape[:2]
@@ -247,12 +260,15 @@ class Renderer:
         border = self._border[key]
         src = np.vstack([landmarks, border])
         tgt = np.vstack([new, border])
-        tri = self._background_tri(index, src)
-        moved = np.any(np.abs(tgt - src) > 1e-9, axis=1)
-        tri = tri[moved[tri].any(axis=1)]
-        if tri.size == 0:
-            return np.array(image, dtype=np.uint8, copy=True)  # nothing moved (composite blends into a uint8 frame)
-        remap = TriangleRemap(src, tri)
+        moved = np.any(np.abs(new - landmarks) > 1e-9, axis=1)  # (the border points stay put)
+        if moved.all():  # the usual case: every triangle with a landmark moves, the same set every time
+            remap = self._background_remap(index, src, len(landmarks))
+        else:
+            tri = self._background_tri(index, src)
+            tri = tri[np.append(moved, np.zeros(len(border), dtype=bool))[tri].any(axis=1)]
+            if tri.size == 0:
+                return np.array(image, dtype=np.uint8, copy=True)  # nothing moved (composite blends into uint8)
+            remap = TriangleRemap(src, tri)
         if self.background_step > 1:
             maps, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
         else:
