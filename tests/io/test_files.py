@@ -64,3 +64,16 @@ def test_mapped_read_reports_bad_files(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(InputFileError, match="bytes stored"):
         read_npz(path, mmap=True)
+
+
+def test_mapped_read_falls_back_to_reading(tmp_path, monkeypatch):
+    import mmap
+
+    path = tmp_path / "a.npz"
+    write_npz(path, {"x": np.arange(6.0)}, compress=False)
+
+    def refuse(*args, **kwargs):
+        raise OSError(19, "No such device")  # what mmap raises on a file system that cannot map
+
+    monkeypatch.setattr(mmap, "mmap", refuse)
+    np.testing.assert_array_equal(read_npz(path, mmap=True)["x"], np.arange(6.0))

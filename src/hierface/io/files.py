@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import mmap
+import mmap as _mmap
 import os
 import tempfile
 import zipfile
@@ -105,7 +105,11 @@ def read_npz(path: str | os.PathLike, *, mmap: bool = False) -> dict[str, np.nda
     path = Path(path)
     try:
         if mmap:
-            return _read_npz_mapped(path)
+            try:
+                return _read_npz_mapped(path)
+            except OSError as exc:  # e.g. a file system that cannot map files: read it instead
+                if isinstance(exc, FileNotFoundError):
+                    raise
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
     except FileNotFoundError:
@@ -148,7 +152,7 @@ def _read_npz_mapped(path: Path) -> dict[str, np.ndarray]:
                 out[name] = np.zeros(shape, dtype=dtype, order=order)
                 continue
             if mapped is None:
-                mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_COPY)
+                mapped = _mmap.mmap(fh.fileno(), 0, access=_mmap.ACCESS_COPY)
             flat = np.frombuffer(mapped, dtype=dtype, count=n_bytes // dtype.itemsize, offset=offset)
             out[name] = flat.reshape(shape, order=order)
     return out
