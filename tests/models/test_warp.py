@@ -156,3 +156,11 @@ def test_errors_and_serialisation():
     bad = dict(w.to_arrays(), triangles=np.zeros((3, 2), dtype=np.int64))
     with pytest.raises(ModelFileError, match=r"s: array 'triangles' has shape \(3, 2\), expected \(\*, 3\)"):
         PiecewiseAffineWarp.from_arrays(bad, source="s")
+
+
+def test_nearest_element_is_what_an_extended_paint_shows():
+    w = PiecewiseAffineWarp(REF, frame_shape=(40, 50))
+    elements = np.arange(w.n_pixels, dtype=np.float64)
+    np.testing.assert_array_equal(w.nearest_element, w.paint(elements, fill=None, dtype=np.float64).ravel())
+    np.testing.assert_array_equal(w.nearest_element[w.pixel_index], np.arange(w.n_pixels))
+    assert not w.mask.all()  # the frame has pixels outside the hull, each given an element

@@ -201,6 +201,14 @@ class PiecewiseAffineWarp:
         return int(self.pixel_index.size)
 
     @property
+    def nearest_element(self) -> np.ndarray:
+        """(H * W,) the texture element every reference-frame pixel shows, extended past the hull
+        (each outside pixel takes its nearest masked pixel's): what ``paint(..., fill=None)`` reads."""
+        element = np.zeros(self.frame_shape[0] * self.frame_shape[1], dtype=np.intp)
+        element[self.pixel_index] = np.arange(self.n_pixels)
+        return element[self._nearest]
+
+    @property
     def pixel_xy(self) -> np.ndarray:
         """(n_pixels, 2) reference-frame (x, y) of every texture element."""
         w = self.frame_shape[1]
