@@ -185,8 +185,7 @@ class MergeOperator:
         y0 = np.minimum(np.floor(y).astype(np.intp), max(ch - 2, 0))
         fx, fy = x - x0, y - y0
         # texture element nearest to every child-frame pixel (the paint(fill=None) extension)
-        nearest = child_warp.paint(np.arange(child_warp.n_pixels, dtype=np.float64), fill=None,
-                                   dtype=np.float64).ravel().astype(np.intp)
+        nearest = child_warp.nearest_element
         taps = [(y0, x0, (1 - fx) * (1 - fy)), (y0, x0 + 1, fx * (1 - fy)),
                 (y0 + 1, x0, (1 - fx) * fy), (y0 + 1, x0 + 1, fx * fy)]
         n = self.rows.size

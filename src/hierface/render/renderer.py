@@ -210,8 +210,7 @@ class Renderer:
         self.align_points = None if align_points is None else np.asarray(align_points, dtype=np.intp)
         self.face_warp = TriangleRemap(root.warp.reference, root.warp.triangles)
         # texture element of every reference-frame pixel, extended past the hull (= warp.paint(fill=None))
-        self._paint_index = root.warp.paint(np.arange(root.n_pixels, dtype=np.float64), fill=None,
-                                            dtype=np.float64).ravel().astype(np.int32)
+        self._paint_index = root.warp.nearest_element.astype(np.int32)
         self._ref_hw = (int(root.warp.frame_shape[0]), int(root.warp.frame_shape[1]))
         self._n_texture = int(root.n_pixels)
         self._yiq_to_rgb = np.ascontiguousarray(YIQ_TO_RGB * 255.0, dtype=np.float32)
