@@ -170,11 +170,10 @@ def test_merge_kernel_equals_the_sparse_product(model1):
     textures = {n: rng.random((3, rec.nodes[n].n_pixels, 3)) for n in rec.order}
     got = rec._merge_batch(textures, 3)
     assert got.dtype == np.float32
-    want = np.broadcast_to(rec.root_mean_texture, got.shape).copy()
+    want = np.broadcast_to(rec.root_mean_texture, got.shape).astype(np.float64)
     for n in rec.order:
-        op = rec.merge_ops[n]
         for b in range(3):
-            want[b, op.rows] = op.matrix @ textures[n][b]
+            rec.merge_ops[n].apply(want[b], textures[n][b])  # the operator's plain sparse product
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
     with pytest.raises(Exception, match="texture must be"):
         rec._merge_batch({rec.order[0]: np.zeros((3, 5, 3))}, 3)

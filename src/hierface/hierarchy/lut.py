@@ -142,7 +142,7 @@ class ColourLUT:
         self.scale = np.asarray(scale, dtype=np.float64)
         self.luminance = luminance
         self.colour_z = None if colour_z is None else np.asarray(colour_z, dtype=np.float32)
-        self._key_sq = np.einsum("ij,ij->i", self.keys, self.keys, dtype=np.float64)
+        self.key_sq = np.einsum("ij,ij->i", self.keys, self.keys, dtype=np.float64)  # (N,) |key|^2, float64
 
     @property
     def n_rows(self) -> int:
@@ -162,7 +162,7 @@ class ColourLUT:
             b = b[:, :k]
         elif b.shape[1] < k:
             b = np.hstack([b, np.zeros((b.shape[0], k - b.shape[1]))])
-        d2 = self._key_sq[None, :] - 2.0 * (b @ self.keys.T.astype(np.float64))
+        d2 = self.key_sq[None, :] - 2.0 * (b @ self.keys.T.astype(np.float64))
         if use_residual:
             d2 = d2 + self.residual2[None, :]
         idx = np.argmin(d2, axis=1)

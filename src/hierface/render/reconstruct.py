@@ -425,7 +425,7 @@ class _NodeLinear:
             self.v = L.sum(axis=1)
             self.w = L @ node.luminance.mean_
             k64 = np.asarray(lut.keys, dtype=np.float64)
-            self.key_sq = lut._key_sq.copy()  # |key_j|^2 in float64
+            self.key_sq = lut.key_sq.copy()  # (rows with an outlier colour are set to inf below)
             if exclude is not None and exclude.any() and not exclude.all():
                 self.key_sq[exclude] = np.inf  # never the nearest match
             # b_l . key_j is affine in c: fold the keys through G once (a (rows, t) matrix, t << k);
