@@ -19,7 +19,7 @@ Steps 2 and 3 are piecewise-affine warps onto a shape that changes every
 frame. Their inverse maps come from compiled kernels
 (:mod:`hierface.render.kernels`) with :meth:`PiecewiseAffineWarp.render`'s
 pixel rule, restricted to the bounding box of the moving triangles; the face
-is sampled in the same pass from the shape-free texture, the background with
+is sampled by the same kernel from the shape-free texture, the background with
 ``cv2.remap`` (:class:`TriangleRemap`, maps every ``background_step`` pixels
 interpolated). The tests check them against the numpy reference.
 
@@ -461,7 +461,8 @@ def _switch_interval(seconds: float):
 
     The reconstruction, compositing and encoding threads hand the GIL to each other thousands of
     times a second; a 1-ms interval instead of the default 5 ms made ``render_video`` ~7 % faster
-    (median of 5 runs, model1 animation, 2 cores).
+    (median of 5 runs, model1 animation, 2 cores) before the kernels took most of the Python work
+    off those threads; since then 0.2, 1 and 5 ms measure the same.
     """
     old = sys.getswitchinterval()
     sys.setswitchinterval(seconds)
