@@ -17,6 +17,8 @@ from hierface.models.pdm import rotation_matrix
 from hierface.render.background import (
     BackgroundSequence,
     align_to_background,
+    anchor_points,
+    anchors_hold,
     apply_rigid,
     blend_weights,
     border_points,
@@ -99,17 +101,71 @@ def test_warp_background_identity():
     assert_array_equal(warp_background(img, FACE, tiny), img)
 
 
-def test_warp_background_equals_a_warp_over_the_whole_triangulation():
+@pytest.mark.parametrize("margin", [0.35, None])
+def test_warp_background_equals_a_warp_over_the_whole_triangulation(margin):
     # only the triangles that move are rendered; the rest must be the identity
     img = np.random.default_rng(3).random((60, 80)).astype(np.float64)
     new = FACE.copy()
     new[BROWS, 1] -= 3
-    ref = np.vstack([FACE, border_points(60, 80)])
-    tgt = np.vstack([new, border_points(60, 80)])
+    anchors = anchor_points(FACE, 60, 80, margin=margin)
+    ref = np.vstack([FACE, anchors])
+    tgt = np.vstack([new, anchors])
     full = PiecewiseAffineWarp(ref, frame_shape=(60, 80), triangles=Delaunay(ref).simplices)
     expected, mask = full.render(img, tgt, (60, 80), dtype=np.float64)
     assert mask.all()
-    assert_allclose(warp_background(img, FACE, new), expected, atol=1e-9)
+    assert_allclose(warp_background(img, FACE, new, margin=margin), expected, atol=1e-9)
+
+
+def test_anchor_points_ring_the_face_inside_the_frame():
+    a = anchor_points(FACE, 60, 80)
+    border = border_points(60, 80)
+    ring = a[: len(a) - len(border)]
+    assert_array_equal(a[len(ring):], border)  # the frame border is always anchored
+    assert np.all(ring >= 0) and np.all(ring[:, 0] <= 79) and np.all(ring[:, 1] <= 59)
+    lo, hi = FACE.min(axis=0), FACE.max(axis=0)  # (25, 18), (55, 48): the ring sits 0.35 x 30 = 10.5 px out
+    assert_allclose(ring.min(axis=0), lo - 10.5)
+    assert_allclose(ring.max(axis=0), hi + 10.5)
+    # on the box's edges, at most half the margin apart: no landmark triangle reaches past the ring
+    on_edge = np.isclose(ring[:, 0], lo[0] - 10.5) | np.isclose(ring[:, 0], hi[0] + 10.5) \
+        | np.isclose(ring[:, 1], lo[1] - 10.5) | np.isclose(ring[:, 1], hi[1] + 10.5)
+    assert on_edge.all()
+    ref = np.vstack([FACE, a])
+    tri = Delaunay(ref).simplices
+    corners = ref[tri[(tri < len(FACE)).any(axis=1)]].reshape(-1, 2)
+    assert np.all(corners >= lo - 10.5 - 1e-9) and np.all(corners <= hi + 10.5 + 1e-9)
+    # a face near the frame edge: the ring is kept inside the frame, no point twice
+    near = anchor_points(FACE - [20, 15], 60, 80)
+    assert near.min() >= 0
+    assert len(np.unique(np.round(near, 6), axis=0)) == len(near)
+    assert_array_equal(anchor_points(FACE, 60, 80, margin=None), border)
+    for bad in (0, -0.1, np.nan):
+        with pytest.raises(ValueError, match="margin"):
+            anchor_points(FACE, 60, 80, margin=bad)
+
+
+def test_ring_keeps_the_background_still_outside_it():
+    img = (np.random.default_rng(4).random((60, 80, 3)) * 255).astype(np.uint8)
+    new = FACE + [1.5, 2.0]  # every landmark moves
+    ringed = warp_background(img, FACE, new)
+    lo, hi = np.floor(FACE.min(axis=0) - 10.5).astype(int), np.ceil(FACE.max(axis=0) + 10.5).astype(int)
+    outside = np.ones((60, 80), dtype=bool)
+    outside[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1] = False
+    assert_array_equal(ringed[outside], img[outside])
+    inside = ~outside
+    assert np.abs(ringed[inside].astype(int) - img[inside]).max() > 20  # it did warp near the face
+    # anchored at the frame edge only, the whole frame moves a little
+    edge = warp_background(img, FACE, new, margin=None)
+    assert (edge[outside] != img[outside]).any()
+
+
+def test_anchors_fall_back_to_the_frame_edge_when_the_face_leaves_the_ring():
+    img = np.random.default_rng(5).random((60, 80)).astype(np.float64)
+    far = FACE.copy()
+    far[BROWS, 1] -= 6  # brows 6 px up: past half the margin (0.5 x 10.5) above the landmarks' box
+    assert not anchors_hold(FACE, far)
+    assert anchors_hold(FACE, FACE + [2.0, -3.0])
+    assert anchors_hold(FACE, far, None)
+    assert_allclose(warp_background(img, FACE, far), warp_background(img, FACE, far, margin=None))
 
 
 def test_raising_brows_moves_brow_pixels_up_and_leaves_edges():

@@ -260,7 +260,7 @@ def test_stream_batches_do_not_change_the_frames(model1):
     cs = {n: model1.params(n)["c"][:30] for n in model1.node_names}
     frames = [{n: cs[n][i] for n in cs} for i in range(30)]
     want = list(Reconstructor(model1).stream(iter(frames), batch=30))
-    for kw in ({"batch": 8}, {"batch": 7}, {"batch": 1}):
+    for kw in ({"batch": 8}, {"batch": 7}, {"batch": 1}, {"batch": 16, "first_batch": 3}, {"batch": 4, "first_batch": 9}):
         got = list(Reconstructor(model1).stream(iter(frames), **kw))
         assert len(got) == 30
         for a, b in zip(got, want):
@@ -269,6 +269,8 @@ def test_stream_batches_do_not_change_the_frames(model1):
             assert a.lut_rows == b.lut_rows
     with pytest.raises(ValueError, match="batch"):
         next(Reconstructor(model1).stream(iter(frames), batch=0))
+    with pytest.raises(ValueError, match="first_batch"):
+        next(Reconstructor(model1).stream(iter(frames), first_batch=0))
 
 
 def test_reconstructed_training_frame_is_close(model1):

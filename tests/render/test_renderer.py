@@ -76,6 +76,15 @@ def test_background_warp_matches_reference(model1):
     same = r._warp_background(img, lm, lm.copy(), 0)
     assert same.dtype == np.uint8
     np.testing.assert_array_equal(same, img)
+    # brows raised past the ring's inner half: anchored at the frame edge, on the same frame index
+    # (its triangulation and remap are kept apart from the ringed ones), then ringed again
+    far = lm.copy()
+    far[17:27, 1] -= 30.0
+    want_far = warp_background(img, lm, far, margin=None).astype(float)
+    assert np.abs(r._warp_background(img, lm, far, 0).astype(float) - want_far).mean() < 0.2
+    assert np.abs(r._warp_background(img, lm, new, 0).astype(float) - want).mean() < 0.2
+    with pytest.raises(HierfaceError, match="background_margin"):
+        Renderer(model1, fps=25, background_margin=0)
 
 
 # ------------------------------------------------------------------ blending

@@ -8,8 +8,10 @@ The steps, for every output frame:
    follows the background.
 2. :func:`warp_background` - the background frame is warped so that its
    face's landmarks move to the aligned synthetic shape. The triangulation
-   includes points on the image border, so the whole frame is covered and the
-   warp fades to the identity at the frame edge. This is what stops lowered
+   includes fixed *anchor points* (:func:`anchor_points`): a ring around the
+   face (its landmarks' box grown by a margin) and the frame border, so the
+   whole frame is covered and the warp fades to the identity at the ring;
+   the rest of the frame does not move. This is what stops lowered
    synthetic eyebrows from revealing the background's own brows above them.
 3. The synthetic face is rendered onto the aligned shape in frame coordinates
    (the caller's renderer, e.g. :meth:`PiecewiseAffineWarp.render`).
@@ -41,6 +43,8 @@ __all__ = [
     "BackgroundFrame",
     "BackgroundSequence",
     "align_to_background",
+    "anchor_points",
+    "anchors_hold",
     "apply_rigid",
     "blend_weights",
     "border_points",
@@ -53,6 +57,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 BACKGROUND_MODES = ("loop", "pingpong", "once", "none")
+
+# the background warp's ring: the face landmarks' box grown by this fraction of its size on each side
+BACKGROUND_MARGIN = 0.35
 
 
 # --------------------------------------------------------------------------- alignment
@@ -131,24 +138,85 @@ def border_points(height: int, width: int, *, per_side: int = 4) -> np.ndarray:
     return np.vstack([top, right, bottom, left])
 
 
+def _ring_box(shape: np.ndarray, height: int, width: int, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ring's box (lo, hi): the landmarks' box grown by ``margin`` x its size, kept inside the frame."""
+    lo, hi = shape.min(axis=0), shape.max(axis=0)
+    grow = margin * np.maximum(hi - lo, 1.0)
+    frame_hi = np.array([width - 1.0, height - 1.0])
+    return np.clip(lo - grow, 0.0, frame_hi), np.clip(hi + grow, 0.0, frame_hi)
+
+
+def anchor_points(shape: np.ndarray, height: int, width: int, *, margin: float | None = BACKGROUND_MARGIN,
+                  per_side: int = 4) -> np.ndarray:
+    """The fixed points of the background warp around the face landmarks ``shape`` (P, 2).
+
+    The frame's :func:`border_points` and, unless ``margin`` is None, a *ring*:
+    points on the landmarks' bounding box grown by ``margin`` times its width
+    (height) left and right (above and below), kept inside the frame, spaced
+    at most half the margin apart. A triangle with a landmark corner then has
+    its other corners on the landmarks or on the ring, so the warp moves
+    nothing outside the ring: the background away from the face (shoulders,
+    the wall behind) stays still, and warping it costs only the ring's box.
+    ``margin=None`` anchors at the frame border alone (the displacement
+    falls to zero at the frame edge).
+
+    Ring points closer than half a pixel to a border point are left out (the
+    border point stands for them).
+    """
+    shape = _as_points(shape, "shape")
+    border = border_points(height, width, per_side=per_side)
+    if margin is None:
+        return border
+    if not np.isfinite(margin) or margin <= 0:
+        raise ValueError(f"margin must be positive (or None: anchor at the frame border), got {margin}")
+    lo, hi = _ring_box(shape, height, width, margin)
+    gap = max(0.5 * margin * float(np.min(shape.max(axis=0) - shape.min(axis=0))), 2.0)
+    nx = max(int(np.ceil((hi[0] - lo[0]) / gap)), 1)
+    ny = max(int(np.ceil((hi[1] - lo[1]) / gap)), 1)
+    xs, ys = np.linspace(lo[0], hi[0], nx + 1), np.linspace(lo[1], hi[1], ny + 1)
+    ring = np.vstack([np.column_stack([xs[:-1], np.full(nx, lo[1])]),
+                      np.column_stack([np.full(ny, hi[0]), ys[:-1]]),
+                      np.column_stack([xs[::-1][:-1], np.full(nx, hi[1])]),
+                      np.column_stack([np.full(ny, lo[0]), ys[::-1][:-1]])])
+    near = np.min(np.abs(ring[:, None, :] - border[None, :, :]).max(axis=2), axis=1) < 0.5
+    return np.vstack([ring[~near], border])
+
+
+def anchors_hold(shape: np.ndarray, new_shape: np.ndarray, margin: float | None = BACKGROUND_MARGIN) -> bool:
+    """Whether the ring of :func:`anchor_points` (around ``shape``) suits a warp onto ``new_shape``:
+    every new landmark stays within half the margin of the old landmarks' box (else the warp could
+    fold over the ring; the caller anchors at the frame border instead)."""
+    if margin is None:
+        return True
+    lo, hi = shape.min(axis=0), shape.max(axis=0)
+    grow = 0.5 * margin * np.maximum(hi - lo, 1.0)
+    return bool(np.all(new_shape >= lo - grow) and np.all(new_shape <= hi + grow))
+
+
 def warp_background(
     background_image: np.ndarray,
     background_shape: np.ndarray,
     new_shape: np.ndarray,
     *,
+    margin: float | None = BACKGROUND_MARGIN,
     per_side: int = 4,
 ) -> np.ndarray:
     """Warp a background frame so its face landmarks move to ``new_shape`` (Sec. 9.4).
 
     A piecewise-affine warp over a Delaunay triangulation of the background
-    landmarks plus :func:`border_points` (which stay put): the whole frame is
-    covered and the displacement falls to zero at the frame edge.
+    landmarks plus :func:`anchor_points` (which stay put): the whole frame is
+    covered and the displacement falls to zero at the ring around the face
+    (or at the frame edge with ``margin=None``, or when a new landmark leaves
+    the ring's inner half: :func:`anchors_hold`).
 
     Parameters
     ----------
     background_image : (H, W) or (H, W, C) array, uint8 or float
     background_shape : (P, 2) the face landmarks on ``background_image``.
     new_shape : (P, 2) where they should go (the aligned synthetic shape).
+    margin : float or None, keyword-only
+        The ring's distance from the landmarks' box, as a fraction of its size
+        (default 0.35; None: no ring).
     per_side : int, keyword-only
         Border points per side of the frame (see :func:`border_points`).
 
@@ -172,9 +240,11 @@ def warp_background(
     h, w = img.shape[:2]
     if np.array_equal(src, dst):
         return img.copy()
-    border = border_points(h, w, per_side=per_side)
-    ref = np.vstack([src, border])
-    tgt = np.vstack([dst, border])
+    if not anchors_hold(src, dst, margin):
+        margin = None
+    anchors = anchor_points(src, h, w, margin=margin, per_side=per_side)
+    ref = np.vstack([src, anchors])
+    tgt = np.vstack([dst, anchors])
     tri = Delaunay(ref).simplices
     # triangles none of whose corners move are the identity: leave their pixels as they are
     moved = np.any(np.abs(tgt - ref) > 1e-9, axis=1)

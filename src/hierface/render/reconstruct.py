@@ -1015,16 +1015,18 @@ class Reconstructor:
 
     def stream(self, frames: Iterable[Mapping[str, np.ndarray | None]], *,
                photometric: Iterable[Mapping[str, tuple[float, float]] | None] | None = None,
-               batch: int = 16) -> Iterator[Reconstruction]:
+               batch: int = 16, first_batch: int | None = None) -> Iterator[Reconstruction]:
         """Reconstruct a sequence of ``{node: c}`` frames, yielding one :class:`Reconstruction` per frame.
 
         Frames are read ``batch`` at a time and go through every step as arrays
         (batched matrix products; memory stays a few frames). With
         ``lut_smoothing`` the children's H and S are filtered over time (Sec. 8.3),
-        which needs one frame of look-ahead.
+        which needs one frame of look-ahead. With ``first_batch`` the batches start at that size and
+        double up to ``batch`` (the first frames come out sooner; the result is the same).
         """
-        if batch < 1:
-            raise ValueError("batch must be >= 1")
+        if batch < 1 or (first_batch is not None and first_batch < 1):
+            raise ValueError("batch and first_batch must be >= 1")
+        size = batch if first_batch is None else min(int(first_batch), batch)
         photo = iter(photometric) if photometric is not None else None
         filters = {n: StreamingInverseSD() for n in self.order} if self.lut_smoothing else None
         pending: dict[str, _NodeFrames] | None = None  # decoded, not yet filtered and assembled
@@ -1050,9 +1052,10 @@ class Reconstructor:
         for p in frames:
             chunk.append(p)
             pchunk.append(next(photo) if photo else None)
-            if len(chunk) == batch:
+            if len(chunk) == size:
                 ready = filtered(self._decode(chunk, pchunk))
                 chunk, pchunk = [], []
+                size = min(2 * size, batch)
                 if ready is not None:
                     yield from self._assemble_frames(ready)
         if chunk:

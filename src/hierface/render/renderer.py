@@ -9,7 +9,8 @@ for the LUT flicker filter), then, with background footage (Sec. 9.4):
    translation (:func:`~hierface.render.background.align_to_background`, no scale);
 2. warps the background frame so its landmarks move to the aligned shape
    (the same warp as :func:`~hierface.render.background.warp_background`:
-   landmarks plus fixed frame-border points, piecewise affine);
+   landmarks plus fixed anchor points, a ring around the face and the frame
+   border, piecewise affine; nothing beyond the ring moves);
 3. warps the face texture from the root mean shape onto the aligned shape;
 4. applies the optional unsharp mask (Sec. 9.3) to the face;
 5. pastes it with the 10-pixel linear border blend
@@ -48,9 +49,11 @@ from hierface.models.pdm import Pose
 from hierface.render.background import (
     BAND_DISTANCE,
     BackgroundSequence,
+    BACKGROUND_MARGIN,
     align_to_background,
+    anchor_points,
+    anchors_hold,
     apply_rigid,
-    border_points,
     paste,
 )
 from hierface.render.kernels import blend_face, triangle_inverse_map, warp_texture_rgb
@@ -185,13 +188,16 @@ class Renderer:
     warp_background : warp the background to the new face shape (default on).
     background_step : the background warp's maps are computed every this many pixels and
         interpolated (1 = every pixel; default 2). The face is always warped at every pixel.
+    background_margin : the background warp moves nothing beyond a ring this fraction of the face's
+        size outside its landmarks' box (default 0.35; None: the warp reaches the frame edge, see
+        :func:`~hierface.render.background.anchor_points`).
     """
 
     def __init__(self, model, *, reconstructor: Reconstructor | None = None,
                  background: BackgroundSequence | None = None, size: tuple[int, int] | None = None,
                  colour: tuple[int, int, int] = (0, 0, 0), band: float = 10, background_fps: float | None = None,
                  fps: float = 50, align_points=None, warp_background: bool = True, background_step: int = 2,
-                 **reconstruct_options) -> None:
+                 background_margin: float | None = BACKGROUND_MARGIN, **reconstruct_options) -> None:
         self.model = model
         self.rec = reconstructor if reconstructor is not None else Reconstructor(model, **reconstruct_options)
         self.rec.prepare()
@@ -203,6 +209,9 @@ class Renderer:
         if int(background_step) < 1:
             raise HierfaceError(f"background_step must be >= 1, got {background_step}")
         self.background_step = int(background_step)
+        if background_margin is not None and not (np.isfinite(background_margin) and background_margin > 0):
+            raise HierfaceError(f"background_margin must be positive or None, got {background_margin}")
+        self.background_margin = None if background_margin is None else float(background_margin)
         self._grid: dict = {}
         root = self.rec.root
         self.root_spec = model.spec.root
@@ -224,47 +233,58 @@ class Renderer:
         self.plain[:] = np.asarray(colour, dtype=np.uint8)
         self.plain_pose = _mean_root_pose(model)
         self._ref_offset = root.ref_offset
-        self._bg_tri: dict[int, np.ndarray] = {}
-        self._bg_remap: dict[int, TriangleRemap] = {}
-        self._border: dict[tuple[int, int], np.ndarray] = {}
+        self._bg_tri: dict[tuple[int, bool], np.ndarray] = {}
+        self._bg_remap: dict[tuple[int, bool], TriangleRemap] = {}
+        self._bg_anchors: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     # ------------------------------------------------------------------ pieces
 
-    def _background_tri(self, index: int, pts: np.ndarray) -> np.ndarray:
-        tri = self._bg_tri.get(index)
+    def _background_tri(self, key: tuple[int, bool], pts: np.ndarray) -> np.ndarray:
+        """The Delaunay triangulation of background frame ``key[0]``'s warp points (``key[1]``: ringed)."""
+        tri = self._bg_tri.get(key)
         if tri is None:
             tri = Delaunay(pts).simplices
             if len(self._bg_tri) < 4096:
-                self._bg_tri[index] = tri
+                self._bg_tri[key] = tri
         return tri
 
-    def _background_remap(self, index: int, src: np.ndarray, n_landmarks: int) -> TriangleRemap:
-        """Background frame ``index``'s warp over the triangles that have a landmark (the first
+    def _background_remap(self, key: tuple[int, bool], src: np.ndarray, n_landmarks: int) -> TriangleRemap:
+        """Background frame ``key[0]``'s warp over the triangles that have a landmark (the first
         ``n_landmarks`` points of ``src``; they all move when every landmark does), kept per frame
         like its triangulation."""
-        remap = self._bg_remap.get(index)
+        remap = self._bg_remap.get(key)
         if remap is None or not np.array_equal(remap.source, src):
-            tri = self._background_tri(index, src)
+            tri = self._background_tri(key, src)
             remap = TriangleRemap(src, tri[(tri < n_landmarks).any(axis=1)])
             if len(self._bg_remap) < 4096:
-                self._bg_remap[index] = remap
+                self._bg_remap[key] = remap
         return remap
 
+    def _anchors(self, index: int, landmarks: np.ndarray, new: np.ndarray, hw: tuple[int, int]):
+        """The warp's fixed points for background frame ``index`` (:func:`anchor_points`, kept per
+        frame) and whether they include the ring (not when ``new`` leaves it: :func:`anchors_hold`)."""
+        margin = self.background_margin
+        ringed = margin is not None and anchors_hold(landmarks, new, margin)
+        key = (index, ringed, hw)
+        hit = self._bg_anchors.get(key)
+        if hit is None or not np.array_equal(hit[0], landmarks):
+            hit = (landmarks.copy(), anchor_points(landmarks, hw[0], hw[1], margin=margin if ringed else None))
+            if len(self._bg_anchors) < 4096:
+                self._bg_anchors[key] = hit
+        return hit[1], ringed
+
     def _warp_background(self, image: np.ndarray, landmarks: np.ndarray, new: np.ndarray, index: int) -> np.ndarray:
-        """The Sec. 9.4 background warp (landmarks + fixed border points), on the moving triangles' box only."""
+        """The Sec. 9.4 background warp (landmarks + fixed anchor points), on the moving triangles' box only."""
         h, w = image.shape[:2]
-        key = (h, w)
-        if key not in self._border:
-            self._border[key] = border_points(h, w)
-        border = self._border[key]
-        src = np.vstack([landmarks, border])
-        tgt = np.vstack([new, border])
-        moved = np.any(np.abs(new - landmarks) > 1e-9, axis=1)  # (the border points stay put)
+        anchors, ringed = self._anchors(index, landmarks, new, (h, w))
+        src = np.vstack([landmarks, anchors])
+        tgt = np.vstack([new, anchors])
+        moved = np.any(np.abs(new - landmarks) > 1e-9, axis=1)  # (the anchors stay put)
         if moved.all():  # the usual case: every triangle with a landmark moves, the same set every time
-            remap = self._background_remap(index, src, len(landmarks))
+            remap = self._background_remap((index, ringed), src, len(landmarks))
         else:
-            tri = self._background_tri(index, src)
-            tri = tri[np.append(moved, np.zeros(len(border), dtype=bool))[tri].any(axis=1)]
+            tri = self._background_tri((index, ringed), src)
+            tri = tri[np.append(moved, np.zeros(len(anchors), dtype=bool))[tri].any(axis=1)]
             if tri.size == 0:
                 return np.array(image, dtype=np.uint8, copy=True)  # nothing moved (composite blends into uint8)
             remap = TriangleRemap(src, tri)
@@ -272,11 +292,14 @@ class Renderer:
             maps, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
         else:
             maps, _, (x0, y0, x1, y1) = remap.maps(tgt, (h, w), identity_outside=True)
-        if (x0, y0, x1, y1) == (0, 0, w, h):  # the usual case: the border points' triangles span the frame
+        if (x0, y0, x1, y1) == (0, 0, w, h):  # the moving triangles span the frame (no ring)
             return cv2.remap(image, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         out = image.copy()
         if maps.size:
-            out[y0:y1, x0:x1] = cv2.remap(image, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            box = out[y0:y1, x0:x1]
+            warped = cv2.remap(image, maps, None, cv2.INTER_LINEAR, dst=box, borderMode=cv2.BORDER_REPLICATE)
+            if warped is not box:  # (cv2 writes into the box's view in place; had it made an array, copy it in)
+                box[:] = warped
         return out
 
     def _coarse_maps(self, remap: TriangleRemap, tgt: np.ndarray, hw: tuple[int, int]):
@@ -388,8 +411,9 @@ class Renderer:
         background thread a few frames ahead of the compositing (warps, blending).
         """
         # the root models are streamed from memory once per batch: 64 frames make their products ~25 % cheaper
-        # than 32 (a background-decoding thread and smaller first batches were tried: no faster on 2 cores)
-        recs = self.rec.stream(params, photometric=photometric, batch=64)
+        # than 32; the batches start at 8 frames and double, so compositing and encoding start ~60 ms sooner
+        # (a background-decoding thread was tried: no faster on 2 cores)
+        recs = self.rec.stream(params, photometric=photometric, batch=64, first_batch=8)
         if prefetch:
             recs = prefetched(recs, depth=96, name="hierface-reconstruct")
         for i, rec in enumerate(recs):
