@@ -376,3 +376,30 @@ def test_hand_made_outputs_use_their_texture(model1):
     np.testing.assert_allclose(brighter.texture, want, atol=2e-4)
     rows = rec.merge_ops["mouth"].rows
     assert brighter.texture[rows, 0].mean() > folded.texture[rows, 0].mean() + 0.02
+
+
+def test_bad_parameters_get_a_clear_error(model1):
+    from hierface.errors import HierfaceError
+
+    rec = Reconstructor(model1)
+    t = rec._lin["mouth"].n_params
+    good = np.zeros(t)
+    good[0] = 1.0
+    for frames, match in (
+        ([{"mouth": good}, {"mouth": np.zeros(t + 1)}], rf"takes {t} appearance parameters, got shape \({t + 1},\)"),
+        ([{"mouth": good}, {"mouth": np.zeros((1, t))}], rf"got shape \(1, {t}\)"),
+        ([{"mouth": good}, {"mouth": 3.0}], r"got shape \(\)"),
+        ([{"mouth": np.r_[np.nan, good[1:]]}], "NaN or infinite"),
+        ([{"mouth": ["a"] * t}], "not numbers"),
+        ([{"nose": good}], "nose"),
+    ):
+        with pytest.raises((HierfaceError, KeyError, ValueError), match=match):
+            list(rec.stream(iter(frames)))
+    # frames that leave a node out, give it None or zeros keep its mean; the others are decoded
+    frames = [{"mouth": good}, {"mouth": None}, {}, {"mouth": np.zeros(t)}, {"mouth": good}]
+    out = list(Reconstructor(model1, lut_smoothing=False).stream(iter(frames)))
+    mean = Reconstructor(model1, lut_smoothing=False).frame({})
+    for i in (1, 2, 3):
+        np.testing.assert_allclose(out[i].texture, mean.texture, atol=1e-5)
+    assert np.abs(out[0].texture - mean.texture).max() > 1e-3
+    np.testing.assert_array_equal(out[0].texture, out[4].texture)

@@ -199,7 +199,9 @@ class VideoWriter:
         ew, eh = self.encoded_size
         if (ew, eh) != (w, h):
             frame = np.pad(frame, ((0, eh - h), (0, ew - w), (0, 0)), mode="edge")
-        vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+        # wraps the array (no copy; from_ndarray copies it twice holding the GIL): x264 has converted it
+        # to its own YUV picture by the time encode() returns
+        vf = av.VideoFrame.from_numpy_buffer(np.ascontiguousarray(frame), format="rgb24")
         vf.pts = self.frames_written
         for packet in self._vstream.encode(vf):
             self._container.mux(packet)

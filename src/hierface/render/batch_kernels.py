@@ -1,7 +1,12 @@
 """Compiled (numba) kernels of the reconstruction stream (:meth:`Reconstructor.stream`).
 
-Two element-wise steps of every batch of frames, each one pass over its
-arrays instead of a dozen numpy temporaries:
+Steps of every batch of frames, each one pass over its arrays instead of a
+dozen numpy temporaries:
+
+* :func:`nearest_keys` — each frame's nearest look-up-table row from the
+  folded key distances (:class:`~hierface.render.reconstruct._NodeLinear`);
+* :func:`repeats_previous` — which frames of a batch repeat the frame before
+  (so their results are copied, not recomputed);
 
 * :func:`inverse_sd_windows` — the Sec. 8.3 inverse-local-s.d. Gaussian on
   full 3-frame windows, with the running per-element minimum and maximum of
@@ -11,7 +16,7 @@ arrays instead of a dozen numpy temporaries:
   (:class:`~hierface.render.reconstruct.MergeOperator`), written straight into
   a float32 batch.
 
-Both release the GIL (``nogil``) and are cached on disk after their first
+All release the GIL (``nogil``) and are cached on disk after their first
 compilation. They read their arrays without bounds checks: the callers pass
 the shapes documented.
 """
@@ -20,9 +25,67 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
-__all__ = ["inverse_sd_windows", "merge_textures"]
+__all__ = ["inverse_sd_windows", "merge_textures", "nearest_keys", "repeats_previous"]
+
+
+@njit(cache=True, nogil=True)
+def nearest_keys(P, ku, base, kv2, alpha, beta, rows):
+    """``rows[i] = argmin_j ((ku[j] + P[i, j]) (-2 alpha[i]) + base[j] - beta[i] kv2[j])``.
+
+    The same float64 operations in the same order as the numpy expression
+    (``P`` float32 is widened first), and ``np.argmin``'s ties: the first
+    minimum, or the first NaN.
+
+    Parameters
+    ----------
+    P : (B, R) float32; ku, base, kv2 : (R,) float64; alpha, beta : (B,) float64.
+    rows : (B,) intp, written.
+    """
+    R = P.shape[1]
+    d = np.empty(R)
+    for i in range(P.shape[0]):
+        m = -2.0 * alpha[i]
+        b = beta[i]
+        for j in range(R):  # (vectorised: element-wise, no reordering)
+            d[j] = (ku[j] + np.float64(P[i, j])) * m + base[j] - b * kv2[j]
+        best = d[0]
+        arg = 0
+        if best == best:
+            for j in range(1, R):
+                v = d[j]
+                if v < best:
+                    best = v
+                    arg = j
+                elif v != v:  # NaN: np.argmin's answer
+                    arg = j
+                    break
+        rows[i] = arg
+
+
+@njit(cache=True, nogil=True)
+def repeats_previous(rows, previous, has_previous, same):
+    """``same[i]``: row ``i`` of ``rows`` (B, d) equals row ``i - 1`` (row 0: ``previous`` (d,) when
+    ``has_previous``). Element-wise ``==``, so a NaN never repeats; each comparison stops at its
+    first difference."""
+    B = rows.shape[0]
+    d = rows.shape[1]
+    for i in range(B):
+        if i == 0 and not has_previous:
+            same[0] = False
+            continue
+        eq = True
+        for j in range(d):
+            if i == 0:
+                if rows[0, j] != previous[j]:
+                    eq = False
+                    break
+            elif rows[i, j] != rows[i - 1, j]:
+                eq = False
+                break
+        same[i] = eq
 
 
 @njit(cache=True, nogil=True)
@@ -78,17 +141,18 @@ def inverse_sd_windows(S, lo, hi, fixed, fixed_lo, fixed_span, out):
 
 
 @njit(cache=True, nogil=True)
-def merge_textures(indptr, indices, weights, rows, texture, merged):
-    """``merged[b, rows[r], c] = sum_k weights[k] texture[b, indices[k], c]`` over ``k`` in row ``r`` of a CSR matrix.
+def merge_textures(indptr, indices, weights, rows, lum, hs, merged):
+    """``merged[b, rows[r], c] = sum_k weights[k] texture[b, indices[k], c]`` over ``k`` in row ``r`` of a CSR matrix,
+    with the child texture's channels given as luminance ``lum`` (c = 0) and hue, saturation ``hs`` (c = 1, 2).
 
     Parameters
     ----------
     indptr, indices, weights : the CSR arrays of the (n_rows, n_node) merge matrix (float64 weights).
     rows : (n_rows,) root texture element of each matrix row.
-    texture : (B, n_node, 3) float64 child textures.
+    lum : (B, n_node) float64 child luminance; hs : (B, n_node, 2) float64 child hue and saturation.
     merged : (B, n_root, 3) float32, the rows written (others left alone).
     """
-    B = texture.shape[0]
+    B = lum.shape[0]
     for b in range(B):
         for r in range(rows.shape[0]):
             v0 = 0.0
@@ -97,9 +161,9 @@ def merge_textures(indptr, indices, weights, rows, texture, merged):
             for k in range(indptr[r], indptr[r + 1]):
                 e = indices[k]
                 wk = weights[k]
-                v0 += wk * texture[b, e, 0]
-                v1 += wk * texture[b, e, 1]
-                v2 += wk * texture[b, e, 2]
+                v0 += wk * lum[b, e]
+                v1 += wk * hs[b, e, 0]
+                v2 += wk * hs[b, e, 1]
             o = rows[r]
             merged[b, o, 0] = v0
             merged[b, o, 1] = v1

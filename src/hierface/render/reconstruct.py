@@ -51,7 +51,7 @@ from hierface.hierarchy.lut import colour_outlier_scores
 from hierface.hierarchy.spec import HierarchySpec
 from hierface.models.colour import YIQ_TO_RGB
 from hierface.models.warp import PiecewiseAffineWarp
-from hierface.render.batch_kernels import inverse_sd_windows, merge_textures
+from hierface.render.batch_kernels import inverse_sd_windows, merge_textures, nearest_keys, repeats_previous
 
 __all__ = [
     "Reconstructor",
@@ -367,11 +367,14 @@ def _reuse_index(rows: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
     it equals when it equals its predecessor (``B`` stands for ``previous``, the last row of the batch before).
     """
     B = rows.shape[0]
+    if B == 0:
+        return np.zeros(0, dtype=np.intp)
     flat = rows.reshape(B, -1)
     same = np.zeros(B, dtype=bool)
-    if B > 1:
-        same[1:] = (flat[1:] == flat[:-1]).all(axis=1)
-    same[0] = previous is not None and np.array_equal(flat[0], np.asarray(previous).reshape(-1))
+    prev = flat[0] if previous is None else np.asarray(previous, dtype=flat.dtype).reshape(-1)
+    if prev.shape != flat.shape[1:]:  # (a previous row of another size never repeats)
+        prev, previous = flat[0], None
+    repeats_previous(flat, prev, previous is not None, same)
     src = np.where(same, -1, np.arange(B))
     src = np.maximum.accumulate(src)  # -1 before the first fresh row: the previous batch's last row
     return np.where(src < 0, B, src)
@@ -393,6 +396,24 @@ def _gather_rows(fresh_rows: np.ndarray, src: np.ndarray, last: np.ndarray | Non
         out[B] = last
     out[fresh_rows] = fresh_vals
     return out[src]
+
+
+def _parameter_rows(node: str, t: int, cs: list) -> np.ndarray:
+    """The frames' parameter vectors of ``node`` stacked (len(cs), t) float64, or a clear error."""
+    try:
+        C = np.array(cs, dtype=np.float64)
+    except (TypeError, ValueError):  # ragged, or not numbers: find the first bad one
+        C = None
+    if C is None or C.shape != (len(cs), t):
+        for c in cs:
+            shape = np.shape(c)
+            if shape != (t,):
+                raise HierfaceError(f"node {node!r} takes {t} appearance parameters, got shape {shape}; "
+                                    "use parameters from this model")
+        raise HierfaceError(f"node {node!r}: the parameters are not numbers")
+    if not np.all(np.isfinite(C)):
+        raise HierfaceError(f"node {node!r}: the parameters contain NaN or infinite values")
+    return C
 
 
 class _NodeLinear:
@@ -452,13 +473,8 @@ class _NodeLinear:
         # d2 = |key|^2 + 2 w - 2 alpha (u' + c KG) - 2 beta v', row by row (each row stays in cache)
         P = C.astype(np.float32) @ self.KG
         rows = np.empty(len(C), dtype=np.intp)
-        d2 = np.empty(P.shape[1])
-        for i in range(len(C)):
-            np.add(self.ku, P[i], out=d2)
-            d2 *= -2.0 * alpha[i]
-            d2 += self._base
-            d2 -= beta[i] * self._kv2
-            rows[i] = np.argmin(d2)
+        nearest_keys(P, self.ku, self._base, self._kv2, np.ascontiguousarray(alpha, dtype=np.float64),
+                     np.ascontiguousarray(beta, dtype=np.float64), rows)  # (row by row, in cache)
         return shapes, lum, rows
 
 
@@ -538,13 +554,16 @@ class NodeOutput:
 class _NodeFrames:
     """One child's outputs for a batch of B frames, as arrays (the stream's working form of :class:`NodeOutput`).
 
-    ``shapes`` (B, P, 2), ``texture`` (B, n_node, 3) YIQ, ``rows`` (B,) LUT rows (-1: mean colour),
+    ``shapes`` (B, P, 2), luminance ``lum`` (B, n_node) and hue, saturation ``hs`` (B, n_node, 2)
+    (:attr:`texture` is the two as one YIQ array), ``rows`` (B,) LUT rows (-1: mean colour),
     ``live`` (B,) False for a node at its mean, and the luminance's source ``C`` (B, t), ``alpha``,
-    ``beta`` (B,) (see ``NodeOutput.luminance``; ``known`` False when it is not known).
+    ``beta`` (B,) (see ``NodeOutput.luminance``; ``known`` False when it is not known). The
+    channels are kept apart so the colour filter and the merge read them without copies.
     """
 
     shapes: np.ndarray
-    texture: np.ndarray
+    lum: np.ndarray
+    hs: np.ndarray
     rows: np.ndarray
     live: np.ndarray
     C: np.ndarray
@@ -555,25 +574,32 @@ class _NodeFrames:
     def __len__(self) -> int:
         return len(self.live)
 
+    @property
+    def texture(self) -> np.ndarray:
+        """(B, n_node, 3) YIQ (a new array)."""
+        return np.concatenate([self.lum[:, :, None], self.hs], axis=2)
+
     def take(self, sl: slice) -> "_NodeFrames":
-        return _NodeFrames(self.shapes[sl], self.texture[sl], self.rows[sl], self.live[sl], self.C[sl],
+        return _NodeFrames(self.shapes[sl], self.lum[sl], self.hs[sl], self.rows[sl], self.live[sl], self.C[sl],
                            self.alpha[sl], self.beta[sl], self.known)
 
     @staticmethod
     def concat(a: "_NodeFrames", b: "_NodeFrames") -> "_NodeFrames":
+        if not len(a):
+            return b
         return _NodeFrames(*(np.concatenate([x, y]) for x, y in zip(
-            (a.shapes, a.texture, a.rows, a.live, a.C, a.alpha, a.beta),
-            (b.shapes, b.texture, b.rows, b.live, b.C, b.alpha, b.beta))), a.known and b.known)
+            (a.shapes, a.lum, a.hs, a.rows, a.live, a.C, a.alpha, a.beta),
+            (b.shapes, b.lum, b.hs, b.rows, b.live, b.C, b.alpha, b.beta))), a.known and b.known)
 
     def with_colour(self, hs: np.ndarray) -> "_NodeFrames":
         """These frames with their hue and saturation replaced by ``hs`` (B, n_node * 2), e.g. filtered."""
-        texture = self.texture.copy()
-        texture[:, :, 1:] = hs.reshape(len(self), self.texture.shape[1], 2)
-        return _NodeFrames(self.shapes, texture, self.rows, self.live, self.C, self.alpha, self.beta, self.known)
+        return _NodeFrames(self.shapes, self.lum, hs.reshape(len(self), self.lum.shape[1], 2), self.rows, self.live,
+                           self.C, self.alpha, self.beta, self.known)
 
     def output(self, i: int) -> NodeOutput:
         lum = (self.C[i], float(self.alpha[i]), float(self.beta[i])) if self.live[i] else (None, None, None)
-        return NodeOutput(self.shapes[i], self.texture[i], int(self.rows[i]), not bool(self.live[i]),
+        texture = np.concatenate([self.lum[i, :, None], self.hs[i]], axis=1)
+        return NodeOutput(self.shapes[i], texture, int(self.rows[i]), not bool(self.live[i]),
                           lum if self.known else None)
 
     @staticmethod
@@ -590,7 +616,9 @@ class _NodeFrames:
                 live[i] = c is not None
                 if c is not None:
                     C[i], alpha[i], beta[i] = c, a, be
-        return _NodeFrames(np.stack([o.shape for o in outs]), np.stack([o.texture for o in outs]),
+        texture = np.stack([o.texture for o in outs]).astype(np.float64, copy=False)
+        return _NodeFrames(np.stack([o.shape for o in outs]), np.ascontiguousarray(texture[:, :, 0]),
+                           np.ascontiguousarray(texture[:, :, 1:]),
                            np.array([o.lut_row for o in outs], dtype=np.intp), live, C, alpha, beta, known)
 
 
@@ -694,6 +722,7 @@ class Reconstructor:
         self._columns: dict[tuple[int, int], np.ndarray] = {}  # (region, channel) -> kept column block
         self._columns_seen: set[tuple[int, int]] = set()
         self._lin = {n: _NodeLinear(self.nodes[n], self.luts.get(n), self._colour_outliers(n)) for n in self.order}
+        self._names_checked: set[str] = set()  # node names of the parameters already checked against the spec
 
     # ------------------------------------------------------------------ stage 1: nodes
 
@@ -710,7 +739,9 @@ class Reconstructor:
         B = len(params)
         for p in params:
             for k in p:
-                self.spec.node(k)
+                if k not in self._names_checked:
+                    self.spec.node(k)  # raises on a name the hierarchy does not have
+                    self._names_checked.add(k)
             if self.root_name in p and p[self.root_name] is not None and np.any(p[self.root_name]):
                 log.debug("the root node %s is a driven node: its own parameters are not used", self.root_name)
         out: dict[str, _NodeFrames] = {}
@@ -721,35 +752,33 @@ class Reconstructor:
             live = np.zeros(B, dtype=bool)
             alpha = np.full(B, lin.alpha)
             beta = np.full(B, lin.beta)
-            for i, p in enumerate(params):
-                c = p.get(n)
-                if c is None:
-                    continue
-                c = np.asarray(c, dtype=np.float64)
-                if c.shape != (t,):
-                    raise HierfaceError(f"node {n!r} takes {t} appearance parameters, got shape {c.shape}; "
-                                        "use parameters from this model")
-                if not np.all(np.isfinite(c)):
-                    raise HierfaceError(f"node {n!r}: the parameters contain NaN or infinite values")
-                if np.any(c):
-                    C[i], live[i] = c, True
-                ph = (photometric[i] or {}).get(n) if photometric is not None else None
-                if ph is not None:
-                    alpha[i] = lin.alpha if ph[0] is None else ph[0]
-                    beta[i] = lin.beta if ph[1] is None else ph[1]
+            given = [(i, c) for i, c in enumerate(p.get(n) for p in params) if c is not None]
+            if given:
+                at = np.fromiter((i for i, _ in given), dtype=np.intp, count=len(given))
+                cs = _parameter_rows(n, t, [c for _, c in given])
+                C[at] = cs
+                live[at] = cs.any(axis=1)
+                if photometric is not None:
+                    for i in at:
+                        ph = (photometric[i] or {}).get(n)
+                        if ph is not None:
+                            alpha[i] = lin.alpha if ph[0] is None else ph[0]
+                            beta[i] = lin.beta if ph[1] is None else ph[1]
             node = self.nodes[n]
             shapes = np.broadcast_to(node.mean_shape, (B,) + node.mean_shape.shape).copy()
-            texture = np.broadcast_to(lin.mean_colour, (B,) + lin.mean_colour.shape).copy()
+            mean = lin.mean_colour
+            lum = np.broadcast_to(mean[:, 0], (B, mean.shape[0])).copy()
+            hs = np.broadcast_to(mean[:, 1:], (B,) + mean[:, 1:].shape).copy()
             rows = np.full(B, -1, dtype=np.intp)
             idx = np.flatnonzero(live)
             if idx.size:
                 sh, lums, lut_rows = lin.decode(C[idx], alpha[idx], beta[idx])
                 shapes[idx] = sh
-                texture[idx, :, 0] = lums
+                lum[idx] = lums
                 if lut_rows is not None:  # (without a table: the mean hue and saturation, as set above)
                     rows[idx] = lut_rows
-                    texture[idx, :, 1:] = self.luts[n].rows(lut_rows)
-            out[n] = _NodeFrames(shapes, texture, rows, live, C, alpha, beta)
+                    hs[idx] = self.luts[n].rows(lut_rows)
+            out[n] = _NodeFrames(shapes, lum, hs, rows, live, C, alpha, beta)
         return out
 
     def _colour_outliers(self, name: str) -> np.ndarray | None:
@@ -789,8 +818,9 @@ class Reconstructor:
         """Top-down merge of the children's shape-free textures over the root's mean texture (Sec. 9.1.1)."""
         return self._merge_batch({n: o.texture[None] for n, o in outputs.items() if n in self.merge_ops}, 1)[0]
 
-    def _merge_batch(self, textures: Mapping[str, np.ndarray], B: int) -> np.ndarray:
-        """(B, n, 3) float32 :meth:`merge` of ``textures[node]`` (B, n_node, 3); nodes left out are not painted."""
+    def _merge_batch(self, textures: Mapping[str, np.ndarray | tuple[np.ndarray, np.ndarray]], B: int) -> np.ndarray:
+        """(B, n, 3) float32 :meth:`merge` of ``textures[node]``: (B, n_node, 3) YIQ, or its luminance
+        (B, n_node) and hue, saturation (B, n_node, 2) as a pair; nodes left out are not painted."""
         merged = np.empty((B,) + self.root_mean_texture.shape, dtype=np.float32)
         merged[:] = self.root_mean_texture
         for n in self.order:
@@ -799,9 +829,15 @@ class Reconstructor:
                 continue
             op = self.merge_ops[n]
             m = op.matrix
-            if tex.shape != (B, m.shape[1], 3):  # the kernel reads it without bounds checks
-                raise HierfaceError(f"node {n!r}: its texture must be ({m.shape[1]}, 3) per frame, got {tex.shape[1:]}")
-            merge_textures(m.indptr, m.indices, m.data, op.rows, np.ascontiguousarray(tex, dtype=np.float64), merged)
+            if isinstance(tex, tuple):
+                lum, hs = (np.ascontiguousarray(a, dtype=np.float64) for a in tex)
+            else:
+                tex = np.asarray(tex)
+                lum, hs = (np.ascontiguousarray(a, dtype=np.float64) for a in (tex[..., 0], tex[..., 1:]))
+            if lum.shape != (B, m.shape[1]) or hs.shape != (B, m.shape[1], 2):  # (read without bounds checks)
+                raise HierfaceError(f"node {n!r}: its texture must be ({m.shape[1]}, 3) per frame, "
+                                    f"got {np.shape(tex)[1:] if not isinstance(tex, tuple) else (lum.shape, hs.shape)}")
+            merge_textures(m.indptr, m.indices, m.data, op.rows, lum, hs, merged)
         return merged
 
     def combined_shape(self, outputs: Mapping[str, NodeOutput]) -> tuple[np.ndarray, np.ndarray]:
@@ -848,7 +884,7 @@ class Reconstructor:
     def _assemble_frames(self, frames: Mapping[str, _NodeFrames]) -> list[Reconstruction]:
         """:meth:`assemble_batch` of every child's outputs for a batch of frames, as arrays."""
         B = len(frames[self.order[0]])
-        merged = self._merge_batch({n: f.texture for n, f in frames.items()}, B)
+        merged = self._merge_batch({n: (f.lum, f.hs) for n, f in frames.items()}, B)
         lms, shapes = self._combined_shapes({n: f.shapes for n, f in frames.items()}, B)
         if self.parent_approximation:
             lum = {n: (f.C, f.alpha, f.beta, f.live) for n, f in frames.items()} \
@@ -915,7 +951,7 @@ class Reconstructor:
         m32 = np.asarray(merged, dtype=np.float32)
         b = [np.zeros((B, comps.shape[0]), dtype=np.float32) for _, comps, _ in self._pa]
         for r, idx in enumerate(self._regions):
-            vals = m32[:, idx, :]
+            vals = np.take(m32, idx, axis=1)  # (C-contiguous, unlike m32[:, idx, :]; and ~3x faster)
             last = self._last_region.get(r)  # (values, per-channel terms) of the last frame computed
             if last is not None and any(last[1][ch] is None for ch in channels):
                 last = None  # the luminance was folded last time: no term to reuse
@@ -980,14 +1016,18 @@ class Reconstructor:
         ``mean + sum_r rec_r`` (:class:`_LuminanceFold`: one product per moving node, a constant per
         node at its mean) is the unclamped reconstruction; the weights ``b = sum_r b_r`` are clamped
         and only the clamped modes' corrections are added. The root's own region holds the root
-        mean, which contributes nothing. Returns the clamped (B, k) weights.
+        mean, which contributes nothing. When the moving nodes' parameters and the clamped modes
+        together outnumber the root's modes (many nodes moving, many weights clamped), the
+        reconstruction ``mean + clamp(b) C`` (eq. 9.4) is cheaper and is used instead: the same
+        result up to float32 rounding. Returns the clamped (B, k) weights.
         """
         mean, comps, lim = self._pa[0]
+        k = comps.shape[0]
         B = out.shape[0]
-        base_b = np.zeros(comps.shape[0])
+        base_b = np.zeros(k)
         base = mean.copy()
-        b = np.zeros((B, comps.shape[0]))
-        out[:] = 0.0
+        b = np.zeros((B, k))
+        moving = []
         for owner, fold in self._luminance_stack():
             C, alpha, beta, live = luminance[owner][:4]
             if not live.any():  # the node at its mean all batch: a constant
@@ -996,12 +1036,18 @@ class Reconstructor:
                 continue
             x = _LuminanceFold.coefficients(C, alpha, beta, live)
             b += x @ fold.Gs
-            out += x.astype(np.float32) @ fold.Ws
+            moving.append((x, fold))
         b += base_b
-        out += base
         clamped = np.clip(b, -lim, lim)
         excess = clamped - b
         J = np.flatnonzero(np.any(excess != 0, axis=0))
+        if sum(x.shape[1] for x, _ in moving) + J.size >= k:
+            np.matmul(clamped.astype(np.float32), comps, out=out)
+            out += mean
+            return clamped
+        out[:] = base
+        for x, fold in moving:
+            out += x.astype(np.float32) @ fold.Ws
         if J.size:
             out += excess[:, J].astype(np.float32) @ comps[J]
         return clamped
@@ -1041,7 +1087,7 @@ class Reconstructor:
             ready = {}
             for n in self.order:
                 f = new[n]
-                hs = filters[n].push_batch(f.texture[:, :, 1:].reshape(len(f), -1))
+                hs = filters[n].push_batch(f.hs.reshape(len(f), -1))
                 k = len(hs)
                 ready[n] = pending[n].take(slice(0, k)).with_colour(hs)
                 pending[n] = pending[n].take(slice(k, None))
