@@ -767,15 +767,18 @@ class Reconstructor:
             node = self.nodes[n]
             shapes = np.broadcast_to(node.mean_shape, (B,) + node.mean_shape.shape).copy()
             mean = lin.mean_colour
-            lum = np.broadcast_to(mean[:, 0], (B, mean.shape[0])).copy()
-            hs = np.broadcast_to(mean[:, 1:], (B,) + mean[:, 1:].shape).copy()
+            lum = np.empty((B, mean.shape[0]))
+            hs = np.empty((B, mean.shape[0], 2))
             rows = np.full(B, -1, dtype=np.intp)
             idx = np.flatnonzero(live)
+            with_table = lin.lut is not None
+            lum[~live] = mean[:, 0]  # a node at its mean: the mean L, H, S
+            hs[~live if with_table else slice(None)] = mean[:, 1:]  # (without a table: the mean H, S always)
             if idx.size:
                 sh, lums, lut_rows = lin.decode(C[idx], alpha[idx], beta[idx])
                 shapes[idx] = sh
                 lum[idx] = lums
-                if lut_rows is not None:  # (without a table: the mean hue and saturation, as set above)
+                if with_table:
                     rows[idx] = lut_rows
                     hs[idx] = self.luts[n].rows(lut_rows)
             out[n] = _NodeFrames(shapes, lum, hs, rows, live, C, alpha, beta)
