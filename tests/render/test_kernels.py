@@ -217,3 +217,83 @@ def test_blend_equals_blend_weights(band):
     assert diff.max() <= 1 and (diff > 0).mean() < 1e-3  # float64 vs float32 rounding at .5 only
     np.testing.assert_array_equal(got[~mask], region[~mask])
 
+
+
+@pytest.mark.parametrize("band", [10.0, 3.5])
+def test_blend_is_the_formula_bit_for_bit(band):
+    """blend_face = rint(w face + (1 - w) region) in float64, clipped; the region kept where w = 0."""
+    import cv2
+
+    rng = np.random.default_rng(11)
+    yy, xx = np.mgrid[0:50, 0:64]
+    mask = ((yy - 25) ** 2 / 400 + (xx - 30) ** 2 / 600) < 1
+    frame = rng.integers(0, 256, (60, 80, 3)).astype(np.uint8)
+    region = frame[4:54, 9:73]  # a view, as the renderer passes it
+    face = rng.uniform(-20, 280, (50, 64, 3)).astype(np.float32)
+    face[5, 5] = [-0.0, 0.5, 254.5]  # (ties of rint: to even)
+    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, BAND_DISTANCE)
+    w = np.clip((dist.astype(np.float64) - 1.0) / band, 0.0, 1.0)
+    w[~mask] = 0.0
+    w = w[:, :, None]
+    v = np.clip(np.rint(w * face.astype(np.float64) + (1.0 - w) * region.astype(np.float64)), 0, 255)
+    want = np.where(w > 0, v, region).astype(np.uint8)
+    outside = frame.copy()
+    blend_face(region, face, dist, mask, band)
+    np.testing.assert_array_equal(region, want)
+    outside[4:54, 9:73] = want
+    np.testing.assert_array_equal(frame, outside)  # nothing outside the view changed
+
+
+def test_point_bounds_equal_numpy_min_max():
+    from hierface.render.kernels import point_bounds
+
+    rng = np.random.default_rng(12)
+    pts = rng.normal(0, 50, (40, 2))
+    for start, stop in [(0, 40), (0, 1), (7, 23)]:
+        want = np.concatenate([pts[start:stop].min(axis=0), pts[start:stop].max(axis=0)])[[0, 1, 2, 3]]
+        np.testing.assert_array_equal(point_bounds(pts, start, stop), want)
+    for bad in (np.nan, np.inf, -np.inf):
+        p = pts.copy()
+        p[9, 0] = bad
+        got = np.array(point_bounds(p, 0, 40))
+        with np.errstate(invalid="ignore"):
+            want = np.concatenate([p.min(axis=0), p.max(axis=0)])
+        np.testing.assert_array_equal(got, want)  # (NaN where numpy has NaN)
+        assert not np.isfinite(got).all()
+
+
+def test_all_rows_moved_is_the_numpy_expression():
+    from hierface.render.kernels import all_rows_moved
+
+    rng = np.random.default_rng(13)
+    a = rng.normal(0, 30, (20, 2))
+    cases = []
+    b = a + rng.normal(0, 1, a.shape)
+    cases.append(b)
+    for row, delta in [(3, [0.0, 0.0]), (5, [1e-10, -1e-10]), (7, [0.0, 2e-9]), (8, [np.nan, 0.0]),
+                       (9, [np.nan, 1.0]), (10, [np.nan, np.nan])]:
+        c = b.copy()
+        c[row] = a[row] + delta
+        cases.append(c)
+    for c in cases:
+        assert all_rows_moved(c, a, 1e-9) == bool(np.any(np.abs(c - a) > 1e-9, axis=1).all())
+
+
+@pytest.mark.parametrize("step", [1, 2, 3])
+def test_grid_points_and_identity_grid_equal_numpy(step):
+    from hierface.render.kernels import grid_points, identity_grid
+
+    rng = np.random.default_rng(14 + step)
+    moving, fixed = rng.uniform(-5, 300, (30, 2)), rng.uniform(0, 280, (9, 2))
+    x0, y0 = 17, 41
+    want = (np.vstack([moving, fixed]) - [x0 - 0.5, y0 - 0.5]) / step + 0.5
+    got = np.empty_like(want)
+    grid_points(moving, fixed, x0 - 0.5, y0 - 0.5, float(step), got)
+    np.testing.assert_array_equal(got, want)
+    ch, cw = 23, 31
+    want = np.empty((ch, cw, 2), dtype=np.float32)
+    want[:, :, 0] = (x0 + (np.arange(cw) - 0.5) * step - 0.5)[None, :]
+    want[:, :, 1] = (y0 + (np.arange(ch) - 0.5) * step - 0.5)[:, None]
+    got = np.full((ch, cw, 2), np.nan, dtype=np.float32)
+    identity_grid(x0, y0, step, got)
+    np.testing.assert_array_equal(got, want)

@@ -85,3 +85,21 @@ def test_unsharp_mask_equals_scipy_correlation(shape):
     want = correlate(img, k if img.ndim == 2 else k[:, :, None], mode="nearest")
     np.testing.assert_allclose(unsharp_mask(img, alpha=0.1), want, atol=1e-9)
     np.testing.assert_allclose(unsharp_mask(img.astype(np.float32), alpha=0.1), want, atol=2e-3)
+
+
+def test_kept_kernel_is_the_fresh_one_and_read_only():
+    """unsharp_mask keeps its cast kernel per (alpha, dtype); the filter is the same as with a fresh kernel."""
+    import cv2
+
+    from hierface.render.postprocess import _cached_kernel
+
+    img = np.random.default_rng(2).random((10, 12, 3)).astype(np.float32) * 255
+    for _ in range(2):  # (the second call uses the kept kernel)
+        want = cv2.filter2D(img, -1, unsharp_kernel(0.25).astype(np.float32), borderType=cv2.BORDER_REPLICATE)
+        assert_array_equal(unsharp_mask(img, alpha=0.25), want)
+    k = _cached_kernel(0.25, np.dtype(np.float32))
+    assert not k.flags.writeable
+    unsharp_kernel(0.25)[:] = 0.0  # the public kernel is a fresh array each time: changing it changes nothing
+    assert_array_equal(unsharp_mask(img, alpha=0.25), want)
+    with pytest.raises(TypeError):
+        unsharp_mask(np.zeros((3, 3), dtype=np.complex64))

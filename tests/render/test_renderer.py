@@ -15,7 +15,7 @@ from hierface.errors import CorpusError, HierfaceError
 from hierface.models.warp import PiecewiseAffineWarp
 from hierface.render.background import BackgroundSequence, warp_background
 from hierface.render.reconstruct import Reconstructor
-from hierface.render.renderer import Renderer, TriangleRemap, render_frames, render_stream, render_video
+from hierface.render.renderer import RenderedFrame, Renderer, TriangleRemap, render_frames, render_stream, render_video
 from tests.render.test_reconstruct import small_model_dir
 
 
@@ -264,3 +264,137 @@ def test_face_is_painted_into_its_box_as_the_reference_warp(model1):
         r._paint_face(frame.texture[:10], shape, x0, y0, box, covered)
     with pytest.raises(Exception, match="C-contiguous"):
         r._paint_face(frame.texture, shape, x0, y0, box[:, ::2], covered[:, ::2])
+
+
+# ------------------------------------------------------------------ the compositing's fast paths = the checked ones
+
+
+def _rigid_case(rng, n_lm, n_extra):
+    """Background landmarks and a synthetic shape (landmarks + extra points) that is a noisy rigid move of them."""
+    lm = rng.uniform([80, 60], [280, 230], (n_lm, 2))
+    theta = rng.uniform(-0.3, 0.3)
+    R = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    shape = np.vstack([lm, rng.uniform([80, 60], [280, 230], (n_extra, 2))]) @ R.T + rng.uniform(-20, 20, 2)
+    return lm, shape + rng.normal(0, 1.5, shape.shape)
+
+
+@pytest.mark.parametrize("points", [None, [36, 39, 42, 45, 30, 33]])
+def test_fast_alignment_equals_align_to_background(model1, points):
+    from hierface.render.background import align_to_background, apply_rigid
+
+    rng = np.random.default_rng(21)
+    r = Renderer(model1, fps=25, align_points=points)
+    n_lm = r.n_lm
+    for k in range(20):
+        lm, shape = _rigid_case(rng, n_lm, 4)
+        data = r._frame_data(k, np.ascontiguousarray(lm), (288, 360))
+        want = apply_rigid(shape, *align_to_background(shape[:n_lm], lm, points=points))
+        np.testing.assert_array_equal(r._aligned(shape, data), want)  # bit for bit
+    # what the checked path rejects still goes there (and raises as before)
+    bad = shape.copy()
+    bad[n_lm + 1, 0] = np.nan
+    assert r._aligned(bad, data) is None
+
+    class Rec:
+        shape = bad
+
+    with pytest.raises(ValueError, match="NaN"):
+        r._face_shape(Rec, lm, data=data)
+    assert r._aligned(shape.astype(np.float32), data) is None
+    with pytest.raises(ValueError, match="at least two"):
+        Renderer(model1, fps=25, align_points=[3]).composite(Rec, np.zeros((288, 360, 3), np.uint8), lm)
+
+
+def test_lazy_mask_is_the_face_coverage(model1):
+    import copy
+    import dataclasses
+    import pickle
+
+    from hierface.corpus.store import Corpus
+
+    corpus = Corpus(model1.manifest["corpus"]["path"])
+    rec = Reconstructor(model1)
+    r = Renderer(model1, reconstructor=rec, fps=25)
+    frame = r.composite(rec.frame({}), corpus.frame(5), corpus.landmarks[5], index=5)
+    h, w = frame.image.shape[:2]
+    # the face's pixels by the warp's own rule (the paint kernel's), in the full frame
+    _, inside, (x0, y0, x1, y1) = r.face_warp.maps(frame.shape, (h, w))
+    want = np.zeros((h, w), dtype=bool)
+    want[y0:y1, x0:x1] = inside
+    assert want.sum() > 5000
+    clone = copy.copy(frame)
+    unpickled = pickle.loads(pickle.dumps(frame))
+    assert "mask" not in vars(frame)  # not built yet
+    np.testing.assert_array_equal(frame.mask, want)
+    assert frame.mask is frame.mask and frame.mask.dtype == bool
+    np.testing.assert_array_equal(clone.mask, want)
+    np.testing.assert_array_equal(unpickled.mask, want)
+    np.testing.assert_array_equal(dataclasses.replace(frame, background_index=3).mask, want)
+    assert "mask=" in repr(frame)
+    assert not hasattr(frame, "no_such_attribute")
+    plain = RenderedFrame(frame.image, want, frame.shape, frame.reconstruction, 5)  # the public constructor
+    assert plain.mask is want
+
+
+def test_background_warp_fast_path_equals_the_generic_maps(model1):
+    """The kept anchor box, grid points and identity grid give the maps of the plain computation, bit for bit."""
+    import cv2
+
+    from hierface.corpus.store import Corpus
+
+    corpus = Corpus(model1.manifest["corpus"]["path"])
+    rng = np.random.default_rng(22)
+    for step in (1, 2, 3):
+        r = Renderer(model1, fps=25, background_step=step)
+        for f in (3, 40):
+            img, lm = corpus.frame(f), corpus.landmarks[f].astype(np.float64)
+            for shift in (2.0, 40.0):  # inside the ring, and out of it (anchored at the frame edge)
+                new = lm + rng.normal(0, 1.0, lm.shape) + [shift, 0.0]
+                got = r._warp_background(img, lm, new, f)
+                data = r._frame_data(f, lm, img.shape[:2])
+                warp = data.warps[shift < 10]
+                tgt = np.vstack([new, warp.anchors])
+                if step > 1:
+                    maps, (x0, y0, x1, y1) = r._coarse_maps(warp.remap, tgt, img.shape[:2])
+                else:
+                    maps, _, (x0, y0, x1, y1) = warp.remap.maps(tgt, img.shape[:2], identity_outside=True)
+                want = img.copy()
+                want[y0:y1, x0:x1] = cv2.remap(img, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                np.testing.assert_array_equal(got, want)
+    with pytest.raises(HierfaceError, match="new landmarks"):
+        r._warp_background(img, lm, new[:10], 3)
+
+
+def test_kept_background_frame_data_follows_new_landmarks(model1):
+    """A frame index whose landmarks change (another sequence) is warped as by a fresh renderer."""
+    from hierface.corpus.store import Corpus
+
+    corpus = Corpus(model1.manifest["corpus"]["path"])
+    r = Renderer(model1, fps=25)
+    img, lm = corpus.frame(8), corpus.landmarks[8].astype(np.float64)
+    img2, lm2 = corpus.frame(30), corpus.landmarks[30].astype(np.float64)
+    new = lm + [1.5, -1.0]
+    new2 = lm2 + [-1.0, 2.0]
+    r._warp_background(img, lm, new, 0)
+    got = r._warp_background(img2, lm2, new2, 0)  # same index, other landmarks
+    np.testing.assert_array_equal(got, Renderer(model1, fps=25)._warp_background(img2, lm2, new2, 0))
+    np.testing.assert_array_equal(r._frame_data(0, lm2, img2.shape[:2]).landmarks, lm2)
+
+
+def test_triangle_remap_bbox_fast_path_equals_numpy():
+    rng = np.random.default_rng(23)
+    src = rng.uniform(0, 100, (30, 2))
+    remap = TriangleRemap(src, Delaunay(src).simplices)
+    assert remap._every_point
+    for _ in range(20):
+        tgt = src * rng.uniform(0.5, 4.0) + rng.uniform(-60, 60, 2)
+        used = tgt[np.unique(remap.triangles)]
+        lo, hi = np.floor(used.min(axis=0)).astype(int), np.ceil(used.max(axis=0)).astype(int) + 1
+        want = (max(lo[0], 0), max(lo[1], 0), min(hi[0], 200), min(hi[1], 150))
+        assert remap.bbox(tgt, (150, 200)) == want
+        assert remap.bbox(tgt, (150, 200), triangles=remap.triangles) == want  # (the numpy path)
+    part = TriangleRemap(src, Delaunay(src).simplices[:3])  # not every point a corner: the numpy path
+    assert not part._every_point
+    tgt = src + 5.0
+    used = tgt[np.unique(part.triangles)]
+    assert part.bbox(tgt, (150, 200))[:2] == tuple(np.floor(used.min(axis=0)).astype(int))

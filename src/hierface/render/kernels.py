@@ -27,6 +27,12 @@ sample, whose gathers stay scalar). The face warp converts the texture
 elements to RGB before the interpolation rather than after (the conversion is
 linear: the result differs by float rounding only, at most one float32 ulp).
 
+A few small kernels (:func:`point_bounds`, :func:`all_rows_moved`,
+:func:`grid_points`, :func:`identity_grid`) replace chains of numpy calls on the 70-odd points of a
+shape: each numpy call costs a microsecond or two of overhead, a compiled call
+a few tenths. They do the same IEEE operations as the numpy expressions they
+stand for (documented with each), so the results are the same bit for bit.
+
 Every kernel releases the GIL (``nogil``), so the renderer's threads overlap,
 and is cached on disk after its first compilation (``cache=True``). The two
 warps share one compiled function; the kernels read their arrays without
@@ -38,7 +44,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["triangle_inverse_map", "warp_texture_rgb", "blend_face"]
+__all__ = ["triangle_inverse_map", "warp_texture_rgb", "blend_face", "point_bounds", "all_rows_moved", "grid_points",
+           "identity_grid"]
 
 _EPS = 1e-9
 # error_model="numpy": the branch-free span loop divides by zero on purpose (the result is discarded)
@@ -314,13 +321,89 @@ def blend_face(region, face, distance, mask, band):
     band : blend width in pixels (> 0).
     """
     h, w, nc = region.shape
+    wts = np.empty(w, np.float64)
     for r in range(h):
+        # a row's weights first (a loop without branches), then its pixels
+        dr, mr = distance[r], mask[r]
         for q in range(w):
-            if not mask[r, q]:
-                continue
-            wt = min(max((distance[r, q] - 1.0) / band, 0.0), 1.0)
+            wt = min(max((dr[q] - 1.0) / band, 0.0), 1.0)
+            wts[q] = wt if mr[q] else 0.0
+        fr, rr = face[r], region[r]
+        for q in range(w):
+            wt = wts[q]
             if wt == 0.0:
                 continue
+            if wt == 1.0:  # (1 f + 0 region is f: the face's pixels 10 px in, half of them)
+                for c in range(nc):
+                    rr[q, c] = min(max(np.rint(np.float64(fr[q, c])), 0.0), 255.0)
+                continue
             for c in range(nc):
-                v = np.rint(wt * face[r, q, c] + (1.0 - wt) * region[r, q, c])
-                region[r, q, c] = min(max(v, 0.0), 255.0)
+                v = np.rint(wt * fr[q, c] + (1.0 - wt) * rr[q, c])
+                rr[q, c] = min(max(v, 0.0), 255.0)
+
+
+# ----------------------------------------------------------------------------- small helpers on point sets
+
+
+@njit(**_OPT)
+def point_bounds(points, start, stop):
+    """``(xmin, ymin, xmax, ymax)`` of ``points[start:stop]`` ((P, 2) float64, ``start < stop``).
+
+    As ``points[start:stop].min(axis=0)`` and ``.max(axis=0)``: a NaN coordinate makes that
+    column's bounds NaN, an infinite one an infinite bound, so the four are finite exactly when
+    the points are.
+    """
+    xmin = ymin = np.inf
+    xmax = ymax = -np.inf
+    for i in range(start, stop):
+        x = points[i, 0]
+        y = points[i, 1]
+        # (once a bound is NaN it stays NaN: nothing compares below or above it)
+        if x < xmin or x != x:
+            xmin = x
+        if x > xmax or x != x:
+            xmax = x
+        if y < ymin or y != y:
+            ymin = y
+        if y > ymax or y != y:
+            ymax = y
+    return xmin, ymin, xmax, ymax
+
+
+@njit(**_OPT)
+def all_rows_moved(a, b, tol):
+    """``np.any(np.abs(a - b) > tol, axis=1).all()`` for (P, 2) float64 ``a`` and ``b``."""
+    for i in range(a.shape[0]):
+        if not (abs(a[i, 0] - b[i, 0]) > tol or abs(a[i, 1] - b[i, 1]) > tol):
+            return False
+    return True
+
+
+@njit(**_OPT)
+def grid_points(moving, fixed, ox, oy, step, out):
+    """``(np.vstack([moving, fixed]) - [ox, oy]) / step + 0.5`` into ``out`` ((len(moving) + len(fixed), 2) float64).
+
+    ``step`` is a float (the numpy expression divides by the integer step converted to float64).
+    """
+    n = moving.shape[0]
+    for i in range(n):
+        out[i, 0] = (moving[i, 0] - ox) / step + 0.5
+        out[i, 1] = (moving[i, 1] - oy) / step + 0.5
+    for i in range(fixed.shape[0]):
+        out[n + i, 0] = (fixed[i, 0] - ox) / step + 0.5
+        out[n + i, 1] = (fixed[i, 1] - oy) / step + 0.5
+
+
+@njit(**_OPT)
+def identity_grid(x0, y0, step, out):
+    """``out[j, i] = (x0 + (i - 0.5) * step - 0.5, y0 + (j - 0.5) * step - 0.5)`` ((ch, cw, 2) float32).
+
+    Computed in float64 and rounded to float32, as numpy's broadcast of the same expression
+    assigned into the array.
+    """
+    ch, cw = out.shape[0], out.shape[1]
+    for j in range(ch):
+        y = np.float32(y0 + (j - 0.5) * step - 0.5)
+        for i in range(cw):
+            out[j, i, 0] = np.float32(x0 + (i - 0.5) * step - 0.5)
+            out[j, i, 1] = y

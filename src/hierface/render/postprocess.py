@@ -9,6 +9,8 @@ eq. (9.7) (the filter of MATLAB's ``fspecial('unsharp', alpha)``), with
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 from scipy.ndimage import correlate
@@ -38,6 +40,14 @@ def unsharp_kernel(alpha: float = 0.1) -> np.ndarray:
     return k / (a + 1.0)
 
 
+@functools.lru_cache(maxsize=16)
+def _cached_kernel(alpha: float, dtype: np.dtype) -> np.ndarray:
+    """:func:`unsharp_kernel` cast to ``dtype``, kept (read-only): the renderer filters every frame."""
+    k = unsharp_kernel(alpha).astype(dtype)
+    k.setflags(write=False)
+    return k
+
+
 def unsharp_mask(image: np.ndarray, *, alpha: float = 0.1) -> np.ndarray:
     """Sharpen ``image`` with the eq. (9.7) filter.
 
@@ -58,18 +68,18 @@ def unsharp_mask(image: np.ndarray, *, alpha: float = 0.1) -> np.ndarray:
     img = np.asarray(image)
     if img.ndim not in (2, 3):
         raise ValueError(f"image must be (H, W) or (H, W, C), got shape {img.shape}")
-    if img.dtype != np.uint8 and not np.issubdtype(img.dtype, np.floating):
+    if img.dtype != np.uint8 and img.dtype.kind != "f":  # (kind "f": np.issubdtype(dtype, np.floating))
         raise TypeError(f"image must be uint8 or float, got {img.dtype}")
-    k = unsharp_kernel(alpha)
     work = img.astype(np.float64 if img.dtype == np.float64 else np.float32, copy=False)
+    k = _cached_kernel(float(alpha), work.dtype)
     if img.size == 0:
         out = work.copy()
     elif img.ndim == 2 or img.shape[2] <= 4:
         # OpenCV's correlation filters each channel on its own; BORDER_REPLICATE = scipy's mode="nearest"
-        out = cv2.filter2D(np.ascontiguousarray(work), -1, k.astype(work.dtype), borderType=cv2.BORDER_REPLICATE)
+        out = cv2.filter2D(np.ascontiguousarray(work), -1, k, borderType=cv2.BORDER_REPLICATE)
         out = out.reshape(work.shape)
     else:
-        out = correlate(work, k[:, :, None].astype(work.dtype), mode="nearest")
+        out = correlate(work, k[:, :, None], mode="nearest")
     if img.dtype == np.uint8:
         return np.clip(np.rint(out), 0, 255).astype(np.uint8)
     return out.astype(img.dtype, copy=False)

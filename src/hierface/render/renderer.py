@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import queue
 import sys
@@ -45,18 +46,26 @@ from scipy.spatial import Delaunay
 
 from hierface.errors import CorpusError, HierfaceError, ModelFileError
 from hierface.models.colour import YIQ_TO_RGB
-from hierface.models.pdm import Pose
+from hierface.models.pdm import Pose, rotation_matrix
 from hierface.render.background import (
     BAND_DISTANCE,
     BackgroundSequence,
     BACKGROUND_MARGIN,
+    _hold_box,
     align_to_background,
     anchor_points,
-    anchors_hold,
     apply_rigid,
     paste,
 )
-from hierface.render.kernels import blend_face, triangle_inverse_map, warp_texture_rgb
+from hierface.render.kernels import (
+    all_rows_moved,
+    blend_face,
+    grid_points,
+    identity_grid,
+    point_bounds,
+    triangle_inverse_map,
+    warp_texture_rgb,
+)
 from hierface.render.postprocess import unsharp_mask
 from hierface.render.reconstruct import Reconstruction, Reconstructor
 
@@ -85,11 +94,20 @@ class TriangleRemap:
         self.source = np.ascontiguousarray(source_points, dtype=np.float64)
         self.triangles = np.ascontiguousarray(triangles, dtype=np.intp)
         self._vertices = np.unique(self.triangles)
+        # every point is a vertex (the usual case): the box is the whole target's
+        n = len(self.source)
+        v = self._vertices
+        self._every_point = bool(len(v) == n and n > 0 and v[0] == 0 and v[-1] == n - 1)
 
     def bbox(self, target: np.ndarray, out_hw: tuple[int, int],
              triangles: np.ndarray | None = None) -> tuple[int, int, int, int]:
         """(x0, y0, x1, y1) (exclusive end) of the pixels the ``triangles`` (default all) of ``target`` can cover."""
-        used = np.asarray(target)[self._vertices if triangles is None else np.unique(triangles)]
+        tgt = np.asarray(target)
+        if triangles is None and self._every_point and tgt.dtype == np.float64 and tgt.shape == self.source.shape:
+            bounds = point_bounds(tgt, 0, len(tgt))  # (a compiled min / max: the numpy calls cost 10x more)
+            if all(map(math.isfinite, bounds)):
+                return _pixel_box(bounds, out_hw)
+        used = tgt[self._vertices if triangles is None else np.unique(triangles)]
         lo = np.floor(used.min(axis=0)).astype(int)
         hi = np.ceil(used.max(axis=0)).astype(int) + 1
         return max(lo[0], 0), max(lo[1], 0), min(hi[0], int(out_hw[1])), min(hi[1], int(out_hw[0]))
@@ -135,6 +153,13 @@ class TriangleRemap:
         return patch, mask, bbox
 
 
+def _pixel_box(bounds: tuple[float, float, float, float], out_hw: tuple[int, int]) -> tuple[int, int, int, int]:
+    """:meth:`TriangleRemap.bbox` of finite point bounds (xmin, ymin, xmax, ymax)."""
+    xmin, ymin, xmax, ymax = bounds
+    return (max(math.floor(xmin), 0), max(math.floor(ymin), 0), min(math.ceil(xmax) + 1, int(out_hw[1])),
+            min(math.ceil(ymax) + 1, int(out_hw[0])))
+
+
 @dataclass
 class RenderedFrame:
     """One output frame with what the metrics need.
@@ -142,7 +167,8 @@ class RenderedFrame:
     Attributes
     ----------
     image : (H, W, 3) uint8 RGB.
-    mask : (H, W) bool, the face pixels (inside the warped face triangulation).
+    mask : (H, W) bool, the face pixels (inside the warped face triangulation). A frame from
+        :meth:`Renderer.composite` builds it when it is first read (most frames are only encoded).
     shape : (P_root, 2) the face shape in frame coordinates.
     reconstruction : the :class:`Reconstruction` it came from.
     background_index : source frame of the background (-1 for a plain background).
@@ -153,6 +179,67 @@ class RenderedFrame:
     shape: np.ndarray
     reconstruction: Reconstruction
     background_index: int
+
+    @classmethod
+    def _with_box_mask(cls, image: np.ndarray, hw: tuple[int, int], box: tuple[int, int, int, int],
+                       box_mask: np.ndarray, shape: np.ndarray, reconstruction: Reconstruction,
+                       background_index: int) -> RenderedFrame:
+        """A frame whose ``mask`` is ``box_mask`` at the pixels ``box`` = (x0, y0, x1, y1) of an
+        (H, W) = ``hw`` frame and False elsewhere, made when first read (``box_mask`` must not change)."""
+        frame = cls.__new__(cls)
+        frame.image = image
+        frame.shape = shape
+        frame.reconstruction = reconstruction
+        frame.background_index = background_index
+        frame._mask_parts = (hw, box, box_mask)
+        return frame
+
+    def __getattr__(self, name: str):
+        # called only for a missing attribute: the ``mask`` of a frame made by _with_box_mask, until first read
+        parts = self.__dict__.get("_mask_parts") if name == "mask" else None
+        if parts is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        (h, w), (x0, y0, x1, y1), box_mask = parts
+        mask = np.zeros((h, w), dtype=bool)
+        mask[y0:y1, x0:x1] = box_mask
+        self.__dict__["mask"] = mask
+        del self.__dict__["_mask_parts"]
+        return mask
+
+
+class _FrameData:
+    """What compositing onto one background frame needs of that frame alone (:meth:`Renderer._frame_data`).
+
+    Attributes
+    ----------
+    landmarks : (n, 2) float64, the root's landmarks on the frame (a copy).
+    key : their bytes (the entry of a frame index is rebuilt when its landmarks change).
+    finite : whether they are all finite (else the renderer takes the checked path, which raises).
+    fit_mean, fit_centred : :func:`~hierface.models.pdm.fit_similarity`'s mean and centred points of
+        the background side of the alignment (the landmarks, or the renderer's ``align_points`` of them).
+    hold_box : :func:`~hierface.render.background.anchors_hold`'s box (xlo, ylo, xhi, yhi) or None
+        (no ring).
+    warps : ringed (bool) -> :class:`_AnchoredWarp`, made when first needed.
+    """
+
+    __slots__ = ("landmarks", "key", "finite", "fit_mean", "fit_centred", "hold_box", "warps")
+
+
+class _AnchoredWarp:
+    """One background frame's warp with one set of anchor points (:meth:`Renderer._anchored_warp`).
+
+    Attributes
+    ----------
+    anchors : (A, 2) the fixed points (:func:`~hierface.render.background.anchor_points`).
+    source : (n + A, 2) the landmarks then the anchors.
+    tri : (M, 3) their Delaunay triangulation.
+    remap : :class:`TriangleRemap` of the triangles with a landmark corner (those that move when every
+        landmark does).
+    fixed_bounds : (xmin, ymin, xmax, ymax) of the anchors that are corners of ``remap``'s triangles, or
+        None when some landmark is no corner of them (then the box is found from all the target points).
+    """
+
+    __slots__ = ("anchors", "source", "tri", "remap", "fixed_bounds")
 
 
 def _mean_root_pose(model) -> Pose:
@@ -212,11 +299,15 @@ class Renderer:
         if background_margin is not None and not (np.isfinite(background_margin) and background_margin > 0):
             raise HierfaceError(f"background_margin must be positive or None, got {background_margin}")
         self.background_margin = None if background_margin is None else float(background_margin)
-        self._grid: dict = {}
         root = self.rec.root
         self.root_spec = model.spec.root
         self.n_lm = len(self.root_spec.landmarks)
+        self._lm_index = np.asarray(list(self.root_spec.landmarks), dtype=np.intp)
+        # the root's landmarks are the background's first n_lm in order (ibug68: all of them): no gather needed
+        self._lm_identity = bool(np.array_equal(self._lm_index, np.arange(self.n_lm)))
         self.align_points = None if align_points is None else np.asarray(align_points, dtype=np.intp)
+        # the fit's points, as align_to_background takes them (fewer than two: its checks raise)
+        self._align_index = None if self.align_points is None else self.align_points.reshape(-1)
         self.face_warp = TriangleRemap(root.warp.reference, root.warp.triangles)
         # texture element of every reference-frame pixel, extended past the hull (= warp.paint(fill=None))
         self._paint_index = root.warp.nearest_element.astype(np.int32)
@@ -233,65 +324,105 @@ class Renderer:
         self.plain[:] = np.asarray(colour, dtype=np.uint8)
         self.plain_pose = _mean_root_pose(model)
         self._ref_offset = root.ref_offset
-        self._bg_tri: dict[tuple[int, bool], np.ndarray] = {}
-        self._bg_remap: dict[tuple[int, bool], TriangleRemap] = {}
-        self._bg_anchors: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._frames: dict[tuple[int, tuple[int, int]], _FrameData] = {}
 
     # ------------------------------------------------------------------ pieces
 
-    def _background_tri(self, key: tuple[int, bool], pts: np.ndarray) -> np.ndarray:
-        """The Delaunay triangulation of background frame ``key[0]``'s warp points (``key[1]``: ringed)."""
-        tri = self._bg_tri.get(key)
-        if tri is None:
-            tri = Delaunay(pts).simplices
-            if len(self._bg_tri) < 4096:
-                self._bg_tri[key] = tri
-        return tri
+    def _root_landmarks(self, landmarks: np.ndarray) -> np.ndarray:
+        """The root's landmarks of a background frame's (68, 2) ``landmarks``, (n_lm, 2) float64 C-contiguous."""
+        lm = np.asarray(landmarks, dtype=np.float64)
+        if not (self._lm_identity and lm.ndim == 2 and lm.shape[0] == self.n_lm):
+            lm = lm[self._lm_index]
+        return np.ascontiguousarray(lm)
 
-    def _background_remap(self, key: tuple[int, bool], src: np.ndarray, n_landmarks: int) -> TriangleRemap:
-        """Background frame ``key[0]``'s warp over the triangles that have a landmark (the first
-        ``n_landmarks`` points of ``src``; they all move when every landmark does), kept per frame
-        like its triangulation."""
-        remap = self._bg_remap.get(key)
-        if remap is None or not np.array_equal(remap.source, src):
-            tri = self._background_tri(key, src)
-            remap = TriangleRemap(src, tri[(tri < n_landmarks).any(axis=1)])
-            if len(self._bg_remap) < 4096:
-                self._bg_remap[key] = remap
-        return remap
+    def _frame_data(self, index: int, landmarks: np.ndarray, hw: tuple[int, int]) -> _FrameData:
+        """Background frame ``index``'s :class:`_FrameData` for its root ``landmarks`` (float64, C-contiguous),
+        kept per (index, frame size) and rebuilt when the landmarks differ from the kept ones."""
+        key = landmarks.tobytes()
+        hit = self._frames.get((index, hw))
+        if hit is not None and hit.key == key:
+            return hit
+        data = _FrameData()
+        data.landmarks = landmarks.copy()
+        data.key = key
+        data.finite = bool(np.all(np.isfinite(landmarks)))
+        data.fit_mean = data.fit_centred = data.hold_box = None
+        if data.finite:
+            # fit_similarity's background side (mean, centred points), as align_to_background would pass it
+            dst = data.landmarks if self._align_index is None else data.landmarks[self._align_index]
+            data.fit_mean = dst.mean(axis=0)
+            data.fit_centred = dst - data.fit_mean
+            if self.background_margin is not None:
+                lo, hi = _hold_box(data.landmarks, self.background_margin)
+                data.hold_box = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+        data.warps = {}
+        if len(self._frames) < 4096:
+            self._frames[(index, hw)] = data
+        return data
 
-    def _anchors(self, index: int, landmarks: np.ndarray, new: np.ndarray, hw: tuple[int, int]):
-        """The warp's fixed points for background frame ``index`` (:func:`anchor_points`, kept per
-        frame) and whether they include the ring (not when ``new`` leaves it: :func:`anchors_hold`)."""
-        margin = self.background_margin
-        ringed = margin is not None and anchors_hold(landmarks, new, margin)
-        key = (index, ringed, hw)
-        hit = self._bg_anchors.get(key)
-        if hit is None or not np.array_equal(hit[0], landmarks):
-            hit = (landmarks.copy(), anchor_points(landmarks, hw[0], hw[1], margin=margin if ringed else None))
-            if len(self._bg_anchors) < 4096:
-                self._bg_anchors[key] = hit
-        return hit[1], ringed
+    def _anchored_warp(self, data: _FrameData, ringed: bool, hw: tuple[int, int]) -> _AnchoredWarp:
+        """The frame's warp with its ring (``ringed``) or with the frame border alone (kept in ``data``)."""
+        warp = data.warps.get(ringed)
+        if warp is None:
+            lm = data.landmarks
+            n = len(lm)
+            warp = _AnchoredWarp()
+            warp.anchors = anchor_points(lm, hw[0], hw[1], margin=self.background_margin if ringed else None)
+            warp.source = np.vstack([lm, warp.anchors])
+            warp.tri = Delaunay(warp.source).simplices
+            # the triangles with a landmark corner: they all move when every landmark does
+            warp.remap = TriangleRemap(warp.source, warp.tri[(warp.tri < n).any(axis=1)])
+            corners = warp.remap._vertices
+            fixed = corners[corners >= n]
+            warp.fixed_bounds = None
+            if np.count_nonzero(corners < n) == n:  # (a landmark Delaunay dropped as a duplicate is no corner)
+                warp.fixed_bounds = point_bounds(np.ascontiguousarray(warp.source[fixed]), 0, len(fixed))
+            data.warps[ringed] = warp
+        return warp
 
     def _warp_background(self, image: np.ndarray, landmarks: np.ndarray, new: np.ndarray, index: int) -> np.ndarray:
-        """The Sec. 9.4 background warp (landmarks + fixed anchor points), on the moving triangles' box only."""
+        """The Sec. 9.4 background warp (landmarks + fixed anchor points), on the moving triangles' box only.
+
+        ``landmarks`` are the root's landmarks on background frame ``index`` (what the frame's kept data
+        is checked against), ``new`` (n, 2) where they go.
+        """
         h, w = image.shape[:2]
-        anchors, ringed = self._anchors(index, landmarks, new, (h, w))
-        src = np.vstack([landmarks, anchors])
-        tgt = np.vstack([new, anchors])
-        moved = np.any(np.abs(new - landmarks) > 1e-9, axis=1)  # (the anchors stay put)
-        if moved.all():  # the usual case: every triangle with a landmark moves, the same set every time
-            remap = self._background_remap((index, ringed), src, len(landmarks))
+        data = self._frame_data(index, np.ascontiguousarray(landmarks, dtype=np.float64), (h, w))
+        return self._warp_frame(image, data, np.ascontiguousarray(new, dtype=np.float64))
+
+    def _warp_frame(self, image: np.ndarray, data: _FrameData, new: np.ndarray) -> np.ndarray:
+        """:meth:`_warp_background` of a frame's kept data; ``new`` (n, 2) float64 C-contiguous."""
+        h, w = image.shape[:2]
+        landmarks = data.landmarks
+        n = len(landmarks)
+        if new.shape != landmarks.shape:  # (the compiled helpers below read without bounds checks)
+            raise HierfaceError(f"the new landmarks must be {landmarks.shape}, got {new.shape}")
+        # anchors_hold(landmarks, new, margin) from the kept box: the ring stays unless new leaves it
+        nb = point_bounds(new, 0, n)
+        hb = data.hold_box
+        ringed = self.background_margin is not None and hb is not None and \
+            nb[0] >= hb[0] and nb[1] >= hb[1] and nb[2] <= hb[2] and nb[3] <= hb[3]
+        warp = self._anchored_warp(data, ringed, (h, w))
+        anchors = warp.anchors
+        bbox = None
+        if all_rows_moved(new, landmarks, 1e-9):  # (the anchors stay put)
+            # the usual case: every triangle with a landmark moves, the same set every time
+            remap = warp.remap
+            if warp.fixed_bounds is not None and all(map(math.isfinite, nb)):
+                # remap.bbox(vstack([new, anchors])): the anchors' part of the box is kept
+                fb = warp.fixed_bounds
+                bbox = _pixel_box((min(nb[0], fb[0]), min(nb[1], fb[1]), max(nb[2], fb[2]), max(nb[3], fb[3])), (h, w))
         else:
-            tri = self._background_tri((index, ringed), src)
-            tri = tri[np.append(moved, np.zeros(len(anchors), dtype=bool))[tri].any(axis=1)]
+            moved = np.any(np.abs(new - landmarks) > 1e-9, axis=1)
+            tri = warp.tri[np.append(moved, np.zeros(len(anchors), dtype=bool))[warp.tri].any(axis=1)]
             if tri.size == 0:
                 return np.array(image, dtype=np.uint8, copy=True)  # nothing moved (composite blends into uint8)
-            remap = TriangleRemap(src, tri)
+            remap = TriangleRemap(warp.source, tri)
         if self.background_step > 1:
-            maps, (x0, y0, x1, y1) = self._coarse_maps(remap, tgt, (h, w))
+            maps, (x0, y0, x1, y1) = self._coarse_maps(remap, new, (h, w), bbox=bbox, fixed=anchors)
         else:
-            maps, _, (x0, y0, x1, y1) = remap.maps(tgt, (h, w), identity_outside=True)
+            maps, _, (x0, y0, x1, y1) = remap.maps(np.vstack([new, anchors]), (h, w), bbox=bbox,
+                                                  identity_outside=True)
         if (x0, y0, x1, y1) == (0, 0, w, h):  # the moving triangles span the frame (no ring)
             return cv2.remap(image, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         out = image.copy()
@@ -302,10 +433,12 @@ class Renderer:
                 box[:] = warped
         return out
 
-    def _coarse_maps(self, remap: TriangleRemap, tgt: np.ndarray, hw: tuple[int, int]):
+    def _coarse_maps(self, remap: TriangleRemap, tgt: np.ndarray, hw: tuple[int, int], *,
+                     bbox: tuple[int, int, int, int] | None = None, fixed: np.ndarray | None = None):
         """Background maps computed every ``background_step`` pixels and interpolated bilinearly.
 
-        Returns ``((bh, bw, 2) float32 (x, y) source positions, bbox)``.
+        The target points are ``tgt``, followed by ``fixed`` when given (the anchors); ``bbox`` is
+        ``remap.bbox`` of them when known. Returns ``((bh, bw, 2) float32 (x, y) source positions, bbox)``.
 
         The warp is piecewise affine and continuous, so the interpolation is exact inside triangles
         and off by at most (change of slope across an edge) x step / 2 in cells crossing an edge.
@@ -314,23 +447,23 @@ class Renderer:
         ``x0 + (i - 0.5) st - 0.5`` (one cell before the box, so no fine pixel is extrapolated).
         """
         st = self.background_step
-        x0, y0, x1, y1 = remap.bbox(tgt, hw)
+        tgt = np.ascontiguousarray(tgt, dtype=np.float64)
+        fixed = tgt[:0] if fixed is None else np.ascontiguousarray(fixed, dtype=np.float64)
+        if bbox is None:
+            bbox = remap.bbox(np.vstack([tgt, fixed]), hw)
+        x0, y0, x1, y1 = bbox
         bw, bh = x1 - x0, y1 - y0
         if bw <= 0 or bh <= 0:
             return np.zeros((0, 0, 2), np.float32), (x0, y0, x1, y1)
         cw, ch = -(-(bw - 1) // st) + 2, -(-(bh - 1) // st) + 2
-        key = (x0, y0, bw, bh, st)
-        if key not in self._grid:
-            # outside every moved triangle the warp is the identity
-            ident = np.empty((ch, cw, 2), dtype=np.float32)
-            ident[:, :, 0] = (x0 + (np.arange(cw) - 0.5) * st - 0.5)[None, :]
-            ident[:, :, 1] = (y0 + (np.arange(ch) - 0.5) * st - 0.5)[:, None]
-            self._grid = {key: ident}
-        coarse = self._grid[key].copy()
+        # outside every moved triangle the warp is the identity
+        coarse = np.empty((ch, cw, 2), dtype=np.float32)
+        identity_grid(x0, y0, st, coarse)
         covered = np.zeros((ch, cw), dtype=np.uint8)
         # the targets in coarse-grid units (the point i above is at i), the sources at full resolution
-        scaled = (tgt - [x0 - 0.5, y0 - 0.5]) / st + 0.5
-        triangle_inverse_map(remap.source, np.ascontiguousarray(scaled), remap.triangles, 0, 0, coarse, covered)
+        scaled = np.empty((len(tgt) + len(fixed), 2))
+        grid_points(tgt, fixed, x0 - 0.5, y0 - 0.5, float(st), scaled)
+        triangle_inverse_map(remap.source, scaled, remap.triangles, 0, 0, coarse, covered)
         # both channels at once: cv2 resizes a 2-channel (x, y) map as it is
         fine = cv2.resize(coarse, (cw * st, ch * st), interpolation=cv2.INTER_LINEAR)
         return fine[st:st + bh, st:st + bw], (x0, y0, x1, y1)
@@ -358,47 +491,91 @@ class Renderer:
                              np.ascontiguousarray(texture.T, dtype=np.float32), self._paint_index,
                              self._ref_hw[0], self._ref_hw[1], self._yiq_to_rgb, out, covered)
 
-    def _face_shape(self, rec: Reconstruction, landmarks: np.ndarray | None) -> np.ndarray:
-        """The combined shape (root reference frame) moved into the output frame."""
+    def _face_shape(self, rec: Reconstruction, landmarks: np.ndarray | None, *,
+                    data: _FrameData | None = None) -> np.ndarray:
+        """The combined shape (root reference frame) moved into the output frame.
+
+        ``data``: the background frame's kept data (for the alignment's background side).
+        """
         if landmarks is None:
             return self.plain_pose.apply(rec.shape - self._ref_offset)
-        lm_idx = list(self.root_spec.landmarks)
+        if data is not None and data.finite:
+            shape = self._aligned(rec.shape, data)
+            if shape is not None:
+                return shape
         syn = rec.shape[: self.n_lm]
-        bg = np.asarray(landmarks, dtype=np.float64)[lm_idx]
+        bg = np.asarray(landmarks, dtype=np.float64)[list(self.root_spec.landmarks)]
         R, t = align_to_background(syn, bg, points=self.align_points)
         return apply_rigid(rec.shape, R, t)
+
+    def _aligned(self, shape: np.ndarray, data: _FrameData) -> np.ndarray | None:
+        """``apply_rigid(shape, *align_to_background(shape[:n_lm], landmarks, points=align_points))``
+        with the background side of the fit kept in ``data``: the same arithmetic, without the checks.
+
+        None when ``shape`` is not what those functions take without complaint (not (P, 2) float64,
+        not finite, too few alignment points): the caller then takes their checked path.
+        """
+        if shape.dtype != np.float64 or shape.ndim != 2 or shape.shape[1] != 2 or len(shape) < self.n_lm:
+            return None
+        syn = shape[: self.n_lm]
+        if self._align_index is not None:
+            if self._align_index.size < 2:
+                return None
+            syn = syn[self._align_index]
+        bc = data.fit_centred
+        if syn.shape != bc.shape:
+            return None
+        # fit_similarity(syn, background, scale=False), line by line (the scale s = 1 multiplies nothing);
+        # np.add.reduce is what np.sum and ndarray.mean reduce with
+        ma = np.add.reduce(syn, axis=0) / syn.shape[0]
+        ac = syn - ma
+        dot = float(np.add.reduce(ac * bc, axis=None))
+        cross = float(np.add.reduce(ac[:, 0] * bc[:, 1] - ac[:, 1] * bc[:, 0]))
+        theta = math.atan2(cross, dot) if (dot or cross) else 0.0
+        R = rotation_matrix(theta)
+        t = data.fit_mean - R @ ma
+        out = shape @ R.T + t  # apply_rigid
+        if not all(map(math.isfinite, point_bounds(out, 0, len(out)))):
+            return None  # a NaN or infinite point: the checked path says so
+        return out
 
     def composite(self, rec: Reconstruction, background: np.ndarray, landmarks: np.ndarray | None,
                   *, index: int = -1) -> RenderedFrame:
         """One output frame from a reconstruction and a background frame (with its (68, 2) landmarks or None)."""
         h, w = background.shape[:2]
-        shape = self._face_shape(rec, landmarks)
-        if landmarks is not None and self.warp_bg:
-            lm_idx = list(self.root_spec.landmarks)
-            bg = self._warp_background(background, np.asarray(landmarks, dtype=np.float64)[lm_idx],
-                                       shape[: self.n_lm], index)
-        else:
+        if landmarks is None:
+            shape = self._face_shape(rec, None)
             bg = np.array(background, dtype=np.uint8, copy=True)
-        x0, y0, x1, y1 = self.face_warp.bbox(shape, (h, w))
-        full_mask = np.zeros((h, w), dtype=bool)
-        if x1 > x0 and y1 > y0:
-            # the face's box with a 2-px margin, so the blend weights equal the full-frame ones
-            cx0, cy0, cx1, cy1 = max(x0 - 2, 0), max(y0 - 2, 0), min(x1 + 2, w), min(y1 + 2, h)
-            region = bg[cy0:cy1, cx0:cx1]  # a view: blended in place
-            face = region.astype(np.float32)  # the background where the face does not reach
-            covered = np.zeros(face.shape[:2], dtype=np.uint8)
-            self._paint_face(rec.texture, shape, cx0, cy0, face, covered)
-            m = covered.view(bool)
-            if self.rec.unsharp:
-                face = unsharp_mask(face, alpha=self.rec.unsharp_alpha)
-            if self.band > 0 and not m.all():
-                # blend_weights' distances, the weights and the blend in one pass
-                dist = cv2.distanceTransform(m.view(np.uint8), cv2.DIST_L2, BAND_DISTANCE)
-                blend_face(region, face, dist, m, self.band)
+        else:
+            data = self._frame_data(index, self._root_landmarks(landmarks), (h, w))
+            shape = self._face_shape(rec, landmarks, data=data)
+            if self.warp_bg:
+                bg = self._warp_frame(background, data, shape[: self.n_lm])
             else:
-                region[:] = paste(face, m, region, band=self.band)
-            full_mask[cy0:cy1, cx0:cx1] = m
-        return RenderedFrame(bg, full_mask, shape, rec, index)
+                bg = np.array(background, dtype=np.uint8, copy=True)
+        x0, y0, x1, y1 = self.face_warp.bbox(shape, (h, w))
+        if not (x1 > x0 and y1 > y0):
+            return RenderedFrame(bg, np.zeros((h, w), dtype=bool), shape, rec, index)
+        # the face's box with a 2-px margin, so the blend weights equal the full-frame ones
+        cx0, cy0, cx1, cy1 = max(x0 - 2, 0), max(y0 - 2, 0), min(x1 + 2, w), min(y1 + 2, h)
+        region = bg[cy0:cy1, cx0:cx1]  # a view: blended in place
+        if self.rec.unsharp or self.band <= 0:
+            face = region.astype(np.float32)  # the background where the face does not reach (the filter reads it)
+        else:
+            face = np.empty(region.shape, dtype=np.float32)  # the blend reads the painted pixels only
+        covered = np.zeros(face.shape[:2], dtype=np.uint8)
+        self._paint_face(rec.texture, shape, cx0, cy0, face, covered)
+        m = covered.view(bool)
+        if self.rec.unsharp:
+            face = unsharp_mask(face, alpha=self.rec.unsharp_alpha)
+        # (the box's 2-px margin is outside the face unless the frame edge cuts it: its corner decides at once)
+        if self.band > 0 and not (m[0, 0] and m.all()):
+            # blend_weights' distances, the weights and the blend in one pass
+            dist = cv2.distanceTransform(covered, cv2.DIST_L2, BAND_DISTANCE)
+            blend_face(region, face, dist, m, self.band)
+        else:
+            region[:] = paste(face, m, region, band=self.band)
+        return RenderedFrame._with_box_mask(bg, (h, w), (cx0, cy0, cx1, cy1), m, shape, rec, index)
 
     # ------------------------------------------------------------------ streams
 
