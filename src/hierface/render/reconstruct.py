@@ -1003,9 +1003,15 @@ class Reconstructor:
 
     def prepare(self) -> None:
         """Build now the operators :meth:`stream` otherwise builds on first use: every child region's
-        luminance fold (a renderer calls this once, at start-up)."""
+        luminance fold and its hue and saturation basis columns (a renderer calls this once, at
+        start-up; the columns are ~2 x 800 x 4 bytes per child texture element, 55 MB on model1)."""
         if self.parent_approximation:
             self._luminance_stack()
+            for r, owner in enumerate(self._region_owner):
+                if owner is not None:
+                    for ch in (1, 2):  # (the luminance is folded: its columns are used only off the stream)
+                        self._columns_seen.add((r, ch))
+                        self._region_columns(r, ch)
 
     def _luminance_stack(self) -> list[tuple[str, _LuminanceFold]]:
         """Every child region's (owner, :class:`_LuminanceFold`), built on first use."""
