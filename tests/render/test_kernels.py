@@ -218,7 +218,6 @@ def test_blend_equals_blend_weights(band):
     np.testing.assert_array_equal(got[~mask], region[~mask])
 
 
-
 @pytest.mark.parametrize("band", [10.0, 3.5])
 def test_blend_is_the_formula_bit_for_bit(band):
     """blend_face = rint(w face + (1 - w) region) in float64, clipped; the region kept where w = 0."""
