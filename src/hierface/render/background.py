@@ -45,6 +45,7 @@ __all__ = [
     "align_to_background",
     "anchor_points",
     "anchors_hold",
+    "anchors_hold_box",
     "apply_rigid",
     "blend_weights",
     "border_points",
@@ -188,11 +189,11 @@ def anchors_hold(shape: np.ndarray, new_shape: np.ndarray, margin: float | None 
     fold over the ring; the caller anchors at the frame border instead)."""
     if margin is None:
         return True
-    lo, hi = _hold_box(shape, margin)
+    lo, hi = anchors_hold_box(shape, margin)
     return bool(np.all(new_shape >= lo) and np.all(new_shape <= hi))
 
 
-def _hold_box(shape: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+def anchors_hold_box(shape: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`anchors_hold`'s box (lo, hi) around ``shape``: its landmarks' box grown by half the margin."""
     lo, hi = shape.min(axis=0), shape.max(axis=0)
     grow = 0.5 * margin * np.maximum(hi - lo, 1.0)

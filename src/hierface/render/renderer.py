@@ -51,9 +51,9 @@ from hierface.render.background import (
     BAND_DISTANCE,
     BackgroundSequence,
     BACKGROUND_MARGIN,
-    _hold_box,
     align_to_background,
     anchor_points,
+    anchors_hold_box,
     apply_rigid,
     paste,
 )
@@ -353,7 +353,7 @@ class Renderer:
             data.fit_mean = dst.mean(axis=0)
             data.fit_centred = dst - data.fit_mean
             if self.background_margin is not None:
-                lo, hi = _hold_box(data.landmarks, self.background_margin)
+                lo, hi = anchors_hold_box(data.landmarks, self.background_margin)
                 data.hold_box = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
         data.warps = {}
         if len(self._frames) < 4096:
