@@ -31,7 +31,7 @@ import numpy as np
 from hierface.errors import ModelFileError
 from hierface.models.pca import PCAModel, require_array
 
-__all__ = ["Pose", "fit_similarity", "align_shapes", "PointDistributionModel", "rotation_matrix"]
+__all__ = ["Pose", "fit_similarity", "fit_similarity_centred", "align_shapes", "PointDistributionModel", "rotation_matrix"]
 
 
 def rotation_matrix(theta: float) -> np.ndarray:
@@ -118,7 +118,13 @@ def fit_similarity(src: np.ndarray, dst: np.ndarray, *, scale: bool) -> tuple[fl
     if a.shape != b.shape:
         raise ValueError(f"src and dst must have the same shape, got {a.shape} and {b.shape}")
     ma, mb = a.mean(axis=0), b.mean(axis=0)
-    ac, bc = a - ma, b - mb
+    return fit_similarity_centred(ma, a - ma, mb, b - mb, scale=scale)
+
+
+def fit_similarity_centred(ma: np.ndarray, ac: np.ndarray, mb: np.ndarray, bc: np.ndarray, *,
+                           scale: bool) -> tuple[float, np.ndarray, np.ndarray]:
+    """:func:`fit_similarity` from both sides' means ``ma``, ``mb`` (2,) and centred points ``ac``, ``bc``
+    (P, 2), unchecked: for a caller that fits many shapes onto one target and keeps its side."""
     dot = float(np.sum(ac * bc))
     cross = float(np.sum(ac[:, 0] * bc[:, 1] - ac[:, 1] * bc[:, 0]))
     theta = math.atan2(cross, dot) if (dot or cross) else 0.0

@@ -46,7 +46,7 @@ from scipy.spatial import Delaunay
 
 from hierface.errors import CorpusError, HierfaceError, ModelFileError
 from hierface.models.colour import YIQ_TO_RGB
-from hierface.models.pdm import Pose, rotation_matrix
+from hierface.models.pdm import Pose, fit_similarity_centred
 from hierface.render.background import (
     BAND_DISTANCE,
     BackgroundSequence,
@@ -503,9 +503,7 @@ class Renderer:
             shape = self._aligned(rec.shape, data)
             if shape is not None:
                 return shape
-        syn = rec.shape[: self.n_lm]
-        bg = np.asarray(landmarks, dtype=np.float64)[list(self.root_spec.landmarks)]
-        R, t = align_to_background(syn, bg, points=self.align_points)
+        R, t = align_to_background(rec.shape[: self.n_lm], self._root_landmarks(landmarks), points=self.align_points)
         return apply_rigid(rec.shape, R, t)
 
     def _aligned(self, shape: np.ndarray, data: _FrameData) -> np.ndarray | None:
@@ -525,15 +523,9 @@ class Renderer:
         bc = data.fit_centred
         if syn.shape != bc.shape:
             return None
-        # fit_similarity(syn, background, scale=False), line by line (the scale s = 1 multiplies nothing);
-        # np.add.reduce is what np.sum and ndarray.mean reduce with
-        ma = np.add.reduce(syn, axis=0) / syn.shape[0]
-        ac = syn - ma
-        dot = float(np.add.reduce(ac * bc, axis=None))
-        cross = float(np.add.reduce(ac[:, 0] * bc[:, 1] - ac[:, 1] * bc[:, 0]))
-        theta = math.atan2(cross, dot) if (dot or cross) else 0.0
-        R = rotation_matrix(theta)
-        t = data.fit_mean - R @ ma
+        # fit_similarity(syn, background, scale=False) with the background's side kept
+        ma = syn.mean(axis=0)
+        _, R, t = fit_similarity_centred(ma, syn - ma, data.fit_mean, bc, scale=False)
         out = shape @ R.T + t  # apply_rigid
         if not all(map(math.isfinite, point_bounds(out, 0, len(out)))):
             return None  # a NaN or infinite point: the checked path says so
