@@ -555,7 +555,7 @@ class _NodeFrames:
     """One child's outputs for a batch of B frames, as arrays (the stream's working form of :class:`NodeOutput`).
 
     ``shapes`` (B, P, 2), luminance ``lum`` (B, n_node) and hue, saturation ``hs`` (B, n_node, 2)
-    (:attr:`texture` is the two as one YIQ array), ``rows`` (B,) LUT rows (-1: mean colour),
+    (a frame's YIQ texture is the two side by side: :meth:`output`), ``rows`` (B,) LUT rows (-1: mean colour),
     ``live`` (B,) False for a node at its mean, and the luminance's source ``C`` (B, t), ``alpha``,
     ``beta`` (B,) (see ``NodeOutput.luminance``; ``known`` False when it is not known). The
     channels are kept apart so the colour filter and the merge read them without copies.
@@ -573,11 +573,6 @@ class _NodeFrames:
 
     def __len__(self) -> int:
         return len(self.live)
-
-    @property
-    def texture(self) -> np.ndarray:
-        """(B, n_node, 3) YIQ (a new array)."""
-        return np.concatenate([self.lum[:, :, None], self.hs], axis=2)
 
     def take(self, sl: slice) -> "_NodeFrames":
         return _NodeFrames(self.shapes[sl], self.lum[sl], self.hs[sl], self.rows[sl], self.live[sl], self.C[sl],
