@@ -37,13 +37,40 @@ def write_evaluation(result: EvaluationResult, out_dir: str | os.PathLike, *, ge
     return doc
 
 
+MAIN_COLUMNS = ("rms_luminance", "rms_shape_px", "lmd_px", "rms_c", "mouth_open_corr", "av_offset_frames",
+                "opening_amplitude_ratio", "silence_opening_px")
+RATIO_COLUMNS = ("rms_luminance", "rms_shape_px", "lmd_px", "rms_c")
+MODE_COLUMNS = ("mode1_corr", "mode2_corr", "mode3_corr", "mode4_corr", "mode5_corr")
+
+
+def _cell(m: dict, col: str) -> str:
+    v = m.get(col, {"mean": float("nan"), "std": float("nan")})
+    return "-" if not np.isfinite(v["mean"]) else f"{v['mean']:.3g} ± {v['std']:.2g}"
+
+
 def markdown_table(summary: dict) -> str:
-    cols = ["rms_luminance", "rms_shape_px", "rms_shape_rel", "rms_c", "mouth_open_corr", "av_offset_frames"]
+    """The evaluation as Markdown: errors and measures per method, the same as ratios to ``mean_mouth``
+    (when it was run), and the correlation of the first five modes."""
+    cols = MAIN_COLUMNS
     lines = ["| method | n | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
     for method, m in summary.items():
-        cells = [f"{m[c]['mean']:.3g} ± {m[c]['std']:.2g}" for c in cols]
-        lines.append(f"| {method} | {m['n_observations']} | " + " | ".join(cells) + " |")
-    lines.append(f"| thesis (Model 2 mouth HMCM) | | {THESIS['rms_luminance']} | {THESIS['rms_shape_px']} | | | | |")
+        lines.append(f"| {method} | {m['n_observations']} | " + " | ".join(_cell(m, c) for c in cols) + " |")
+    lines.append(f"| thesis (Model 2 mouth HMCM) | | {THESIS['rms_luminance']} | {THESIS['rms_shape_px']} |"
+                 + " |" * (len(cols) - 2))
+    base = summary.get("mean_mouth")
+    if base is not None:
+        lines += ["", "Errors as a ratio to `mean_mouth` of the same run (below 1 = better than a mouth that never "
+                  "moves):", "", "| method | " + " | ".join(RATIO_COLUMNS) + " |", "|---|" + "---|" * len(RATIO_COLUMNS)]
+        for method, m in summary.items():
+            cells = []
+            for c in RATIO_COLUMNS:
+                num, den = m.get(c, {}).get("mean", float("nan")), base.get(c, {}).get("mean", float("nan"))
+                cells.append(f"{num / den:.3f}" if np.isfinite(num) and np.isfinite(den) and den > 0 else "-")
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    lines += ["", "Correlation of each of the first five modes of `c` with the truth:", "",
+              "| method | " + " | ".join(MODE_COLUMNS) + " |", "|---|" + "---|" * len(MODE_COLUMNS)]
+    for method, m in summary.items():
+        lines.append(f"| {method} | " + " | ".join(_cell(m, c) for c in MODE_COLUMNS) + " |")
     return "\n".join(lines)
 
 

@@ -46,8 +46,12 @@ from hierface.synthesis.pipeline import PARAM_RATE, Observation, SpeechSynthesis
 log = logging.getLogger(__name__)
 
 METRICS = ("rms_luminance", "rms_shape_px", "rms_shape_rel", "rms_b_l", "rms_b_x", "rms_c",
-           "mouth_open_corr", "av_offset_frames")
+           "mouth_open_corr", "av_offset_frames", "opening_amplitude_ratio", "silence_opening_px",
+           "lmd_px", "lmd_rel", "mode1_corr", "mode2_corr", "mode3_corr", "mode4_corr", "mode5_corr")
+SILENCE_WORDS = ("sil",)
 VARIANTS: dict[str, tuple[str, dict]] = {
+    "regress": ("regress", {"output": "regress"}),
+    "select": ("regress", {"output": "select"}),
     "hmcm": ("hmcm", {}),
     "sam": ("sam", {}),
     "hmcm_viterbi": ("hmcm", {"trellis": "viterbi"}),
@@ -58,6 +62,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "hmcm_avg5_smooth": ("hmcm", {"average": 5, "postprocess": "gaussian"}),
 }
 BASELINES = ("mean_mouth", "nearest_frame", "mismatched_audio")
+MOUTH_LANDMARKS = tuple(range(48, 68))  # the 20 lip landmarks of the 68-point scheme
 
 
 @dataclass
@@ -73,6 +78,7 @@ class NodeGeometry:
         self._n = len(ids)
         pos = {lm: i for i, lm in enumerate(ids)}
         self._keep = [pos[i] for i in self.focus if i in pos] if self.focus else list(range(self._n))
+        self._mouth = [pos[i] for i in MOUTH_LANDMARKS if i in pos]
         self._top = [pos[i] for i in (61, 62, 63) if i in pos]
         self._bottom = [pos[i] for i in (67, 66, 65) if i in pos]
         self._corners = [pos.get(48), pos.get(54)]
@@ -98,10 +104,24 @@ class NodeGeometry:
         return np.linalg.norm(shapes[:, self._top] - shapes[:, self._bottom], axis=-1).mean(axis=1)
 
 
-def observation_metrics(geom: NodeGeometry, truth: dict, pred: dict) -> dict[str, float]:
+def observation_metrics(geom: NodeGeometry, truth: dict, pred: dict, *,
+                        silent: np.ndarray | None = None) -> dict[str, float]:
+    """Every metric of :data:`METRICS` for one observation (decoded ``truth`` and ``pred``, frame-aligned).
+
+    ``silent``: boolean mask of the frames that are silence (for ``silence_opening_px``; NaN without one)."""
     open_t, open_p = geom.opening(truth["shape"]), geom.opening(pred["shape"])
     keep = geom._keep
     shape_px = M.shape_rms_px(pred["shape"][:, keep], truth["shape"][:, keep])
+    mouth = geom._mouth or keep
+    lmd = float(np.linalg.norm(pred["shape"][:, mouth] - truth["shape"][:, mouth], axis=-1).mean())
+    sd_t = float(np.std(open_t)) if len(open_t) else float("nan")
+    amplitude = float(np.std(open_p)) / sd_t if sd_t > 1e-9 else float("nan")
+    if silent is not None and np.any(silent):
+        silence = float(np.abs(open_p[silent] - open_t[silent]).mean())
+    else:
+        silence = float("nan")
+    modes = {f"mode{j + 1}_corr": (M.correlation(pred["c"][:, j], truth["c"][:, j])
+                                   if j < truth["c"].shape[1] else float("nan")) for j in range(5)}
     return {
         "rms_luminance": M.rms(pred["luminance"], truth["luminance"]),
         "rms_shape_px": shape_px,
@@ -111,7 +131,27 @@ def observation_metrics(geom: NodeGeometry, truth: dict, pred: dict) -> dict[str
         "rms_c": M.rms(pred["c"], truth["c"]),
         "mouth_open_corr": M.correlation(open_p, open_t),
         "av_offset_frames": float(M.best_lag(open_p, open_t, max_lag=6)),
+        "opening_amplitude_ratio": amplitude,
+        "silence_opening_px": silence,
+        "lmd_px": lmd,
+        "lmd_rel": lmd / geom.mean_width,
+        **modes,
     }
+
+
+def silent_frames(words, n_frames: int, *, fps: float, silence_words: Sequence[str] = SILENCE_WORDS) -> np.ndarray:
+    """``(n_frames,)`` bool: video frames whose centre lies in a silence of the word alignment ``words``."""
+    centres = (np.arange(int(n_frames)) + 0.5) / float(fps)
+    out = np.zeros(int(n_frames), bool)
+    for w in words:
+        if w.word.lower() in silence_words:
+            out |= (centres >= w.start_s) & (centres < w.end_s)
+    return out
+
+
+def corpus_silences(corpus) -> dict[str, np.ndarray]:
+    """Silent-frame masks of the observations of ``corpus`` that have word alignments."""
+    return {o.name: silent_frames(o.words, o.n_frames, fps=corpus.fps) for o in corpus.observations if o.words}
 
 
 class NearestFrame:
@@ -171,8 +211,13 @@ def make_folds(names: Sequence[str], folds: str | int, *, seed: int = 0) -> list
 
 def score_observations(geom: NodeGeometry, synth: SpeechSynthesiser, test: Sequence[Observation], *,
                        methods: Sequence[str], result: EvaluationResult, nearest: NearestFrame | None = None,
-                       keep_tracks: int = 0) -> None:
-    """Synthesise every held-out observation with every method and add its metrics to ``result``."""
+                       keep_tracks: int = 0, silences: dict[str, np.ndarray] | None = None,
+                       mismatch_method: str = "hmcm") -> None:
+    """Synthesise every held-out observation with every method and add its metrics to ``result``.
+
+    ``silences``: per observation, its silent video frames (see :func:`corpus_silences`).
+    ``mismatch_method``: the variant that ``mismatched_audio`` drives with another observation's speech."""
+    silences = silences or {}
     t1 = time.perf_counter()
     for i, obs in enumerate(test):
         truth_c = np.nan_to_num(np.asarray(obs.appearance, np.float64))
@@ -198,14 +243,19 @@ def score_observations(geom: NodeGeometry, synth: SpeechSynthesiser, test: Seque
             elif m == "mismatched_audio":
                 if len(test) < 2:
                     continue
+                base_m, opts = VARIANTS[mismatch_method]
+                if base_m not in synth.synths:
+                    continue
                 other = test[(i + 1) % len(test)]
                 audio = _fit_length(other.audio, len(obs.audio))
-                c50 = synth.predict(audio, obs.audio_rate, method="hmcm", n_frames=n50)
+                c50 = synth.predict(audio, obs.audio_rate, method=base_m, n_frames=n50, **opts)
             else:
                 raise ValueError(f"unknown method {m!r}; choose from {', '.join(list(VARIANTS) + list(BASELINES))}")
             c25 = downsample_tracks(c50, src_rate=PARAM_RATE, dst_rate=obs.fps, n_frames=len(truth_c))
             preds[m] = c25
-            result.add(m, obs.name, observation_metrics(geom, truth, geom.decode(c25[valid])))
+            silent = silences.get(obs.name)
+            silent = None if silent is None or len(silent) != len(valid) else silent[valid]
+            result.add(m, obs.name, observation_metrics(geom, truth, geom.decode(c25[valid]), silent=silent))
         if len(result.tracks) < keep_tracks:
             result.tracks[obs.name] = {"truth": truth_c, **preds}
     result.timings["predict_s"] = result.timings.get("predict_s", 0.0) + time.perf_counter() - t1
@@ -214,25 +264,30 @@ def score_observations(geom: NodeGeometry, synth: SpeechSynthesiser, test: Seque
 def evaluate_fold(geom: NodeGeometry, train: Sequence[Observation], test: Sequence[Observation], *,
                   methods: Sequence[str], result: EvaluationResult, n_states: int, n_clusters: int,
                   appearance_energy: float, seed: int, keep_tracks: int = 0,
-                  progress: Callable[[str], None] | None = None, fit_options: dict | None = None) -> None:
+                  progress: Callable[[str], None] | None = None, fit_options: dict | None = None,
+                  silences: dict[str, np.ndarray] | None = None, mismatch_method: str = "hmcm") -> None:
     """Train the synthesisers on ``train`` and score ``test``.
 
     ``fit_options``: further keyword arguments of :meth:`SpeechSynthesiser.fit` (e.g. ``speech_deltas=1``)."""
-    base = sorted({VARIANTS[m][0] for m in methods if m in VARIANTS} | {"hmcm"})
+    base = {VARIANTS[m][0] for m in methods if m in VARIANTS}
+    if "mismatched_audio" in methods:
+        base.add(VARIANTS[mismatch_method][0])
+    base = sorted(base or {VARIANTS[mismatch_method][0]})
     t0 = time.perf_counter()
     synth = SpeechSynthesiser.fit(train, node="eval", methods=base, n_states=n_states, n_clusters=n_clusters,
                                   appearance_energy=appearance_energy, seed=seed, progress=progress,
                                   **(fit_options or {}))
     result.timings["fit_s"] = result.timings.get("fit_s", 0.0) + time.perf_counter() - t0
     nearest = NearestFrame(synth, train) if "nearest_frame" in methods else None
-    score_observations(geom, synth, test, methods=methods, result=result, nearest=nearest, keep_tracks=keep_tracks)
+    score_observations(geom, synth, test, methods=methods, result=result, nearest=nearest, keep_tracks=keep_tracks,
+                       silences=silences, mismatch_method=mismatch_method)
 
 
 def cross_validate(model, corpus, *, node: str, methods: Sequence[str], folds: str | int = 10,
                    n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65, seed: int = 0,
                    keep_tracks: int = 4, progress: Callable[[str], None] | None = None,
                    max_folds: int | None = None, focus: tuple[int, ...] | None = None,
-                   fit_options: dict | None = None) -> EvaluationResult:
+                   fit_options: dict | None = None, mismatch_method: str = "hmcm") -> EvaluationResult:
     """The 11.1 protocol on ``model``'s own corpus (``fit_options``: see :func:`evaluate_fold`)."""
     from hierface.synthesis.stage import node_observations
 
@@ -241,7 +296,9 @@ def cross_validate(model, corpus, *, node: str, methods: Sequence[str], folds: s
     geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks), focus)
     result = EvaluationResult(settings={"node": node, "folds": folds, "focus": list(focus) if focus else None, "n_states": n_states, "n_clusters": n_clusters,
                                         "appearance_energy": appearance_energy, "seed": seed,
-                                        "methods": list(methods), "fit_options": dict(fit_options or {})})
+                                        "methods": list(methods), "fit_options": dict(fit_options or {}),
+                                        "mismatch_method": mismatch_method})
+    silences = corpus_silences(corpus)
     fold_sets = make_folds(list(by_name), folds, seed=seed)
     if max_folds is not None:
         fold_sets = fold_sets[:max_folds]
@@ -252,7 +309,7 @@ def cross_validate(model, corpus, *, node: str, methods: Sequence[str], folds: s
         train = [o for n, o in by_name.items() if n not in set(test_names)]
         evaluate_fold(geom, train, test, methods=methods, result=result, n_states=n_states, n_clusters=n_clusters,
                       appearance_energy=appearance_energy, seed=seed, keep_tracks=keep_tracks, progress=progress,
-                      fit_options=fit_options)
+                      fit_options=fit_options, silences=silences, mismatch_method=mismatch_method)
     result.settings["n_folds_run"] = len(fold_sets)
     return result
 
@@ -272,7 +329,8 @@ def encode_corpus_node(model, corpus, node: str, *, progress: bool = False) -> n
 
 
 def held_out(model, test_corpus, *, node: str, methods: Sequence[str], keep_tracks: int = 4,
-             progress: Callable[[str], None] | None = None, show_bars: bool = False) -> EvaluationResult:
+             progress: Callable[[str], None] | None = None, show_bars: bool = False,
+             mismatch_method: str = "hmcm") -> EvaluationResult:
     """Evaluate the synthesisers already in ``model`` on another recording of the speaker."""
     from hierface.synthesis.stage import load_speech_stage, model_corpus, node_observations
 
@@ -286,9 +344,10 @@ def held_out(model, test_corpus, *, node: str, methods: Sequence[str], keep_trac
                         test_corpus.audio_sample_rate, test_corpus.fps) for o in test_corpus.observations]
     geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks))
     result = EvaluationResult(settings={"node": node, "protocol": "held-out", "test_corpus": str(test_corpus.root),
-                                        "methods": list(methods)})
+                                        "methods": list(methods), "mismatch_method": mismatch_method})
     nearest = NearestFrame(synth, train) if "nearest_frame" in methods else None
-    score_observations(geom, synth, test, methods=methods, result=result, nearest=nearest, keep_tracks=keep_tracks)
+    score_observations(geom, synth, test, methods=methods, result=result, nearest=nearest, keep_tracks=keep_tracks,
+                       silences=corpus_silences(test_corpus), mismatch_method=mismatch_method)
     return result
 
 

@@ -43,7 +43,7 @@ log = logging.getLogger(__name__)
 PARAM_RATE = 50.0
 FORMAT = "hierface-speech-synth"
 VERSION = 1
-METHODS = ("sam", "hmcm")
+METHODS = ("sam", "hmcm", "regress")
 
 
 @dataclass
@@ -65,6 +65,8 @@ class TrainingSet:
     appearance: list[np.ndarray]  # (T, d) at 50 Hz
     speech: list[np.ndarray]  # (T, k) at 50 Hz
     skipped: dict[str, str] = field(default_factory=dict)
+    frames: list[np.ndarray] = field(default_factory=list)  # (N, d) at the video rate, gaps filled
+    fps: float = 25.0
 
 
 def fill_gaps(track: np.ndarray) -> tuple[np.ndarray, float]:
@@ -100,7 +102,7 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
 
     ``speech_deltas`` > 0 appends that many orders of regression deltas over ``±delta_window``
     frames to each speech track (:func:`hierface.speech.context.append_deltas`; 0 = the thesis)."""
-    kept: list[tuple[str, np.ndarray, np.ndarray, int]] = []
+    kept: list[tuple[str, np.ndarray, np.ndarray, int, np.ndarray]] = []
     skipped: dict[str, str] = {}
     for obs in observations:
         app, missing = fill_gaps(obs.appearance)
@@ -114,7 +116,7 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
         except AudioError as exc:
             skipped[obs.name] = str(exc)
             continue
-        kept.append((obs.name, a50, sig, len(a50)))
+        kept.append((obs.name, a50, sig, len(a50), app))
     if skipped:
         log.warning("left out %d observation(s): %s", len(skipped), "; ".join(f"{k}: {v}" for k, v in list(skipped.items())[:3]))
     if len(kept) < 2:
@@ -124,7 +126,9 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
                                                      n_frames=[k[3] for k in kept])
     speech = [append_deltas(speech_model.transform(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]),
                             order=speech_deltas, window=delta_window) for k in kept]
-    return TrainingSet([k[0] for k in kept], [k[1] for k in kept], speech, skipped), speech_model
+    fps = float(observations[0].fps) if observations else 25.0
+    return (TrainingSet([k[0] for k in kept], [k[1] for k in kept], speech, skipped, [k[4] for k in kept], fps),
+            speech_model)
 
 
 class SpeechSynthesiser:
@@ -144,13 +148,14 @@ class SpeechSynthesiser:
     def fit(cls, observations: Sequence[Observation], *, node: str, methods: Sequence[str] = METHODS,
             n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65,
             speech_energy: float = 0.98, speech_deltas: int = 0, delta_window: int = 2, seed: int = 0,
-            progress=None) -> "SpeechSynthesiser":
+            regress_options: dict | None = None, progress=None) -> "SpeechSynthesiser":
         """Fit the speech model and the synthesisers on ``observations``.
 
         ``speech_deltas`` (option, 0 = thesis): append delta (1) or delta and delta-delta (2)
         coefficients over ``±delta_window`` 50 Hz frames to the speech vectors the synthesisers
         see (stored in ``settings`` and applied again by :meth:`speech_params`)."""
         from hierface.synthesis.hmcm import HMCM
+        from hierface.synthesis.regress import TrajectoryRegressor
         from hierface.synthesis.sam import SAM
 
         unknown = [m for m in methods if m not in METHODS]
@@ -169,7 +174,10 @@ class SpeechSynthesiser:
             t = time.perf_counter()
             if progress:
                 progress(f"fitting {m.upper()} on {len(data.names)} observations ({n_frames} frames at 50 Hz)")
-            if m == "sam":
+            if m == "regress":
+                synths[m] = TrajectoryRegressor(random_state=seed, **(regress_options or {})).fit(
+                    data.appearance, data.speech, frames=data.frames, fps=data.fps)
+            elif m == "sam":
                 synths[m] = SAM(n_clusters=min(n_clusters, cap), appearance_energy=appearance_energy,
                                 random_state=seed).fit(data.appearance, data.speech)
             else:
@@ -240,7 +248,9 @@ class SpeechSynthesiser:
             raise ModelFileError(f"{d / 'synth.json'}: format {meta.get('format')} v{meta.get('version')} is not "
                                  f"{FORMAT} v{VERSION}; retrain the model")
         speech = SpeechModel.from_arrays(read_npz(d / "speech_model.npz"), source=str(d / "speech_model.npz"))
-        classes = {"sam": SAM, "hmcm": HMCM}
+        from hierface.synthesis.regress import TrajectoryRegressor
+
+        classes = {"sam": SAM, "hmcm": HMCM, "regress": TrajectoryRegressor}
         synths = _LazySynths({m: (lambda m=m: classes[m].from_arrays(read_npz(d / f"{m}.npz"),
                                                                    source=str(d / f"{m}.npz")))
                               for m in meta["methods"]})

@@ -1,0 +1,426 @@
+"""Speech -> mouth by regression on a window of speech context, and real mouths on its path.
+
+Beyond the thesis. The SAM (Ch. 5-6) and the HMCM (Ch. 7-8) commit to a
+discrete cluster or state per frame and return full-amplitude mouths; on modes
+that the speech predicts only weakly such a guess costs up to sqrt(2) of the
+constant (mean-mouth) error, where a least-squares estimate shrinks towards the
+mean and costs at most as much. Speaker-specific audio-to-face work since
+(Taylor et al. 2017, Karras et al. 2017, Suwajanakorn et al. 2017) regresses a
+whole parameter vector on a *window* of acoustic context, with future context
+because the visible mouth leads the sound by 100-300 ms at onsets.
+
+:class:`TrajectoryRegressor` does that:
+
+* **input** -- the speech parameter rows (the model's speech PCA, plus
+  deltas when the model has them) at 50 Hz, standardised, stacked over the
+  offsets ``-past .. +future`` (every ``stride``-th frame): row ``t`` of the
+  design matrix is ``[s_{t-past}, ..., s_t, ..., s_{t+future}]``, the track's
+  first / last row repeated beyond its ends;
+* **output** -- the node's whole appearance vector ``c`` at 50 Hz;
+* **model** -- ridge regression in closed form (``model="ridge"``), its
+  penalty ``alpha`` and window chosen by cross-validation over whole
+  observations (``cv_folds`` groups); or a one-hidden-layer perceptron on the
+  same window (``model="mlp"``, scikit-learn's ``MLPRegressor``; its weights
+  are stored as arrays and applied with numpy).
+
+The output at frame ``t`` depends on speech frames ``t - past .. t + future``
+only (:attr:`context_`), so a streaming caller that waits for ``future``
+frames of lookahead gets exactly the offline result.
+
+**Real mouths on the predicted path** (``output="select"``). Regression
+under-articulates (a mean-ward mouth) and a mean of many mouths blurs teeth and
+tongue. So the trajectory is used as a *target* for unit selection over the
+training video's real frames (the thesis trellis of Ch. 8 with a regression
+target in place of the HMM state): at the training video rate, the
+``select_k`` training frames nearest the predicted ``c`` are the candidates of
+each output frame; a Viterbi path minimises the target cost (squared distance
+to the prediction) plus ``join_weight`` times the join cost (zero from a frame
+to the one that followed it in its recording; otherwise the squared distance
+between that natural successor and the candidate). Distances are Euclidean in
+``c``, whose modes carry their own variance, so large modes count most. The
+chosen frames are held for the 50 Hz rows whose centres they cover.
+
+Silence needs no special case: the training data's silences (the GRID
+sentences start and end with one) teach the regression the speaker's resting
+mouth for silent speech frames, and the selection then picks real resting
+mouths.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from collections.abc import Mapping, Sequence
+from typing import Literal
+
+import numpy as np
+
+from hierface.errors import ModelFileError
+
+from .gmm import TrackError, as_track_list, check_format, check_model_array, paired_tracks, scalar
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TrajectoryRegressor", "window_offsets", "stack_window", "viterbi_select"]
+
+DEFAULT_WINDOWS = ((6, 12), (8, 16), (10, 20), (12, 24))
+DEFAULT_ALPHAS = tuple(float(a) for a in np.logspace(0, 5, 11))
+
+
+def window_offsets(past: int, future: int, stride: int = 1) -> np.ndarray:
+    """Frame offsets ``0, ±stride, ±2 stride ...`` within ``-past .. +future``, and both ends."""
+    if past < 0 or future < 0:
+        raise ValueError(f"past and future must be >= 0, got {past}, {future}")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    offs = set(range(0, -past - 1, -stride)) | set(range(0, future + 1, stride)) | {-past, future}
+    return np.array(sorted(offs), dtype=np.int64)
+
+
+def stack_window(S: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """``(T, k)`` -> ``(T, k * len(offsets))``: row ``t`` holds ``S[t + o]`` for each offset, edges repeated."""
+    S = np.asarray(S)
+    T = S.shape[0]
+    idx = np.clip(np.arange(T)[:, None] + np.asarray(offsets)[None, :], 0, T - 1)
+    return S[idx].reshape(T, -1)
+
+
+def _ridge_solve(G: np.ndarray, XtY: np.ndarray, alpha: float) -> np.ndarray:
+    D = G.shape[0]
+    return np.linalg.solve(G + alpha * np.eye(D), XtY)
+
+
+def viterbi_select(target: np.ndarray, database: np.ndarray, successor: np.ndarray, *, k: int = 8,
+                   join_weight: float = 1.0) -> np.ndarray:
+    """Indices into ``database`` of the real frames that best follow ``target`` (see the module notes).
+
+    Parameters
+    ----------
+    target : (T, d)
+        The predicted appearance track at the database's rate.
+    database : (N, d)
+        Real training frames.
+    successor : (N,) int
+        Index of the frame that followed each database frame in its recording, ``-1`` at an end.
+    k : int
+        Candidates per output frame (the nearest ``k`` to the target).
+    join_weight : float
+        Weight of the join cost against the target cost.
+    """
+    target = np.asarray(target, np.float64)
+    db = np.asarray(database, np.float64)
+    T = target.shape[0]
+    k = int(min(max(k, 1), len(db)))
+    db_sq = np.einsum("ij,ij->i", db, db)
+    # squared distances of every target frame to every database frame, in blocks
+    cand = np.empty((T, k), np.int64)
+    tcost = np.empty((T, k))
+    for a in range(0, T, 256):
+        t = target[a:a + 256]
+        d2 = db_sq[None, :] - 2.0 * t @ db.T + np.einsum("ij,ij->i", t, t)[:, None]
+        part = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < len(db) else np.tile(np.arange(len(db)), (len(t), 1))
+        cand[a:a + 256] = part
+        tcost[a:a + 256] = np.maximum(np.take_along_axis(d2, part, axis=1), 0.0)
+    succ_vec = db[np.where(successor >= 0, successor, np.arange(len(db)))]  # natural next appearance
+    score = tcost[0].copy()
+    back = np.zeros((T, k), np.int64)
+    for t in range(1, T):
+        prev, cur = cand[t - 1], cand[t]
+        nxt = succ_vec[prev]  # (k, d)
+        join = ((nxt[:, None, :] - db[cur][None, :, :]) ** 2).sum(-1)  # (k_prev, k_cur)
+        join[successor[prev][:, None] == cur[None, :]] = 0.0
+        total = score[:, None] + join_weight * join
+        back[t] = np.argmin(total, axis=0)
+        score = total[back[t], np.arange(k)] + tcost[t]
+    path = np.empty(T, np.int64)
+    j = int(np.argmin(score))
+    for t in range(T - 1, -1, -1):
+        path[t] = cand[t, j]
+        j = back[t, j]
+    return path
+
+
+class TrajectoryRegressor:
+    """Speech context window -> appearance vector, by ridge regression or a small perceptron.
+
+    Parameters
+    ----------
+    windows : sequence of (past, future)
+        Candidate context windows in 50 Hz frames; cross-validation picks one (a single
+        pair skips the search).
+    alphas : sequence of float
+        Candidate ridge penalties (on standardised inputs); cross-validation picks one.
+    stride : int
+        Keep every ``stride``-th frame of the window (1 = all).
+    model : {"ridge", "mlp"}
+        The regression model.
+    hidden : int
+        Hidden units of the perceptron (``model="mlp"``).
+    mlp_alpha : float
+        L2 penalty of the perceptron.
+    cv_folds : int
+        Folds (groups of whole observations) for choosing the window and ``alpha``.
+    output : {"regress", "select"}
+        What :meth:`predict` returns: the regression's trajectory, or real training
+        frames chosen along it (needs the ``frames`` given to :meth:`fit`).
+    select_k, join_weight : int, float
+        Candidates per frame and join-cost weight of the selection.
+    random_state : int
+        Seed of the fold split and the perceptron.
+
+    Attributes
+    ----------
+    past_, future_, alpha_ : int, int, float
+        The chosen window and penalty.
+    context_ : tuple[int, int]
+        ``(past_, future_)``: output frame ``t`` depends on speech frames ``t-past_ .. t+future_``.
+    cv_table_ : (n_windows, n_alphas) array
+        Cross-validated mean squared error of ``c`` for every candidate (ridge).
+    """
+
+    def __init__(self, *, windows: Sequence[tuple[int, int]] = DEFAULT_WINDOWS,
+                 alphas: Sequence[float] = DEFAULT_ALPHAS, stride: int = 2,
+                 model: Literal["ridge", "mlp"] = "ridge", hidden: int = 256, mlp_alpha: float = 1e-2,
+                 cv_folds: int = 5, output: Literal["regress", "select"] = "regress", select_k: int = 10,
+                 join_weight: float = 1.0, random_state: int = 0) -> None:
+        self.windows = tuple((int(p), int(f)) for p, f in windows)
+        self.alphas = tuple(float(a) for a in alphas)
+        self.stride = int(stride)
+        self.model = model
+        self.hidden = int(hidden)
+        self.mlp_alpha = float(mlp_alpha)
+        self.cv_folds = int(cv_folds)
+        self.output = output
+        self.select_k = int(select_k)
+        self.join_weight = float(join_weight)
+        self.random_state = int(random_state)
+
+    # ------------------------------------------------------------------ fitting
+    def _design(self, S_list: Sequence[np.ndarray], offsets: np.ndarray) -> np.ndarray:
+        return np.concatenate([stack_window((s - self.s_mean_) / self.s_std_, offsets) for s in S_list])
+
+    def fit(self, A_list: np.ndarray | Sequence[np.ndarray], S_list: np.ndarray | Sequence[np.ndarray], *,
+            frames: Sequence[np.ndarray] | None = None, fps: float | None = None) -> "TrajectoryRegressor":
+        """Fit on 50 Hz appearance tracks ``A_list`` and speech tracks ``S_list`` (one pair per observation).
+
+        ``frames`` (optional): the same observations' appearance at the video rate ``fps``
+        (real frames, for ``output="select"``)."""
+        if self.model not in ("ridge", "mlp"):
+            raise ValueError(f"model must be 'ridge' or 'mlp', got {self.model!r}")
+        if not self.windows or not self.alphas:
+            raise ValueError("windows and alphas must not be empty")
+        A, S = paired_tracks(A_list, S_list)
+        S_all = np.concatenate(S)
+        A_all = np.concatenate(A)
+        self.s_mean_ = S_all.mean(axis=0)
+        self.s_std_ = np.maximum(S_all.std(axis=0), 1e-8)
+        self.a_mean_ = A_all.mean(axis=0)
+        Y = A_all - self.a_mean_
+        lengths = np.array([len(a) for a in A])
+        groups = np.repeat(np.arange(len(A)), lengths)
+        n_folds = int(min(self.cv_folds, len(A)))
+        order = np.random.default_rng(self.random_state).permutation(len(A))
+        fold_of_obs = np.empty(len(A), np.int64)
+        fold_of_obs[order] = np.arange(len(A)) % max(n_folds, 1)
+        fold = fold_of_obs[groups]
+        table = np.full((len(self.windows), len(self.alphas)), np.nan)
+        for wi, (p, f) in enumerate(self.windows):
+            if len(self.windows) == 1 and len(self.alphas) == 1 or n_folds < 2:
+                break
+            X = self._design(S, window_offsets(p, f, self.stride))
+            x_mean = X.mean(axis=0)
+            Xc = X - x_mean
+            G = Xc.T @ Xc
+            XtY = Xc.T @ Y
+            for k in range(n_folds):
+                m = fold == k
+                Xk, Yk = Xc[m], Y[m]
+                Gk, XtYk = G - Xk.T @ Xk, XtY - Xk.T @ Yk
+                # training-part means differ slightly from the full ones: correct the intercept
+                n_tr = int((~m).sum())
+                mx = (Xc.sum(0) - Xk.sum(0)) / n_tr
+                my = (Y.sum(0) - Yk.sum(0)) / n_tr
+                Gk = Gk - n_tr * np.outer(mx, mx)
+                XtYk = XtYk - n_tr * np.outer(mx, my)
+                evals, evecs = np.linalg.eigh(Gk)
+                proj = evecs.T @ XtYk
+                Xv = (Xk - mx) @ evecs
+                for ai, alpha in enumerate(self.alphas):
+                    pred = Xv @ (proj / (evals + alpha)[:, None]) + my
+                    err = float(((pred - Yk) ** 2).sum())
+                    table[wi, ai] = (0.0 if np.isnan(table[wi, ai]) else table[wi, ai]) + err
+        if np.isfinite(table).any():
+            table /= len(Y)
+            wi, ai = np.unravel_index(np.nanargmin(table), table.shape)
+        else:
+            wi, ai = 0, 0
+        self.cv_table_ = table
+        self.past_, self.future_ = self.windows[wi]
+        self.alpha_ = self.alphas[ai]
+        offsets = window_offsets(self.past_, self.future_, self.stride)
+        X = self._design(S, offsets)
+        self.x_mean_ = X.mean(axis=0)
+        Xc = X - self.x_mean_
+        if self.model == "ridge":
+            self.coef_ = _ridge_solve(Xc.T @ Xc, Xc.T @ Y, self.alpha_)
+            self.hidden_weights_ = np.zeros((0, 0))
+            self.hidden_bias_ = np.zeros(0)
+        else:
+            self._fit_mlp(Xc, Y)
+        self.n_features_in_ = int(S[0].shape[1])
+        self.n_outputs_ = int(A[0].shape[1])
+        self._store_frames(frames, fps)
+        log.info("trajectory regressor: window -%d..+%d (stride %d), alpha %.3g, %s, %d frames",
+                 self.past_, self.future_, self.stride, self.alpha_, self.model, len(Y))
+        return self
+
+    def _fit_mlp(self, Xc: np.ndarray, Y: np.ndarray) -> None:
+        from sklearn.exceptions import ConvergenceWarning
+        from sklearn.neural_network import MLPRegressor
+
+        y_scale = float(np.sqrt((Y ** 2).mean())) or 1.0
+        mlp = MLPRegressor(hidden_layer_sizes=(self.hidden,), alpha=self.mlp_alpha, learning_rate_init=1e-3,
+                           batch_size=256, max_iter=200, early_stopping=True, n_iter_no_change=8,
+                           random_state=self.random_state)
+        target = (Y / y_scale).astype(np.float32)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ConvergenceWarning)
+            mlp.fit(Xc.astype(np.float32), target[:, 0] if target.shape[1] == 1 else target)
+        if any(issubclass(w.category, ConvergenceWarning) for w in caught):
+            log.info("perceptron stopped at max_iter=%d before converging", mlp.max_iter)
+        d = Y.shape[1]
+        self.hidden_weights_ = np.asarray(mlp.coefs_[0], np.float64)
+        self.hidden_bias_ = np.asarray(mlp.intercepts_[0], np.float64)
+        self.coef_ = np.asarray(mlp.coefs_[1], np.float64).reshape(-1, d) * y_scale
+        self.a_mean_ = self.a_mean_ + np.asarray(mlp.intercepts_[1], np.float64).reshape(d) * y_scale
+
+    def _store_frames(self, frames: Sequence[np.ndarray] | None, fps: float | None) -> None:
+        if frames is None:
+            self.frames_ = np.zeros((0, len(self.a_mean_)))
+            self.successor_ = np.zeros(0, np.int64)
+            self.frames_fps_ = 0.0
+            return
+        if fps is None or not fps > 0:
+            raise ValueError("fps (the video rate of frames) is required with frames")
+        F = as_track_list(frames, name="frames")
+        self.frames_ = np.concatenate(F)
+        succ = np.arange(1, len(self.frames_) + 1)
+        ends = np.cumsum([len(f) for f in F]) - 1
+        succ[ends] = -1
+        self.successor_ = succ.astype(np.int64)
+        self.frames_fps_ = float(fps)
+
+    # ------------------------------------------------------------------ synthesis
+    @property
+    def context_(self) -> tuple[int, int]:
+        self._check_fitted()
+        return int(self.past_), int(self.future_)
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "coef_"):
+            raise TrackError("this regressor is not fitted yet; call fit(A_list, S_list) first")
+
+    def regress(self, S: np.ndarray) -> np.ndarray:
+        """The regression's trajectory ``(T, d)`` for one ``(T, k)`` speech track."""
+        self._check_fitted()
+        (S,) = as_track_list(np.asarray(S), name="S")
+        if S.shape[1] != self.n_features_in_:
+            raise TrackError(f"speech track has {S.shape[1]} columns; this regressor was trained on "
+                             f"{self.n_features_in_}")
+        X = stack_window((S - self.s_mean_) / self.s_std_, window_offsets(self.past_, self.future_, self.stride))
+        X = X - self.x_mean_
+        if self.hidden_weights_.size:
+            X = np.maximum(X @ self.hidden_weights_ + self.hidden_bias_, 0.0)
+        return X @ self.coef_ + self.a_mean_
+
+    def predict(self, S: np.ndarray, *, output: str | None = None) -> np.ndarray:
+        """Appearance track ``(T, d)`` at 50 Hz for a ``(T, k)`` speech track."""
+        out = self.output if output is None else output
+        C = self.regress(S)
+        if out == "regress":
+            return C
+        if out != "select":
+            raise ValueError(f"output must be 'regress' or 'select', got {out!r}")
+        if not len(self.frames_):
+            raise TrackError("this regressor keeps no training frames to select from; fit it with frames=")
+        return self.select(C)
+
+    def select(self, C: np.ndarray, *, rate: float = 50.0) -> np.ndarray:
+        """Real training frames along the trajectory ``C`` (at ``rate`` Hz), held at ``rate`` Hz."""
+        from .interpolate import resample_track
+
+        T = len(C)
+        fps = self.frames_fps_
+        n_v = max(1, int(round(T * fps / rate)))
+        target = resample_track(C, src_rate=rate, dst_rate=fps, n_frames=n_v)
+        path = viterbi_select(target, self.frames_, self.successor_, k=self.select_k, join_weight=self.join_weight)
+        held = np.minimum(((np.arange(T) + 0.5) * fps / rate).astype(np.int64), n_v - 1)
+        return self.frames_[path[held]]
+
+    # ------------------------------------------------------------------ files
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Hyper-parameters and learned arrays, for :func:`hierface.io.files.write_npz`."""
+        self._check_fitted()
+        return {
+            "format": np.asarray("hierface.TrajectoryRegressor"),
+            "version": np.asarray(1),
+            "hp_windows": np.asarray(self.windows, np.int64).reshape(-1, 2),
+            "hp_alphas": np.asarray(self.alphas, np.float64),
+            "hp_stride": np.asarray(self.stride),
+            "hp_model": np.asarray(self.model),
+            "hp_hidden": np.asarray(self.hidden),
+            "hp_mlp_alpha": np.asarray(self.mlp_alpha),
+            "hp_cv_folds": np.asarray(self.cv_folds),
+            "hp_output": np.asarray(self.output),
+            "hp_select_k": np.asarray(self.select_k),
+            "hp_join_weight": np.asarray(self.join_weight),
+            "hp_random_state": np.asarray(self.random_state),
+            "past": np.asarray(self.past_), "future": np.asarray(self.future_), "alpha": np.asarray(self.alpha_),
+            "cv_table": self.cv_table_, "s_mean": self.s_mean_, "s_std": self.s_std_, "x_mean": self.x_mean_,
+            "a_mean": self.a_mean_, "coef": self.coef_, "hidden_weights": self.hidden_weights_,
+            "hidden_bias": self.hidden_bias_, "frames": self.frames_, "successor": self.successor_,
+            "frames_fps": np.asarray(self.frames_fps_),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray], *, source: str = "") -> "TrajectoryRegressor":
+        """Rebuild a fitted regressor from :meth:`to_arrays` output; raises ModelFileError on any mismatch."""
+        check_format(arrays, "TrajectoryRegressor", source=source)
+
+        def s(name):
+            return scalar(arrays, name, source=source)
+
+        obj = cls(windows=[tuple(w) for w in check_model_array(arrays, "hp_windows", (None, 2), source=source)],
+                  alphas=check_model_array(arrays, "hp_alphas", (None,), source=source), stride=int(s("hp_stride")),
+                  model=str(s("hp_model")), hidden=int(s("hp_hidden")), mlp_alpha=float(s("hp_mlp_alpha")),
+                  cv_folds=int(s("hp_cv_folds")), output=str(s("hp_output")), select_k=int(s("hp_select_k")),
+                  join_weight=float(s("hp_join_weight")), random_state=int(s("hp_random_state")))
+        obj.past_, obj.future_, obj.alpha_ = int(s("past")), int(s("future")), float(s("alpha"))
+        if obj.past_ < 0 or obj.future_ < 0 or obj.stride < 1:
+            raise ModelFileError(f"{source}: window -{obj.past_}..+{obj.future_} (stride {obj.stride}) is invalid")
+        obj.cv_table_ = np.asarray(arrays["cv_table"]) if "cv_table" in arrays else np.zeros((0, 0))
+        k = check_model_array(arrays, "s_mean", (None,), source=source).shape[0]
+        obj.s_mean_ = np.asarray(arrays["s_mean"], np.float64)
+        obj.s_std_ = check_model_array(arrays, "s_std", (k,), source=source).astype(np.float64)
+        n_in = k * len(window_offsets(obj.past_, obj.future_, obj.stride))
+        obj.x_mean_ = check_model_array(arrays, "x_mean", (n_in,), source=source).astype(np.float64)
+        obj.a_mean_ = check_model_array(arrays, "a_mean", (None,), source=source).astype(np.float64)
+        d = obj.a_mean_.shape[0]
+        hw = check_model_array(arrays, "hidden_weights", (None, None), source=source).astype(np.float64)
+        if hw.size:
+            if hw.shape[0] != n_in:
+                raise ModelFileError(f"{source}: hidden_weights has {hw.shape[0]} rows, the window gives {n_in}")
+            obj.hidden_weights_ = hw
+            obj.hidden_bias_ = check_model_array(arrays, "hidden_bias", (hw.shape[1],), source=source).astype(np.float64)
+            n_mid = hw.shape[1]
+        else:
+            obj.hidden_weights_, obj.hidden_bias_ = np.zeros((0, 0)), np.zeros(0)
+            n_mid = n_in
+        obj.coef_ = check_model_array(arrays, "coef", (n_mid, d), source=source).astype(np.float64)
+        obj.frames_ = check_model_array(arrays, "frames", (None, d), source=source).astype(np.float64)
+        obj.successor_ = check_model_array(arrays, "successor", (obj.frames_.shape[0],), source=source).astype(np.int64)
+        if len(obj.successor_) and (obj.successor_.min() < -1 or obj.successor_.max() >= len(obj.frames_)):
+            raise ModelFileError(f"{source}: successor indices out of range")
+        obj.frames_fps_ = float(s("frames_fps"))
+        obj.n_features_in_, obj.n_outputs_ = int(k), int(d)
+        return obj

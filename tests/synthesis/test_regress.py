@@ -1,0 +1,143 @@
+"""The context-window trajectory regressor and real-frame selection on its path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hierface.errors import ModelFileError
+from hierface.synthesis.gmm import TrackError
+from hierface.synthesis.regress import TrajectoryRegressor, stack_window, viterbi_select, window_offsets
+
+
+def _fir_data(n_obs=12, T=200, k=3, seed=0, noise=0.0):
+    """Appearance = a known linear filter of the speech with past *and* future taps."""
+    rng = np.random.default_rng(seed)
+    S, A = [], []
+    for _ in range(n_obs):
+        s = rng.normal(size=(T, k))
+        s = np.cumsum(s, axis=0) * 0.1 + s  # some temporal structure
+        pad = np.pad(s, ((4, 6), (0, 0)), mode="edge")
+        # a_t = 0.8 s_{t+5}[0] - 0.5 s_{t-3}[1] ; 2nd output: s_t[2]
+        a = np.stack([0.8 * pad[4 + 5:4 + 5 + T, 0] - 0.5 * pad[4 - 3:4 - 3 + T, 1], pad[4:4 + T, 2]], axis=1)
+        A.append(a + noise * rng.normal(size=a.shape))
+        S.append(s)
+    return A, S
+
+
+def test_window_offsets_and_stacking():
+    np.testing.assert_array_equal(window_offsets(2, 3), [-2, -1, 0, 1, 2, 3])
+    np.testing.assert_array_equal(window_offsets(5, 4, 2), [-5, -4, -2, 0, 2, 4])
+    with pytest.raises(ValueError):
+        window_offsets(-1, 2)
+    S = np.arange(10, dtype=float).reshape(5, 2)
+    X = stack_window(S, np.array([-1, 0, 2]))
+    assert X.shape == (5, 6)
+    np.testing.assert_array_equal(X[0], [0, 1, 0, 1, 4, 5])  # edge repeated before the start
+    np.testing.assert_array_equal(X[4], [6, 7, 8, 9, 8, 9])  # and after the end
+
+
+def test_ridge_recovers_a_filter_with_future_context():
+    A, S = _fir_data()
+    r = TrajectoryRegressor(windows=[(1, 1), (4, 6)], alphas=[1e-3, 10.0, 1e3], stride=1, cv_folds=4).fit(A, S)
+    # cross-validation picks the window that holds both taps and a small penalty
+    assert (r.past_, r.future_) == (4, 6)
+    assert r.alpha_ < 100
+    assert r.context_ == (4, 6)
+    A_test, S_test = _fir_data(n_obs=1, seed=9)
+    pred = r.predict(S_test[0])
+    err = np.sqrt(((pred - A_test[0]) ** 2).mean())
+    assert err < 0.02 * A_test[0].std(), err
+    # the narrow window cannot see s_{t+5}: much worse
+    narrow = TrajectoryRegressor(windows=[(1, 1)], alphas=[1e-3], stride=1).fit(A, S)
+    assert np.sqrt(((narrow.predict(S_test[0]) - A_test[0]) ** 2).mean()) > 10 * err
+
+
+def test_output_depends_only_on_the_window():
+    A, S = _fir_data(noise=0.05)
+    r = TrajectoryRegressor(windows=[(4, 6)], alphas=[1.0], stride=2).fit(A, S)
+    s = S[0].copy()
+    full = r.predict(s)
+    t = 100
+    s2 = s.copy()
+    s2[t + 7:] += 5.0  # change only frames beyond t + future
+    s2[: t - 4 - 1] -= 5.0  # and before t - past
+    np.testing.assert_allclose(r.predict(s2)[t], full[t], atol=1e-10)
+    # a prefix ending at t + future gives the same frame t (what a streaming caller relies on)
+    np.testing.assert_allclose(r.predict(s[: t + 7])[t], full[t], atol=1e-10)
+
+
+def test_round_trip_and_tampered_arrays():
+    A, S = _fir_data(n_obs=6, noise=0.05)
+    frames = [a[::2] for a in A]
+    r = TrajectoryRegressor(windows=[(2, 4), (4, 6)], alphas=[0.1, 10.0]).fit(A, S, frames=frames, fps=25.0)
+    arrays = r.to_arrays()
+    back = TrajectoryRegressor.from_arrays(arrays, source="test")
+    np.testing.assert_allclose(back.predict(S[1]), r.predict(S[1]))
+    np.testing.assert_allclose(back.predict(S[1], output="select"), r.predict(S[1], output="select"))
+    bad = dict(arrays)
+    bad["coef"] = bad["coef"][:-1]
+    with pytest.raises(ModelFileError, match="coef"):
+        TrajectoryRegressor.from_arrays(bad, source="test")
+    bad = dict(arrays)
+    bad["successor"] = np.full_like(arrays["successor"], len(arrays["frames"]) + 3)
+    with pytest.raises(ModelFileError, match="successor"):
+        TrajectoryRegressor.from_arrays(bad, source="test")
+    bad = dict(arrays)
+    bad["coef"] = np.where(np.arange(bad["coef"].size).reshape(bad["coef"].shape) == 0, np.nan, bad["coef"])
+    with pytest.raises(ModelFileError, match="non-finite"):
+        TrajectoryRegressor.from_arrays(bad, source="test")
+
+
+def test_errors():
+    A, S = _fir_data(n_obs=4)
+    with pytest.raises(TrackError, match="not fitted"):
+        TrajectoryRegressor().predict(S[0])
+    r = TrajectoryRegressor(windows=[(2, 2)], alphas=[1.0]).fit(A, S)
+    with pytest.raises(TrackError, match="columns"):
+        r.predict(S[0][:, :2])
+    with pytest.raises(TrackError, match="no training frames"):
+        r.predict(S[0], output="select")
+    with pytest.raises(TrackError, match="speech observations"):
+        TrajectoryRegressor().fit(A, S[:3])
+
+
+def test_viterbi_prefers_real_runs_and_follows_the_target():
+    rng = np.random.default_rng(1)
+    db = np.cumsum(rng.normal(size=(300, 4)), axis=0)  # one long smooth recording
+    succ = np.append(np.arange(1, 300), -1)
+    # the target is a stretch of the recording plus noise: the path recovers that stretch
+    target = db[120:160] + 0.3 * rng.normal(size=(40, 4))
+    path = viterbi_select(target, db, succ, k=6, join_weight=1.0)
+    np.testing.assert_array_equal(path, np.arange(120, 160))
+    # without the join cost the path takes the nearest frame each time
+    greedy = viterbi_select(target, db, succ, k=6, join_weight=0.0)
+    nearest = np.argmin(((target[:, None] - db[None]) ** 2).sum(-1), axis=1)
+    np.testing.assert_array_equal(greedy, nearest)
+
+
+def test_select_returns_real_frames_held_at_50hz():
+    A, S = _fir_data(n_obs=6, noise=0.05)
+    frames = [a[::2] for a in A]  # "video rate" = 25 fps real frames
+    r = TrajectoryRegressor(windows=[(4, 6)], alphas=[1.0], output="select").fit(A, S, frames=frames, fps=25.0)
+    out = r.predict(S[0])
+    assert out.shape == A[0].shape
+    db = np.concatenate(frames)
+    # every row is one of the training frames, and rows 2i and 2i+1 hold the same frame
+    d = ((out[:, None, :] - db[None]) ** 2).sum(-1).min(axis=1)
+    assert d.max() < 1e-20
+    np.testing.assert_array_equal(out[0::2], out[1::2])
+
+
+def test_mlp_beats_ridge_on_a_nonlinear_map():
+    rng = np.random.default_rng(2)
+    S = [rng.normal(size=(300, 2)) for _ in range(8)]
+    A = [np.abs(s[:, :1]) + 0.5 * s[:, 1:] ** 2 for s in S]  # even functions: no linear part
+    kw = dict(windows=[(0, 0)], alphas=[1.0], stride=1)
+    ridge = TrajectoryRegressor(**kw).fit(A[:6], S[:6])
+    mlp = TrajectoryRegressor(model="mlp", hidden=32, **kw).fit(A[:6], S[:6])
+    err = {name: np.sqrt(np.mean([((m.predict(s) - a) ** 2).mean() for a, s in zip(A[6:], S[6:])]))
+           for name, m in (("ridge", ridge), ("mlp", mlp))}
+    assert err["mlp"] < 0.5 * err["ridge"], err
+    back = TrajectoryRegressor.from_arrays(mlp.to_arrays())
+    np.testing.assert_allclose(back.predict(S[7]), mlp.predict(S[7]), atol=1e-9)
