@@ -21,7 +21,7 @@ def trained(synthetic_corpus, tmp_path_factory):
 
 def test_train_adds_speech_stage_and_is_idempotent(trained, synthetic_corpus, capsys):
     manifest = json.loads((trained / "manifest.json").read_text())
-    assert manifest["stages"]["speech"]["methods"] == ["sam", "hmcm"]
+    assert manifest["stages"]["speech"]["methods"] == ["sam", "hmcm", "regress"]
     assert (trained / "speech" / "hmcm.npz").exists() and (trained / "speech" / "sam.npz").exists()
     capsys.readouterr()
     assert main(["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(trained),
@@ -44,6 +44,25 @@ def test_animate_from_speech_writes_synced_mp4(trained, synthetic_speaker, tmp_p
     assert abs(n / 25 - len(tracks["mouth.c"]) / 50) < 0.05
     assert np.abs(tracks["mouth.c"]).max() > 0  # speech moved the mouth
     assert not np.any(tracks["face.c"])
+
+
+def test_animate_methods(trained, synthetic_speaker, tmp_path):
+    """The default method picks real training mouths; regress and hmcm are one flag away and differ."""
+    from hierface.hierarchy.model import HierarchicalModel
+
+    wav = synthetic_speaker / "clips" / "s002.mp4"
+    tracks = {}
+    for method in (None, "regress", "hmcm"):
+        params = tmp_path / f"{method}.npz"
+        extra = [] if method is None else ["--method", method]
+        assert main(["-q", "animate", str(trained), "--speech", str(wav), "--out", str(tmp_path / f"{method}.mp4"),
+                     "--fps", "25", "--params-out", str(params), *extra]) == 0
+        tracks[method] = np.load(params)["mouth.c"]
+    train_c = HierarchicalModel.load(trained).params("mouth")["c"]
+    train_c = train_c[np.isfinite(train_c).all(axis=1)]
+    d = ((tracks[None][:, None, :] - train_c[None, :, :]) ** 2).sum(-1).min(axis=1)
+    assert d.max() < 1e-12  # every frame of the default is a real training mouth
+    assert not np.allclose(tracks["regress"], tracks[None]) and not np.allclose(tracks["hmcm"], tracks["regress"])
 
 
 def test_animate_errors_are_clear(trained, tmp_path, capsys):

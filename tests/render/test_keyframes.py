@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
 from hierface.errors import InputFileError, SpecError
-from hierface.synthesis.interpolate import upsample_tracks
+from hierface.models.interpolate import upsample_tracks
 from hierface.synthesis.keyframes import (
     THESIS_MODEL1_MODE_MAP,
     ModeMap,

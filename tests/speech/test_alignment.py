@@ -20,7 +20,7 @@ from numpy.testing import assert_array_equal
 
 from hierface.speech.audio import load_speech
 from hierface.speech.mfcc import frame_signal, mfcc, n_frames_for_video
-from hierface.synthesis.interpolate import frame_centres, upsample_tracks
+from hierface.models.interpolate import frame_centres, upsample_tracks
 
 FPS = 25
 RATE = 50

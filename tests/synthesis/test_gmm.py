@@ -7,15 +7,9 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from hierface.errors import HierfaceError, ModelFileError
-from hierface.synthesis.gmm import (
-    GMM,
-    EnergyPCA,
-    find_plateau,
-    mahalanobis_assign,
-    mahalanobis_sq,
-    plot_select_k,
-    select_k,
-)
+from hierface.models.gaussian import EnergyPCA, mahalanobis_assign, mahalanobis_sq
+from hierface.synthesis.gmm import GMM
+from hierface.synthesis.selectk import find_plateau, plot_select_k, select_k
 
 
 def blobs(seed=0, n=150):
@@ -125,7 +119,7 @@ def test_find_plateau_hand_table():
 
 
 def test_floor_covs_makes_indefinite_matrices_usable():
-    from hierface.synthesis.gmm import floor_covs
+    from hierface.models.gaussian import floor_covs
 
     bad = np.array([[[1.0, 2.0], [2.0, 1.0]]])  # eigenvalues 3, -1
     fixed = floor_covs(bad, 0.1)

@@ -97,7 +97,7 @@ def test_sam_strict_labels_are_nearest_mahalanobis(sam, data):
     Z = sam.appearance_pca_.transform(A)
     assert_array_equal(sam.gmm_.assign(Z), sam.labels_)
     # every frame sits no farther (Mahalanobis) from its own cluster than from any other
-    from hierface.synthesis.gmm import mahalanobis_sq
+    from hierface.models.gaussian import mahalanobis_sq
 
     D = mahalanobis_sq(Z, sam.gmm_.means_, sam.gmm_.covariances_)
     assert np.all(D[np.arange(len(Z)), sam.labels_] <= D.min(axis=1) + 1e-12)

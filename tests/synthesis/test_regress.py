@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hierface.errors import ModelFileError
-from hierface.synthesis.gmm import TrackError
+from hierface.models.tracks import TrackError
 from hierface.synthesis.regress import TrajectoryRegressor, stack_window, viterbi_select, window_offsets
 
 

@@ -67,7 +67,7 @@ def _cv(world, **fit):
     """4-fold CV: per held-out clip, r(own speech) and r(the next held-out clip's speech) vs the truth."""
     from hierface.evaluation.metrics import correlation
     from hierface.evaluation.speech_eval import make_folds, truth_opening_correlation
-    from hierface.synthesis.interpolate import downsample_tracks
+    from hierface.models.interpolate import downsample_tracks
     from hierface.synthesis.pipeline import SpeechSynthesiser
 
     model, corpus, obs, true = world

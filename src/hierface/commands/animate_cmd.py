@@ -14,7 +14,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "audio track.")
     p.add_argument("model", metavar="MODEL")
     p.add_argument("--speech", metavar="AUDIO", help="speech to animate (WAV, FLAC, MP3, or a video's audio)")
-    p.add_argument("--method", choices=["hmcm", "sam"], default="hmcm", help="speech synthesiser (default hmcm)")
+    p.add_argument("--method", choices=["select", "regress", "hmcm", "sam"], default=None,
+                   help="speech -> mouth: select (real mouths along the trajectory regressor's path; the default), "
+                        "regress (the regressor's own smooth trajectory), hmcm (the thesis's model) or sam "
+                        "(docs/synthesis.md compares them)")
     p.add_argument("--trellis", choices=["thesis", "viterbi"], help="HMCM trellis search (default: thesis)")
     p.add_argument("--pathlet", type=int, metavar="L", help="HMCM: pick runs of L consecutive training frames")
     p.add_argument("--hybrid", action="store_true", help="HMCM state selection + SAM projection")
@@ -42,11 +45,12 @@ def _run(args: argparse.Namespace) -> int:
     opts = {k: v for k, v in (("trellis", args.trellis), ("pathlet", args.pathlet)) if v is not None}
     if args.hybrid:
         opts["hybrid"] = True
-    if opts and args.method != "hmcm":
+    if opts and args.method not in (None, "hmcm"):
         from hierface.errors import HierfaceError
 
         raise HierfaceError("--trellis, --pathlet and --hybrid are HMCM options; use them with --method hmcm")
-    anim = animation_tracks(model, speech=args.speech, method=args.method, keyframes=args.keyframes,
+    method = args.method if args.method is not None else ("hmcm" if opts else None)
+    anim = animation_tracks(model, speech=args.speech, method=method, keyframes=args.keyframes,
                             seconds=args.seconds, synth_options=opts)
     if args.params_out:
         write_npz(args.params_out, {f"{k}.c": v for k, v in anim.tracks.items()} | {"rate": np.float64(anim.rate)})

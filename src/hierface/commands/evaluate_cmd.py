@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-DEFAULT_METHODS = "hmcm,sam,hmcm_viterbi,hmcm_pathlet3,hmcm_hybrid,nearest_frame,mean_mouth,mismatched_audio"
+DEFAULT_METHODS = "select,regress,hmcm,sam,hmcm_hybrid,nearest_frame,mean_mouth,mismatched_audio"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,7 +18,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hierarchy", default="model2", help="model1, model2 or a spec file (default model2)")
     p.add_argument("--model", metavar="MODEL", help="use this trained model instead of training one")
     p.add_argument("--test-corpus", metavar="CORPUS2", help="held-out recording (needs --model with speech stage)")
-    p.add_argument("--method", default=DEFAULT_METHODS, help=f"comma-separated (default: {DEFAULT_METHODS})")
+    p.add_argument("--method", default=DEFAULT_METHODS,
+                   help=f"comma-separated (default: {DEFAULT_METHODS}); mismatched_audio drives the first "
+                        "speech-driven method listed with another observation's speech")
     p.add_argument("--folds", default="10", help="'loo' or a number of folds by observation (default 10)")
     p.add_argument("--max-folds", type=int, help="run only the first N folds (quicker estimate)")
     p.add_argument("--states", type=int, default=120, help="HMM states / GMM clusters (default 120)")
@@ -49,6 +51,8 @@ def _run(args: argparse.Namespace) -> int:
     if bad:
         raise HierfaceError(f"unknown method(s) {bad}; choose from {', '.join(list(VARIANTS) + list(BASELINES))}")
     folds = args.folds if args.folds == "loo" else int(args.folds)
+    driven = [m for m in methods if m in VARIANTS]
+    mismatch = driven[0] if driven else "hmcm"
     out = Path(args.out)
     say = (lambda msg: log.info(msg)) if not args.quiet else None
 
@@ -58,7 +62,7 @@ def _run(args: argparse.Namespace) -> int:
         model = HierarchicalModel.load(args.model)
         node = speech_node(model)
         result = held_out(model, Corpus(args.test_corpus), node=node, methods=methods, progress=say,
-                          show_bars=not args.quiet)
+                          show_bars=not args.quiet, mismatch_method=mismatch)
     else:
         if not args.corpus:
             raise HierfaceError("give a CORPUS to cross-validate on, or --model with --test-corpus")
@@ -73,7 +77,7 @@ def _run(args: argparse.Namespace) -> int:
         node = speech_node(model)
         result = cross_validate(model, corpus, node=node, methods=methods, folds=folds, n_states=args.states,
                                 n_clusters=args.states, appearance_energy=args.energy, seed=args.seed,
-                                progress=say, max_folds=args.max_folds,
+                                progress=say, max_folds=args.max_folds, mismatch_method=mismatch,
                                 fit_options={"speech_deltas": args.speech_deltas} if args.speech_deltas else None)
     geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks))
     extra = {}

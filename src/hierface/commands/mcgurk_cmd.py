@@ -36,7 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--lead-in", type=float, default=0.3, metavar="S", help="first frame held before the word "
                                                                            "(default 0.3 s)")
     b.add_argument("--tail", type=float, default=0.3, metavar="S", help="last frame held after it (default 0.3 s)")
-    b.add_argument("--method", choices=["hmcm", "sam"], default="hmcm", help="speech synthesiser (default hmcm)")
+    b.add_argument("--method", choices=["select", "regress", "hmcm", "sam"], default=None,
+                   help="speech -> mouth (default select; hmcm is the thesis's; see hierface animate --help)")
     b.add_argument("--real-only", action="store_true", help="only the real stimuli (pilot-test the tuples)")
     b.add_argument("--json", action="store_true", help="print the manifest summary as JSON")
     b.set_defaults(func=_build)

@@ -27,7 +27,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from hierface.hierarchy.model import HierarchicalModel
     from hierface.io.files import write_json
-    from hierface.synthesis.gmm import plot_select_k, select_k
+    from hierface.synthesis.selectk import plot_select_k, select_k
     from hierface.synthesis.pipeline import fill_gaps, to_param_rate
     from hierface.synthesis.stage import model_corpus, node_observations, speech_node
 

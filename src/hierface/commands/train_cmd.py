@@ -46,8 +46,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--subsample", type=int, default=500, metavar="N",
                    help="frames for the photometric normalisation mean (default 500)")
     p.add_argument("--no-lut", action="store_true", help="skip the colour look-up tables")
-    p.add_argument("--synth", default="sam,hmcm", metavar="LIST",
-                   help="speech synthesisers for the speech node: sam, hmcm, both (default) or none")
+    p.add_argument("--synth", default="sam,hmcm,regress", metavar="LIST",
+                   help="speech synthesisers for the speech node: any of sam, hmcm (the thesis's) and regress "
+                        "(the trajectory regressor behind --method select/regress of animate), or none "
+                        "(default: all three)")
     p.add_argument("--states", type=int, default=120, metavar="K",
                    help="HMM states of the HMCM and GMM clusters of the SAM (default 120, as in the thesis)")
     p.add_argument("--synth-energy", type=float, default=0.65, metavar="P",
@@ -123,15 +125,18 @@ def _train_speech(model, args: argparse.Namespace) -> None:
     from hierface.synthesis.stage import train_speech_stage
 
     methods = [m.strip() for m in args.synth.split(",") if m.strip() and m.strip() != "none"]
-    bad = [m for m in methods if m not in ("sam", "hmcm")]
+    from hierface.synthesis.pipeline import METHODS
+
+    bad = [m for m in methods if m not in METHODS]
     if bad:
-        raise HierfaceError(f"--synth: unknown synthesiser(s) {bad}; use sam, hmcm or none")
+        raise HierfaceError(f"--synth: unknown synthesiser(s) {bad}; use {', '.join(METHODS)} or none")
     if not methods or not any(n.animation == "speech" for n in model.spec.nodes):
         return
     wanted = {"methods": methods, "n_states": args.states, "appearance_energy": args.synth_energy, "seed": args.seed,
               "speech_deltas": args.speech_deltas}
     done = model.manifest.get("stages", {}).get("speech")
-    if done and all(done.get(k, 0 if k == "speech_deltas" else None) == v for k, v in wanted.items()
+    if done and all((sorted(done.get(k, [])) == sorted(v)) if k == "methods" else
+                    done.get(k, 0 if k == "speech_deltas" else None) == v for k, v in wanted.items()
                     if k != "n_states") and \
             done.get("requested_states", done.get("n_states")) == args.states:
         print("speech synthesisers up to date")

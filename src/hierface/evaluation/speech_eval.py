@@ -40,7 +40,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from hierface.evaluation import metrics as M
-from hierface.synthesis.interpolate import downsample_tracks
+from hierface.models.interpolate import downsample_tracks
 from hierface.synthesis.pipeline import PARAM_RATE, Observation, SpeechSynthesiser, build_training_set
 
 log = logging.getLogger(__name__)
@@ -87,16 +87,16 @@ class NodeGeometry:
                            if None not in self._corners else float(np.ptp(mean[:, 0])))
 
     def decode(self, C: np.ndarray) -> dict[str, np.ndarray]:
+        """Every frame of ``(N, k)`` parameters at once: shapes, luminance (0-255), ``b_x``, ``b_l``, ``c``."""
+        from hierface.models.texture import denormalise_texture
+
         nm = self.node_model
-        shapes, lums, bxs = [], [], []
-        for c in np.asarray(C, np.float64):
-            shape, lum = nm.decode(c)
-            shapes.append(shape[: self._n])
-            lums.append(lum)
-            bxs.append(nm.appearance.decode(c)[0])
-        lum = np.stack(lums)
-        return {"shape": np.stack(shapes), "luminance": lum * 255.0, "b_x": np.stack(bxs),
-                "b_l": nm.luminance.project(lum), "c": np.asarray(C, np.float64)}
+        C = np.atleast_2d(np.asarray(C, np.float64))
+        app = nm.appearance
+        shapes = app.decode_shape(C).reshape(len(C), -1, 2)[:, : self._n]
+        lum = denormalise_texture(app.decode_texture(C), nm.glm.default_alpha, nm.glm.default_beta)
+        return {"shape": shapes, "luminance": lum * 255.0, "b_x": app.decode(C)[0],
+                "b_l": nm.luminance.project(lum), "c": C}
 
     def opening(self, shapes: np.ndarray) -> np.ndarray:
         if not self._top or len(self._top) != len(self._bottom):

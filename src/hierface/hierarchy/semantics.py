@@ -42,7 +42,7 @@ for these two roles (on GRID s1 the eyebrow node's mode 1 follows the eye's
 open/close track with r = -0.95: it is the eye blinking inside the eyebrow
 region, and its peaks fall exactly on the blinks). Roles with
 ``|r| < 0.3`` are kept in the file but flagged ``reliable = False`` and left
-out of the keyframe :class:`~hierface.synthesis.keyframes.ModeMap`.
+out of the keyframe :class:`~hierface.hierarchy.mode_map.ModeMap`.
 
 iBUG points: the speaker's right eye is 36-41 (corners 36 outer, 39 inner;
 upper lid 37, 38; lower lid 41, 40), the left eye 42-47 (corners 42 inner,
@@ -59,7 +59,7 @@ only (``eye_open`` is chosen before ``eye_widen``; ``mouth_open`` before
 ``smile`` when both fall on the same node).
 
 The result, :class:`ModeSemantics`, is stored beside the model as
-``MODEL/semantics.json`` and gives the :class:`~hierface.synthesis.keyframes.ModeMap`
+``MODEL/semantics.json`` and gives the :class:`~hierface.hierarchy.mode_map.ModeMap`
 that keyframe animation uses (:meth:`ModeSemantics.mode_map`; note the
 keyframe role ``eye_close`` is the *negative* of ``eye_open``).
 
@@ -75,16 +75,14 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from hierface.errors import CorpusError, HierfaceError, ModelFileError
 from hierface.hierarchy.spec import HierarchySpec
+from hierface.hierarchy.mode_map import ModeMap, ModeRef
 from hierface.io.files import read_json, write_json
-
-if TYPE_CHECKING:  # the keyframe types belong to a later stage; imported where used
-    from hierface.synthesis.keyframes import ModeMap, ModeRef
 
 __all__ = [
     "ROLES",
@@ -341,7 +339,6 @@ class ModeRole:
     @property
     def ref(self) -> "ModeRef":
         """The (node, mode, sign) for the role's positive direction."""
-        from hierface.synthesis.keyframes import ModeRef
 
         return ModeRef(self.node, self.mode, self.sign)
 
@@ -390,13 +387,12 @@ class ModeSemantics:
         return self.roles.get(role if side is None else f"{role}.{side}")
 
     def mode_map(self, *, include_weak: bool = False) -> ModeMap:
-        """The :class:`~hierface.synthesis.keyframes.ModeMap` for keyframe animation.
+        """The :class:`~hierface.hierarchy.mode_map.ModeMap` for keyframe animation.
 
         ``eye_close`` is ``eye_open`` with the sign flipped. Roles found with
         ``|r| < 0.3`` are left out unless ``include_weak`` (so a keyframe file
         using them fails with a clear error instead of moving an unrelated mode).
         """
-        from hierface.synthesis.keyframes import ModeMap, ModeRef
 
         def pick(role: str, side: str | None = None) -> ModeRole | None:
             r = self.get(role, side)
@@ -658,7 +654,7 @@ def ensure_semantics(model, *, refresh: bool = False, save: bool = True,
 
 
 def mode_map_for(model, *, include_weak: bool = False, corpus: str | os.PathLike | None = None) -> ModeMap:
-    """The keyframe :class:`~hierface.synthesis.keyframes.ModeMap` of a model.
+    """The keyframe :class:`~hierface.hierarchy.mode_map.ModeMap` of a model.
 
     From ``MODEL/semantics.json`` when it is current, else discovered from the
     training corpus and cached there (:func:`ensure_semantics`). Weak roles

@@ -161,13 +161,13 @@ def write_mp4(path: Path, frames: list[np.ndarray], audio: np.ndarray, *, fps: f
 class _Synthesiser:
     """The model's speech-driven mouth, rendered onto a video word's own frames."""
 
-    def __init__(self, model_path: str | os.PathLike, *, method: str) -> None:
+    def __init__(self, model_path: str | os.PathLike, *, method: str | None) -> None:
         from hierface.hierarchy.model import HierarchicalModel
         from hierface.synthesis.stage import load_speech_stage
 
         self.model = HierarchicalModel.load(model_path)
         self.synth = load_speech_stage(self.model)
-        self.method = method
+        self.method = self.synth.resolve_method(method)
         self.path = str(model_path)
 
     def render(self, clip: WordClip) -> list[np.ndarray]:
@@ -220,7 +220,7 @@ def _get_clip(sources, word: str, choice, *, video: bool, before_s: float, after
 def build_stimuli(tuples: TupleSet, out: str | os.PathLike, *, model: str | os.PathLike | None = None,
                   corpus: str | os.PathLike | None = None, clips: str | os.PathLike | None = None,
                   sizes: list[tuple[int, int]] | tuple[tuple[int, int], ...] = DEFAULT_SIZES,
-                  context_s: float = 0.1, lead_in_s: float = 0.3, tail_s: float = 0.3, method: str = "hmcm", fit: str = "pad",
+                  context_s: float = 0.1, lead_in_s: float = 0.3, tail_s: float = 0.3, method: str | None = None, fit: str = "pad",
                   real_only: bool = False, progress: bool = False) -> dict:
     """Write every stimulus and ``manifest.json`` into ``out``; return the manifest.
 
@@ -235,7 +235,7 @@ def build_stimuli(tuples: TupleSet, out: str | os.PathLike, *, model: str | os.P
     context_s : seconds kept either side of each word
     lead_in_s : seconds the first frame is held before the word's context starts
     tail_s : seconds the last frame is held (silent) after the word's context ends
-    method : speech synthesiser ("hmcm" or "sam")
+    method : speech -> mouth method ("select", "regress", "hmcm" or "sam"; None = the default)
     fit : "pad" (keep aspect, letterbox) or "stretch"
     real_only : build only the real stimuli (pilot-testing tuples, as in Sec. 12.3)
     """
@@ -309,7 +309,7 @@ def build_stimuli(tuples: TupleSet, out: str | os.PathLike, *, model: str | os.P
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "tuples_file": tuples.path, "tuples": [t.to_dict() for t in tuples.tuples],
         "examples_tuples": [t.to_dict() for t in tuples.examples],
-        "model": str(model) if model is not None else None, "method": None if real_only else method,
+        "model": str(model) if model is not None else None, "method": None if synth is None else synth.method,
         "corpus": str(corpus) if corpus is not None else None, "clips": str(clips) if clips is not None else None,
         "sizes": [size_label(s) for s in sizes], "native_size": list(native) if native else None, "fit": fit,
         "context_s": context_s, "lead_in_s": lead_in_s, "tail_s": tail_s, "types": ["real"] if real_only else list(TYPES),

@@ -702,7 +702,7 @@ def prepare_tracks(model, tracks: Mapping[str, np.ndarray], *, rate: float, fps:
 
     Returns the resampled tracks and the output frame count (``round(T * fps / rate)`` unless given).
     """
-    from hierface.synthesis.interpolate import resample_track
+    from hierface.models.interpolate import resample_track
 
     if not tracks:
         raise HierfaceError("no parameter tracks given; pass {node: (T, k) array} for at least one node")

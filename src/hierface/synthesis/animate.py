@@ -92,10 +92,13 @@ def data_limits(model, mode_map, *, percentile: float = 0.5, floor_sd: float = 3
     return limits
 
 
-def animation_tracks(model, *, speech: str | os.PathLike | None = None, method: str = "hmcm",
+def animation_tracks(model, *, speech: str | os.PathLike | None = None, method: str | None = None,
                      keyframes: str | os.PathLike | None = None, seconds: float | None = None,
                      synth_options: dict | None = None) -> Animation:
-    """Build every node's 50 Hz parameter track for an animation."""
+    """Build every node's 50 Hz parameter track for an animation.
+
+    ``method``: speech -> mouth method (:data:`hierface.synthesis.pipeline.SYNTHESIS_METHODS`);
+    ``None`` = the default method when the model has it, else the thesis HMCM."""
     from hierface.speech.audio import load_speech
     from hierface.synthesis.keyframes import load_keyframes, sd_to_params
 
@@ -124,7 +127,8 @@ def animation_tracks(model, *, speech: str | os.PathLike | None = None, method: 
         if len(audio) < n * audio_rate / PARAM_RATE:
             audio = np.concatenate([audio, np.zeros(int(n * audio_rate / PARAM_RATE) - len(audio), audio.dtype)])
         tracks[synth.node] = synth.predict(audio[: int(round(n * audio_rate / PARAM_RATE))], audio_rate,
-                                           method=method, n_frames=n, **(synth_options or {}))
+                                           method=synth.resolve_method(method), n_frames=n,
+                                           **(synth_options or {}))
     if script is not None:
         mode_map = load_mode_map(model)
         given = {(lim.node, lim.mode) for lim in script.limits}

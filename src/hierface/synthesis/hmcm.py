@@ -51,18 +51,10 @@ import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.spatial.distance import cdist
 
-from .gmm import (
-    check_format,
-    EnergyPCA,
-    TrackError,
-    as_track_list,
-    check_model_array,
-    floor_covs,
-    mahalanobis_assign,
-    mahalanobis_sq,
-    paired_tracks,
-    scalar,
-)
+from hierface.io.model_arrays import check_format, check_model_array, scalar
+from hierface.models.gaussian import EnergyPCA, floor_covs, mahalanobis_assign, mahalanobis_sq
+from hierface.models.tracks import TrackError, as_track_list, paired_tracks
+
 from .sam import LocalLinear, Projection, shrunk_speech_covs
 from .smoothing import gaussian_smooth, inverse_sd_gaussian, median3
 

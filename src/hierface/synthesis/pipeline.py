@@ -7,7 +7,7 @@ per-observation data, so it knows nothing of the hierarchy's files:
 * an *observation* is an appearance track at the video rate (e.g. the mouth
   node's ``c`` at 25 fps, NaN rows where no face was found) and its audio;
 * appearance tracks are interpolated to 50 Hz (Sec. 5.1,
-  :func:`hierface.synthesis.interpolate.resample_track`), exactly ``2N`` rows
+  :func:`hierface.models.interpolate.resample_track`), exactly ``2N`` rows
   for ``N`` video frames at 25 fps, lined up with the 50 Hz speech frames
   (see ``docs/speech.md`` for the convention);
 * short gaps (no-face frames) are filled by linear interpolation in time;
@@ -36,7 +36,7 @@ from hierface.io.files import read_json, read_npz, write_json, write_npz
 from hierface.speech.audio import check_speech, resample, SPEECH_RATE
 from hierface.speech.context import append_deltas
 from hierface.speech.model import SpeechModel
-from hierface.synthesis.interpolate import resample_track
+from hierface.models.interpolate import resample_track
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,17 @@ PARAM_RATE = 50.0
 FORMAT = "hierface-speech-synth"
 VERSION = 1
 METHODS = ("sam", "hmcm", "regress")
+#: Synthesis methods a user can name: each is a fitted synthesiser and its synthesis-time options.
+SYNTHESIS_METHODS: dict[str, tuple[str, dict]] = {
+    "select": ("regress", {"output": "select"}),
+    "regress": ("regress", {"output": "regress"}),
+    "hmcm": ("hmcm", {}),
+    "sam": ("sam", {}),
+}
+#: The method ``animate`` and ``mcgurk build`` use unless told otherwise (the best on held-out data,
+#: docs/synthesis.md); ``THESIS_METHOD`` is the thesis's own.
+DEFAULT_METHOD = "select"
+THESIS_METHOD = "hmcm"
 
 
 @dataclass
@@ -207,10 +218,26 @@ class SpeechSynthesiser:
     def delta_window(self) -> int:
         return int(self.settings.get("delta_window", 2))
 
+    def resolve_method(self, method: str | None) -> str:
+        """``method``, or for ``None`` the default method if this model has it, else the thesis HMCM."""
+        if method is not None:
+            return method
+        if SYNTHESIS_METHODS[DEFAULT_METHOD][0] in self.synths:
+            return DEFAULT_METHOD
+        log.warning("this model has no trajectory regressor (trained before it existed); using the thesis HMCM. "
+                    "Retrain the speech stage (hierface train ... --synth sam,hmcm,regress) for the better mouth")
+        return THESIS_METHOD
+
     def predict(self, audio: np.ndarray, audio_rate: int, *, method: str = "hmcm",
                 n_frames: int | None = None, **options) -> np.ndarray:
-        """Audio -> (T, d) appearance track at 50 Hz. ``options`` set synthesis-time switches
-        of the synthesiser (e.g. ``trellis="viterbi"``, ``pathlet=3``, ``hybrid=True`` for HMCM)."""
+        """Audio -> (T, d) appearance track at 50 Hz.
+
+        ``method``: a name of :data:`SYNTHESIS_METHODS` (``"select"`` and ``"regress"`` both use the
+        fitted trajectory regressor). ``options`` set synthesis-time switches of the synthesiser
+        (e.g. ``trellis="viterbi"``, ``pathlet=3``, ``hybrid=True`` for HMCM)."""
+        if method in SYNTHESIS_METHODS:
+            method, implied = SYNTHESIS_METHODS[method]
+            options = {**implied, **options}
         if method not in self.synths:
             raise ModelFileError(f"this model has no {method.upper()} (it has {', '.join(self.methods) or 'none'}); "
                                  f"train with --synth {method}")

@@ -57,7 +57,8 @@ import numpy as np
 
 from hierface.errors import ModelFileError
 
-from .gmm import TrackError, as_track_list, check_format, check_model_array, paired_tracks, scalar
+from hierface.io.model_arrays import check_format, check_model_array, scalar
+from hierface.models.tracks import TrackError, as_track_list, paired_tracks
 
 log = logging.getLogger(__name__)
 
@@ -347,7 +348,7 @@ class TrajectoryRegressor:
 
     def select(self, C: np.ndarray, *, rate: float = 50.0) -> np.ndarray:
         """Real training frames along the trajectory ``C`` (at ``rate`` Hz), held at ``rate`` Hz."""
-        from .interpolate import resample_track
+        from hierface.models.interpolate import resample_track
 
         T = len(C)
         fps = self.frames_fps_

@@ -42,18 +42,11 @@ import numpy as np
 
 from hierface.errors import ModelFileError
 
-from .gmm import (
-    check_format,
-    GMM,
-    EnergyPCA,
-    TrackError,
-    as_track_list,
-    check_model_array,
-    mahalanobis_assign,
-    mahalanobis_sq,
-    paired_tracks,
-    scalar,
-)
+from hierface.io.model_arrays import check_format, check_model_array, scalar
+from hierface.models.gaussian import EnergyPCA, mahalanobis_assign, mahalanobis_sq
+from hierface.models.tracks import TrackError, as_track_list, paired_tracks
+
+from .gmm import GMM
 from .smoothing import median3
 
 log = logging.getLogger(__name__)

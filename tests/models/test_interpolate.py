@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from numpy.testing import assert_allclose, assert_array_equal
 
-from hierface.synthesis.interpolate import (
+from hierface.models.interpolate import (
     downsample_tracks,
     frame_centres,
     resample_track,
