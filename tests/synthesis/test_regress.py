@@ -55,22 +55,28 @@ def test_ridge_recovers_a_filter_with_future_context():
 
 def test_output_depends_only_on_the_window():
     A, S = _fir_data(noise=0.05)
-    r = TrajectoryRegressor(windows=[(4, 6)], alphas=[1.0], stride=2).fit(A, S)
-    s = S[0].copy()
-    full = r.predict(s)
-    t = 100
-    s2 = s.copy()
-    s2[t + 7:] += 5.0  # change only frames beyond t + future
-    s2[: t - 4 - 1] -= 5.0  # and before t - past
-    np.testing.assert_allclose(r.predict(s2)[t], full[t], atol=1e-10)
-    # a prefix ending at t + future gives the same frame t (what a streaming caller relies on)
-    np.testing.assert_allclose(r.predict(s[: t + 7])[t], full[t], atol=1e-10)
+    for deltas in (0, 1):
+        r = TrajectoryRegressor(windows=[(4, 6)], alphas=[1.0], stride=2, deltas=deltas).fit(A, S)
+        past, future = r.context_
+        assert (past, future) == (4 + 2 * deltas, 6 + 2 * deltas)
+        s = S[0].copy()
+        full = r.predict(s)
+        t = 100
+        s2 = s.copy()
+        s2[t + future + 1:] += 5.0  # change only frames beyond t + future
+        s2[: t - past] -= 5.0  # and before t - past
+        np.testing.assert_allclose(r.predict(s2)[t], full[t], atol=1e-10)
+        # a prefix ending at t + future gives the same frame t (what a streaming caller relies on)
+        np.testing.assert_allclose(r.predict(s[: t + future + 1])[t], full[t], atol=1e-10)
+        changed = s.copy()
+        changed[t + future] += 5.0  # ... and the last frame of the window does matter
+        assert not np.allclose(r.predict(changed)[t], full[t])
 
 
 def test_round_trip_and_tampered_arrays():
     A, S = _fir_data(n_obs=6, noise=0.05)
     frames = [a[::2] for a in A]
-    r = TrajectoryRegressor(windows=[(2, 4), (4, 6)], alphas=[0.1, 10.0]).fit(A, S, frames=frames, fps=25.0)
+    r = TrajectoryRegressor(windows=[(2, 4), (4, 6)], alphas=[0.1, 10.0], deltas=1).fit(A, S, frames=frames, fps=25.0)
     arrays = r.to_arrays()
     back = TrajectoryRegressor.from_arrays(arrays, source="test")
     np.testing.assert_allclose(back.predict(S[1]), r.predict(S[1]))
@@ -141,3 +147,15 @@ def test_mlp_beats_ridge_on_a_nonlinear_map():
     assert err["mlp"] < 0.5 * err["ridge"], err
     back = TrajectoryRegressor.from_arrays(mlp.to_arrays())
     np.testing.assert_allclose(back.predict(S[7]), mlp.predict(S[7]), atol=1e-9)
+
+
+def test_mlp_ensemble_is_the_mean_of_its_members():
+    rng = np.random.default_rng(3)
+    S = [rng.normal(size=(120, 2)) for _ in range(4)]
+    A = [np.tanh(s) for s in S]
+    kw = dict(windows=[(1, 1)], alphas=[1.0], stride=1, model="mlp", hidden=8)
+    pair = TrajectoryRegressor(n_ensemble=2, **kw).fit(A, S)
+    one = TrajectoryRegressor(random_state=0, **kw).fit(A, S)
+    two = TrajectoryRegressor(random_state=1, **kw).fit(A, S)
+    assert pair.hidden_weights_.shape[1] == 16
+    np.testing.assert_allclose(pair.predict(S[0]), (one.predict(S[0]) + two.predict(S[0])) / 2, atol=1e-9)

@@ -51,6 +51,9 @@ SYNTHESIS_METHODS: dict[str, tuple[str, dict]] = {
     "hmcm": ("hmcm", {}),
     "sam": ("sam", {}),
 }
+#: The trajectory regressor ``hierface train`` fits: the window and penalty chosen by ridge
+#: cross-validation, then an average of perceptrons on that window (docs/synthesis.md has the figures).
+REGRESS_DEFAULTS: dict = {"model": "mlp", "hidden": 256, "n_ensemble": 3}
 #: The method ``animate`` and ``mcgurk build`` use unless told otherwise (the best on held-out data,
 #: docs/synthesis.md); ``THESIS_METHOD`` is the thesis's own.
 DEFAULT_METHOD = "select"
@@ -186,7 +189,8 @@ class SpeechSynthesiser:
             if progress:
                 progress(f"fitting {m.upper()} on {len(data.names)} observations ({n_frames} frames at 50 Hz)")
             if m == "regress":
-                synths[m] = TrajectoryRegressor(random_state=seed, **(regress_options or {})).fit(
+                opts = {**REGRESS_DEFAULTS, "deltas": 0 if speech_deltas else 1, **(regress_options or {})}
+                synths[m] = TrajectoryRegressor(random_state=seed, **opts).fit(
                     data.appearance, data.speech, frames=data.frames, fps=data.fps)
             elif m == "sam":
                 synths[m] = SAM(n_clusters=min(n_clusters, cap), appearance_energy=appearance_energy,

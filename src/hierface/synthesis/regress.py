@@ -59,6 +59,7 @@ from hierface.errors import ModelFileError
 
 from hierface.io.model_arrays import check_format, check_model_array, scalar
 from hierface.models.tracks import TrackError, as_track_list, paired_tracks
+from hierface.speech.context import append_deltas
 
 log = logging.getLogger(__name__)
 
@@ -159,6 +160,11 @@ class TrajectoryRegressor:
         Hidden units of the perceptron (``model="mlp"``).
     mlp_alpha : float
         L2 penalty of the perceptron.
+    n_ensemble : int
+        Perceptrons averaged (different seeds); stored as one network with ``n_ensemble * hidden`` units.
+    deltas, delta_window : int
+        Orders of regression deltas over ``±delta_window`` frames appended to the speech rows
+        before the window is stacked (0 = none; for a model whose speech already has them).
     cv_folds : int
         Folds (groups of whole observations) for choosing the window and ``alpha``.
     output : {"regress", "select"}
@@ -182,7 +188,7 @@ class TrajectoryRegressor:
     def __init__(self, *, windows: Sequence[tuple[int, int]] = DEFAULT_WINDOWS,
                  alphas: Sequence[float] = DEFAULT_ALPHAS, stride: int = 2,
                  model: Literal["ridge", "mlp"] = "ridge", hidden: int = 256, mlp_alpha: float = 1e-2,
-                 cv_folds: int = 5, output: Literal["regress", "select"] = "regress", select_k: int = 10,
+                 n_ensemble: int = 1, deltas: int = 0, delta_window: int = 2, cv_folds: int = 5, output: Literal["regress", "select"] = "regress", select_k: int = 10,
                  join_weight: float = 1.0, random_state: int = 0) -> None:
         self.windows = tuple((int(p), int(f)) for p, f in windows)
         self.alphas = tuple(float(a) for a in alphas)
@@ -190,6 +196,9 @@ class TrajectoryRegressor:
         self.model = model
         self.hidden = int(hidden)
         self.mlp_alpha = float(mlp_alpha)
+        self.n_ensemble = int(n_ensemble)
+        self.deltas = int(deltas)
+        self.delta_window = int(delta_window)
         self.cv_folds = int(cv_folds)
         self.output = output
         self.select_k = int(select_k)
@@ -197,6 +206,9 @@ class TrajectoryRegressor:
         self.random_state = int(random_state)
 
     # ------------------------------------------------------------------ fitting
+    def _features(self, S: np.ndarray) -> np.ndarray:
+        return append_deltas(S, order=self.deltas, window=self.delta_window) if self.deltas else S
+
     def _design(self, S_list: Sequence[np.ndarray], offsets: np.ndarray) -> np.ndarray:
         return np.concatenate([stack_window((s - self.s_mean_) / self.s_std_, offsets) for s in S_list])
 
@@ -211,6 +223,8 @@ class TrajectoryRegressor:
         if not self.windows or not self.alphas:
             raise ValueError("windows and alphas must not be empty")
         A, S = paired_tracks(A_list, S_list)
+        n_in = int(S[0].shape[1])
+        S = [self._features(s) for s in S]
         S_all = np.concatenate(S)
         A_all = np.concatenate(A)
         self.s_mean_ = S_all.mean(axis=0)
@@ -268,7 +282,7 @@ class TrajectoryRegressor:
             self.hidden_bias_ = np.zeros(0)
         else:
             self._fit_mlp(Xc, Y)
-        self.n_features_in_ = int(S[0].shape[1])
+        self.n_features_in_ = n_in
         self.n_outputs_ = int(A[0].shape[1])
         self._store_frames(frames, fps)
         log.info("trajectory regressor: window -%d..+%d (stride %d), alpha %.3g, %s, %d frames",
@@ -276,24 +290,36 @@ class TrajectoryRegressor:
         return self
 
     def _fit_mlp(self, Xc: np.ndarray, Y: np.ndarray) -> None:
+        """``n_ensemble`` perceptrons (seeds ``random_state + i``), stored as one wide hidden layer.
+
+        The mean of M one-hidden-layer networks of H units each is itself one network of M*H
+        units whose output weights are divided by M, so prediction and storage stay the same."""
         from sklearn.exceptions import ConvergenceWarning
         from sklearn.neural_network import MLPRegressor
 
         y_scale = float(np.sqrt((Y ** 2).mean())) or 1.0
-        mlp = MLPRegressor(hidden_layer_sizes=(self.hidden,), alpha=self.mlp_alpha, learning_rate_init=1e-3,
-                           batch_size=256, max_iter=200, early_stopping=True, n_iter_no_change=8,
-                           random_state=self.random_state)
         target = (Y / y_scale).astype(np.float32)
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", ConvergenceWarning)
-            mlp.fit(Xc.astype(np.float32), target[:, 0] if target.shape[1] == 1 else target)
-        if any(issubclass(w.category, ConvergenceWarning) for w in caught):
-            log.info("perceptron stopped at max_iter=%d before converging", mlp.max_iter)
+        X32 = Xc.astype(np.float32)
         d = Y.shape[1]
-        self.hidden_weights_ = np.asarray(mlp.coefs_[0], np.float64)
-        self.hidden_bias_ = np.asarray(mlp.intercepts_[0], np.float64)
-        self.coef_ = np.asarray(mlp.coefs_[1], np.float64).reshape(-1, d) * y_scale
-        self.a_mean_ = self.a_mean_ + np.asarray(mlp.intercepts_[1], np.float64).reshape(d) * y_scale
+        weights, biases, coefs, intercepts = [], [], [], []
+        for i in range(max(1, self.n_ensemble)):
+            mlp = MLPRegressor(hidden_layer_sizes=(self.hidden,), alpha=self.mlp_alpha, learning_rate_init=1e-3,
+                               batch_size=256, max_iter=200, early_stopping=True, n_iter_no_change=8,
+                               random_state=self.random_state + i)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", ConvergenceWarning)
+                mlp.fit(X32, target[:, 0] if d == 1 else target)
+            if any(issubclass(w.category, ConvergenceWarning) for w in caught):
+                log.info("perceptron %d stopped at max_iter=%d before converging", i, mlp.max_iter)
+            weights.append(np.asarray(mlp.coefs_[0], np.float64))
+            biases.append(np.asarray(mlp.intercepts_[0], np.float64))
+            coefs.append(np.asarray(mlp.coefs_[1], np.float64).reshape(-1, d))
+            intercepts.append(np.asarray(mlp.intercepts_[1], np.float64).reshape(d))
+        m = len(weights)
+        self.hidden_weights_ = np.concatenate(weights, axis=1)
+        self.hidden_bias_ = np.concatenate(biases)
+        self.coef_ = np.concatenate(coefs) * (y_scale / m)
+        self.a_mean_ = self.a_mean_ + np.mean(intercepts, axis=0) * y_scale
 
     def _store_frames(self, frames: Sequence[np.ndarray] | None, fps: float | None) -> None:
         if frames is None:
@@ -314,8 +340,10 @@ class TrajectoryRegressor:
     # ------------------------------------------------------------------ synthesis
     @property
     def context_(self) -> tuple[int, int]:
+        """Speech frames ``(before, after)`` frame ``t`` that its output depends on (window plus deltas)."""
         self._check_fitted()
-        return int(self.past_), int(self.future_)
+        extra = self.deltas * self.delta_window
+        return int(self.past_) + extra, int(self.future_) + extra
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "coef_"):
@@ -328,7 +356,8 @@ class TrajectoryRegressor:
         if S.shape[1] != self.n_features_in_:
             raise TrackError(f"speech track has {S.shape[1]} columns; this regressor was trained on "
                              f"{self.n_features_in_}")
-        X = stack_window((S - self.s_mean_) / self.s_std_, window_offsets(self.past_, self.future_, self.stride))
+        X = stack_window((self._features(S) - self.s_mean_) / self.s_std_,
+                         window_offsets(self.past_, self.future_, self.stride))
         X = X - self.x_mean_
         if self.hidden_weights_.size:
             X = np.maximum(X @ self.hidden_weights_ + self.hidden_bias_, 0.0)
@@ -371,6 +400,9 @@ class TrajectoryRegressor:
             "hp_model": np.asarray(self.model),
             "hp_hidden": np.asarray(self.hidden),
             "hp_mlp_alpha": np.asarray(self.mlp_alpha),
+            "hp_n_ensemble": np.asarray(self.n_ensemble),
+            "hp_deltas": np.asarray(self.deltas),
+            "hp_delta_window": np.asarray(self.delta_window),
             "hp_cv_folds": np.asarray(self.cv_folds),
             "hp_output": np.asarray(self.output),
             "hp_select_k": np.asarray(self.select_k),
@@ -394,6 +426,8 @@ class TrajectoryRegressor:
         obj = cls(windows=[tuple(w) for w in check_model_array(arrays, "hp_windows", (None, 2), source=source)],
                   alphas=check_model_array(arrays, "hp_alphas", (None,), source=source), stride=int(s("hp_stride")),
                   model=str(s("hp_model")), hidden=int(s("hp_hidden")), mlp_alpha=float(s("hp_mlp_alpha")),
+                  n_ensemble=int(s("hp_n_ensemble")), deltas=int(s("hp_deltas")),
+                  delta_window=int(s("hp_delta_window")),
                   cv_folds=int(s("hp_cv_folds")), output=str(s("hp_output")), select_k=int(s("hp_select_k")),
                   join_weight=float(s("hp_join_weight")), random_state=int(s("hp_random_state")))
         obj.past_, obj.future_, obj.alpha_ = int(s("past")), int(s("future")), float(s("alpha"))
@@ -401,6 +435,8 @@ class TrajectoryRegressor:
             raise ModelFileError(f"{source}: window -{obj.past_}..+{obj.future_} (stride {obj.stride}) is invalid")
         obj.cv_table_ = np.asarray(arrays["cv_table"]) if "cv_table" in arrays else np.zeros((0, 0))
         k = check_model_array(arrays, "s_mean", (None,), source=source).shape[0]
+        if obj.deltas < 0 or obj.delta_window < 1 or k % (obj.deltas + 1):
+            raise ModelFileError(f"{source}: {k} speech features do not fit deltas={obj.deltas}")
         obj.s_mean_ = np.asarray(arrays["s_mean"], np.float64)
         obj.s_std_ = check_model_array(arrays, "s_std", (k,), source=source).astype(np.float64)
         n_in = k * len(window_offsets(obj.past_, obj.future_, obj.stride))
@@ -423,5 +459,5 @@ class TrajectoryRegressor:
         if len(obj.successor_) and (obj.successor_.min() < -1 or obj.successor_.max() >= len(obj.frames_)):
             raise ModelFileError(f"{source}: successor indices out of range")
         obj.frames_fps_ = float(s("frames_fps"))
-        obj.n_features_in_, obj.n_outputs_ = int(k), int(d)
+        obj.n_features_in_, obj.n_outputs_ = int(k // (obj.deltas + 1)), int(d)
         return obj
