@@ -1,11 +1,12 @@
-"""The web experiment of thesis Sec. 12.3: a standard-library HTTP server and an SQLite database.
+"""The web experiment of thesis Sec. 12.3: a starlette app (:mod:`hierface.web`) and an SQLite database.
 
 Participants open the experiment page, read the instructions, do two unscored practice trials,
 then see every stimulus once in their own random order; for each they may replay the clip, then
 type the word they heard. Three end questions follow. Every answer is committed to SQLite
 (write-ahead log, ``synchronous=FULL``) the moment it is given, so a reload, a closed tab or a
 server crash loses nothing: a participant resumes with their id (kept in the page's address and
-local storage). Participant ids come from :func:`secrets.token_urlsafe` and the stimulus URLs
+local storage). Participant ids come from :func:`secrets.token_urlsafe` (never starting with "-", so
+the CSV export's spreadsheet guard never touches them) and the stimulus URLs
 (``/media/<participant>/<phase>/<position>.mp4``) say nothing about which clip is real.
 
 An admin page (``/admin?token=...``) shows progress; ``/admin/export.csv?token=...`` exports every
@@ -23,7 +24,6 @@ JSON API (bodies at most :data:`MAX_BODY` bytes, ``Content-Type: application/jso
 from __future__ import annotations
 
 import csv
-import hmac
 import html
 import io
 import json
@@ -34,12 +34,20 @@ import secrets
 import sqlite3
 import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from urllib.parse import parse_qs, urlsplit
+
+from starlette.applications import Starlette
+from starlette.concurrency import run_in_threadpool
+from starlette.middleware import Middleware
+from starlette.requests import Request
+from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from starlette.routing import Route
 
 from hierface.errors import HierfaceError, InputFileError
 from hierface.mcgurk.stimuli import load_manifest
+from hierface.web.auth import check_token
+from hierface.web.http import EXCEPTION_HANDLERS, RequestError, SecurityHeaders, read_json
+from hierface.web.server import REQUEST_TIMEOUT_S, WebServer
 
 log = logging.getLogger(__name__)
 
@@ -79,13 +87,16 @@ CREATE TABLE IF NOT EXISTS questions (
 """
 
 
-class RequestError(Exception):
-    """A refused request: HTTP status and a message for the client."""
+def new_participant_id() -> str:
+    """A random participant id (24 URL-safe characters, 144 bits) that never starts with "-".
 
-    def __init__(self, status: int, message: str) -> None:
-        super().__init__(message)
-        self.status = status
-        self.message = message
+    A leading "-" would make a spreadsheet read the id as a formula, so the CSV export would
+    have to prefix it with "'" and it would match nothing in the database.
+    """
+    while True:
+        pid = secrets.token_urlsafe(18)
+        if not pid.startswith("-"):
+            return pid
 
 
 def _now() -> str:
@@ -143,7 +154,7 @@ class ExperimentStore:
     def create_participant(self) -> str:
         order = [r[0] for r in self.trials]
         secrets.SystemRandom().shuffle(order)
-        pid = secrets.token_urlsafe(18)
+        pid = new_participant_id()
         with self.lock:
             self.conn.execute("INSERT INTO participants (id, created_at, trial_order, n_trials) VALUES (?,?,?,?)",
                               (pid, _now(), json.dumps(order), len(order)))
@@ -311,264 +322,125 @@ def _csv_cell(v) -> str:
     return "'" + s if s[:1] in ("=", "+", "-", "@", "\t", "\r") else s
 
 
-class _Handler(BaseHTTPRequestHandler):
-    server: "ExperimentServer"
-    protocol_version = "HTTP/1.1"
-    server_version = "hierface-mcgurk"
-    sys_version = ""
+def _admin_page(store: ExperimentStore, token: str) -> str:
+    rows = store.progress()
+    e = html.escape
+    done = sum(1 for r in rows if r["finished_at"])
+    body = "".join(
+        f"<tr><td><code>{e(r['participant_id'])}</code></td><td>{e(str(r['created_at']))}</td>"
+        f"<td>{r['examples_done']}</td><td>{r['trials_done']} / {r['n_trials']}</td>"
+        f"<td>{'yes' if r['questions'] else 'no'}</td><td>{e(str(r['finished_at'] or ''))}</td></tr>"
+        for r in rows)
+    q = e(token, quote=True)
+    return (
+        "<!doctype html><html lang='en'><head><meta charset='utf-8'><title>McGurk experiment - admin</title>"
+        "<link rel='stylesheet' href='/static/style.css'></head><body><main class='admin'>"
+        f"<h1>McGurk experiment</h1><p>{len(rows)} participant(s), {done} finished; "
+        f"{len(store.trials)} trials each.</p>"
+        f"<p><a href='/admin/export.csv?token={q}'>Export every response (CSV)</a></p>"
+        "<table><thead><tr><th>participant</th><th>started</th><th>practice</th><th>trials</th>"
+        f"<th>questions</th><th>finished</th></tr></thead><tbody>{body}</tbody></table></main></body></html>")
 
-    def log_message(self, format: str, *args) -> None:  # noqa: A002 - the base class's name
-        log.debug("%s %s", self.address_string(), format % args)
 
-    # ------------------------------------------------------------------ responses
-    def _headers(self, status: int, ctype: str, length: int, *, extra: dict | None = None,
-                 cache: str = "no-store") -> None:
-        self.send_response(status)
-        self.send_header("Content-Type", ctype)
-        self.send_header("Content-Length", str(length))
-        self.send_header("Cache-Control", cache)
-        self.send_header("X-Content-Type-Options", "nosniff")
-        self.send_header("X-Frame-Options", "DENY")
-        self.send_header("Referrer-Policy", "no-referrer")
-        self.send_header("Content-Security-Policy",
-                         "default-src 'self'; media-src 'self'; object-src 'none'; frame-ancestors 'none'")
-        for k, v in (extra or {}).items():
-            self.send_header(k, v)
-        self.end_headers()
+def experiment_app(stimdir: Path, store: ExperimentStore, admin_token: str) -> Starlette:
+    """The experiment as a starlette app (pages, JSON API, media, admin); see the module docs."""
 
-    def _send(self, status: int, body: bytes, ctype: str, **kw) -> None:
-        self._headers(status, ctype, len(body), **kw)
-        if self.command != "HEAD":
-            self.wfile.write(body)
-
-    def _json(self, status: int, obj) -> None:
-        self._send(status, json.dumps(obj).encode("utf-8"), "application/json; charset=utf-8")
-
-    def _error(self, status: int, message: str) -> None:
-        self._json(status, {"error": message})
-
-    # ------------------------------------------------------------------ helpers
-    def _read_json(self) -> dict:
-        ctype = (self.headers.get("Content-Type") or "").split(";")[0].strip().lower()
-        length = self.headers.get("Content-Length")
-        if self.headers.get("Transfer-Encoding"):
-            raise RequestError(411, "send a Content-Length, not a chunked body")
-        if length is None:
-            raise RequestError(411, "Content-Length required")
-        try:
-            n = int(length)
-        except ValueError:
-            raise RequestError(400, "bad Content-Length") from None
-        if n < 0:
-            raise RequestError(400, "bad Content-Length")
-        if n > MAX_BODY:
-            self.close_connection = True
-            raise RequestError(413, f"request body too large (at most {MAX_BODY} bytes)")
-        raw = self.rfile.read(n)
-        if ctype != "application/json":
-            raise RequestError(415, "send JSON (Content-Type: application/json)")
-        if not raw.strip():
-            return {}
-        try:
-            obj = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError):
-            raise RequestError(400, "the body is not valid JSON") from None
-        if not isinstance(obj, dict):
-            raise RequestError(400, "the body must be a JSON object")
-        return obj
-
-    def _admin(self, query: dict) -> None:
-        token = self.server.admin_token
-        given = (query.get("token") or [None])[0] or self.headers.get("X-Admin-Token")
-        auth = self.headers.get("Authorization", "")
-        if not given and auth.lower().startswith("bearer "):
-            given = auth[7:].strip()
-        if not given:
-            raise RequestError(401, "admin token required (?token=...)")
-        if not hmac.compare_digest(given.encode("utf-8", "replace"), token.encode("utf-8")):
-            raise RequestError(403, "wrong admin token")
-
-    def _drain(self) -> None:
-        """Read and discard a small request body we will not use (keeps the connection in sync)."""
-        try:
-            n = int(self.headers.get("Content-Length") or 0)
-        except ValueError:
-            n = 0
-        if 0 < n <= MAX_BODY:
-            self.rfile.read(n)
-        elif n > MAX_BODY:
-            self.close_connection = True
-
-    # ------------------------------------------------------------------ routing
-    def do_HEAD(self) -> None:  # noqa: N802
-        self.do_GET()
-
-    def do_GET(self) -> None:  # noqa: N802
-        try:
-            self._drain()
-            self._route_get()
-        except RequestError as exc:
-            self._error(exc.status, exc.message)
-        except (BrokenPipeError, ConnectionResetError):
-            pass
-        except Exception:  # a bug: log it, tell the client nothing internal
-            log.exception("error serving %s", self.path)
-            self._error(500, "internal error")
-
-    def do_POST(self) -> None:  # noqa: N802
-        try:
-            self._route_post()
-        except RequestError as exc:
-            self._error(exc.status, exc.message)
-        except (BrokenPipeError, ConnectionResetError):
-            pass
-        except Exception:
-            log.exception("error serving %s", self.path)
-            self._error(500, "internal error")
-
-    def do_PUT(self) -> None:  # noqa: N802
-        self._drain()
-        self._error(405, "method not allowed")
-
-    do_DELETE = do_PATCH = do_PUT  # noqa: N815
-
-    def _route_get(self) -> None:
-        url = urlsplit(self.path)
-        path, query = url.path, parse_qs(url.query)
-        store = self.server.store
-        if path == "/favicon.ico":
-            return self._send(204, b"", "image/x-icon", cache="max-age=86400")
-        if path in ("/", "/index.html"):
-            return self._static("index.html")
-        if path.startswith("/static/"):
-            return self._static(path[len("/static/"):])
-        m = re.fullmatch(r"/api/participants/([^/]+)", path)
-        if m:
-            return self._json(200, store.state(m.group(1)))
-        m = re.fullmatch(r"/media/([^/]+)/(example|trial)/(\d{1,6})\.mp4", path)
-        if m:
-            rel = store.media_file(m.group(1), m.group(2), int(m.group(3)))
-            return self._file(self.server.stimdir / rel)
-        if path == "/admin":
-            self._admin(query)
-            return self._send(200, self._admin_page(query["token"][0] if "token" in query else "").encode("utf-8"),
-                              "text/html; charset=utf-8")
-        if path == "/admin/progress.json":
-            self._admin(query)
-            return self._json(200, {"participants": store.progress()})
-        if path == "/admin/export.csv":
-            self._admin(query)
-            buf = io.StringIO()
-            w = csv.writer(buf, lineterminator="\r\n")
-            for row in store.export_rows():
-                w.writerow([_csv_cell(v) for v in row])
-            return self._send(200, buf.getvalue().encode("utf-8"), "text/csv; charset=utf-8",
-                              extra={"Content-Disposition": 'attachment; filename="mcgurk_responses.csv"'})
-        raise RequestError(404, "not found")
-
-    def _route_post(self) -> None:
-        path = urlsplit(self.path).path
-        store = self.server.store
-        if path == "/api/participants":
-            self._read_json()
-            pid = store.create_participant()
-            return self._json(201, store.state(pid))
-        m = re.fullmatch(r"/api/participants/([^/]+)/(responses|questions)", path)
-        if m:
-            body = self._read_json()
-            if m.group(2) == "responses":
-                return self._json(200, store.answer(m.group(1), body))
-            return self._json(200, store.answer_questions(m.group(1), body))
-        self._drain()
-        raise RequestError(404, "not found")
-
-    def _static(self, name: str) -> None:
+    def static(name: str) -> Response:
         if name not in STATIC_FILES:
             raise RequestError(404, "not found")
-        body = (STATIC_DIR / name).read_bytes()
-        self._send(200, body, STATIC_FILES[name], cache="no-cache")
+        return Response((STATIC_DIR / name).read_bytes(), media_type=STATIC_FILES[name],
+                        headers={"Cache-Control": "no-cache"})
 
-    def _file(self, path: Path) -> None:
-        size = path.stat().st_size
-        rng = self.headers.get("Range")
-        start, end, status = 0, size - 1, 200
-        if rng:
-            m = re.fullmatch(r"bytes=(\d*)-(\d*)", rng.strip())
-            if not m or (not m.group(1) and not m.group(2)):
-                return self._send(416, b"", "text/plain", extra={"Content-Range": f"bytes */{size}"})
-            if m.group(1):
-                start = int(m.group(1))
-                end = min(int(m.group(2)), size - 1) if m.group(2) else size - 1
-            else:  # suffix range: the last N bytes
-                start = max(0, size - int(m.group(2)))
-            if start > end or start >= size:
-                return self._send(416, b"", "text/plain", extra={"Content-Range": f"bytes */{size}"})
-            status = 206
-        extra = {"Accept-Ranges": "bytes"}
-        if status == 206:
-            extra["Content-Range"] = f"bytes {start}-{end}/{size}"
-        self._headers(status, "video/mp4", end - start + 1, extra=extra, cache="private, max-age=3600")
-        if self.command == "HEAD":
-            return
-        with open(path, "rb") as fh:
-            fh.seek(start)
-            left = end - start + 1
-            while left > 0:
-                chunk = fh.read(min(65536, left))
-                if not chunk:
-                    break
-                self.wfile.write(chunk)
-                left -= len(chunk)
+    async def index(request: Request) -> Response:
+        return static("index.html")
 
-    def _admin_page(self, token: str) -> str:
-        rows = self.server.store.progress()
-        e = html.escape
-        done = sum(1 for r in rows if r["finished_at"])
-        body = "".join(
-            f"<tr><td><code>{e(r['participant_id'])}</code></td><td>{e(str(r['created_at']))}</td>"
-            f"<td>{r['examples_done']}</td><td>{r['trials_done']} / {r['n_trials']}</td>"
-            f"<td>{'yes' if r['questions'] else 'no'}</td><td>{e(str(r['finished_at'] or ''))}</td></tr>"
-            for r in rows)
-        q = e(token, quote=True)
-        return (
-            "<!doctype html><html lang='en'><head><meta charset='utf-8'><title>McGurk experiment - admin</title>"
-            "<link rel='stylesheet' href='/static/style.css'></head><body><main class='admin'>"
-            f"<h1>McGurk experiment</h1><p>{len(rows)} participant(s), {done} finished; "
-            f"{len(self.server.store.trials)} trials each.</p>"
-            f"<p><a href='/admin/export.csv?token={q}'>Export every response (CSV)</a></p>"
-            "<table><thead><tr><th>participant</th><th>started</th><th>practice</th><th>trials</th>"
-            f"<th>questions</th><th>finished</th></tr></thead><tbody>{body}</tbody></table></main></body></html>")
+    async def static_file(request: Request) -> Response:
+        return static(request.path_params["name"])
+
+    async def favicon(request: Request) -> Response:
+        return Response(b"", status_code=204, media_type="image/x-icon", headers={"Cache-Control": "max-age=86400"})
+
+    async def participant_state(request: Request) -> Response:
+        return JSONResponse(await run_in_threadpool(store.state, request.path_params["pid"]))
+
+    async def media(request: Request) -> Response:
+        m = re.fullmatch(r"([^/]+)/(example|trial)/(\d{1,6})\.mp4", request.path_params["rest"])
+        if not m:
+            raise RequestError(404, "not found")
+        rel = await run_in_threadpool(store.media_file, m.group(1), m.group(2), int(m.group(3)))
+        return FileResponse(stimdir / rel, media_type="video/mp4", headers={"Cache-Control": "private, max-age=3600"})
+
+    def admin_auth(request: Request) -> None:
+        check_token(request, admin_token)
+
+    async def admin(request: Request) -> Response:
+        admin_auth(request)
+        page = await run_in_threadpool(_admin_page, store, request.query_params.get("token", ""))
+        return HTMLResponse(page)
+
+    async def admin_progress(request: Request) -> Response:
+        admin_auth(request)
+        return JSONResponse({"participants": await run_in_threadpool(store.progress)})
+
+    async def admin_export(request: Request) -> Response:
+        admin_auth(request)
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\r\n")
+        for row in await run_in_threadpool(store.export_rows):
+            w.writerow([_csv_cell(v) for v in row])
+        return Response(buf.getvalue().encode("utf-8"), media_type="text/csv; charset=utf-8",
+                        headers={"Content-Disposition": 'attachment; filename="mcgurk_responses.csv"'})
+
+    async def new_participant(request: Request) -> Response:
+        await read_json(request, max_bytes=MAX_BODY)
+        pid = await run_in_threadpool(store.create_participant)
+        return JSONResponse(await run_in_threadpool(store.state, pid), status_code=201)
+
+    async def responses(request: Request) -> Response:
+        body = await read_json(request, max_bytes=MAX_BODY)
+        return JSONResponse(await run_in_threadpool(store.answer, request.path_params["pid"], body))
+
+    async def questions(request: Request) -> Response:
+        body = await read_json(request, max_bytes=MAX_BODY)
+        return JSONResponse(await run_in_threadpool(store.answer_questions, request.path_params["pid"], body))
+
+    routes = [
+        Route("/", index), Route("/index.html", index), Route("/favicon.ico", favicon),
+        Route("/static/{name}", static_file),
+        Route("/api/participants", new_participant, methods=["POST"]),
+        Route("/api/participants/{pid}", participant_state),
+        Route("/api/participants/{pid}/responses", responses, methods=["POST"]),
+        Route("/api/participants/{pid}/questions", questions, methods=["POST"]),
+        Route("/media/{rest:path}", media),
+        Route("/admin", admin), Route("/admin/progress.json", admin_progress), Route("/admin/export.csv", admin_export),
+    ]
+    return Starlette(routes=routes, exception_handlers=EXCEPTION_HANDLERS, middleware=[Middleware(SecurityHeaders)])
 
 
-class ExperimentServer(ThreadingHTTPServer):
-    """The experiment's HTTP server. Use :func:`make_server`."""
+class ExperimentServer(WebServer):
+    """The experiment's web server (bound, not yet serving). Use :func:`make_server`."""
 
-    daemon_threads = True
-    allow_reuse_address = True
-
-    def __init__(self, address: tuple[str, int], stimdir: Path, store: ExperimentStore, admin_token: str) -> None:
-        super().__init__(address, _Handler)
+    def __init__(self, address: tuple[str, int], stimdir: Path, store: ExperimentStore, admin_token: str,
+                 **options) -> None:
         self.stimdir = stimdir
         self.store = store
         self.admin_token = admin_token
-
-    @property
-    def url(self) -> str:
-        host, port = self.server_address[:2]
-        host = f"[{host}]" if ":" in str(host) else host
-        return f"http://{host}:{port}/"
-
-    def server_close(self) -> None:
-        super().server_close()
-        self.store.close()
+        super().__init__(experiment_app(stimdir, store, admin_token), host=address[0], port=address[1],
+                         on_close=store.close, **options)
 
 
 def make_server(stimdir: str | os.PathLike, db: str | os.PathLike, *, host: str = "127.0.0.1", port: int = 8000,
-                admin_token: str | None = None) -> ExperimentServer:
+                admin_token: str | None = None, request_timeout: float = REQUEST_TIMEOUT_S) -> ExperimentServer:
     """Open the database, check the stimuli and bind the server (``port=0``: any free port).
 
     Returns the server (not yet serving: call ``serve_forever()``); its ``admin_token`` is
-    ``admin_token`` or a new random one.
+    ``admin_token`` or a new random one. ``request_timeout``: seconds a connection may take to
+    send a request's head before it is closed.
+
+    Raises
+    ------
+    HierfaceError
+        A short token, a bad stimulus folder or database, or ``cannot listen on port N``.
     """
     d = Path(stimdir)
     manifest = load_manifest(d)
@@ -577,7 +449,7 @@ def make_server(stimdir: str | os.PathLike, db: str | os.PathLike, *, host: str 
         raise HierfaceError("the admin token is too short: use at least 8 characters (or leave it out for a random one)")
     store = ExperimentStore(db, manifest)
     try:
-        return ExperimentServer((host, int(port)), d.resolve(), store, token)
-    except OSError as exc:
+        return ExperimentServer((host, int(port)), d.resolve(), store, token, request_timeout=request_timeout)
+    except HierfaceError:
         store.close()
-        raise HierfaceError(f"cannot listen on {host}:{port} ({exc.strerror}); choose another --port") from None
+        raise
