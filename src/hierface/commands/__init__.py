@@ -18,4 +18,5 @@ COMMAND_MODULES = [
     "hierface.commands.evaluate_cmd",
     "hierface.commands.selectk_cmd",
     "hierface.commands.mcgurk_cmd",
+    "hierface.commands.serve_cmd",
 ]

@@ -1,0 +1,57 @@
+"""``hierface serve``: the talking head live in a browser (WebSocket stream, ``POST /animate``)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve", help="serve the talking head live in a browser (talk, play a file, say text)",
+        description="Load the model once and serve a web page at / (talk through the microphone, play an audio "
+                    "file, say a typed text with espeak-ng, blink/wink/brow/smile buttons), a WebSocket stream at "
+                    "/ws (PCM in, stamped JPEG frames out; docs/live.md) and POST /animate (audio in, MP4 out). "
+                    "Without --token only this machine may connect.")
+    p.add_argument("model", metavar="MODEL", help="model directory with a speech stage (sam or regress)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8000, help="port (default 8000; 0 = any free port)")
+    p.add_argument("--token", metavar="T", help="require this token (?token=T) and accept other machines")
+    p.add_argument("--keyframes", metavar="FILE", help="keyframe file played at the start of every stream")
+    p.add_argument("--max-sessions", type=int, default=2, metavar="N",
+                   help="streams at once; one more is told 'server busy' (default 2)")
+    p.add_argument("--corpus", metavar="DIR", help="the training corpus, if it has moved since training")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    from hierface.errors import HierfaceError
+    from hierface.live.engine import LiveModel
+    from hierface.web.live_app import LiveService, live_app
+    from hierface.web.server import WebServer
+
+    if args.token is not None and len(args.token) < 8:
+        raise HierfaceError("the token is too short: use at least 8 characters")
+    if args.max_sessions < 1:
+        raise HierfaceError("--max-sessions must be at least 1")
+    if args.host not in ("127.0.0.1", "localhost", "::1") and args.token is None:
+        print("note: without --token only this machine may connect, whatever --host says", flush=True)
+    # every stream renders in its own thread: one BLAS and one OpenCV thread each
+    cv2.setNumThreads(1)
+    threadpool_limits(1)
+    live = LiveModel(args.model, keyframes=args.keyframes, corpus=args.corpus)
+    service = LiveService(live, max_sessions=args.max_sessions, token=args.token)
+    server = WebServer(live_app(service), host=args.host, port=args.port)
+    url = server.url + (f"?token={args.token}" if args.token else "")
+    print(f"hierface live at {url} (model loaded in {live.load_seconds:.1f} s; method {live.method()}, "
+          f"lookahead {20 * live.lookahead_frames(None, None)} ms)")
+    print("press Ctrl-C to stop", flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0

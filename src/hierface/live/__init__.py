@@ -1,0 +1,11 @@
+"""Live synthesis: speech arriving in chunks -> mouth parameters with a bounded lookahead -> frames.
+
+* :mod:`~hierface.live.features` -- incremental 50 Hz MFCCs (the batch values, frame for frame) and a
+  causal cepstral mean normalisation;
+* :mod:`~hierface.live.window` -- window predictors (output at frame t depends on speech frames
+  t-P..t+F) and their streaming form with a lookahead of L <= F frames;
+* :mod:`~hierface.live.idle` -- blinks at the speaker's own rate and keyframed behaviours on demand;
+* :mod:`~hierface.live.session` -- one stream: audio in, stamped JPEG frames out, on one audio clock;
+* :mod:`~hierface.live.offline` -- the same computation on a whole recording (``POST /animate``,
+  the tests' reference).
+"""

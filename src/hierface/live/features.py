@@ -1,0 +1,204 @@
+"""Incremental speech features: the speech model's 50 Hz MFCCs, computed as audio arrives.
+
+Speech frame ``j`` covers samples ``[j * hop, j * hop + L)`` (hop 320 and L 320 at 16 kHz: see
+:mod:`hierface.speech.mfcc`), so it can be computed as soon as those samples are in:
+:class:`StreamingMFCC` keeps the pre-emphasis state and the unfinished tail and returns exactly
+the rows :func:`hierface.speech.mfcc.mfcc` gives for the whole signal (the test checks it).
+
+The speech model subtracts each recording's mean MFCC vector (CMN), which needs the whole
+recording. :class:`CausalCMN` is the causal replacement used live *and* by the offline path
+that must agree with it: a running mean that starts from the training recordings' mean MFCC
+vector and follows the stream, ``mu_t = mu_{t-1} + (x_t - mu_{t-1}) / n_t`` with
+``n_t = min(prior_frames + t + 1, horizon_frames)`` (a cumulative mean weighted by
+``prior_frames`` of the prior, turning into an exponential average over ``horizon_frames``), and
+``x_t - mu_t`` is the normalised vector.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from hierface.errors import HierfaceError
+from hierface.speech.mfcc import mfcc
+
+log = logging.getLogger(__name__)
+
+#: prior weight of the training mean, frames (1 s at 50 Hz)
+PRIOR_FRAMES = 50
+#: memory of the running mean, frames (30 s at 50 Hz)
+HORIZON_FRAMES = 1500
+
+
+def _mfcc_options(speech_model) -> dict:
+    sm = speech_model
+    return {"sample_rate": sm.sample_rate, "rate": sm.rate, "win_length_s": sm.win_length_s, "n_mfcc": sm.n_mfcc,
+            "n_mels": sm.n_mels, "fmin_hz": sm.fmin_hz, "fmax_hz": sm.fmax_hz, "lifter": sm.lifter, "c0": sm.c0}
+
+
+class StreamingMFCC:
+    """MFCC rows of a signal that arrives in pieces, equal to the batch :func:`~hierface.speech.mfcc.mfcc`.
+
+    Parameters
+    ----------
+    speech_model : SpeechModel
+        Its MFCC settings are used (its sample rate is the stream's).
+
+    Raises
+    ------
+    HierfaceError
+        When the model's hop or window is not a whole number of samples (no exact streaming form).
+    """
+
+    def __init__(self, speech_model) -> None:
+        self.options = _mfcc_options(speech_model)
+        self.preemphasis = float(speech_model.preemphasis)
+        sr, rate = float(speech_model.sample_rate), float(speech_model.rate)
+        hop = sr / rate
+        win = speech_model.win_length_s * sr
+        if abs(hop - round(hop)) > 1e-9 or abs(win - round(win)) > 1e-9:
+            raise HierfaceError(f"the speech model's frames ({hop} samples hop, {win} window) are not whole samples; "
+                                "live synthesis needs a 16 kHz, 50 Hz model")
+        self.hop, self.win = int(round(hop)), int(round(win))
+        self._last = None  # last raw sample (pre-emphasis state)
+        self._buf = np.zeros(0)  # pre-emphasised samples not yet consumed by a whole frame
+        self._hist = np.zeros(0)  # the consumed samples just before them (the tail's mirror reads them)
+        self.n_frames = 0  # rows returned so far
+        self.n_samples = 0
+
+    def push(self, samples: np.ndarray) -> np.ndarray:
+        """Add mono samples (float, [-1, 1]); return the newly complete MFCC rows ``(k, n_mfcc)``."""
+        x = np.asarray(samples, dtype=np.float64).reshape(-1)
+        if x.size == 0:
+            return np.zeros((0, self.options["n_mfcc"]))
+        self.n_samples += x.size
+        if self.preemphasis:
+            prev = x[0] if self._last is None else self._last  # y[0] = x[0], as the batch form
+            y = x - self.preemphasis * np.concatenate([[prev], x[:-1]])
+            if self._last is None:
+                y[0] = x[0]
+        else:
+            y = x
+        self._last = float(x[-1])
+        self._buf = np.concatenate([self._buf, y])
+        n = 0 if self._buf.size < self.win else (self._buf.size - self.win) // self.hop + 1
+        return self._frames(n)
+
+    def _frames(self, n: int, *, buf: np.ndarray | None = None) -> np.ndarray:
+        b = self._buf if buf is None else buf
+        if n <= 0:
+            return np.zeros((0, self.options["n_mfcc"]))
+        out = mfcc(b[: (n - 1) * self.hop + self.win], preemphasis=0.0, n_frames=n, **self.options)
+        self._hist = np.concatenate([self._hist, b[: n * self.hop]])[-2 * self.win:]
+        self._buf = b[n * self.hop:]
+        self.n_frames += n
+        return out
+
+    def flush(self) -> np.ndarray:
+        """The last rows at the end of the stream: ``round(n_samples / hop)`` in all, the tail mirrored
+        as the batch form pads it."""
+        total = int(np.floor(self.n_samples / self.hop + 0.5))
+        n = total - self.n_frames
+        if n <= 0 or self._buf.size == 0:
+            return np.zeros((0, self.options["n_mfcc"]))
+        need = (n - 1) * self.hop + self.win
+        buf = self._buf
+        if buf.size < need:
+            whole = np.concatenate([self._hist, buf])  # mirror the signal's end, as the batch form does
+            pad = need - buf.size
+            whole = np.pad(whole, (0, pad), mode="reflect") if whole.size >= 2 else np.concatenate(
+                [whole, np.zeros(pad)])
+            buf = whole[self._hist.size:]
+        return self._frames(n, buf=buf)
+
+
+class CausalCMN:
+    """Causal cepstral mean normalisation: subtract a running mean started from a prior mean.
+
+    Parameters
+    ----------
+    prior_mean : (n_mfcc,) array or None
+        Mean raw MFCC vector of the training recordings (:func:`training_mfcc_mean`); None starts
+        from the first frame.
+    prior_frames : weight of the prior in frames (default 50 = 1 s)
+    horizon_frames : the running mean's memory once the stream is long, frames (default 1500 = 30 s)
+    """
+
+    def __init__(self, prior_mean: np.ndarray | None, *, prior_frames: int = PRIOR_FRAMES,
+                 horizon_frames: int = HORIZON_FRAMES) -> None:
+        if horizon_frames < 1 or prior_frames < 0:
+            raise HierfaceError("horizon_frames must be >= 1 and prior_frames >= 0")
+        self.mean = None if prior_mean is None else np.asarray(prior_mean, dtype=np.float64).copy()
+        self.prior_frames = int(prior_frames) if prior_mean is not None else 0
+        self.horizon = int(horizon_frames)
+        self.t = 0
+
+    def __call__(self, rows: np.ndarray) -> np.ndarray:
+        """Normalise the next rows of the stream, ``(k, d)`` -> ``(k, d)``."""
+        X = np.asarray(rows, dtype=np.float64)
+        out = np.empty_like(X)
+        for i, x in enumerate(X):
+            if self.mean is None:
+                self.mean = x.copy()
+            else:
+                n = min(self.prior_frames + self.t + 1, self.horizon)
+                self.mean += (x - self.mean) / n
+            self.t += 1
+            out[i] = x - self.mean
+        return out
+
+
+def raw_mfcc_model(speech_model):
+    """A copy of ``speech_model``'s settings without CMN (for raw MFCC vectors)."""
+    from hierface.speech.model import SpeechModel
+
+    return SpeechModel(**{**speech_model.get_params(), "cmn": False})
+
+
+def training_mfcc_mean(speech_model, recordings, *, sample_rate: int) -> np.ndarray:
+    """Mean raw MFCC vector over every frame of ``recordings`` (mono signals at ``sample_rate``)."""
+    raw = raw_mfcc_model(speech_model)
+    total, n = None, 0
+    for sig in recordings:
+        f = raw.features(np.asarray(sig), sample_rate=sample_rate)
+        total = f.sum(axis=0) if total is None else total + f.sum(axis=0)
+        n += len(f)
+    if not n:
+        raise HierfaceError("no training recordings to take the mean MFCC vector from")
+    return total / n
+
+
+class StreamingSpeech:
+    """Audio chunks -> speech-parameter rows (causal CMN, then the speech PCA), at 50 Hz.
+
+    Parameters
+    ----------
+    speech_model : SpeechModel (fitted)
+    prior_mean : see :class:`CausalCMN`
+    """
+
+    def __init__(self, speech_model, prior_mean: np.ndarray | None, **cmn_options) -> None:
+        self.speech_model = speech_model
+        self.mfcc = StreamingMFCC(speech_model)
+        self.cmn = CausalCMN(prior_mean, **cmn_options)
+
+    def _params(self, rows: np.ndarray) -> np.ndarray:
+        if not len(rows):
+            return np.zeros((0, self.speech_model.n_components_))
+        return self.speech_model.pca_.project(self.cmn(rows))
+
+    def push(self, samples: np.ndarray) -> np.ndarray:
+        """New speech-parameter rows ``(k, n_components)`` for the new samples."""
+        return self._params(self.mfcc.push(samples))
+
+    def flush(self) -> np.ndarray:
+        """The last rows at the end of the stream."""
+        return self._params(self.mfcc.flush())
+
+
+def causal_speech_params(speech_model, signal: np.ndarray, prior_mean: np.ndarray | None, **cmn_options) -> np.ndarray:
+    """The speech-parameter track of a whole recording with causal CMN (what the stream gives)."""
+    s = StreamingSpeech(speech_model, prior_mean, **cmn_options)
+    rows = [s.push(signal), s.flush()]
+    return np.concatenate(rows)

@@ -1,0 +1,223 @@
+"""One live stream: audio chunks in, stamped JPEG frames out, on the audio's own clock.
+
+A :class:`LiveSession` owns one worker thread. Audio (float samples at 16 kHz) goes through
+:class:`~hierface.live.features.StreamingSpeech` and a
+:class:`~hierface.live.window.StreamingWindow`; every ``50 / fps`` speech-parameter rows make one
+output frame (their mean: the 25 fps frame's centre, as :mod:`hierface.synthesis.interpolate`
+resamples), to which :class:`~hierface.live.idle.IdleLife` adds blinks and behaviours. The
+frames are reconstructed one at a time (no batching: the latency is one frame's work), pasted on
+the training video's background, JPEG-encoded and handed to ``on_frame``.
+
+Frame ``i`` is stamped with time ``i / fps`` on the audio clock: the time, in the stream's own
+audio, where the frame begins. Nothing depends on wall-clock time, so audio and video cannot
+drift apart; a client plays the audio ``lookahead`` (plus its own buffer) late and shows each
+frame when its audio plays.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from hierface.errors import HierfaceError
+from hierface.live.features import StreamingSpeech
+from hierface.live.idle import IdleLife
+from hierface.live.window import StreamingWindow
+
+log = logging.getLogger(__name__)
+
+PARAM_RATE = 50
+
+
+@dataclass
+class LiveFrame:
+    """One output frame: index, its start on the audio clock (s), JPEG bytes, compositing + encoding time (s)."""
+
+    index: int
+    time_s: float
+    jpeg: bytes
+    render_s: float = 0.0
+
+
+@dataclass
+class SessionOptions:
+    """Choices of one session (defaults: the model's best live method, 120 ms lookahead, 25 fps)."""
+
+    method: str | None = None
+    lookahead_ms: float | None = None
+    fps: int = 25
+    quality: int = 80
+    seed: int = 0
+    background: str = "corpus"
+    record: bool = False  # keep the 50 Hz mouth rows (tests, offline comparison)
+    extra: dict = field(default_factory=dict)
+
+
+class LiveSession:
+    """A running stream for one client (see the module docs).
+
+    Parameters
+    ----------
+    live : :class:`~hierface.live.engine.LiveModel`
+    options : :class:`SessionOptions`
+    on_frame : called (in the worker thread) with each :class:`LiveFrame`
+    on_done : called once when the worker ends, with the exception that ended it or None
+    """
+
+    def __init__(self, live, options: SessionOptions, *, on_frame, on_done=None) -> None:
+        from hierface.render.renderer import make_renderer
+        from hierface.synthesis.keyframes import load_keyframes
+
+        if options.fps not in (25, 50):
+            raise HierfaceError(f"fps must be 25 or 50, got {options.fps}")
+        if not 10 <= int(options.quality) <= 100:
+            raise HierfaceError(f"quality must be 10..100, got {options.quality}")
+        self.live = live
+        self.options = options
+        self.method = live.method(options.method)
+        self.predictor = live.predictor(self.method)
+        self.lookahead = live.lookahead_frames(self.method, options.lookahead_ms)
+        self.fps = int(options.fps)
+        self.rows_per_frame = PARAM_RATE // self.fps
+        self.speech = StreamingSpeech(live.synth.speech_model, live.prior_mean)
+        self.window = StreamingWindow(self.predictor, lookahead=self.lookahead)
+        script = load_keyframes(live.keyframes_path) if live.keyframes_path is not None else None
+        self.idle = IdleLife(live.sds, live.mode_map, limits=live.limits, habit=live.habit, fps=self.fps,
+                             seed=options.seed, keyframes=script, exclude=(live.node,)) \
+            if live.mode_map is not None else None
+        self.renderer = make_renderer(live.model, fps=self.fps, background=options.background,
+                                      background_mode="pingpong", lut_smoothing=False)
+        self.on_frame = on_frame
+        self.on_done = on_done
+        self.inbox: queue.Queue = queue.Queue()
+        self.samples_in = 0
+        self.frames_out = 0
+        self.mouth_rows: list[np.ndarray] = []
+        self._pending: list[np.ndarray] = []
+        self._closed = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="hierface-live", daemon=True)
+        self.started = time.monotonic()
+
+    # ------------------------------------------------------------------ client side
+    @property
+    def lookahead_s(self) -> float:
+        return self.lookahead / PARAM_RATE
+
+    @property
+    def audio_s(self) -> float:
+        """Seconds of audio received."""
+        return self.samples_in / self.live.synth.speech_model.sample_rate
+
+    @property
+    def lag_s(self) -> float:
+        """How far the frames sent trail the audio received, beyond the lookahead (s)."""
+        return max(0.0, self.audio_s - self.lookahead_s - self.frames_out / self.fps)
+
+    def start(self) -> "LiveSession":
+        self.thread.start()
+        return self
+
+    def feed(self, samples: np.ndarray) -> None:
+        """Queue mono float samples at the speech model's rate (16 kHz)."""
+        self.samples_in += len(samples)
+        self.inbox.put(("audio", samples))
+
+    def behaviour(self, name: str) -> None:
+        """Queue a behaviour (checked now: an unknown name raises HierfaceError)."""
+        from hierface.live.idle import BEHAVIOUR_NAMES
+
+        if self.idle is None:
+            raise HierfaceError("this model has no semantic modes for behaviours (see `hierface modes --describe`)")
+        if name not in BEHAVIOUR_NAMES:
+            raise HierfaceError(f"unknown behaviour {name!r}; choose from {', '.join(BEHAVIOUR_NAMES)}")
+        self.inbox.put(("behaviour", name))
+
+    def end(self) -> None:
+        """The stream is over: the last frames are flushed and the worker stops."""
+        self.inbox.put(("end", None))
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop now, dropping what is queued (a client went away); frees everything."""
+        self._closed.set()
+        self.inbox.put(("close", None))
+        if self.thread.is_alive() and threading.current_thread() is not self.thread:
+            self.thread.join(timeout)
+
+    # ------------------------------------------------------------------ worker
+    def _frames_from(self, rows: np.ndarray, *, final: bool = False):
+        if rows.size:
+            if self.options.record:
+                self.mouth_rows.extend(rows)
+            self._pending.extend(rows)
+        r = self.rows_per_frame
+        while len(self._pending) >= r or (final and self._pending):
+            group, self._pending = self._pending[:r], self._pending[r:]
+            yield np.mean(group, axis=0)
+
+    def _frame_params(self, mouth: np.ndarray) -> dict[str, np.ndarray]:
+        params = self.idle.next() if self.idle is not None else {}
+        params[self.live.node] = mouth
+        return params
+
+    def _params(self):
+        """The stream of per-frame ``{node: c}``, driven by the inbox."""
+        while not self._closed.is_set():
+            kind, value = self.inbox.get()
+            if kind == "close":
+                return
+            if kind == "behaviour":
+                try:
+                    self.idle.trigger(value)
+                except HierfaceError as exc:
+                    log.warning("%s", exc)
+                continue
+            if kind == "audio":
+                out = self.window.push(self.speech.push(value))
+                final = False
+            else:  # end
+                rest = self.speech.flush()
+                parts = [p for p in (self.window.push(rest), self.window.flush()) if p.size]
+                out = np.concatenate(parts) if parts else np.zeros((0, 0))
+                final = True
+            for mouth in self._frames_from(out, final=final):
+                yield self._frame_params(mouth)
+            if final:
+                return
+
+    def _composite(self, i: int, rec) -> np.ndarray:
+        r = self.renderer
+        if r.background is None:
+            return r.composite(rec, r.plain, None).image
+        bgf = r.background[int(np.floor(i * r.background_fps / r.fps + 1e-9))]
+        if bgf.landmarks is None:
+            return r.composite(rec, np.asarray(bgf.image), None).image
+        return r.composite(rec, bgf.image, bgf.landmarks, index=bgf.index).image
+
+    def _run(self) -> None:
+        error = None
+        q = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.options.quality)]
+        try:
+            for i, rec in enumerate(self.renderer.rec.stream(self._params(), batch=1)):
+                t = time.perf_counter()
+                img = self._composite(i, rec)
+                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), q)
+                if not ok:
+                    raise HierfaceError("JPEG encoding failed")
+                now = time.perf_counter()
+                self.frames_out = i + 1
+                if self._closed.is_set():
+                    break
+                self.on_frame(LiveFrame(i, i / self.fps, buf.tobytes(), now - t))
+        except Exception as exc:  # reported to the client by on_done
+            log.exception("live session failed")
+            error = exc
+        finally:
+            self.renderer = None  # drop the background frames now
+            if self.on_done is not None:
+                self.on_done(error)
