@@ -38,10 +38,12 @@ def _run(args: argparse.Namespace) -> int:
         raise HierfaceError("--max-sessions must be at least 1")
     if args.host not in ("127.0.0.1", "localhost", "::1") and args.token is None:
         print("note: without --token only this machine may connect, whatever --host says", flush=True)
-    # every stream renders in its own thread: one BLAS and one OpenCV thread each
+    live = LiveModel(args.model, keyframes=args.keyframes, corpus=args.corpus)
+    # every stream renders in its own thread: one BLAS and one OpenCV thread each (set after the model
+    # has loaded every BLAS library: a BLAS thread per core fights the streams for the cores and
+    # a stream falls behind within seconds on a busy machine)
     cv2.setNumThreads(1)
     threadpool_limits(1)
-    live = LiveModel(args.model, keyframes=args.keyframes, corpus=args.corpus)
     service = LiveService(live, max_sessions=args.max_sessions, token=args.token)
     server = WebServer(live_app(service), host=args.host, port=args.port)
     url = server.url + (f"?token={args.token}" if args.token else "")

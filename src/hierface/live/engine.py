@@ -52,9 +52,25 @@ class LiveModel:
             load_keyframes(keyframes)  # check it now: a bad file is an error at start-up, not per session
         self.prior_mean = self._prior_mean()
         self.mode_map, self.limits, self.habit = None, (), None
+        self.behaviours: tuple[str, ...] = ()
         if idle:
             self._idle_resources()
+            self.behaviours = self._working_behaviours()
+            if "blink" not in self.behaviours and self.habit is not None:
+                log.warning("this model has no eye-closure mode: no automatic blinks")
+                self.habit = None
+        self._warm_up()
         self.load_seconds = time.perf_counter() - t0
+
+    def _warm_up(self) -> None:
+        """Reconstruct and composite two frames once, so the compiled kernels are ready before a
+        stream's first frame (they compile on first use)."""
+        from hierface.render.renderer import make_renderer
+
+        r = make_renderer(self.model, fps=25, background=None, lut_smoothing=False)
+        zeros = [{n: np.zeros(len(sd)) for n, sd in self.sds.items()} for _ in range(2)]
+        for rec in r.rec.stream(iter(zeros), batch=1):
+            r.composite(rec, r.plain, None)
 
     def _prior_mean(self) -> np.ndarray | None:
         from hierface.errors import CorpusError
@@ -93,6 +109,21 @@ class LiveModel:
         except HierfaceError as exc:
             log.warning("no blink analysis (%s): the default blink habit is used", exc)
             self.habit = BlinkHabit()
+
+    def _working_behaviours(self) -> tuple[str, ...]:
+        """The behaviours this model's modes can show (tried once on a scratch :class:`IdleLife`)."""
+        from hierface.live.idle import BEHAVIOUR_NAMES, IdleLife
+
+        if self.mode_map is None:
+            return ()
+        ok = []
+        for name in BEHAVIOUR_NAMES:
+            try:
+                IdleLife(self.sds, self.mode_map, limits=self.limits, exclude=(self.node,)).trigger(name)
+                ok.append(name)
+            except HierfaceError:
+                pass
+        return tuple(ok)
 
     @property
     def fps(self) -> float:

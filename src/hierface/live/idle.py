@@ -72,14 +72,16 @@ class IdleLife:
 
     def __init__(self, sds: dict[str, np.ndarray], mode_map, *, limits=(), habit: BlinkHabit | None = None,
                  fps: float = 25.0, seed: int = 0, keyframes=None, exclude: tuple[str, ...] = ()) -> None:
-        self.sds = {n: np.asarray(v, np.float64) for n, v in sds.items() if n not in exclude}
+        self.sds = {n: np.asarray(v, np.float64) for n, v in sds.items()}
+        self.exclude = set(exclude)
         self.mode_map = mode_map
         self.limits = list(limits)
         self.habit = habit
         self.fps = float(fps)
         self.rng = np.random.default_rng(seed)
         self.frame = 0  # next frame to hand out
-        self._buf: dict[str, np.ndarray] = {n: np.zeros((0, len(v))) for n, v in self.sds.items()}
+        self._buf: dict[str, np.ndarray] = {n: np.zeros((0, len(v))) for n, v in self.sds.items()
+                                            if n not in self.exclude}
         self._next_blink = self._draw_blink(0) if habit is not None else None
         if keyframes is not None:
             self._add_script(keyframes, at=0)
@@ -122,7 +124,7 @@ class IdleLife:
         """
         if name not in _BEHAVIOUR_TOML:
             raise HierfaceError(f"unknown behaviour {name!r}; choose from {', '.join(BEHAVIOUR_NAMES)}")
-        extra = ""
+        extra = "intensity = 3.0"
         if name in ("blink", "wink_left", "wink_right") and self.habit is not None:
             h = self.habit
             extra = f"onset = {h.onset:.3f}\noffset = {h.offset:.3f}\nintensity = {h.magnitude:.3f}"

@@ -16,11 +16,12 @@ frame when its audio plays.
 
 from __future__ import annotations
 
+import collections
 import logging
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -43,6 +44,7 @@ class LiveFrame:
     time_s: float
     jpeg: bytes
     render_s: float = 0.0
+    rows: np.ndarray | None = None  # the speech node's 50 Hz rows this frame shows
 
 
 @dataclass
@@ -55,8 +57,8 @@ class SessionOptions:
     quality: int = 80
     seed: int = 0
     background: str = "corpus"
-    record: bool = False  # keep the 50 Hz mouth rows (tests, offline comparison)
-    extra: dict = field(default_factory=dict)
+    record: bool = False  # keep every 50 Hz mouth row in ``mouth_rows``
+    params: bool = False  # the client wants each frame's mouth rows too
 
 
 class LiveSession:
@@ -100,9 +102,10 @@ class LiveSession:
         self.frames_out = 0
         self.mouth_rows: list[np.ndarray] = []
         self._pending: list[np.ndarray] = []
+        self._groups: collections.deque = collections.deque()  # rows of the frames being rendered
         self._closed = threading.Event()
         self.thread = threading.Thread(target=self._run, name="hierface-live", daemon=True)
-        self.started = time.monotonic()
+        self.first_audio: float | None = None
 
     # ------------------------------------------------------------------ client side
     @property
@@ -116,8 +119,13 @@ class LiveSession:
 
     @property
     def lag_s(self) -> float:
-        """How far the frames sent trail the audio received, beyond the lookahead (s)."""
-        return max(0.0, self.audio_s - self.lookahead_s - self.frames_out / self.fps)
+        """How far the frames made trail real time, beyond the lookahead (s): the audio received or the
+        wall-clock time since the first audio, whichever is less (a client sending faster than real time
+        is not a server falling behind)."""
+        if self.first_audio is None:
+            return 0.0
+        clock = min(self.audio_s, time.monotonic() - self.first_audio)
+        return max(0.0, clock - self.lookahead_s - self.frames_out / self.fps)
 
     def start(self) -> "LiveSession":
         self.thread.start()
@@ -125,6 +133,8 @@ class LiveSession:
 
     def feed(self, samples: np.ndarray) -> None:
         """Queue mono float samples at the speech model's rate (16 kHz)."""
+        if self.first_audio is None:
+            self.first_audio = time.monotonic()
         self.samples_in += len(samples)
         self.inbox.put(("audio", samples))
 
@@ -136,6 +146,9 @@ class LiveSession:
             raise HierfaceError("this model has no semantic modes for behaviours (see `hierface modes --describe`)")
         if name not in BEHAVIOUR_NAMES:
             raise HierfaceError(f"unknown behaviour {name!r}; choose from {', '.join(BEHAVIOUR_NAMES)}")
+        if name not in self.live.behaviours:
+            raise HierfaceError(f"this model has no mode for {name.replace('_', ' ')} (it can: "
+                                f"{', '.join(self.live.behaviours) or 'none'})")
         self.inbox.put(("behaviour", name))
 
     def end(self) -> None:
@@ -158,6 +171,7 @@ class LiveSession:
         r = self.rows_per_frame
         while len(self._pending) >= r or (final and self._pending):
             group, self._pending = self._pending[:r], self._pending[r:]
+            self._groups.append(np.asarray(group))
             yield np.mean(group, axis=0)
 
     def _frame_params(self, mouth: np.ndarray) -> dict[str, np.ndarray]:
@@ -213,7 +227,8 @@ class LiveSession:
                 self.frames_out = i + 1
                 if self._closed.is_set():
                     break
-                self.on_frame(LiveFrame(i, i / self.fps, buf.tobytes(), now - t))
+                rows = self._groups.popleft() if self._groups else None
+                self.on_frame(LiveFrame(i, i / self.fps, buf.tobytes(), now - t, rows))
         except Exception as exc:  # reported to the client by on_done
             log.exception("live session failed")
             error = exc

@@ -60,7 +60,7 @@ SAMPLE_RATE = 16000
 CLOSE_NORMAL, CLOSE_POLICY, CLOSE_UNSUPPORTED, CLOSE_INVALID = 1000, 1008, 1003, 1007
 CLOSE_TOO_BIG, CLOSE_INTERNAL, CLOSE_TRY_LATER = 1009, 1011, 1013
 
-START_KEYS = {"type", "sample_rate", "channels", "format", "method", "lookahead_ms", "fps", "quality"}
+START_KEYS = {"type", "sample_rate", "channels", "format", "method", "lookahead_ms", "fps", "quality", "params"}
 
 
 class StreamClosed(Exception):
@@ -113,7 +113,10 @@ def parse_start(text: str):
     quality = msg.get("quality", 80)
     if not isinstance(quality, int) or isinstance(quality, bool) or not 10 <= quality <= 100:
         raise StreamClosed(CLOSE_POLICY, "quality must be an integer 10..100")
-    return SessionOptions(method=method, lookahead_ms=look, fps=int(fps), quality=quality)
+    params = msg.get("params", False)
+    if not isinstance(params, bool):
+        raise StreamClosed(CLOSE_POLICY, "params must be true or false")
+    return SessionOptions(method=method, lookahead_ms=look, fps=int(fps), quality=quality, params=params)
 
 
 class LiveService:
@@ -128,15 +131,13 @@ class LiveService:
         self.batch_lock = threading.Lock()
 
     def info(self) -> dict:
-        from hierface.live.idle import BEHAVIOUR_NAMES
-
         live = self.live
         pred = live.predictor()
         fs = live.model.manifest.get("corpus", {}).get("frame_size")
         return {"methods": [m for m in live.synth.methods if m in ("regress", "sam")], "method": live.method(),
                 "lookahead_ms": 20 * live.lookahead_frames(None, None), "max_lookahead_ms": 20 * pred.future,
                 "fps": [25, 50], "sample_rate": SAMPLE_RATE, "frame_size": fs,
-                "behaviours": list(BEHAVIOUR_NAMES) if live.mode_map is not None else [],
+                "behaviours": list(live.behaviours),
                 "sessions": len(self.sessions), "max_sessions": self.max_sessions}
 
     def reserve(self, key) -> bool:
@@ -276,6 +277,9 @@ async def _send_frames(ws: WebSocket, out: asyncio.Queue, session, service: Live
                                            "audio_s": round(session.audio_s, 3), "lag_s": round(session.lag_s, 3),
                                            "sessions": len(service.sessions)}))
         if kind == "frame":
+            if session.options.params and item.rows is not None:
+                await ws.send_text(json.dumps({"type": "params", "index": item.index, "node": session.live.node,
+                                               "rows": item.rows.tolist()}))
             await ws.send_bytes(pack_frame(item.index, item.time_s, item.jpeg))
         elif kind == "done":
             if item is not None:
