@@ -118,8 +118,7 @@ def test_refusals_close_with_a_code_and_reason(live_model):
                 send(ws)
                 with pytest.raises(WebSocketDisconnect) as exc:
                     while True:
-                        ws.receive()
-                        msg = ws.receive()
+                        msg = ws.receive()  # frames or status may come first
                         if msg["type"] == "websocket.close":
                             raise WebSocketDisconnect(msg["code"], msg.get("reason", ""))
                 assert exc.value.code == code and reason in exc.value.reason, (code, exc.value.reason)

@@ -264,6 +264,13 @@ async def _close(ws: WebSocket, code: int, reason: str) -> None:
 
 async def _send_frames(ws: WebSocket, out: asyncio.Queue, session, service: LiveService) -> None:
     """Send frames as the worker makes them, a status message every second, and the end."""
+    try:
+        await _send_loop(ws, out, session, service)
+    except (WebSocketDisconnect, RuntimeError, OSError):
+        pass  # the client went away; the endpoint cleans up
+
+
+async def _send_loop(ws: WebSocket, out: asyncio.Queue, session, service: LiveService) -> None:
     next_status = asyncio.get_running_loop().time() + 1.0
     while True:
         try:

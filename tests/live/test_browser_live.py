@@ -1,0 +1,110 @@
+"""The live page in a real headless Chromium whose fake microphone plays read speech.
+
+Chromium's ``--use-file-for-fake-audio-capture`` feeds a LibriVox sentence to ``getUserMedia``;
+the page streams it to ``hierface serve``; the frames that come back are decoded, their inner-lip
+opening measured with the dlib landmarker, and correlated with the energy of the audio the page
+sent for the same frame (both on the stream's audio clock). A screenshot of the page is written
+to the test's folder (and to ``$HIERFACE_SCREENSHOT`` when set).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from hierface.web.live_app import LiveService, live_app, unpack_frame
+from hierface.web.server import WebServer
+
+from ..mcgurk.test_browser import ARGS, CHROMIUM, _need_browser
+
+
+def _mouth_opening(jpegs: list[bytes]) -> np.ndarray:
+    from hierface.hierarchy.semantics import inner_lip_opening
+    from hierface.landmarks.dlib68 import DlibLandmarker
+
+    lmk = DlibLandmarker()
+    out = []
+    for j in jpegs:
+        img = cv2.cvtColor(cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        fl = lmk(img)
+        out.append(float(inner_lip_opening(fl.points[None])[0]) if fl.has_face else np.nan)
+    return np.array(out)
+
+
+def test_talking_into_the_page_moves_the_mouth_with_the_speech(live_model, shared_data, tmp_path):
+    _need_browser()
+    from playwright.sync_api import sync_playwright
+
+    speech = sorted((shared_data / "speech" / "librivox").glob("*.wav"))[0]
+    wav = tmp_path / "speech.wav"
+    shutil.copy(speech, wav)
+    server = WebServer(live_app(LiveService(live_model)), port=0)
+    server.start_thread()
+    frames: dict[int, tuple[float, bytes]] = {}
+    sent: list[bytes] = []
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=[
+                a for a in ARGS if a != "--mute-audio"] + [
+                "--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
+                f"--use-file-for-fake-audio-capture={wav}", "--autoplay-policy=no-user-gesture-required"])
+            try:
+                page = browser.new_page()
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+
+                def on_ws(ws) -> None:
+                    def rx(payload) -> None:
+                        if isinstance(payload, bytes):
+                            i, t, jpeg = unpack_frame(payload)
+                            frames[i] = (t, jpeg)
+
+                    def tx(payload) -> None:
+                        if isinstance(payload, bytes):
+                            sent.append(payload)
+
+                    ws.on("framereceived", rx)
+                    ws.on("framesent", tx)
+
+                page.on("websocket", on_ws)
+                page.goto(server.url)
+                page.wait_for_selector("body[data-info='1']", state="attached")
+                page.click("#talk")
+                page.wait_for_selector("body[data-state='talking']", state="attached", timeout=10000)
+                t0 = time.monotonic()
+                while len(frames) < 250 and time.monotonic() - t0 < 40:
+                    page.wait_for_timeout(250)
+                page.wait_for_function("Number(document.body.dataset.frame || -1) > 100", timeout=10000)
+                shot = tmp_path / "live_page.png"
+                page.screenshot(path=str(shot))
+                if os.environ.get("HIERFACE_SCREENSHOT"):
+                    shutil.copy(shot, os.environ["HIERFACE_SCREENSHOT"])
+                assert not errors, errors
+                assert page.get_attribute("body", "data-state") == "talking"
+                assert page.get_attribute("body", "data-ready") == "1"
+            finally:
+                browser.close()
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert len(frames) >= 200, len(frames)
+    idx = sorted(frames)[:250]
+    assert idx == list(range(len(idx)))
+    pcm = np.frombuffer(b"".join(sent), "<i2").astype(np.float64) / 32768
+    fps = 25
+    per = 16000 // fps
+    n = min(len(idx), len(pcm) // per)
+    energy = np.array([np.sqrt(np.mean(pcm[i * per:(i + 1) * per] ** 2)) for i in range(n)])
+    assert energy.max() > 0.02, "the fake microphone sent no speech"
+    opening = _mouth_opening([frames[i][1] for i in idx[:n]])
+    ok = np.isfinite(opening)
+    assert ok.mean() > 0.9
+    log_e = np.log(energy[ok] + 1e-4)
+    r = float(np.corrcoef(opening[ok], log_e)[0, 1])
+    print(f"browser: {len(frames)} frames, mouth opening vs log energy r = {r:.2f}")
+    assert r > 0.3, f"mouth opening and speech energy correlate only r = {r:.2f}"
