@@ -21,6 +21,8 @@ Per session:
   time for a client that plays the audio ``lookahead + 200 ms`` late (the page's buffer);
 * ``av_offset_ms`` -- frame arrival minus the wall-clock time its audio was sent, median over
   the first and the last 10 s; ``drift_ms`` is their difference;
+* ``server_cpu`` -- the server's CPU time per frame and cores used (what the stream costs,
+  independent of what else runs on the machine; ``load_average`` says how busy it was);
 * ``rss_mb`` -- the server's resident memory before the streams, 10 s into them (after each
   stream's one-off allocations: renderer, background frames) and at their end.
 """
@@ -58,6 +60,14 @@ def rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process, seconds."""
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def cpu_name() -> str:
@@ -212,13 +222,14 @@ def main() -> int:
     ap.add_argument("--sessions", type=int, default=1)
     ap.add_argument("--max-sessions", type=int, default=2)
     ap.add_argument("--lookahead-ms", type=float)
+    ap.add_argument("--max-lag", type=float, default=2.0, help="the server's --max-lag (s)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     port = free_port()
     exe = Path(sys.executable).with_name("hierface")
     log = tempfile.NamedTemporaryFile("w+", prefix="bench_live_", suffix=".log")
     proc = subprocess.Popen([str(exe), "-q", "serve", args.model, "--port", str(port), "--max-sessions",
-                             str(args.max_sessions)], stdout=log, stderr=subprocess.STDOUT, text=True)
+                             str(args.max_sessions), "--max-lag", str(args.max_lag)], stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
         t_end = time.monotonic() + 300
         while "hierface live at" not in Path(log.name).read_text():
@@ -228,10 +239,12 @@ def main() -> int:
         print(Path(log.name).read_text().strip())
         time.sleep(0.5)
         rss0 = rss_mb(proc.pid)
+        cpu0 = cpu_seconds(proc.pid)
         pcm = speech_pcm(args.seconds)
         results, rss = asyncio.run(bench(f"ws://127.0.0.1:{port}/ws", pcm, sessions=args.sessions,
                                          lookahead_ms=args.lookahead_ms, pid=proc.pid))
         rss1 = rss[-1][1]
+        cpu1 = cpu_seconds(proc.pid)
         warm = [r for t, r in rss if t >= 10.0]  # after the streams' one-off allocations
         rss10 = warm[0] if warm else float("nan")
     finally:
@@ -247,6 +260,11 @@ def main() -> int:
                                        cwd=ROOT).stdout.strip()
     except OSError:
         pass
+    n_frames = sum(p.get("frames", 0) for p in out["per_session"])
+    streamed = max((p.get("streamed_s", 0) for p in out["per_session"]), default=0)
+    out["server_cpu"] = {"seconds": round(cpu1 - cpu0, 2), "ms_per_frame": round(1000 * (cpu1 - cpu0) / max(n_frames, 1), 2),
+                         "cores_used": round((cpu1 - cpu0) / max(streamed, 1e-9), 3)}
+    out["load_average"] = Path("/proc/loadavg").read_text().split()[:3]
     print(json.dumps(out, indent=2))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

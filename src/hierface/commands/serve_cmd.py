@@ -19,6 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keyframes", metavar="FILE", help="keyframe file played at the start of every stream")
     p.add_argument("--max-sessions", type=int, default=2, metavar="N",
                    help="streams at once; one more is told 'server busy' (default 2)")
+    p.add_argument("--max-lag", type=float, default=2.0, metavar="S",
+                   help="stop a stream (close 1013, 'server overloaded') that falls this far behind real time "
+                        "(default 2 s)")
     p.add_argument("--corpus", metavar="DIR", help="the training corpus, if it has moved since training")
     p.set_defaults(func=_run)
 
@@ -36,6 +39,8 @@ def _run(args: argparse.Namespace) -> int:
         raise HierfaceError("the token is too short: use at least 8 characters")
     if args.max_sessions < 1:
         raise HierfaceError("--max-sessions must be at least 1")
+    if not args.max_lag > 0:
+        raise HierfaceError("--max-lag must be a positive number of seconds")
     if args.host not in ("127.0.0.1", "localhost", "::1") and args.token is None:
         print("note: without --token only this machine may connect, whatever --host says", flush=True)
     live = LiveModel(args.model, keyframes=args.keyframes, corpus=args.corpus)
@@ -44,7 +49,7 @@ def _run(args: argparse.Namespace) -> int:
     # a stream falls behind within seconds on a busy machine)
     cv2.setNumThreads(1)
     threadpool_limits(1)
-    service = LiveService(live, max_sessions=args.max_sessions, token=args.token)
+    service = LiveService(live, max_sessions=args.max_sessions, token=args.token, max_lag_s=args.max_lag)
     server = WebServer(live_app(service), host=args.host, port=args.port)
     url = server.url + (f"?token={args.token}" if args.token else "")
     print(f"hierface live at {url} (model loaded in {live.load_seconds:.1f} s; method {live.method()}, "

@@ -122,9 +122,10 @@ def parse_start(text: str):
 class LiveService:
     """The loaded model and the sessions running on it (at most ``max_sessions``)."""
 
-    def __init__(self, live, *, max_sessions: int = 2, token: str | None = None) -> None:
+    def __init__(self, live, *, max_sessions: int = 2, token: str | None = None, max_lag_s: float = MAX_LAG_S) -> None:
         self.live = live
         self.max_sessions = int(max_sessions)
+        self.max_lag_s = float(max_lag_s)
         self.token = token
         self.sessions: set = set()
         self.lock = threading.Lock()
@@ -219,9 +220,9 @@ async def stream_endpoint(ws: WebSocket, service: LiveService) -> None:
                 break
             if msg.get("bytes") is not None:
                 session.feed(_pcm(msg["bytes"]))
-                if session.lag_s > MAX_LAG_S:
+                if session.lag_s > service.max_lag_s:
                     raise StreamClosed(CLOSE_TRY_LATER, "server overloaded: the stream fell more than "
-                                                        f"{MAX_LAG_S:.0f} s behind its audio")
+                                                        f"{service.max_lag_s:g} s behind its audio")
                 continue
             text = msg.get("text") or ""
             if len(text) > MAX_TEXT_MESSAGE:
