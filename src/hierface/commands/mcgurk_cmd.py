@@ -99,12 +99,7 @@ def _serve(args: argparse.Namespace) -> int:
         print("warning: listening beyond this machine; anyone who can reach this address can take part",
               flush=True)
     print("press Ctrl-C to stop (every answer is already saved)", flush=True)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
+    server.run()
     return 0
 
 

@@ -55,10 +55,5 @@ def _run(args: argparse.Namespace) -> int:
     print(f"hierface live at {url} (model loaded in {live.load_seconds:.1f} s; method {live.method()}, "
           f"lookahead {20 * live.lookahead_frames(None, None)} ms)")
     print("press Ctrl-C to stop", flush=True)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
+    server.run()
     return 0

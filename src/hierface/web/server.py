@@ -152,6 +152,15 @@ class WebServer:
             self._running.clear()
             self._done.set()
 
+    def run(self) -> None:
+        """Serve in the foreground until Ctrl-C (or SIGTERM), then release the socket."""
+        try:
+            self.serve_forever()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.server_close()
+
     def wait_started(self, timeout: float = 10.0) -> bool:
         """Wait until the server accepts connections; True if it does."""
         t_end = time.monotonic() + timeout
