@@ -47,12 +47,13 @@ class BlinkHabit:
         per_min = summary.get("per_minute")
         scale = 25.0 / float(fps)
 
-        def pick(key: str, default: float) -> float:
+        def pick(key: str, default: float, factor: float = 1.0) -> float:
             v = summary.get(key)
-            return float(v) * scale if v is not None and np.isfinite(v) and v > 0 else default
+            return float(v) * factor if v is not None and np.isfinite(v) and v > 0 else default
 
-        return cls(interval_s=60.0 / per_min if per_min else d.interval_s, onset=pick("median_onset", d.onset),
-                   offset=pick("median_offset", d.offset), magnitude=pick("median_magnitude", d.magnitude))
+        return cls(interval_s=60.0 / per_min if per_min else d.interval_s,
+                   onset=pick("median_onset", d.onset, scale), offset=pick("median_offset", d.offset, scale),
+                   magnitude=pick("median_magnitude", d.magnitude))
 
 
 class IdleLife:
