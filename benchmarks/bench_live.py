@@ -23,6 +23,8 @@ Per session:
   the first and the last 10 s; ``drift_ms`` is their difference;
 * ``server_cpu`` -- the server's CPU time per frame and cores used (what the stream costs,
   independent of what else runs on the machine; ``load_average`` says how busy it was);
+* ``animate`` (``--animate-repeats N``) -- ``POST /animate`` of 8 s of speech with the model loaded:
+  median seconds and times real time;
 * ``rss_mb`` -- the server's resident memory before the streams, 10 s into them (after each
   stream's one-off allocations: renderer, background frames) and at their end.
 """
@@ -96,6 +98,27 @@ def speech_pcm(seconds: float) -> np.ndarray:
     return np.clip(np.round(x * 32767), -32768, 32767).astype("<i2")
 
 
+def time_animate(port: int, repeats: int, *, seconds: float = 8.0) -> dict:
+    """POST /animate with ``seconds`` of LibriVox speech (a WAV), ``repeats`` times."""
+    import io
+    import urllib.request
+
+    pcm = speech_pcm(seconds)
+    buf = io.BytesIO()
+    sf.write(buf, pcm, RATE, format="WAV", subtype="PCM_16")
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        req = urllib.request.Request(f"http://127.0.0.1:{port}/animate?fps=25", data=buf.getvalue(),
+                                     headers={"Content-Type": "audio/wav"})
+        with urllib.request.urlopen(req, timeout=600) as r:
+            mp4 = r.read()
+        times.append(time.perf_counter() - t)
+    med = statistics.median(times)
+    return {"audio_s": seconds, "fps": 25, "seconds": [round(x, 2) for x in times], "median_s": round(med, 2),
+            "x_real_time": round(seconds / med, 2), "mp4_bytes": len(mp4)}
+
+
 async def run_session(url: str, pcm: np.ndarray, *, lookahead_ms: float | None, t_start: float) -> dict:
     import websockets
 
@@ -144,7 +167,10 @@ async def run_session(url: str, pcm: np.ndarray, *, lookahead_ms: float | None, 
             await ws.send(json.dumps({"type": "end"}))
         except websockets.ConnectionClosed:
             pass
-        await asyncio.wait_for(rx, 60)
+        try:
+            await asyncio.wait_for(rx, 60)
+        except asyncio.TimeoutError:
+            info["closed"] = "the client stopped waiting 60 s after the end of its audio"
     return {"frames": frames, "sent": sent, "t0": t0, **info}
 
 
@@ -223,6 +249,10 @@ def main() -> int:
     ap.add_argument("--max-sessions", type=int, default=2)
     ap.add_argument("--lookahead-ms", type=float)
     ap.add_argument("--max-lag", type=float, default=2.0, help="the server's --max-lag (s)")
+    ap.add_argument("--animate-repeats", type=int, default=0, metavar="N",
+                    help="first time POST /animate on 8 s of speech N times (median, x real time); 0 skips it")
+    ap.add_argument("--streams", action=argparse.BooleanOptionalAction, default=True,
+                    help="run the streaming part (default yes)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     port = free_port()
@@ -238,6 +268,14 @@ def main() -> int:
             time.sleep(0.2)
         print(Path(log.name).read_text().strip())
         time.sleep(0.5)
+        animate = time_animate(port, args.animate_repeats) if args.animate_repeats else None
+        if not args.streams:
+            print(json.dumps({"animate": animate, "cpu": cpu_name(), "load_average": Path("/proc/loadavg").read_text()
+                              .split()[:3]}, indent=2))
+            if args.json:
+                Path(args.json).write_text(json.dumps({"model": args.model, "animate": animate, "cpu": cpu_name(),
+                                                       "date": time.strftime("%Y-%m-%d")}, indent=2) + "\n")
+            return 0
         rss0 = rss_mb(proc.pid)
         cpu0 = cpu_seconds(proc.pid)
         pcm = speech_pcm(args.seconds)
@@ -260,6 +298,7 @@ def main() -> int:
                                        cwd=ROOT).stdout.strip()
     except OSError:
         pass
+    out["animate"] = animate
     n_frames = sum(p.get("frames", 0) for p in out["per_session"])
     streamed = max((p.get("streamed_s", 0) for p in out["per_session"]), default=0)
     out["server_cpu"] = {"seconds": round(cpu1 - cpu0, 2), "ms_per_frame": round(1000 * (cpu1 - cpu0) / max(n_frames, 1), 2),

@@ -51,13 +51,19 @@ def _run_stream(ws, pcm, *, chunk=320, start=None):
     return ready, frames, params, end
 
 
-def test_streaming_a_recording_gives_the_offline_mouth_track(live_model, speech_clip):
+@pytest.mark.parametrize("method,lookahead_ms", [("regress", None), ("regress", 40), ("sam", None)])
+def test_streaming_a_recording_gives_the_offline_mouth_track(live_model, speech_clip, method, lookahead_ms):
     pcm, audio = speech_clip
     client, service = _client(live_model)
+    start = {**START, "params": True, "method": method}
+    if lookahead_ms is not None:
+        start["lookahead_ms"] = lookahead_ms
     with client, client.websocket_connect("/ws") as ws:
-        ready, frames, params, end = _run_stream(ws, pcm, chunk=333, start={**START, "params": True})
+        ready, frames, params, end = _run_stream(ws, pcm, chunk=333, start=start)
     n50 = round(len(pcm) / 320)
-    assert ready["method"] == "sam" and ready["fps"] == 25
+    pred = live_model.predictor(method)
+    want_ms = lookahead_ms if lookahead_ms is not None else 20 * min(pred.future, 6)
+    assert ready["method"] == method and ready["fps"] == 25 and ready["lookahead_ms"] == want_ms
     assert len(frames) == end["frames"] == (n50 + 1) // 2
     assert [f[0] for f in frames] == list(range(len(frames)))
     assert_allclose([f[1] for f in frames], np.arange(len(frames)) / 25)
@@ -65,7 +71,7 @@ def test_streaming_a_recording_gives_the_offline_mouth_track(live_model, speech_
     w, h = live_model.model.manifest["corpus"]["frame_size"]
     assert img.shape == (h, w, 3)
     streamed = np.concatenate([params[i] for i in range(len(frames))])
-    offline = live_mouth_track(live_model, audio, 16000, lookahead=ready["lookahead_ms"] // 20)
+    offline = live_mouth_track(live_model, audio, 16000, method=method, lookahead=ready["lookahead_ms"] // 20)
     assert streamed.shape == offline.shape == (n50, live_model.model.node_model(live_model.node).appearance.n_components)
     assert_allclose(streamed, offline, rtol=0, atol=1e-12)
     assert np.std(offline[:, 0]) > 0.1 * live_model.sds[live_model.node][0]  # the mouth moves
@@ -76,7 +82,7 @@ def test_frames_follow_the_audio_as_it_arrives(live_model, speech_clip):
     pcm, _ = speech_clip
     client, _ = _client(live_model)
     with client, client.websocket_connect("/ws") as ws:
-        ws.send_text(json.dumps({**START, "lookahead_ms": 40}))
+        ws.send_text(json.dumps({**START, "lookahead_ms": 40, "method": "sam"}))
         assert json.loads(ws.receive_text())["lookahead_ms"] == 20  # SAM + median: one frame of future
         ws.send_bytes(pcm[:320 * 20].tobytes())  # 0.4 s: 20 speech frames, 19 emitted, 9 video frames
         got = []
@@ -222,4 +228,4 @@ def test_say_returns_speech(live_model):
         assert client.post("/say", json={"text": ""}).status_code == 400
         assert client.post("/say", json={"text": "x" * 600}).status_code == 400
         info = client.get("/info").json()
-        assert info["method"] == "sam" and info["max_sessions"] == 2
+        assert info["method"] == "regress" and info["methods"] == ["sam", "regress"] and info["max_sessions"] == 2
