@@ -87,13 +87,21 @@ def test_talking_into_the_page_moves_the_mouth_with_the_speech(live_model, share
                 assert not errors, errors
                 assert page.get_attribute("body", "data-state") == "talking"
                 assert page.get_attribute("body", "data-ready") == "1"
+                # typed text: espeak-ng speech through POST /say, streamed like a file
+                page.click("#stop")
+                page.fill("#say-text", "Hello, I am a talking head.")
+                page.click("#say")
+                page.wait_for_selector("body[data-mode='file']", state="attached", timeout=20000)
+                n_before = len(frames)
+                page.wait_for_timeout(2000)
+                assert len(frames) > n_before and not errors, errors
             finally:
                 browser.close()
     finally:
         server.shutdown()
         server.server_close()
     assert len(frames) >= 100, len(frames)  # at least 4 s of talking
-    idx = sorted(frames)[:250]
+    idx = sorted(frames)[:250]  # the talking part
     assert idx == list(range(len(idx)))
     pcm = np.frombuffer(b"".join(sent), "<i2").astype(np.float64) / 32768
     fps = 25

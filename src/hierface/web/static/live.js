@@ -23,7 +23,7 @@
   let shown = -1, received = 0, late = 0, lastUrl = null;
   let playedAt = 0, playedPos = 0;       // context time and audio-clock position of the last output block
 
-  function setStatus(t) { statusEl.textContent = t; }
+  function setStatus(t) { statusEl.textContent = t; document.body.dataset.mode = mode; }
 
   function wsUrl() {
     const u = new URL("/ws", location.href);
