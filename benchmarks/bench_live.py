@@ -16,7 +16,8 @@ Per session:
 * ``chunk_latency_ms`` -- the issue's form: for each chunk, the arrival of the first frame showing
   its last sample minus the chunk's arrival minus the lookahead (adds the wait for the rest of
   the frame, up to one frame period);
-* ``fps`` -- frames received per second of streaming, and the lowest rate over any 10-s window;
+* ``fps`` -- frames received per second between the first and the last, and the lowest rate over
+  any 10-s window;
 * ``dropped`` -- frame indices never received; ``late`` -- frames arriving after their display
   time for a client that plays the audio ``lookahead + 200 ms`` late (the page's buffer);
 * ``av_offset_ms`` -- frame arrival minus the wall-clock time its audio was sent, median over
@@ -211,7 +212,7 @@ def summarise(res: dict, *, seconds: float) -> dict:
         "frames": len(frames), "expected_frames": expected,
         "dropped": int(expected - len(set(idx.tolist()) & set(range(expected)))),
         "late": int(np.sum(arrival > deadline)),
-        "fps": round(len(frames) / (sent[-1] - sent[0] + CHUNK / RATE), 3),
+        "fps": round((len(frames) - 1) / max(arrival.max() - arrival.min(), 1e-9), 3),
         "fps_min_10s": round(float(min(wins)), 2) if wins else None,
         "latency_ms": {"median": round(float(np.median(lat)), 1), "p95": round(float(np.percentile(lat, 95)), 1),
                        "max": round(float(np.max(lat)), 1)},
