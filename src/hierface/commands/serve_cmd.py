@@ -33,7 +33,7 @@ def _run(args: argparse.Namespace) -> int:
     from hierface.errors import HierfaceError
     from hierface.live.engine import LiveModel
     from hierface.web.live_app import LiveService, live_app
-    from hierface.web.server import WebServer
+    from hierface.web.server import WebServer, bind_socket
 
     if args.token is not None and len(args.token) < 8:
         raise HierfaceError("the token is too short: use at least 8 characters")
@@ -43,14 +43,19 @@ def _run(args: argparse.Namespace) -> int:
         raise HierfaceError("--max-lag must be a positive number of seconds")
     if args.host not in ("127.0.0.1", "localhost", "::1") and args.token is None:
         print("note: without --token only this machine may connect, whatever --host says", flush=True)
-    live = LiveModel(args.model, keyframes=args.keyframes, corpus=args.corpus)
+    sock = bind_socket(args.host, args.port)  # a port in use is refused before the model loads
+    try:
+        live = LiveModel(args.model, keyframes=args.keyframes, corpus=args.corpus)
+    except BaseException:
+        sock.close()
+        raise
     # every stream renders in its own thread: one BLAS and one OpenCV thread each (set after the model
     # has loaded every BLAS library: a BLAS thread per core fights the streams for the cores and
     # a stream falls behind within seconds on a busy machine)
     cv2.setNumThreads(1)
     threadpool_limits(1)
     service = LiveService(live, max_sessions=args.max_sessions, token=args.token, max_lag_s=args.max_lag)
-    server = WebServer(live_app(service), host=args.host, port=args.port)
+    server = WebServer(live_app(service), sock=sock)
     url = server.url + (f"?token={args.token}" if args.token else "")
     print(f"hierface live at {url} (model loaded in {live.load_seconds:.1f} s; method {live.method()}, "
           f"lookahead {20 * live.lookahead_frames(None, None)} ms)")

@@ -111,14 +111,16 @@ class WebServer:
     keep_alive : seconds an idle keep-alive connection is kept
     ws_max_size : largest WebSocket message accepted, bytes (larger: the socket is closed, code 1009)
     on_close : called once by :meth:`server_close` (e.g. to close a database)
+    sock : a socket already bound by :func:`bind_socket` (then ``host`` and ``port`` are ignored)
 
     ``serve_forever()`` blocks (in any thread); ``shutdown()`` from another
     thread stops it; ``server_close()`` releases the socket.
     """
 
     def __init__(self, app, *, host: str = "127.0.0.1", port: int = 8000, request_timeout: float = REQUEST_TIMEOUT_S,
-                 keep_alive: int = KEEP_ALIVE_S, ws_max_size: int = 1 << 20, on_close=None) -> None:
-        self.sock = bind_socket(host, port)
+                 keep_alive: int = KEEP_ALIVE_S, ws_max_size: int = 1 << 20, on_close=None,
+                 sock: socket.socket | None = None) -> None:
+        self.sock = sock if sock is not None else bind_socket(host, port)
         protocol = type("HierfaceH11Protocol", (TimedH11Protocol,), {"request_timeout": float(request_timeout)})
         self.config = uvicorn.Config(app, http=protocol, ws="websockets-sansio", lifespan="off", log_level="warning",
                                      timeout_keep_alive=int(keep_alive), backlog=BACKLOG, ws_max_size=int(ws_max_size),
