@@ -138,7 +138,10 @@
     ws.binaryType = "arraybuffer";
     ws.onmessage = onMessage;
     ws.onclose = (ev) => { setStatus(`stream closed (${ev.code}${ev.reason ? ": " + ev.reason : ""})`); };
-    ws.onopen = () => ws.send(JSON.stringify({ type: "start", sample_rate: RATE, channels: 1, format: "pcm_s16le" }));
+    const start = { type: "start", sample_rate: RATE, channels: 1, format: "pcm_s16le" };
+    if (params.get("method")) start.method = params.get("method");           // e.g. /?method=sam
+    if (params.get("lookahead_ms")) start.lookahead_ms = Number(params.get("lookahead_ms"));
+    ws.onopen = () => ws.send(JSON.stringify(start));
     requestAnimationFrame(showFrames);
   }
 
