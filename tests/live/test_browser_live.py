@@ -72,8 +72,8 @@ def test_talking_into_the_page_moves_the_mouth_with_the_speech(live_model, share
                     ws.on("framesent", tx)
 
                 page.on("websocket", on_ws)
-                # the SAM: on 36 s of synthetic training speech the ridge regressor shrinks the mouth
-                # towards its mean (its opening-energy correlation is ~0.1 here); the SAM's is ~0.5
+                # the SAM: with the regressor fitted on this 36-s synthetic corpus the received mouths
+                # correlated with the speech energy at only r = 0.13 (at 120 ms lookahead); the SAM's ~0.5
                 page.goto(server.url + "?method=sam")
                 page.wait_for_selector("body[data-info='1']", state="attached")
                 page.click("#talk")
