@@ -11,13 +11,9 @@ from hierface.cli import main
 @pytest.fixture(scope="session")
 def live_model_dir(synthetic_corpus, tmp_path_factory):
     """model2 with the SAM and the context-window regressor (both run live)."""
-    from hierface.hierarchy.model import HierarchicalModel
-    from hierface.synthesis.stage import train_speech_stage
-
     out = tmp_path_factory.mktemp("live_model") / "m2"
     assert main(["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(out),
-                 "--states", "20", "--max-components", "150", "--synth", "none"]) == 0
-    train_speech_stage(HierarchicalModel.load(out), methods=["sam", "regress"], n_states=20, n_clusters=20)
+                 "--states", "20", "--max-components", "150", "--synth", "sam,regress"]) == 0
     return out
 
 
