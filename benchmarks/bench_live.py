@@ -52,6 +52,14 @@ SPEECH = ROOT.parent / "shared" / "data" / "speech" / "librivox"
 RATE, CHUNK = 16000, 320
 
 
+def emit(out: dict, path: str | None) -> None:
+    """Print a result and, with ``path``, write it as JSON."""
+    print(json.dumps(out, indent=2))
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(out, indent=2) + "\n")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -271,11 +279,8 @@ def main() -> int:
         time.sleep(0.5)
         animate = time_animate(port, args.animate_repeats) if args.animate_repeats else None
         if not args.streams:
-            print(json.dumps({"animate": animate, "cpu": cpu_name(), "load_average": Path("/proc/loadavg").read_text()
-                              .split()[:3]}, indent=2))
-            if args.json:
-                Path(args.json).write_text(json.dumps({"model": args.model, "animate": animate, "cpu": cpu_name(),
-                                                       "date": time.strftime("%Y-%m-%d")}, indent=2) + "\n")
+            emit({"model": args.model, "animate": animate, "cpu": cpu_name(), "date": time.strftime("%Y-%m-%d"),
+                  "load_average": Path("/proc/loadavg").read_text().split()[:3]}, args.json)
             return 0
         rss0 = rss_mb(proc.pid)
         cpu0 = cpu_seconds(proc.pid)
@@ -305,10 +310,7 @@ def main() -> int:
     out["server_cpu"] = {"seconds": round(cpu1 - cpu0, 2), "ms_per_frame": round(1000 * (cpu1 - cpu0) / max(n_frames, 1), 2),
                          "cores_used": round((cpu1 - cpu0) / max(streamed, 1e-9), 3)}
     out["load_average"] = Path("/proc/loadavg").read_text().split()[:3]
-    print(json.dumps(out, indent=2))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    emit(out, args.json)
     return 0
 
 

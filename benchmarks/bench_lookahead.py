@@ -16,12 +16,12 @@ lookahead: RMSE of the mouth's appearance vector ``c`` relative to the mean-mout
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+
+from bench_live import emit  # this folder's benchmark helpers
 
 
 def main() -> int:
@@ -76,10 +76,7 @@ def main() -> int:
         rows[f"live_{int(20 * L)}ms"] = score(preds)
     out = {"model": args.model, "corpus": args.corpus, "method": method, "context": [pred.past, pred.future],
            "n_clips": len(clips), "date": time.strftime("%Y-%m-%d"), "results": rows}
-    print(json.dumps(out, indent=2))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    emit(out, args.json)
     return 0
 
 
