@@ -42,7 +42,7 @@ class WindowPredictor(Protocol):
 
 
 class RegressWindow:
-    """The trajectory regressor's ridge output (its ``regress``), context from the regressor."""
+    """The trajectory regressor's own trajectory (its ``regress``: ridge or perceptrons), context from the regressor."""
 
     def __init__(self, regressor) -> None:
         self.regressor = regressor
