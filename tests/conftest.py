@@ -57,3 +57,15 @@ def synthetic_corpus(synthetic_speaker, tmp_path_factory):
     clips = sorted((synthetic_speaker / "clips").glob("*.mp4"))
     out = tmp_path_factory.mktemp("synthetic_corpus") / "corpus"
     return build_corpus(clips, out, align_dir=synthetic_speaker / "clips", jobs=2, progress=False).corpus
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _private_cache_dir(tmp_path_factory):
+    """Derived files hierface caches outside a model (mode semantics) go to a temporary folder, not ~/.cache."""
+    old = os.environ.get("HIERFACE_CACHE_DIR")
+    os.environ["HIERFACE_CACHE_DIR"] = str(tmp_path_factory.mktemp("hierface_cache"))
+    yield
+    if old is None:
+        os.environ.pop("HIERFACE_CACHE_DIR", None)
+    else:
+        os.environ["HIERFACE_CACHE_DIR"] = old

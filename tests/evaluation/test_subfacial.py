@@ -145,7 +145,7 @@ def test_real_model_blinks_and_plots(model1_dir, tmp_path):  # noqa: F811
     shutil.copytree(model1_dir, d)
     m = HierarchicalModel.load(d)
     res = analyse_blinks(m)
-    assert (d / "semantics.json").exists()
+    assert not (d / "semantics.json").exists()  # discovered and cached outside the model directory
     assert set(res.tracks) == {"left", "right"} and res.fps == 25.0
     for eye in ("left", "right"):
         info = res.modes[eye]

@@ -242,26 +242,38 @@ def test_real_model_semantics(model1_dir, corpus_dir, tmp_path):  # noqa: F811
     assert find_semantics(m, corpus=corpus_dir).get("eye_open", "left").mode == sem.get("eye_open", "left").mode
 
 
-def test_ensure_semantics_writes_reuses_and_refreshes(model1_dir, tmp_path):  # noqa: F811
+def test_ensure_semantics_caches_reuses_and_refreshes(model1_dir, tmp_path, monkeypatch):  # noqa: F811
     import shutil
 
+    from hierface.hierarchy.semantics import semantics_cache_path, write_semantics
+
+    monkeypatch.setenv("HIERFACE_CACHE_DIR", str(tmp_path / "cache"))
     d = tmp_path / "model"
     shutil.copytree(model1_dir, d)
     m = HierarchicalModel.load(d)
     sem = ensure_semantics(m)
-    assert (d / SEMANTICS_FILE).exists()
+    cached = semantics_cache_path(m)
+    assert cached.exists() and tmp_path / "cache" in cached.parents
+    assert not (d / SEMANTICS_FILE).exists()  # never written into the model directory
     # a stored file is reused as it is ...
-    data = json.loads((d / SEMANTICS_FILE).read_text())
+    data = json.loads(cached.read_text())
     data["roles"]["eye_open.left"]["r"] = 0.123
-    (d / SEMANTICS_FILE).write_text(json.dumps(data))
+    cached.write_text(json.dumps(data))
     assert ensure_semantics(m).get("eye_open", "left").r == pytest.approx(0.123)
     # ... until refreshed, or made for another training of the model
     assert ensure_semantics(m, refresh=True).get("eye_open", "left").r == pytest.approx(sem.get("eye_open", "left").r)
-    data = json.loads((d / SEMANTICS_FILE).read_text())
+    data = json.loads(cached.read_text())
     data["model_created"] = "1999-01-01"
     data["roles"]["eye_open.left"]["r"] = 0.5
-    (d / SEMANTICS_FILE).write_text(json.dumps(data))
+    cached.write_text(json.dumps(data))
     assert ensure_semantics(m).get("eye_open", "left").r == pytest.approx(sem.get("eye_open", "left").r)
+    # the model's own file (train, analyse modes) comes first
+    _, path = write_semantics(m)
+    assert path == d / SEMANTICS_FILE
+    data = json.loads(path.read_text())
+    data["roles"]["eye_open.left"]["r"] = 0.25
+    path.write_text(json.dumps(data))
+    assert ensure_semantics(m).get("eye_open", "left").r == pytest.approx(0.25)
     assert isinstance(sem.get("eye_open", "left"), ModeRole)
     mm = mode_map_for(m)
     ref = sem.get("eye_open", "left")

@@ -77,21 +77,17 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _modes(args: argparse.Namespace) -> int:
     from hierface.errors import SpecError
     from hierface.hierarchy.model import HierarchicalModel
-    from hierface.hierarchy.semantics import DEFAULT_CANDIDATES, describe_modes, ensure_semantics, find_semantics
+    from hierface.hierarchy.semantics import describe_modes, write_semantics
 
     if args.candidates < 1:
         raise SpecError("--candidates must be >= 1")
     model = HierarchicalModel.load(args.model)
-    if args.candidates != DEFAULT_CANDIDATES:
-        sem = find_semantics(model, corpus=args.corpus, n_candidates=args.candidates)
-        sem.save(model.root)
-    else:
-        sem = ensure_semantics(model, refresh=args.refresh, corpus=args.corpus)
+    sem, path = write_semantics(model, refresh=args.refresh, corpus=args.corpus, n_candidates=args.candidates)
     if args.json:
         print(json.dumps(sem.to_dict(), indent=2))
     else:
         print(describe_modes(model, semantics=sem))
-        print(f"\nsaved {Path(args.model) / 'semantics.json'}")
+        print(f"\nsaved {path}")
     return 0
 
 

@@ -33,23 +33,42 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run)
 
 
+def check_seconds(seconds: float | None) -> None:
+    """``--seconds``: finite, positive and at most :data:`~hierface.synthesis.keyframes.MAX_SECONDS`."""
+    import math
+
+    from hierface.errors import HierfaceError
+    from hierface.synthesis.keyframes import MAX_SECONDS
+
+    if seconds is None:
+        return
+    if not math.isfinite(seconds) or seconds <= 0:
+        raise HierfaceError(f"--seconds {seconds}: give a length in seconds above 0, e.g. --seconds 8")
+    if seconds > MAX_SECONDS:
+        raise HierfaceError(f"--seconds {seconds:g}: animations are limited to {MAX_SECONDS:g} s "
+                            f"({MAX_SECONDS / 3600:g} hour); make several shorter ones")
+
+
 def _run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from hierface.errors import HierfaceError
     from hierface.hierarchy.model import HierarchicalModel
-    from hierface.io.files import write_npz
+    from hierface.io.files import check_output_file, write_npz
     from hierface.render.renderer import render_video
     from hierface.synthesis.animate import animation_tracks
 
-    model = HierarchicalModel.load(args.model)
+    check_seconds(args.seconds)
+    check_output_file(args.out)
+    if args.params_out:
+        check_output_file(args.params_out, option="--params-out")
     opts = {k: v for k, v in (("trellis", args.trellis), ("pathlet", args.pathlet)) if v is not None}
     if args.hybrid:
         opts["hybrid"] = True
     if opts and args.method not in (None, "hmcm"):
-        from hierface.errors import HierfaceError
-
         raise HierfaceError("--trellis, --pathlet and --hybrid are HMCM options; use them with --method hmcm")
     method = args.method if args.method is not None else ("hmcm" if opts else None)
+    model = HierarchicalModel.load(args.model)
     anim = animation_tracks(model, speech=args.speech, method=method, keyframes=args.keyframes,
                             seconds=args.seconds, synth_options=opts)
     if args.params_out:

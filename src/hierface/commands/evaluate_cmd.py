@@ -43,6 +43,7 @@ def _run(args: argparse.Namespace) -> int:
     from hierface.evaluation.report import markdown_table, write_evaluation
     from hierface.evaluation.speech_eval import BASELINES, VARIANTS, NodeGeometry, cross_validate, held_out
     from hierface.hierarchy.model import HierarchicalModel
+    from hierface.io.files import check_output_dir
     from hierface.synthesis.stage import speech_node
 
     log = logging.getLogger("hierface")
@@ -50,10 +51,10 @@ def _run(args: argparse.Namespace) -> int:
     bad = [m for m in methods if m not in VARIANTS and m not in BASELINES]
     if bad:
         raise HierfaceError(f"unknown method(s) {bad}; choose from {', '.join(list(VARIANTS) + list(BASELINES))}")
-    folds = args.folds if args.folds == "loo" else int(args.folds)
+    folds = parse_folds(args.folds)
     driven = [m for m in methods if m in VARIANTS]
     mismatch = driven[0] if driven else "hmcm"
-    out = Path(args.out)
+    out = check_output_dir(args.out)
     say = (lambda msg: log.info(msg)) if not args.quiet else None
 
     if args.test_corpus:
@@ -94,6 +95,22 @@ def _run(args: argparse.Namespace) -> int:
     print(markdown_table({k: v for k, v in doc.items() if isinstance(v, dict) and "n_observations" in v}))
     print(f"wrote {out / 'metrics.json'}")
     return 0
+
+
+def parse_folds(text: str) -> str | int:
+    """``--folds``: ``"loo"`` or a whole number of folds >= 2."""
+    from hierface.errors import HierfaceError
+
+    if text == "loo":
+        return text
+    try:
+        folds = int(text)
+    except ValueError:
+        folds = 0
+    if folds < 2:
+        raise HierfaceError(f"--folds {text!r}: give 'loo' (leave one observation out) or a whole number of "
+                            "folds >= 2, e.g. --folds 10")
+    return folds
 
 
 def train_hierarchy_for_eval(train_hierarchy, corpus, hierarchy, model_dir, args):

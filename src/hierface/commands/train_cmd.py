@@ -15,7 +15,7 @@ from pathlib import Path
 log = logging.getLogger("hierface")
 
 #: files a hierarchy build writes; an existing directory holding only these (no manifest) is an unfinished build.
-_OWN_NAMES = {"nodes", "lut", "params.npz", "manifest.json"}
+_OWN_NAMES = {"nodes", "lut", "params.npz", "manifest.json", "speech", "semantics.json"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -73,7 +73,7 @@ def _train(args: argparse.Namespace) -> int:
     from hierface.hierarchy.build import TrainSettings, train_hierarchy
     from hierface.hierarchy.model import HierarchicalModel
     from hierface.hierarchy.spec import load_spec
-    from hierface.io.files import read_json
+    from hierface.io.files import check_output_dir, read_json
 
     spec = load_spec(args.hierarchy)
     corpus = Corpus(args.corpus)
@@ -84,7 +84,7 @@ def _train(args: argparse.Namespace) -> int:
         observations=args.observations, seed=args.seed, luts=not args.no_lut,
     )
     settings.check()
-    out = Path(args.out)
+    out = check_output_dir(args.out)
     corpus_path = str(Path(corpus.root).resolve())
     if (out / "manifest.json").exists():
         try:
@@ -92,9 +92,10 @@ def _train(args: argparse.Namespace) -> int:
         except Exception:
             manifest = {}
         if _same_model(manifest, spec.to_dict(), corpus_path, settings.to_dict()) and not args.force:
-            model = HierarchicalModel.load(out)
+            model = HierarchicalModel.load(out, check_stages=False)  # a damaged speech stage is retrained below
             print(f"{out}: hierarchy up to date ({spec.name} from {corpus_path})")
             _train_speech(model, args)
+            _write_semantics(model, args)
             _print_summary(model, as_json=args.json)
             return 0
         if not args.force:
@@ -114,9 +115,20 @@ def _train(args: argparse.Namespace) -> int:
     t = model.manifest["timings"]
     print(f"trained {spec.name} into {out}: {len(spec.nodes)} nodes, {model.manifest['n_used']} of "
           f"{model.n_frames} frames, {t['total_s']:.1f} s")
-    _train_speech(HierarchicalModel.load(out), args)
+    model = HierarchicalModel.load(out)
+    _train_speech(model, args)
+    _write_semantics(model, args)
     _print_summary(model, as_json=args.json)
     return 0
+
+
+def _write_semantics(model, args: argparse.Namespace) -> None:
+    """``MODEL/semantics.json`` (what the eye, brow and mouth modes do), so that animation never writes it."""
+    from hierface.hierarchy.semantics import write_semantics
+
+    sem, path = write_semantics(model)
+    if not args.quiet:
+        print(f"mode semantics: {len(sem.roles)} roles in {path.name}")
 
 
 def _train_speech(model, args: argparse.Namespace) -> None:
@@ -139,8 +151,10 @@ def _train_speech(model, args: argparse.Namespace) -> None:
                     done.get(k, 0 if k == "speech_deltas" else None) == v for k, v in wanted.items()
                     if k != "n_states") and \
             done.get("requested_states", done.get("n_states")) == args.states:
-        print("speech synthesisers up to date")
-        return
+        if model.stage_intact("speech"):
+            print("speech synthesisers up to date")
+            return
+        print("speech synthesisers: files damaged or from an interrupted run; retraining them")
     say = None if args.quiet else (lambda m: print(m, flush=True))
     synth = train_speech_stage(model, methods=methods, n_states=args.states, n_clusters=args.states,
                                appearance_energy=args.synth_energy, speech_deltas=args.speech_deltas,

@@ -14,12 +14,23 @@ Layout of a model directory::
     lut/NODE.keys.npz      colour look-up table keys (child nodes; see hierarchy.lut)
     lut/NODE.values.npy    its uint8 hue/saturation rows (memory-mapped)
 
-Loading reads the manifest and checks the *headers* of every array file
-against the sizes the manifest records (name, shape, dtype), so a damaged or
-mismatched file is reported at once by name; the arrays themselves are read
-when first used (nodes, parameters) or memory-mapped (LUT values), so loading
-is fast. Every write is atomic; the manifest is written last, so a directory
-without one is an unfinished build.
+The manifest also records a checksum of every array of the node, LUT and
+later-stage files (``"checksums"``: algorithm and, per file relative to the
+model directory, array name -> hex digest; :func:`hierface.io.files.file_checksums`).
+
+Loading checks the manifest's structure and value types, then the *headers* of
+every array file against the sizes the manifest records (name, shape, dtype),
+so a damaged or mismatched file is reported at once by name; the arrays
+themselves are read when first used (nodes, parameters) or memory-mapped (LUT
+values), so loading is fast. A node or LUT file's checksums are verified when
+it is first read, a later stage's files (``speech/``) at load; ``params.npz``
+is compressed, so the zip's own CRC covers it. Array values are range-checked
+where a range is known (finite everywhere; PCA components within +-1,
+eigenvalues >= 0, triangle indices within the points): small arrays always,
+large ones when no checksum vouches for them. A model written before
+checksums existed loads with a warning (it still gets every range check).
+Every write is atomic; the manifest is written last, so a directory without
+one is an unfinished build.
 """
 
 from __future__ import annotations
@@ -29,7 +40,7 @@ import logging
 import os
 import shutil
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +50,8 @@ from hierface.errors import HierfaceError, ModelFileError
 from hierface.hierarchy.lut import ColourLUT
 from hierface.hierarchy.node import PARAM_KINDS, NodeModel
 from hierface.hierarchy.spec import HierarchySpec, parse_spec
-from hierface.io.files import read_json, read_npz, write_json, write_npz
+from hierface.io.files import (ARRAY_READ_ERRORS, CHECKSUM_ALGORITHM, describe_error, file_checksums, read_json,
+                               read_npz, verify_checksums, write_json, write_npz)
 from hierface.models.pdm import Pose, fit_similarity
 
 __all__ = ["HierarchicalModel", "FORMAT_NAME", "FORMAT_VERSION", "spec_from_dict", "NODE_DIR", "LUT_DIR"]
@@ -81,8 +93,9 @@ def _npz_headers(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
                 out[info.filename[:-4]] = (tuple(shape), np.dtype(dtype))
     except FileNotFoundError:
         raise ModelFileError(f"{path}: file is missing; the model directory is incomplete - retrain it") from None
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
-        raise ModelFileError(f"{path}: not a readable .npz array file ({exc}); retrain the model") from None
+    except ARRAY_READ_ERRORS as exc:
+        raise ModelFileError(f"{path}: not a readable .npz array file ({describe_error(exc)}); "
+                             "retrain the model") from None
     return out
 
 
@@ -131,6 +144,130 @@ def param_shapes(name: str, info: dict, n_frames: int) -> dict[str, tuple]:
     return out
 
 
+# ----------------------------------------------------------------------------- manifest checks
+
+#: per-node manifest entries that are counts (non-negative whole numbers)
+NODE_COUNTS = ("n_points", "n_pixels", "shape", "grey_level", "appearance", "luminance", "hue", "saturation")
+
+
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def check_manifest(manifest: Any, mpath: Path) -> None:
+    """Check a model manifest's structure and value types (:class:`ModelFileError` naming the entry).
+
+    Format and version first (so another program's JSON is named as such), then
+    the entries loading relies on: ``spec`` and ``nodes`` objects, ``n_frames`` /
+    ``n_used`` counts, optional ``stages`` / ``checksums`` objects. The per-node
+    entries are checked by :func:`check_node_info`.
+    """
+    retrain = "the manifest is damaged - retrain the model"
+    if not isinstance(manifest, dict):
+        raise ModelFileError(f"{mpath}: not a model manifest (a JSON object was expected, found "
+                             f"{type(manifest).__name__}); {retrain}")
+    if manifest.get("format") != FORMAT_NAME:
+        raise ModelFileError(f"{mpath}: format is {manifest.get('format')!r}, expected {FORMAT_NAME!r}")
+    if manifest.get("version") != FORMAT_VERSION:
+        raise ModelFileError(
+            f"{mpath}: model format version {manifest.get('version')} is not supported (this hierface reads "
+            f"version {FORMAT_VERSION}); retrain the model"
+        )
+    for key in ("spec", "nodes", "n_frames", "n_used"):
+        if key not in manifest:
+            raise ModelFileError(f"{mpath}: entry {key!r} is missing; {retrain}")
+    for key in ("spec", "nodes"):
+        if not isinstance(manifest[key], dict):
+            raise ModelFileError(f"{mpath}: entry {key!r} must be an object, found "
+                                 f"{type(manifest[key]).__name__}; {retrain}")
+    for key in ("n_frames", "n_used"):
+        if not _is_count(manifest[key]):
+            raise ModelFileError(f"{mpath}: entry {key!r} must be a whole number >= 0, found "
+                                 f"{manifest[key]!r}; {retrain}")
+    if manifest["n_used"] > manifest["n_frames"]:
+        raise ModelFileError(f"{mpath}: n_used {manifest['n_used']} is more than n_frames "
+                             f"{manifest['n_frames']}; {retrain}")
+    for key in ("stages", "settings", "corpus"):
+        if key in manifest and not isinstance(manifest[key], dict):
+            raise ModelFileError(f"{mpath}: entry {key!r} must be an object; {retrain}")
+    if "checksums" in manifest:
+        sums = manifest["checksums"]
+        ok = (isinstance(sums, dict) and sums.get("algorithm") == CHECKSUM_ALGORITHM
+              and isinstance(sums.get("files"), dict)
+              and all(isinstance(v, dict) and all(isinstance(h, str) for h in v.values())
+                      for v in sums["files"].values()))
+        if not ok:
+            raise ModelFileError(f"{mpath}: entry 'checksums' is not an object of {CHECKSUM_ALGORITHM} "
+                                 f"checksums per file; {retrain}")
+
+
+def check_node_info(info: Any, name: str, mpath: Path) -> dict:
+    """Check one node's manifest entry (an object of counts and a ``lut`` flag); returns it."""
+    if info is None:
+        raise ModelFileError(f"{mpath}: node {name!r} of the spec has no entry; retrain the model")
+    if not isinstance(info, dict):
+        raise ModelFileError(f"{mpath}: the entry of node {name!r} must be an object; the manifest is damaged - "
+                             "retrain the model")
+    for key in NODE_COUNTS:
+        if not _is_count(info.get(key)):
+            raise ModelFileError(f"{mpath}: node {name!r} entry {key!r} must be a whole number >= 0, found "
+                                 f"{info.get(key)!r}; the manifest is damaged - retrain the model")
+    if not isinstance(info.get("lut", False), bool):
+        raise ModelFileError(f"{mpath}: node {name!r} entry 'lut' must be true or false; the manifest is damaged "
+                             "- retrain the model")
+    return info
+
+
+#: arrays above this many bytes are range-checked only when no checksum vouches for them
+RANGE_CHECK_ALWAYS_BYTES = 1 << 20
+#: largest magnitude accepted in any float array of a model (pixel coordinates, textures, variances)
+MAX_MAGNITUDE = 1e9
+
+
+def _value_range(name: str) -> tuple[float, float]:
+    """(low, high) a model array's values must lie in, by its name."""
+    last = name.rsplit(".", 1)[-1]
+    if last == "components" or name == "app.Q":  # orthonormal basis vectors: every entry within +-1
+        return -1.0 - 1e-6, 1.0 + 1e-6
+    if last in ("eigenvalues", "residual2", "total_variance", "scale", "energy"):
+        return -1e-9, MAX_MAGNITUDE
+    return -MAX_MAGNITUDE, MAX_MAGNITUDE
+
+
+def check_array_ranges(path: Path, arrays: Mapping[str, np.ndarray], *, verified: bool,
+                       index_bounds: Mapping[str, int] | None = None) -> None:
+    """Range-check a model file's arrays (:class:`ModelFileError` naming the first bad one).
+
+    Float arrays must be finite and within :func:`_value_range`; integer arrays
+    named in ``index_bounds`` must lie in ``[0, bound)``. With ``verified`` (the
+    file's checksums matched) only arrays up to :data:`RANGE_CHECK_ALWAYS_BYTES`
+    are checked: the large ones are then the bytes training wrote.
+    """
+    for name, arr in arrays.items():
+        if arr.size == 0 or (verified and arr.nbytes > RANGE_CHECK_ALWAYS_BYTES):
+            continue
+        if arr.dtype.kind == "f":
+            lo, hi = _value_range(name)
+            amin, amax = float(arr.min()), float(arr.max())  # NaN propagates through min/max
+            if not (np.isfinite(amin) and np.isfinite(amax)):
+                raise ModelFileError(f"{path}: array {name!r} holds NaN or infinite values; the file is damaged - "
+                                     "retrain the model")
+            if amin < lo or amax > hi:
+                raise ModelFileError(f"{path}: array {name!r} holds values from {amin:.4g} to {amax:.4g}, outside "
+                                     f"its valid range [{lo:.4g}, {hi:.4g}]; the file is damaged - retrain the model")
+        elif index_bounds and name in index_bounds and arr.dtype.kind in "iu":
+            if int(arr.min()) < 0 or int(arr.max()) >= index_bounds[name]:
+                raise ModelFileError(f"{path}: array {name!r} holds indices outside 0..{index_bounds[name] - 1}; "
+                                     "the file is damaged - retrain the model")
+
+
+def _read_model_npz(path: Path) -> dict[str, np.ndarray]:
+    try:
+        return read_npz(path, mmap=True)
+    except HierfaceError as exc:
+        raise ModelFileError(str(exc)) from None
+
+
 # ----------------------------------------------------------------------------- the model
 
 
@@ -155,6 +292,7 @@ class HierarchicalModel:
         self._params = params
         self._luts: dict[str, ColourLUT] = {}
         self._root_points: dict[str, np.ndarray] = {}
+        self._verified: set[str] = set()
 
     # ------------------------------------------------------------------ construction
 
@@ -185,13 +323,17 @@ class HierarchicalModel:
         return cls(spec, manifest, nodes=nodes, params=params)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "HierarchicalModel":
+    def load(cls, path: str | os.PathLike, *, check_stages: bool = True) -> "HierarchicalModel":
         """Open a model directory, checking the manifest and every array file's header.
+
+        With ``check_stages`` the checksums of the later stages' files (``speech/``)
+        are verified now; node and LUT files are verified when first read.
 
         Raises
         ------
         ModelFileError
-            Missing/unreadable files, another format or version, an array of the wrong shape.
+            Missing/unreadable files, another format or version, a manifest entry of the wrong
+            type, an array of the wrong shape, a file that does not match its checksum.
         """
         root = Path(path)
         mpath = root / "manifest.json"
@@ -203,26 +345,18 @@ class HierarchicalModel:
             manifest = read_json(mpath)
         except HierfaceError as exc:
             raise ModelFileError(str(exc)) from None
-        if manifest.get("format") != FORMAT_NAME:
-            raise ModelFileError(f"{mpath}: format is {manifest.get('format')!r}, expected {FORMAT_NAME!r}")
-        if manifest.get("version") != FORMAT_VERSION:
-            raise ModelFileError(
-                f"{mpath}: model format version {manifest.get('version')} is not supported (this hierface reads "
-                f"version {FORMAT_VERSION}); retrain the model"
-            )
-        for key in ("spec", "nodes", "n_frames", "n_used"):
-            if key not in manifest:
-                raise ModelFileError(f"{mpath}: entry {key!r} is missing; the manifest is damaged - retrain the model")
+        check_manifest(manifest, mpath)
         try:
             spec = spec_from_dict(manifest["spec"])
         except HierfaceError as exc:
             raise ModelFileError(f"{mpath}: the stored hierarchy spec is invalid ({exc})") from None
+        except (TypeError, AttributeError, ValueError) as exc:
+            raise ModelFileError(f"{mpath}: the stored hierarchy spec is damaged ({describe_error(exc)}); "
+                                 "retrain the model") from None
         F, N = int(manifest["n_frames"]), int(manifest["n_used"])
         pexp: dict[str, tuple] = {"used": (F,)}
         for node in spec.nodes:
-            info = manifest["nodes"].get(node.name)
-            if info is None:
-                raise ModelFileError(f"{mpath}: node {node.name!r} of the spec has no entry; retrain the model")
+            info = check_node_info(manifest["nodes"].get(node.name), node.name, mpath)
             npath = root / NODE_DIR / f"{node.name}.npz"
             _check_headers(npath, _npz_headers(npath), node_array_shapes(info, N))
             pexp.update(param_shapes(node.name, info, F))
@@ -244,7 +378,14 @@ class HierarchicalModel:
                 del v
         ppath = root / PARAMS_FILE
         _check_headers(ppath, _npz_headers(ppath), pexp)
-        return cls(spec, manifest, root=root)
+        model = cls(spec, manifest, root=root)
+        if "checksums" not in manifest:
+            log.warning("%s: written by an older hierface, without checksums: damaged arrays can only be caught by "
+                        "range checks; retrain the model to add them", root)
+        elif check_stages:
+            for rel in model.stage_files():
+                model.verify_file(rel)
+        return model
 
     # ------------------------------------------------------------------ saving
 
@@ -275,6 +416,10 @@ class HierarchicalModel:
                         os.replace(tmp, dst / f"{node.name}{suffix}")
         elif self._params is not None and len(self._params) > 1:
             write_npz(out / PARAMS_FILE, self._all_params())
+        written = [f"{NODE_DIR}/{n.name}.npz" for n in self.spec.nodes]
+        written += [f"{LUT_DIR}/{n.name}{suffix}" for n in self.spec.nodes if self.manifest["nodes"][n.name].get("lut")
+                    for suffix in (".keys.npz", ".values.npy")]
+        self.record_checksums(written, out=out, keep_others=same)
         write_json(out / "manifest.json", self.manifest)
         if self.root is None:
             self.root = out
@@ -283,11 +428,80 @@ class HierarchicalModel:
         return None if self.root is None else self.root / LUT_DIR
 
     def add_stage(self, name: str, info: dict[str, Any]) -> None:
-        """Record a later training stage (e.g. speech models written into the same directory) in the manifest."""
+        """Record a later training stage (e.g. speech models written into the same directory) in the manifest.
+
+        The files of the stage's folder ``MODEL/NAME/`` (if there is one) get their
+        checksums recorded, replacing any earlier ones of that folder.
+        """
         if self.root is None:
             raise ModelFileError("save the model before adding stages to it")
         self.manifest.setdefault("stages", {})[name] = info
+        folder = self.root / name
+        if folder.is_dir() and "checksums" in self.manifest:
+            files = self.manifest["checksums"]["files"]
+            for rel in [r for r in files if r.startswith(name + "/")]:
+                del files[rel]
+            self.record_checksums(sorted(f"{name}/{p.name}" for p in folder.iterdir()
+                                         if p.is_file() and not p.name.startswith(".")))
         write_json(self.root / "manifest.json", self.manifest)
+
+    # ------------------------------------------------------------------ checksums
+
+    def record_checksums(self, files: Iterable[str], *, out: Path | None = None, keep_others: bool = True) -> None:
+        """Checksum ``files`` (relative to ``out``, default the model's directory) into the manifest.
+
+        The manifest is not written here (:meth:`save` and :meth:`add_stage` do that).
+        ``keep_others`` keeps the checksums already recorded for other files.
+        """
+        out = self.root if out is None else out
+        if out is None:
+            raise ModelFileError("the model has no directory to checksum files in")
+        files = list(files)
+        old = self.manifest.get("checksums", {}).get("files", {}) if keep_others else {}
+        sums = dict(old)
+        for rel in files:
+            sums[rel] = file_checksums(out / rel)
+        self.manifest["checksums"] = {"algorithm": CHECKSUM_ALGORITHM, "files": sums}
+        self._verified = set(files) | (self._verified if keep_others else set())
+
+    def stage_files(self, stage: str | None = None) -> list[str]:
+        """Checksummed files of the later stages (not nodes/, lut/), or of folder ``stage`` only."""
+        files = self.manifest.get("checksums", {}).get("files", {})
+        top = [r for r in files if "/" in r and r.split("/", 1)[0] not in (NODE_DIR, LUT_DIR)]
+        return sorted(r for r in top if stage is None or r.startswith(stage + "/"))
+
+    def verify_file(self, rel: str) -> bool:
+        """Check file ``rel`` (relative to the model directory) against its recorded checksums, once.
+
+        Returns False when the model has no checksums (written by an older hierface),
+        True when the file matched. Raises :class:`ModelFileError` when it does not,
+        or when a model with checksums has none for ``rel``.
+        """
+        if rel in self._verified:
+            return True
+        sums = self.manifest.get("checksums")
+        if sums is None or self.root is None:
+            return False
+        if rel not in sums["files"]:
+            raise ModelFileError(f"{self.root / 'manifest.json'}: records no checksums for {rel}; the manifest is "
+                                 "damaged - retrain the model")
+        verify_checksums(self.root / rel, sums["files"][rel], error=ModelFileError,
+                         fix="the model is damaged - retrain it (or restore the file)")
+        self._verified.add(rel)
+        return True
+
+    def stage_intact(self, stage: str) -> bool:
+        """True if the files of stage folder ``stage`` match their checksums (False if any differs or none are recorded)."""
+        files = self.stage_files(stage)
+        if not files:
+            return "checksums" not in self.manifest  # an older model: nothing to compare with
+        try:
+            for rel in files:
+                self.verify_file(rel)
+        except ModelFileError as exc:
+            log.info("%s", exc)
+            return False
+        return True
 
     # ------------------------------------------------------------------ access
 
@@ -313,14 +527,27 @@ class HierarchicalModel:
         if name not in self._nodes:
             if self.root is None:
                 raise ModelFileError(f"node {name!r} is not in memory and the model has no directory")
-            path = self.root / NODE_DIR / f"{name}.npz"
-            try:
-                arrays = read_npz(path, mmap=True)  # (node files are written uncompressed: mapped, not copied)
-            except HierfaceError as exc:
-                raise ModelFileError(str(exc)) from None
+            rel = f"{NODE_DIR}/{name}.npz"
+            path = self.root / rel
+            verified = self.verify_file(rel)
+            arrays = _read_model_npz(path)  # (node files are written uncompressed: mapped, not copied)
+            n_ref = len(arrays["warp.reference"]) if "warp.reference" in arrays else 0
+            check_array_ranges(path, arrays, verified=verified, index_bounds={"warp.triangles": n_ref})
+            if self.manifest["nodes"][name].get("lut"):
+                self._check_lut_files(name)
             node = NodeModel.from_arrays(spec, arrays, source=str(path))
             self._nodes[name] = node
         return self._nodes[name]
+
+    def _check_lut_files(self, name: str) -> None:
+        """Verify node ``name``'s look-up-table files and range-check its keys.
+
+        Done when the node is read, not when its table is: a renderer treats a table
+        it cannot open as absent (mean colour, a warning), a damaged one must stop it.
+        """
+        verified = [self.verify_file(f"{LUT_DIR}/{name}{suffix}") for suffix in (".keys.npz", ".values.npy")]
+        kpath = self.root / LUT_DIR / f"{name}.keys.npz"
+        check_array_ranges(kpath, _read_model_npz(kpath), verified=verified[0], index_bounds={"frames": self.n_frames})
 
     def _param(self, key: str) -> np.ndarray:
         """One per-frame array, read from ``params.npz`` on first use (only that array is decompressed)."""
@@ -369,7 +596,7 @@ class HierarchicalModel:
             d = self._lut_dir()
             if d is None:
                 raise ModelFileError("the model has no directory to read look-up tables from")
-            node = self.node_model(name)
+            node = self.node_model(name)  # (checks the table's files too)
             self._luts[name] = ColourLUT.load(d / f"{name}.keys.npz", d / f"{name}.values.npy",
                                               n_pixels=node.n_pixels, luminance=node.luminance,
                                               n_rows=int(self.manifest["n_used"]))

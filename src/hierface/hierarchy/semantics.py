@@ -59,9 +59,14 @@ only (``eye_open`` is chosen before ``eye_widen``; ``mouth_open`` before
 ``smile`` when both fall on the same node).
 
 The result, :class:`ModeSemantics`, is stored beside the model as
-``MODEL/semantics.json`` and gives the :class:`~hierface.hierarchy.mode_map.ModeMap`
+``MODEL/semantics.json`` (written by ``hierface train`` and ``hierface analyse
+modes`` only: :func:`write_semantics`) and gives the :class:`~hierface.hierarchy.mode_map.ModeMap`
 that keyframe animation uses (:meth:`ModeSemantics.mode_map`; note the
-keyframe role ``eye_close`` is the *negative* of ``eye_open``).
+keyframe role ``eye_close`` is the *negative* of ``eye_open``). A model
+without a current ``semantics.json`` (trained before it was written at
+training time, or retrained since) has its semantics discovered when needed
+and cached in the user's cache folder (:func:`hierface.io.files.user_cache_dir`),
+never in the model directory: a shared or read-only model is not written to.
 
 Mode indices count from 0 (the thesis's "mode 1" is mode 0 here).
 """
@@ -69,6 +74,7 @@ Mode indices count from 0 (the thesis's "mode 1" is mode 0 here).
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import logging
 import math
 import os
@@ -82,7 +88,7 @@ import numpy as np
 from hierface.errors import CorpusError, HierfaceError, ModelFileError
 from hierface.hierarchy.spec import HierarchySpec
 from hierface.hierarchy.mode_map import ModeMap, ModeRef
-from hierface.io.files import read_json, write_json
+from hierface.io.files import read_json, user_cache_dir, write_json
 
 __all__ = [
     "ROLES",
@@ -102,6 +108,8 @@ __all__ = [
     "find_semantics",
     "load_semantics",
     "ensure_semantics",
+    "write_semantics",
+    "semantics_cache_path",
     "mode_map_for",
     "describe_modes",
     "model_corpus",
@@ -622,42 +630,103 @@ def load_semantics(model_dir: str | os.PathLike) -> ModeSemantics:
     return ModeSemantics.from_dict(data, source=str(path))
 
 
-def ensure_semantics(model, *, refresh: bool = False, save: bool = True,
-                     corpus: str | os.PathLike | None = None) -> ModeSemantics:
-    """The model's semantics: read from ``semantics.json`` when it is there and current, else discovered.
+def semantics_cache_path(model) -> Path | None:
+    """Where :func:`ensure_semantics` caches the semantics of a model without a current ``semantics.json``.
 
-    A stored file is recomputed when ``refresh`` is set, when it is damaged, or
-    when it was made for another training of the model (its ``model_created``
-    stamp differs). Newly discovered semantics are written when ``save`` is set
-    and the model has a directory.
+    ``CACHE/semantics/KEY.json`` in :func:`hierface.io.files.user_cache_dir`, the key
+    made from the model directory's absolute path and its training stamp (None for
+    a model without a directory).
     """
     root = getattr(model, "root", None)
-    if root is not None and not refresh and (Path(root) / SEMANTICS_FILE).exists():
-        try:
-            sem = load_semantics(root)
-        except ModelFileError as exc:
-            log.warning("%s; recomputing", exc)
-        else:
-            if sem.model_created == model.manifest.get("created"):
-                return sem
-            log.info("%s/%s was made for an earlier training of this model; recomputing", root, SEMANTICS_FILE)
-    sem = find_semantics(model, corpus=corpus)
-    if save and root is not None:
-        try:
-            path = sem.save(root)
-        except OSError as exc:  # a read-only model directory: use the result without caching it
-            log.warning("could not write %s/%s (%s); the mode semantics will be recomputed next time",
-                        root, SEMANTICS_FILE, exc)
-        else:
-            log.info("wrote %s", path)
+    if root is None:
+        return None
+    key = f"{Path(root).resolve()}\n{model.manifest.get('created')}"
+    return user_cache_dir() / "semantics" / f"{hashlib.sha1(key.encode('utf-8')).hexdigest()[:24]}.json"
+
+
+def _current(path: Path | None, model) -> ModeSemantics | None:
+    """The semantics stored at ``path`` if it exists, is readable and was made for this training of ``model``."""
+    if path is None or not path.exists():
+        return None
+    try:
+        sem = ModeSemantics.from_dict(read_json(path), source=str(path))
+    except HierfaceError as exc:
+        log.warning("%s; recomputing", exc)
+        return None
+    if sem.model_created != model.manifest.get("created"):
+        log.info("%s was made for an earlier training of this model; recomputing", path)
+        return None
     return sem
+
+
+def ensure_semantics(model, *, refresh: bool = False, save: bool = True,
+                     corpus: str | os.PathLike | None = None) -> ModeSemantics:
+    """The model's semantics: ``MODEL/semantics.json`` or the user cache when current, else discovered.
+
+    A stored file is passed over when ``refresh`` is set, when it is damaged, or
+    when it was made for another training of the model (its ``model_created``
+    stamp differs). Newly discovered semantics are cached (with ``save``) in
+    :func:`semantics_cache_path`, never in the model directory, so a shared or
+    read-only model is not written to; :func:`write_semantics` writes the model's own file.
+    """
+    root = getattr(model, "root", None)
+    cache = semantics_cache_path(model)
+    if not refresh:
+        for path in (None if root is None else Path(root) / SEMANTICS_FILE, cache):
+            sem = _current(path, model)
+            if sem is not None:
+                return sem
+    sem = find_semantics(model, corpus=corpus)
+    if save and cache is not None:
+        try:
+            write_json(cache, sem.to_dict())
+        except OSError as exc:  # no writable cache: use the result without keeping it
+            log.warning("could not cache the mode semantics in %s (%s); they will be recomputed next time",
+                        cache.parent, exc)
+        else:
+            log.info("cached the mode semantics of %s in %s", root, cache)
+    return sem
+
+
+def write_semantics(model, *, refresh: bool = False, corpus: str | os.PathLike | None = None,
+                    n_candidates: int = DEFAULT_CANDIDATES) -> tuple[ModeSemantics, Path]:
+    """Discover (or reuse when current) the model's semantics and write ``MODEL/semantics.json``.
+
+    For ``hierface train`` (so that animation never has to) and ``hierface analyse
+    modes``. A current file is left as it is unless ``refresh``. Returns the
+    semantics and the file's path.
+
+    Raises
+    ------
+    ModelFileError
+        The model directory cannot be written (read-only or shared: the semantics are
+        then still available through :func:`ensure_semantics`' cache).
+    """
+    if model.root is None:
+        raise ModelFileError("save the model before writing its mode semantics")
+    own = Path(model.root) / SEMANTICS_FILE
+    if not refresh and n_candidates == DEFAULT_CANDIDATES:
+        sem = _current(own, model)
+        if sem is not None:  # already there and current: nothing to write
+            return sem, own
+    if n_candidates != DEFAULT_CANDIDATES:
+        sem = find_semantics(model, corpus=corpus, n_candidates=n_candidates)
+    else:
+        sem = ensure_semantics(model, refresh=refresh, save=False, corpus=corpus)
+    try:
+        path = sem.save(model.root)
+    except OSError as exc:
+        raise ModelFileError(f"cannot write {Path(model.root) / SEMANTICS_FILE} ({exc.strerror or exc}); the model "
+                             "directory is read-only - `hierface animate` and the other commands work without "
+                             "the file") from None
+    return sem, path
 
 
 def mode_map_for(model, *, include_weak: bool = False, corpus: str | os.PathLike | None = None) -> ModeMap:
     """The keyframe :class:`~hierface.hierarchy.mode_map.ModeMap` of a model.
 
-    From ``MODEL/semantics.json`` when it is current, else discovered from the
-    training corpus and cached there (:func:`ensure_semantics`). Weak roles
+    From ``MODEL/semantics.json`` (or the user cache) when it is current, else
+    discovered from the training corpus and cached (:func:`ensure_semantics`). Weak roles
     (``|r| < 0.3``) are left out unless ``include_weak``.
     """
     return ensure_semantics(model, corpus=corpus).mode_map(include_weak=include_weak)

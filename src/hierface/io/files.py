@@ -5,6 +5,12 @@ arrays. Every write goes to a temporary file in the same directory and is
 renamed into place, so a crash never leaves a half-written file behind.
 Arrays are always loaded with ``allow_pickle=False``: a file from a stranger
 cannot run code.
+
+:func:`file_checksums` gives a checksum per array of an ``.npz`` / ``.npy``
+file (a model records them in its manifest and checks them when it reads the
+file: memory-mapped arrays are not covered by the zip's CRC). Output paths a
+user names are checked before long work starts (:func:`check_output_file`,
+:func:`check_output_dir`).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import json
 import mmap as _mmap
 import os
 import tempfile
+import tokenize
 import zipfile
 from collections.abc import Mapping
 from contextlib import contextmanager
@@ -22,7 +29,32 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from hierface.errors import InputFileError
+import xxhash
+
+from hierface.errors import HierfaceError, InputFileError
+
+#: the checksum :func:`file_checksums` computes (XXH3, 64 bit: ~4 GB/s on one core, a 64-bit hex digest)
+CHECKSUM_ALGORITHM = "xxh3_64"
+#: :func:`file_checksums`' key for a file that is not an array file (its whole bytes)
+WHOLE_FILE = "*"
+_BLOCK = 1 << 22
+
+
+#: what reading a damaged ``.npy`` / ``.npz`` can raise: numpy parses the ``.npy`` header (a Python
+#: literal, never executed) with the tokenizer, so a garbled header gives SyntaxError or TokenError
+ARRAY_READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, SyntaxError, tokenize.TokenError,
+                     TypeError, KeyError, OverflowError, MemoryError)
+
+
+def describe_error(exc: BaseException, *, limit: int = 120) -> str:
+    """``exc`` as one printable line of at most ``limit`` characters (for messages about damaged files)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    text = "".join(c if c.isprintable() else "?" for c in text)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class OutputPathError(HierfaceError):
+    """An output path (``--out``) names something that cannot be written."""
 
 
 @contextmanager
@@ -114,8 +146,17 @@ def read_npz(path: str | os.PathLike, *, mmap: bool = False) -> dict[str, np.nda
             return {k: data[k] for k in data.files}
     except FileNotFoundError:
         raise InputFileError(f"{path}: file not found") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise InputFileError(f"{path}: not a readable .npz array file ({exc})") from None
+    except ARRAY_READ_ERRORS as exc:
+        raise InputFileError(f"{path}: not a readable .npz array file ({describe_error(exc)})") from None
+
+
+def _member_start(fh, info: zipfile.ZipInfo) -> int:
+    """File offset of a stored zip member's bytes (its local header, 30 bytes + name + extra, precedes them)."""
+    fh.seek(info.header_offset)
+    local = fh.read(30)
+    if len(local) != 30 or local[:4] != b"PK\x03\x04":
+        raise ValueError(f"bad local header for {info.filename}")
+    return info.header_offset + 30 + int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30], "little")
 
 
 def _read_npz_mapped(path: Path) -> dict[str, np.ndarray]:
@@ -130,12 +171,7 @@ def _read_npz_mapped(path: Path) -> dict[str, np.ndarray]:
                 with zf.open(info) as member:
                     out[name] = np.lib.format.read_array(member, allow_pickle=False)
                 continue
-            # the local header (30 bytes + name + extra) precedes the member's bytes
-            fh.seek(info.header_offset)
-            local = fh.read(30)
-            if len(local) != 30 or local[:4] != b"PK\x03\x04":
-                raise ValueError(f"bad local header for {info.filename}")
-            start = info.header_offset + 30 + int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30], "little")
+            start = _member_start(fh, info)
             fh.seek(start)
             version = np.lib.format.read_magic(fh)
             read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
@@ -173,3 +209,162 @@ def sha1_of_file(path: str | os.PathLike, *, chunk: int = 1 << 20) -> str:
         while block := fh.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------- checksums
+
+
+def _hash_range(fh, start: int, size: int, buf: memoryview) -> str:
+    h = xxhash.xxh3_64()
+    fh.seek(start)
+    while size > 0:
+        n = fh.readinto(buf[: min(size, len(buf))])
+        if not n:
+            raise EOFError("file ends inside an array")
+        h.update(buf[:n])
+        size -= n
+    return h.hexdigest()
+
+
+def _hash_stream(stream, buf: memoryview) -> str:
+    h = xxhash.xxh3_64()
+    while n := stream.readinto(buf):
+        h.update(buf[:n])
+    return h.hexdigest()
+
+
+def file_checksums(path: str | os.PathLike) -> dict[str, str]:
+    """Checksum (:data:`CHECKSUM_ALGORITHM`, hex) of every array in an ``.npz`` or ``.npy`` file.
+
+    An array's checksum covers its whole ``.npy`` record (header and data) as
+    stored: a flipped byte anywhere in it, or a changed shape or dtype, changes
+    it. Members of an ``.npz`` are keyed by array name; a ``.npy`` file's one
+    array is keyed ``"values"``; any other file gets one checksum of all its
+    bytes under :data:`WHOLE_FILE`. Reads the file once, in blocks.
+
+    Raises
+    ------
+    OSError, zipfile.BadZipFile, EOFError
+        The file is missing or not a readable zip (the caller names the file).
+    """
+    path = Path(path)
+    buf = memoryview(bytearray(_BLOCK))
+    if path.suffix != ".npz":
+        with open(path, "rb") as fh:
+            key = "values" if path.suffix == ".npy" else WHOLE_FILE
+            return {key: _hash_stream(fh, buf)}
+    out = {}
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as fh:
+        for info in zf.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            name = info.filename[:-4]
+            if info.compress_type == zipfile.ZIP_STORED and not info.flag_bits & 0x1:
+                out[name] = _hash_range(fh, _member_start(fh, info), info.file_size, buf)
+            else:  # compressed: hash what it decompresses to (the zip's CRC is checked on the way)
+                with zf.open(info) as member:
+                    out[name] = _hash_stream(member, buf)
+    return out
+
+
+def verify_checksums(path: str | os.PathLike, expected: Mapping[str, str], *,
+                     error: type[HierfaceError] = InputFileError, fix: str = "restore or rebuild it") -> None:
+    """Check ``path``'s :func:`file_checksums` against ``expected``; raise ``error`` naming the first mismatch.
+
+    ``fix`` is the advice at the end of the message.
+    """
+    path = Path(path)
+    try:
+        got = file_checksums(path)
+    except FileNotFoundError:
+        raise error(f"{path}: file is missing; {fix}") from None
+    except ARRAY_READ_ERRORS as exc:
+        raise error(f"{path}: not a readable array file ({describe_error(exc)}); {fix}") from None
+    for name in sorted(set(expected) | set(got)):
+        if name not in got:
+            raise error(f"{path}: array {name!r} is missing; {fix}")
+        if name not in expected:
+            raise error(f"{path}: holds an array {name!r} that was not written with it; {fix}")
+        if got[name] != expected[name]:
+            what = "the file" if name == WHOLE_FILE else f"array {name!r}"
+            raise error(f"{path}: {what} does not match the checksum recorded when it was written "
+                        f"(damaged or changed since); {fix}")
+
+
+# ----------------------------------------------------------------------------- output paths
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _unwritable(folder: Path) -> str | None:
+    """Why files cannot be made in the existing folder ``folder`` (None if they can)."""
+    try:
+        if os.statvfs(folder).f_flag & os.ST_RDONLY:
+            return "read-only file system"
+    except (OSError, AttributeError):
+        pass
+    return None if os.access(folder, os.W_OK | os.X_OK) else "permission denied"
+
+
+def _check_writable_place(path: Path, option: str) -> None:
+    """The folder ``path`` would be made in exists as a writable directory (or can be made in one)."""
+    parent = _nearest_existing(path.parent)
+    if not parent.is_dir():
+        raise OutputPathError(f"{option} {path}: {parent} is a file, not a folder; choose another {option}")
+    reason = _unwritable(parent)
+    if reason:
+        raise OutputPathError(f"{option} {path}: cannot write in {parent} ({reason}); choose another {option}")
+
+
+def check_output_file(path: str | os.PathLike, *, option: str = "--out") -> Path:
+    """Check that a file can be written at ``path`` before long work starts; returns it as a Path.
+
+    Refused (:class:`OutputPathError`, one line naming ``path`` and ``option``):
+    an existing folder at ``path``, a file where a parent folder should be, a
+    place that is not writable (permissions or a read-only file system). An
+    existing *file* at ``path`` is fine (it is replaced atomically). Nothing is
+    created.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise OutputPathError(f"{option} {path}: is a folder; name a file (e.g. {path / 'out'}{path.suffix})")
+    if path.exists() and not os.access(path, os.W_OK) and not os.access(path.parent, os.W_OK):
+        raise OutputPathError(f"{option} {path}: exists and cannot be replaced (permission denied)")
+    _check_writable_place(path, option)
+    return path
+
+
+def check_output_dir(path: str | os.PathLike, *, option: str = "--out") -> Path:
+    """Check that ``path`` is, or can be made as, a writable folder; returns it as a Path.
+
+    Refused (:class:`OutputPathError`): an existing file at ``path`` or at one
+    of its parents, a folder that is not writable. Nothing is created.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"{option} {path}: is a file, not a folder; choose another {option}")
+    if path.is_dir():
+        reason = _unwritable(path)
+        if reason:
+            raise OutputPathError(f"{option} {path}: cannot write in this folder ({reason}); choose another {option}")
+        return path
+    _check_writable_place(path, option)
+    return path
+
+
+def user_cache_dir() -> Path:
+    """Where derived files that do not belong in a shared input folder are cached.
+
+    ``$HIERFACE_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/hierface``, else
+    ``~/.cache/hierface``. Not created here.
+    """
+    env = os.environ.get("HIERFACE_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "hierface"

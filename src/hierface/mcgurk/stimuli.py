@@ -332,15 +332,46 @@ def _word_duration(sources, word: str, choice) -> float:
     return 0.0
 
 
+#: the fields of a stimulus entry the experiment reads, with their types
+ENTRY_FIELDS: dict[str, type | tuple[type, ...]] = {"id": str, "tuple_id": str, "type": str, "size": str,
+                                                      "width": int, "height": int, "file": str, "tuple": dict}
+
+
+def check_entry(entry: object, where: str) -> None:
+    """Check one stimulus manifest entry's fields and types (:class:`InputFileError` naming ``where``)."""
+    fix = "rebuild the folder with `hierface mcgurk build`"
+    if not isinstance(entry, dict):
+        raise InputFileError(f"{where}: must be an object; {fix}")
+    for key, kind in ENTRY_FIELDS.items():
+        if key not in entry:
+            raise InputFileError(f"{where}: has no {key!r}; {fix}")
+        v = entry[key]
+        if not isinstance(v, kind) or isinstance(v, bool) or (kind is int and v <= 0) or (kind is str and not v):
+            want = {int: "a whole number > 0", str: "a non-empty string", dict: "an object"}[kind]
+            raise InputFileError(f"{where}: {key!r} must be {want}, found {v!r}; {fix}")
+    for key in ("audio", "video", "mcgurk"):
+        if not isinstance(entry["tuple"].get(key), str):
+            raise InputFileError(f"{where}: 'tuple' has no {key!r} word; {fix}")
+    duration = entry.get("duration_s", 0)
+    if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not math.isfinite(duration):
+        raise InputFileError(f"{where}: 'duration_s' must be a number of seconds, found {duration!r}; {fix}")
+
+
 def load_manifest(stimdir: str | os.PathLike) -> dict:
     """Read and check a stimulus directory's ``manifest.json``."""
     from hierface.io.files import read_json
 
     d = Path(stimdir)
     m = read_json(d / "manifest.json")
-    if m.get("format") != MANIFEST_FORMAT or m.get("version") != MANIFEST_VERSION:
+    if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT or m.get("version") != MANIFEST_VERSION:
         raise InputFileError(f"{d}/manifest.json is not a hierface McGurk stimulus manifest (version "
                              f"{MANIFEST_VERSION}); build one with `hierface mcgurk build`")
+    for key in ("stimuli", "examples"):
+        if not isinstance(m.get(key, []), list):
+            raise InputFileError(f"{d}/manifest.json: {key!r} must be a list of entries; rebuild with "
+                                 "`hierface mcgurk build`")
+        for i, e in enumerate(m.get(key, [])):
+            check_entry(e, f"{d}/manifest.json, {key} entry {i + 1}")
     for e in m.get("stimuli", []) + m.get("examples", []):
         f = (d / e["file"]).resolve()
         if d.resolve() not in f.parents:

@@ -82,6 +82,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 DEFAULT_FPS = 25.0
+#: longest animation a keyframe file may describe (every time, duration and end; also ``animate --seconds``)
+MAX_SECONDS = 3600.0
 DEFAULT_LIMIT_SD = 3.0
 
 @dataclass(frozen=True)
@@ -634,6 +636,13 @@ class _Parser:
         return self.loc.line(off)
 
     # -- values
+    def bounded(self, seconds: float, what: str, line: int) -> float:
+        """``seconds`` if within :data:`MAX_SECONDS`, else a :class:`SpecError` saying the bound."""
+        if seconds > MAX_SECONDS:
+            raise self.fail(line, f"{what} is {seconds:.4g} s; keyframe files are limited to {MAX_SECONDS:g} s "
+                                  f"({MAX_SECONDS / 3600:g} hour): split a longer animation")
+        return seconds
+
     def number(self, value: Any, what: str, line: int, example: str) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise self.fail(line, f"{what} must be a number, got {value!r}; write e.g. {example}")
@@ -664,7 +673,7 @@ class _Parser:
         v = self.number(table[key], key, line, f"{key} = 12" if has_f else f"{key} = 0.48")
         if v < 0:
             raise self.fail(line, f"{key} = {table[key]!r} is negative; times start at {key} = 0")
-        return (v + 0.5) / self.fps if has_f else v
+        return self.bounded((v + 0.5) / self.fps if has_f else v, f"{key} = {table[key]!r}", line)
 
     def duration(self, table: Mapping, name: str, default_frames: float, span: tuple[int, int] | None) -> float:
         a, b = name, name + "_s"
@@ -677,7 +686,7 @@ class _Parser:
             v = self.number(table[k], k, line, f"{k} = 3")
             if v < 0:
                 raise self.fail(line, f"{k} = {table[k]!r} is negative; durations are >= 0")
-            return v / self.fps if k == a else v
+            return self.bounded(v / self.fps if k == a else v, f"{k} = {table[k]!r}", line)
         return default_frames / self.fps
 
     # -- sections
@@ -708,7 +717,8 @@ class _Parser:
                 v = self.number(data[k], k, line, f"{k} = 200" if k == "duration" else f"{k} = 8.0")
                 if v < 0:
                     raise self.fail(line, f"{k} must be >= 0, got {data[k]!r}")
-                script.declared_duration_s = v / self.fps if k == "duration" else v
+                script.declared_duration_s = self.bounded(v / self.fps if k == "duration" else v,
+                                                          f"{k} = {data[k]!r}", line)
         if "default_limit" in data:
             line = self.key_line("default_limit", top)
             v = self.number(data["default_limit"], "default_limit", line, "default_limit = 3.0")
@@ -717,6 +727,8 @@ class _Parser:
             script.default_limit = v
         script.tracks = self.tracks(data.get("track", []))
         script.behaviours = self.behaviours(data.get("behaviour", []))
+        for b in script.behaviours:
+            self.bounded(b.end_s, f"the end of this {b.kind} (start + onset + hold + offset)", b.line)
         script.limits = self.limits(data.get("limits", {}))
         return script
 

@@ -1,0 +1,88 @@
+"""SIGINT and SIGTERM at random moments during ``hierface train``: one line, no process left, a clean resume.
+
+``train`` is started as a child process in its own process group on the
+synthetic speaker's corpus with the tiny model's settings, interrupted by
+SIGINT at a random moment, rerun and interrupted by SIGTERM at another, then
+rerun to the end. The result must equal the same command run without
+interruption: the same arrays (their recorded checksums, and ``params.npz``
+array by array).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tests.cli.conftest import TINY_TRAIN
+
+
+def _start(corpus: Path, out: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "hierface.cli", "-q", "train", str(corpus), "--out", str(out),
+                             *TINY_TRAIN], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _interrupt(corpus: Path, out: Path, sig: int, after_s: float) -> tuple[int, str]:
+    proc = _start(corpus, out)
+    time.sleep(after_s)
+    if proc.poll() is None:
+        os.killpg(proc.pid, sig)
+    _, err = proc.communicate(timeout=120)
+    deadline = time.monotonic() + 10
+    while _group_alive(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _group_alive(proc.pid), f"processes of the interrupted train are still running after {sig!r}"
+    return proc.returncode, err
+
+
+def _arrays(model: Path) -> dict:
+    m = json.loads((model / "manifest.json").read_text())
+    sums = {k: v for k, v in m["checksums"]["files"].items() if not k.endswith(".json")}
+    with np.load(model / "params.npz") as p:
+        params = {k: p[k] for k in p.files}
+    return {"checksums": sums, "params": params, "speech": m["stages"]["speech"]["n_states"]}
+
+
+def test_interrupted_train_resumes_to_the_same_model(synthetic_corpus, tmp_path):
+    corpus = Path(synthetic_corpus.root)
+    rng = random.Random()
+    seed = rng.randrange(10**6)
+    rng.seed(seed)
+    t0 = time.monotonic()
+    ref = _start(corpus, tmp_path / "reference")  # uninterrupted; its time picks the moments to interrupt
+    assert ref.communicate(timeout=600) and ref.returncode == 0
+    full = time.monotonic() - t0
+    out = tmp_path / "model"
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        at = rng.uniform(0.5, 0.9 * full)
+        code, err = _interrupt(corpus, out, sig, at)
+        where = f"{signal.Signals(sig).name} at {at:.1f} s of {full:.1f} s (seed {seed})"
+        assert "Traceback" not in err, f"{where}:\n{err}"
+        if code != 0:  # (finished before the signal came: nothing to check)
+            assert code in (130, 143), f"{where}: exit {code}\n{err}"
+            assert err.strip().splitlines()[-1] == "hierface: interrupted; finished work has been kept", where
+    final = _start(corpus, out)
+    _, err = final.communicate(timeout=600)
+    assert final.returncode == 0, err
+    got, want = _arrays(out), _arrays(tmp_path / "reference")
+    assert got["checksums"] == want["checksums"] and got["speech"] == want["speech"]
+    assert got["params"].keys() == want["params"].keys()
+    for k in want["params"]:
+        np.testing.assert_array_equal(got["params"][k], want["params"][k], err_msg=k)
+    assert not [p for p in out.rglob(".*")], "temporary files were left behind"
