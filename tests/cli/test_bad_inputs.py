@@ -181,6 +181,33 @@ CASES = [
          lambda e: str(e.tmp / "f.txt"), prepare=lambda e: write(e.tmp / "f.txt", "x")),
     Case("train-out-is-file", lambda e: ["train", str(e.corpus), "--out", str(e.tmp / "f.txt")],
          lambda e: str(e.tmp / "f.txt"), prepare=lambda e: write(e.tmp / "f.txt", "x")),
+    Case("reconstruct-out-is-folder", lambda e: ["reconstruct", str(e.model), "--observation", "s000",
+                                                 "--out", str(e.tmp / "d")],
+         lambda e: str(e.tmp / "d"), prepare=lambda e: (e.tmp / "d").mkdir()),
+    Case("modes-out-under-file", lambda e: ["modes", str(e.model), "--node", "mouth",
+                                            "--out", str(e.tmp / "f.txt" / "m.png")],
+         lambda e: str(e.tmp / "f.txt"), prepare=lambda e: write(e.tmp / "f.txt", "x")),
+    Case("select-k-out-is-file", lambda e: ["select-k", str(e.model), "--ks", "2", "--out", str(e.tmp / "f.txt")],
+         lambda e: str(e.tmp / "f.txt"), prepare=lambda e: write(e.tmp / "f.txt", "x")),
+    Case("analyse-blinks-out-is-file", lambda e: ["analyse", "blinks", str(e.model), "--out", str(e.tmp / "f.txt")],
+         lambda e: str(e.tmp / "f.txt"), prepare=lambda e: write(e.tmp / "f.txt", "x")),
+    Case("analyse-trajectory-out-is-folder", lambda e: [
+        "analyse", "trajectory", str(e.model), "--observation", "s000", "--node", "mouth", "--mode", "0",
+        "--out", str(e.tmp / "d")], lambda e: str(e.tmp / "d"), prepare=lambda e: (e.tmp / "d").mkdir()),
+    Case("mcgurk-build-out-is-file", lambda e: ["mcgurk", "build", "--model", str(e.model), "--tuples",
+                                                str(_examples() / "mcgurk_grid_tuples.toml"), "--out", str(e.tmp / "f.txt")],
+         lambda e: str(e.tmp / "f.txt"), prepare=lambda e: write(e.tmp / "f.txt", "x")),
+    Case("mcgurk-analyse-out-is-file", lambda e: ["mcgurk", "analyse", "--db", str(e.tmp / "r.sqlite"), "--tuples",
+                                                  str(_examples() / "mcgurk_grid_tuples.toml"),
+                                                  "--out", str(e.tmp / "f.txt")],
+         lambda e: str(e.tmp / "f.txt"), prepare=lambda e: write(e.tmp / "f.txt", "x")),
+    Case("synth-speaker-out-is-file", lambda e: ["synth-speaker", "--out", str(e.tmp / "f.txt"), "--minutes", "0.1"],
+         lambda e: str(e.tmp / "f.txt"), prepare=lambda e: write(e.tmp / "f.txt", "x")),
+    Case("corpus-info-not-a-corpus", lambda e: ["corpus", "info", str(e.tmp / "d")], lambda e: str(e.tmp / "d"),
+         prepare=lambda e: (e.tmp / "d").mkdir()),
+    Case("corpus-show-out-is-folder", lambda e: ["corpus", "show", str(e.corpus), "--frame", "3",
+                                                 "--out", str(e.tmp / "d")],
+         lambda e: str(e.tmp / "d"), prepare=lambda e: (e.tmp / "d").mkdir()),
     # lengths (item 6)
     *[Case(f"animate-seconds-{v}", lambda e, v=v: ["animate", str(e.model), "--seconds", v,
                                                     "--out", str(e.tmp / "a.mp4")], lambda e: "--seconds")
@@ -199,6 +226,9 @@ CASES = [
     # model manifests (item 6)
     Case("manifest-not-an-object", lambda e: ["animate", str(e.model), "--seconds", "1", "--out", str(e.tmp / "a.mp4")],
          lambda e: "manifest.json", prepare=lambda e: (e.model / "manifest.json").write_text("[1, 2, 3]"), damages_model=True),
+    Case("train-over-a-manifest-not-an-object", lambda e: ["train", str(e.corpus), "--out", str(e.model)],
+         lambda e: str(e.model), prepare=lambda e: (e.model / "manifest.json").write_text('"a string"'),
+         damages_model=True),
     Case("manifest-n-frames-string", lambda e: ["modes", str(e.model), "--describe"], lambda e: "n_frames",
          prepare=lambda e: edit_manifest(e.model, lambda m: m.update(n_frames="835")), damages_model=True),
     Case("manifest-nodes-a-list", lambda e: ["modes", str(e.model), "--describe"], lambda e: "nodes",
@@ -249,6 +279,10 @@ CASES = [
          lambda e: "port", subprocess=True,
          xfail="issue 18 item 6, `mcgurk serve` port case (engineer live): AttributeError instead of one line"),
 ]
+
+
+def _examples() -> Path:
+    return Path(__file__).resolve().parents[2] / "examples"
 
 
 def _flip_file(path: Path) -> None:

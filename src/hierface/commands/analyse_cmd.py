@@ -95,16 +95,16 @@ def _blinks(args: argparse.Namespace) -> int:
     from hierface.errors import SpecError
     from hierface.evaluation.subfacial import BlinkRule, analyse_blinks, blink_table, plot_blinks
     from hierface.hierarchy.model import HierarchicalModel
-    from hierface.io.files import write_json
+    from hierface.io.files import check_output_dir, write_json
 
     if args.width < 10:
         raise SpecError("--width must be at least 10 frames")
     rule = BlinkRule(threshold_sd=args.threshold, open_window_s=args.window)
     rule.check()
     eyes = {"both": ("left", "right"), "left_eye": ("left",), "right_eye": ("right",)}[args.node]
+    out = check_output_dir(args.out if args.out else Path(args.model) / "analysis")
     model = HierarchicalModel.load(args.model)
     res = analyse_blinks(model, eyes=eyes, rule=rule, corpus=args.corpus)
-    out = Path(args.out) if args.out else Path(args.model) / "analysis"
     out.mkdir(parents=True, exist_ok=True)
     data = res.to_dict()
     start, stop = plot_blinks(res, out / "blinks.png", start=args.start, width=args.width)
@@ -121,7 +121,9 @@ def _blinks(args: argparse.Namespace) -> int:
 def _trajectory(args: argparse.Namespace) -> int:
     from hierface.evaluation.subfacial import plot_trajectory
     from hierface.hierarchy.model import HierarchicalModel
+    from hierface.io.files import check_output_file
 
+    check_output_file(args.out)
     model = HierarchicalModel.load(args.model)
     y = plot_trajectory(model, args.observation, args.node, args.mode, args.out, corpus=args.corpus)
     print(f"wrote {args.out}: {args.node} mode {args.mode} over {args.observation} ({y.size} frames)")

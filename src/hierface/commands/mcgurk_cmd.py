@@ -70,8 +70,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _build(args: argparse.Namespace) -> int:
     from hierface.mcgurk.stimuli import build_stimuli, parse_sizes
+    from hierface.io.files import check_output_dir
     from hierface.mcgurk.tuples import load_tuples
 
+    check_output_dir(args.out)
     tuples = load_tuples(args.tuples)
     m = build_stimuli(tuples, args.out, model=args.model, corpus=args.corpus, clips=args.clips,
                       sizes=parse_sizes(args.sizes), context_s=args.context, lead_in_s=args.lead_in,
@@ -105,8 +107,10 @@ def _serve(args: argparse.Namespace) -> int:
 
 def _analyse(args: argparse.Namespace) -> int:
     from hierface.mcgurk.analyse import analyse
+    from hierface.io.files import check_output_dir
     from hierface.mcgurk.tuples import load_tuples
 
+    check_output_dir(args.out)
     res = analyse(args.db, load_tuples(args.tuples), args.out, tuple_size=args.tuple_size, plots=not args.no_plots)
     if args.json:
         print(json.dumps({"anova": res["anova"], "cell_means": res["cell_means"], "types": res["types"],

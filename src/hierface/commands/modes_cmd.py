@@ -42,6 +42,9 @@ def _modes(args: argparse.Namespace) -> int:
         return 0
     if not args.node or not args.out:
         raise SpecError("give --node NAME and --out PNG to draw modes (or --describe)")
+    from hierface.io.files import check_output_file
+
+    check_output_file(args.out)
     if args.node not in model.node_names:
         raise SpecError(f"{args.model}: no node {args.node!r}; nodes are {', '.join(model.node_names)}")
     if args.modes < 1 or args.sd <= 0 or args.scale < 1:

@@ -130,6 +130,9 @@ def reconstruct_observation(model_dir: str | Path, observation: str, out: str | 
 
 
 def _reconstruct(args: argparse.Namespace) -> int:
+    from hierface.io.files import check_output_file
+
+    check_output_file(args.out)
     res = reconstruct_observation(args.model, args.observation, args.out, compare=args.compare, fps=args.fps,
                                   background=args.background, parent_approximation=not args.no_parent_approximation,
                                   unsharp=args.unsharp, lut_smoothing=not args.no_lut_smoothing,

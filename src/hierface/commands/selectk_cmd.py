@@ -23,14 +23,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from hierface.hierarchy.model import HierarchicalModel
-    from hierface.io.files import write_json
+    from hierface.io.files import check_output_dir, write_json
     from hierface.synthesis.selectk import plot_select_k, select_k
     from hierface.synthesis.pipeline import fill_gaps, to_param_rate
     from hierface.synthesis.stage import model_corpus, node_observations, speech_node
 
+    out = check_output_dir(args.out)
     model = HierarchicalModel.load(args.model)
     node = speech_node(model)
     obs = node_observations(model, model_corpus(model), node)
@@ -43,7 +42,6 @@ def _run(args: argparse.Namespace) -> int:
     energies = [float(e) for e in args.energies.split(",")]
     table = select_k(tracks, ks=ks, energies=energies, trials=args.trials, time_budget_s=args.budget,
                      model=args.kind, random_state=args.seed)
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "select_k.json", {"node": node, "kind": args.kind, "table": table})
     plot_select_k(table, out / "select_k.png")

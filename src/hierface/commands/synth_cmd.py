@@ -30,10 +30,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the generator and print what it wrote."""
+    from hierface.io.files import check_output_dir
     from hierface.synthspeaker import generate_speaker
 
     if args.minutes <= 0:
         raise HierfaceError("--minutes must be positive, e.g. --minutes 3")
+    check_output_dir(args.out)
     progress = None if not getattr(args, "quiet", False) else False
     g = generate_speaker(args.out, minutes=args.minutes, seed=args.seed, voice=args.voice,
                          noise=args.noise, progress=progress)

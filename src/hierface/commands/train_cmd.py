@@ -69,7 +69,7 @@ def _same_model(manifest: dict, spec_dict: dict, corpus_path: str, settings: dic
 
 def _train(args: argparse.Namespace) -> int:
     from hierface.corpus.store import Corpus
-    from hierface.errors import ModelFileError
+    from hierface.errors import HierfaceError, ModelFileError
     from hierface.hierarchy.build import TrainSettings, train_hierarchy
     from hierface.hierarchy.model import HierarchicalModel
     from hierface.hierarchy.spec import load_spec
@@ -89,8 +89,13 @@ def _train(args: argparse.Namespace) -> int:
     if (out / "manifest.json").exists():
         try:
             manifest = read_json(out / "manifest.json")
-        except Exception:
+        except HierfaceError:
             manifest = {}
+        if not isinstance(manifest, dict):
+            manifest = {}
+        for key in ("spec", "corpus"):
+            if not isinstance(manifest.get(key, {}), dict):
+                manifest[key] = {}
         if _same_model(manifest, spec.to_dict(), corpus_path, settings.to_dict()) and not args.force:
             model = HierarchicalModel.load(out, check_stages=False)  # a damaged speech stage is retrained below
             print(f"{out}: hierarchy up to date ({spec.name} from {corpus_path})")
