@@ -50,8 +50,8 @@ from hierface.errors import HierfaceError, ModelFileError
 from hierface.hierarchy.lut import ColourLUT
 from hierface.hierarchy.node import PARAM_KINDS, NodeModel
 from hierface.hierarchy.spec import HierarchySpec, parse_spec
-from hierface.io.files import (ARRAY_READ_ERRORS, CHECKSUM_ALGORITHM, describe_error, file_checksums, read_json,
-                               read_npz, verify_checksums, write_json, write_npz)
+from hierface.io.files import (ARRAY_READ_ERRORS, CHECKSUM_ALGORITHM, compare_checksums, describe_error,
+                               file_checksums, read_json, read_npz, verify_checksums, write_json, write_npz)
 from hierface.models.pdm import Pose, fit_similarity
 
 __all__ = ["HierarchicalModel", "FORMAT_NAME", "FORMAT_VERSION", "spec_from_dict", "NODE_DIR", "LUT_DIR"]
@@ -261,9 +261,9 @@ def check_array_ranges(path: Path, arrays: Mapping[str, np.ndarray], *, verified
                                      "the file is damaged - retrain the model")
 
 
-def _read_model_npz(path: Path) -> dict[str, np.ndarray]:
+def _read_model_npz(path: Path, checksums: dict[str, str] | None = None) -> dict[str, np.ndarray]:
     try:
-        return read_npz(path, mmap=True)
+        return read_npz(path, mmap=True, checksums=checksums)
     except HierfaceError as exc:
         raise ModelFileError(str(exc)) from None
 
@@ -470,12 +470,13 @@ class HierarchicalModel:
         top = [r for r in files if "/" in r and r.split("/", 1)[0] not in (NODE_DIR, LUT_DIR)]
         return sorted(r for r in top if stage is None or r.startswith(stage + "/"))
 
-    def verify_file(self, rel: str) -> bool:
+    def verify_file(self, rel: str, *, got: Mapping[str, str] | None = None) -> bool:
         """Check file ``rel`` (relative to the model directory) against its recorded checksums, once.
 
-        Returns False when the model has no checksums (written by an older hierface),
-        True when the file matched. Raises :class:`ModelFileError` when it does not,
-        or when a model with checksums has none for ``rel``.
+        ``got``: the file's checksums if already computed (:func:`read_npz` fills them in
+        while mapping a file), else the file is read for them. Returns False when the model
+        has no checksums (written by an older hierface), True when the file matched. Raises
+        :class:`ModelFileError` when it does not, or when a model with checksums has none for ``rel``.
         """
         if rel in self._verified:
             return True
@@ -485,8 +486,11 @@ class HierarchicalModel:
         if rel not in sums["files"]:
             raise ModelFileError(f"{self.root / 'manifest.json'}: records no checksums for {rel}; the manifest is "
                                  "damaged - retrain the model")
-        verify_checksums(self.root / rel, sums["files"][rel], error=ModelFileError,
-                         fix="the model is damaged - retrain it (or restore the file)")
+        fix = "the model is damaged - retrain it (or restore the file)"
+        if got is None:
+            verify_checksums(self.root / rel, sums["files"][rel], error=ModelFileError, fix=fix)
+        else:
+            compare_checksums(self.root / rel, got, sums["files"][rel], error=ModelFileError, fix=fix)
         self._verified.add(rel)
         return True
 
@@ -529,8 +533,9 @@ class HierarchicalModel:
                 raise ModelFileError(f"node {name!r} is not in memory and the model has no directory")
             rel = f"{NODE_DIR}/{name}.npz"
             path = self.root / rel
-            verified = self.verify_file(rel)
-            arrays = _read_model_npz(path)  # (node files are written uncompressed: mapped, not copied)
+            got: dict[str, str] | None = {} if "checksums" in self.manifest else None
+            arrays = _read_model_npz(path, got)  # (node files are written uncompressed: mapped, not copied)
+            verified = self.verify_file(rel, got=got)
             n_ref = len(arrays["warp.reference"]) if "warp.reference" in arrays else 0
             check_array_ranges(path, arrays, verified=verified, index_bounds={"warp.triangles": n_ref})
             if self.manifest["nodes"][name].get("lut"):
@@ -545,9 +550,12 @@ class HierarchicalModel:
         Done when the node is read, not when its table is: a renderer treats a table
         it cannot open as absent (mean colour, a warning), a damaged one must stop it.
         """
-        verified = [self.verify_file(f"{LUT_DIR}/{name}{suffix}") for suffix in (".keys.npz", ".values.npy")]
         kpath = self.root / LUT_DIR / f"{name}.keys.npz"
-        check_array_ranges(kpath, _read_model_npz(kpath), verified=verified[0], index_bounds={"frames": self.n_frames})
+        got: dict[str, str] | None = {} if "checksums" in self.manifest else None
+        keys = _read_model_npz(kpath, got)
+        verified = self.verify_file(f"{LUT_DIR}/{name}.keys.npz", got=got)
+        self.verify_file(f"{LUT_DIR}/{name}.values.npy")
+        check_array_ranges(kpath, keys, verified=verified, index_bounds={"frames": self.n_frames})
 
     def _param(self, key: str) -> np.ndarray:
         """One per-frame array, read from ``params.npz`` on first use (only that array is decompressed)."""

@@ -125,23 +125,28 @@ def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], *, comp
             (np.savez_compressed if compress else np.savez)(fh, **{k: np.asarray(v) for k, v in arrays.items()})
 
 
-def read_npz(path: str | os.PathLike, *, mmap: bool = False) -> dict[str, np.ndarray]:
+def read_npz(path: str | os.PathLike, *, mmap: bool = False,
+             checksums: dict[str, str] | None = None) -> dict[str, np.ndarray]:
     """Load every array of an ``.npz`` file, never unpickling.
 
     With ``mmap``, members stored uncompressed (``write_npz(..., compress=False)``) are
     memory-mapped copy-on-write instead of read: nothing is copied and pages are read when
     first touched (a model's large PCA bases, of which a renderer uses a part). The zip's CRC
     is then not checked (the ``.npy`` headers and the array sizes are); compressed members are
-    read as usual.
+    read as usual. Given a dict ``checksums``, it is filled with every array's
+    :func:`file_checksums` value, computed from the same map before the array's header is
+    parsed (the pages are read once, for both).
     """
     path = Path(path)
     try:
         if mmap:
             try:
-                return _read_npz_mapped(path)
+                return _read_npz_mapped(path, checksums)
             except OSError as exc:  # e.g. a file system that cannot map files: read it instead
                 if isinstance(exc, FileNotFoundError):
                     raise
+        if checksums is not None:
+            checksums.update(file_checksums(path))
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
     except FileNotFoundError:
@@ -159,19 +164,29 @@ def _member_start(fh, info: zipfile.ZipInfo) -> int:
     return info.header_offset + 30 + int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30], "little")
 
 
-def _read_npz_mapped(path: Path) -> dict[str, np.ndarray]:
+def _is_stored(info: zipfile.ZipInfo) -> bool:
+    return info.compress_type == zipfile.ZIP_STORED and not info.flag_bits & 0x1  # not compressed or encrypted
+
+
+def _read_npz_mapped(path: Path, checksums: dict[str, str] | None = None) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
-    mapped = None  # one copy-on-write map of the whole file (one file descriptor), shared by its arrays
     with zipfile.ZipFile(path) as zf, open(path, "rb") as fh:
+        # one copy-on-write map of the whole file (one file descriptor), shared by its arrays
+        mapped = _mmap.mmap(fh.fileno(), 0, access=_mmap.ACCESS_COPY)
         for info in zf.infolist():
             if not info.filename.endswith(".npy"):
                 continue
             name = info.filename[:-4]
-            if info.compress_type != zipfile.ZIP_STORED or info.flag_bits & 0x1:  # compressed or encrypted
+            if not _is_stored(info):
+                if checksums is not None:
+                    with zf.open(info) as member:
+                        checksums[name] = _hash_stream(member)
                 with zf.open(info) as member:
                     out[name] = np.lib.format.read_array(member, allow_pickle=False)
                 continue
             start = _member_start(fh, info)
+            if checksums is not None:
+                checksums[name] = _hash_span(mapped, start, info.file_size)
             fh.seek(start)
             version = np.lib.format.read_magic(fh)
             read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
@@ -187,8 +202,6 @@ def _read_npz_mapped(path: Path) -> dict[str, np.ndarray]:
             if n_bytes == 0:
                 out[name] = np.zeros(shape, dtype=dtype, order=order)
                 continue
-            if mapped is None:
-                mapped = _mmap.mmap(fh.fileno(), 0, access=_mmap.ACCESS_COPY)
             flat = np.frombuffer(mapped, dtype=dtype, count=n_bytes // dtype.itemsize, offset=offset)
             out[name] = flat.reshape(shape, order=order)
     return out
@@ -214,23 +227,25 @@ def sha1_of_file(path: str | os.PathLike, *, chunk: int = 1 << 20) -> str:
 # ----------------------------------------------------------------------------- checksums
 
 
-def _hash_range(fh, start: int, size: int, buf: memoryview) -> str:
-    h = xxhash.xxh3_64()
-    fh.seek(start)
-    while size > 0:
-        n = fh.readinto(buf[: min(size, len(buf))])
-        if not n:
-            raise EOFError("file ends inside an array")
-        h.update(buf[:n])
-        size -= n
-    return h.hexdigest()
+def _hash_span(mapped, start: int, size: int) -> str:
+    """Checksum of ``size`` bytes of a memory map from ``start``, without copying them."""
+    if start + size > len(mapped):
+        raise EOFError("the file ends inside an array")
+    with memoryview(mapped) as view, view[start:start + size] as part:
+        return xxhash.xxh3_64_hexdigest(part)
 
 
-def _hash_stream(stream, buf: memoryview) -> str:
+def _hash_stream(stream) -> str:
     h = xxhash.xxh3_64()
+    buf = memoryview(bytearray(_BLOCK))
     while n := stream.readinto(buf):
         h.update(buf[:n])
     return h.hexdigest()
+
+
+def _map(fh) -> _mmap.mmap | None:
+    """A read-only map of an open file (None for an empty file, which cannot be mapped)."""
+    return _mmap.mmap(fh.fileno(), 0, access=_mmap.ACCESS_READ) if os.fstat(fh.fileno()).st_size else None
 
 
 def file_checksums(path: str | os.PathLike) -> dict[str, str]:
@@ -240,7 +255,8 @@ def file_checksums(path: str | os.PathLike) -> dict[str, str]:
     stored: a flipped byte anywhere in it, or a changed shape or dtype, changes
     it. Members of an ``.npz`` are keyed by array name; a ``.npy`` file's one
     array is keyed ``"values"``; any other file gets one checksum of all its
-    bytes under :data:`WHOLE_FILE`. Reads the file once, in blocks.
+    bytes under :data:`WHOLE_FILE`. Stored bytes are hashed in place through a
+    read-only memory map (no copy); compressed members as they decompress.
 
     Raises
     ------
@@ -248,22 +264,23 @@ def file_checksums(path: str | os.PathLike) -> dict[str, str]:
         The file is missing or not a readable zip (the caller names the file).
     """
     path = Path(path)
-    buf = memoryview(bytearray(_BLOCK))
     if path.suffix != ".npz":
         with open(path, "rb") as fh:
             key = "values" if path.suffix == ".npy" else WHOLE_FILE
-            return {key: _hash_stream(fh, buf)}
+            mapped = _map(fh)
+            return {key: xxhash.xxh3_64_hexdigest(b"") if mapped is None else _hash_span(mapped, 0, len(mapped))}
     out = {}
     with zipfile.ZipFile(path) as zf, open(path, "rb") as fh:
+        mapped = _map(fh)
         for info in zf.infolist():
             if not info.filename.endswith(".npy"):
                 continue
             name = info.filename[:-4]
-            if info.compress_type == zipfile.ZIP_STORED and not info.flag_bits & 0x1:
-                out[name] = _hash_range(fh, _member_start(fh, info), info.file_size, buf)
+            if _is_stored(info):
+                out[name] = _hash_span(mapped, _member_start(fh, info), info.file_size)
             else:  # compressed: hash what it decompresses to (the zip's CRC is checked on the way)
                 with zf.open(info) as member:
-                    out[name] = _hash_stream(member, buf)
+                    out[name] = _hash_stream(member)
     return out
 
 
@@ -280,6 +297,12 @@ def verify_checksums(path: str | os.PathLike, expected: Mapping[str, str], *,
         raise error(f"{path}: file is missing; {fix}") from None
     except ARRAY_READ_ERRORS as exc:
         raise error(f"{path}: not a readable array file ({describe_error(exc)}); {fix}") from None
+    compare_checksums(path, got, expected, error=error, fix=fix)
+
+
+def compare_checksums(path: str | os.PathLike, got: Mapping[str, str], expected: Mapping[str, str], *,
+                      error: type[HierfaceError] = InputFileError, fix: str = "restore or rebuild it") -> None:
+    """Raise ``error`` naming ``path`` and the first array whose checksum in ``got`` differs from ``expected``."""
     for name in sorted(set(expected) | set(got)):
         if name not in got:
             raise error(f"{path}: array {name!r} is missing; {fix}")
