@@ -208,6 +208,9 @@ CASES = [
     Case("corpus-show-out-is-folder", lambda e: ["corpus", "show", str(e.corpus), "--frame", "3",
                                                  "--out", str(e.tmp / "d")],
          lambda e: str(e.tmp / "d"), prepare=lambda e: (e.tmp / "d").mkdir()),
+    Case("corpus-export-landmarks-out-is-folder", lambda e: ["corpus", "export-landmarks", str(e.corpus),
+                                                             "--out", str(e.tmp / "d")],
+         lambda e: str(e.tmp / "d"), prepare=lambda e: (e.tmp / "d").mkdir()),
     # lengths (item 6)
     *[Case(f"animate-seconds-{v}", lambda e, v=v: ["animate", str(e.model), "--seconds", v,
                                                     "--out", str(e.tmp / "a.mp4")], lambda e: "--seconds")

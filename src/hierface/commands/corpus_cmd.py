@@ -111,7 +111,9 @@ def _show(args: argparse.Namespace) -> int:
     from hierface.corpus.show import show_frame
     from hierface.corpus.store import Corpus
     from hierface.errors import CorpusError
+    from hierface.io.files import check_output_file
 
+    check_output_file(args.out)
     corpus = Corpus(args.corpus)
     if not 0 <= args.frame < corpus.n_frames:
         raise CorpusError(f"--frame {args.frame} is outside the corpus (0 .. {corpus.n_frames - 1})")
@@ -123,7 +125,9 @@ def _show(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from hierface.corpus.landmark_io import export_landmarks, parse_frame_ranges
     from hierface.corpus.store import Corpus
+    from hierface.io.files import check_output_dir, check_output_file
 
+    (check_output_dir if args.format == "pts" else check_output_file)(args.out)
     corpus = Corpus(args.corpus)
     n = export_landmarks(corpus, args.out, fmt=args.format, frames=parse_frame_ranges(args.frames, corpus.n_frames))
     print(f"wrote landmarks of {n} frame(s) to {args.out}")
