@@ -36,7 +36,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     import logging
-    from pathlib import Path
 
     from hierface.corpus.store import Corpus
     from hierface.errors import HierfaceError
