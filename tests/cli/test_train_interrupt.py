@@ -86,3 +86,24 @@ def test_interrupted_train_resumes_to_the_same_model(synthetic_corpus, tmp_path)
     for k in want["params"]:
         np.testing.assert_array_equal(got["params"][k], want["params"][k], err_msg=k)
     assert not [p for p in out.rglob(".*")], "temporary files were left behind"
+
+
+def test_train_retrains_a_damaged_speech_stage(tiny_model, synthetic_corpus, tmp_path, capsys):
+    """A speech stage whose files no longer match their checksums is retrained, not called "up to date"."""
+    import shutil
+
+    from hierface.cli import main
+    from hierface.hierarchy.model import HierarchicalModel
+
+    model = tmp_path / "model"
+    shutil.copytree(tiny_model, model)
+    hmcm = model / "speech" / "hmcm.npz"
+    raw = bytearray(hmcm.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    hmcm.write_bytes(bytes(raw))
+    assert main(["train", str(synthetic_corpus.root), "--out", str(model), *TINY_TRAIN]) == 0
+    out = capsys.readouterr().out
+    assert "hierarchy up to date" in out and "retraining them" in out and "speech synthesisers up to date" not in out
+    assert HierarchicalModel.load(model).stage_intact("speech")
+    want = json.loads((tiny_model / "manifest.json").read_text())["checksums"]["files"]["speech/hmcm.npz"]
+    assert json.loads((model / "manifest.json").read_text())["checksums"]["files"]["speech/hmcm.npz"] == want
