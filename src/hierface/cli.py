@@ -47,30 +47,36 @@ def _raise_terminated(signum, frame) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``hierface ARGV``; returns the exit code (user errors: one line on stderr, no traceback)."""
+    previous = None
+    if threading.current_thread() is threading.main_thread():  # first, so that start-up is covered too
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        return _run(argv)
+    except KeyboardInterrupt as exc:
+        print("hierface: interrupted; finished work has been kept", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _configure_logging(args.verbose, args.quiet)
     if not getattr(args, "func", None):
         parser.print_help()
         return 1
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return int(args.func(args) or 0)
     except HierfaceError as exc:
         print(f"hierface: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt as exc:
-        print("hierface: interrupted; finished work has been kept", file=sys.stderr)
-        return 143 if isinstance(exc, Terminated) else 130
     except OSError as exc:  # a file or folder the user named cannot be read or written (permissions, disk full ...)
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"hierface: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover

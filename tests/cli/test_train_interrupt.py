@@ -24,6 +24,11 @@ import numpy as np
 from tests.cli.conftest import TINY_TRAIN
 
 
+#: signals come from this long after the start on: before ``hierface.cli.main`` runs, Python is still starting
+#: (on a busy machine that takes up to ~1 s) and Python's own handling applies (SIGTERM kills at once)
+EARLIEST_S = 1.5
+
+
 def _start(corpus: Path, out: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "hierface.cli", "-q", "train", str(corpus), "--out", str(out),
                              *TINY_TRAIN], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -70,7 +75,7 @@ def test_interrupted_train_resumes_to_the_same_model(synthetic_corpus, tmp_path)
     full = time.monotonic() - t0
     out = tmp_path / "model"
     for sig in (signal.SIGINT, signal.SIGTERM):
-        at = rng.uniform(0.5, 0.9 * full)
+        at = rng.uniform(EARLIEST_S, max(EARLIEST_S, 0.9 * full))
         code, err = _interrupt(corpus, out, sig, at)
         where = f"{signal.Signals(sig).name} at {at:.1f} s of {full:.1f} s (seed {seed})"
         assert "Traceback" not in err, f"{where}:\n{err}"
