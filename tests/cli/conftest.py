@@ -6,8 +6,9 @@ from pathlib import Path
 
 import pytest
 
-#: ``hierface train`` options of the tiny model (model2 with its speech stage on four observations)
-TINY_TRAIN = ["--hierarchy", "model2", "--states", "4", "--max-components", "20", "--observations", "4"]
+#: ``hierface train`` options of the tiny model (model2 with the SAM and HMCM on four observations)
+TINY_TRAIN = ["--hierarchy", "model2", "--states", "4", "--max-components", "20", "--observations", "4",
+              "--synth", "sam,hmcm"]
 
 
 @pytest.fixture(scope="session")

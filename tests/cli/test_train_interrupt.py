@@ -3,7 +3,9 @@
 ``train`` is started as a child process in its own process group on the
 synthetic speaker's corpus with the tiny model's settings, interrupted by
 SIGINT at a random moment, rerun and interrupted by SIGTERM at another, then
-rerun to the end. The result must equal the same command run without
+rerun to the end. Moments count from when ``hierface.cli.main`` has installed
+its SIGTERM handler (before that, Python is still starting up and its own
+default handling applies). The result must equal the same command run without
 interruption: the same arrays (their recorded checksums, and ``params.npz``
 array by array).
 """
@@ -24,11 +26,6 @@ import numpy as np
 from tests.cli.conftest import TINY_TRAIN
 
 
-#: signals come from this long after the start on: before ``hierface.cli.main`` runs, Python is still starting
-#: (on a busy machine that takes up to ~1 s) and Python's own handling applies (SIGTERM kills at once)
-EARLIEST_S = 1.5
-
-
 def _start(corpus: Path, out: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "hierface.cli", "-q", "train", str(corpus), "--out", str(out),
                              *TINY_TRAIN], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -43,8 +40,27 @@ def _group_alive(pgid: int) -> bool:
     return True
 
 
+def _catches_sigterm(pid: int) -> bool:
+    """Whether process ``pid`` has installed a SIGTERM handler (Linux: the SigCgt mask in /proc/PID/status)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    mask = next((int(line.split()[1], 16) for line in status.splitlines() if line.startswith("SigCgt:")), 0)
+    return bool(mask & (1 << (signal.SIGTERM - 1)))
+
+
+def _wait_until_started(proc: subprocess.Popen, *, timeout: float = 60) -> None:
+    """Until ``hierface.cli.main`` runs: before that Python itself is starting and its default handling applies."""
+    deadline = time.monotonic() + timeout
+    while not _catches_sigterm(proc.pid) and proc.poll() is None:
+        assert time.monotonic() < deadline, "hierface did not start"
+        time.sleep(0.02)
+
+
 def _interrupt(corpus: Path, out: Path, sig: int, after_s: float) -> tuple[int, str]:
     proc = _start(corpus, out)
+    _wait_until_started(proc)
     time.sleep(after_s)
     if proc.poll() is None:
         os.killpg(proc.pid, sig)
@@ -75,7 +91,7 @@ def test_interrupted_train_resumes_to_the_same_model(synthetic_corpus, tmp_path)
     full = time.monotonic() - t0
     out = tmp_path / "model"
     for sig in (signal.SIGINT, signal.SIGTERM):
-        at = rng.uniform(EARLIEST_S, max(EARLIEST_S, 0.9 * full))
+        at = rng.uniform(0.0, 0.9 * full)  # counted from when main() runs
         code, err = _interrupt(corpus, out, sig, at)
         where = f"{signal.Signals(sig).name} at {at:.1f} s of {full:.1f} s (seed {seed})"
         assert "Traceback" not in err, f"{where}:\n{err}"
