@@ -70,8 +70,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _build(args: argparse.Namespace) -> int:
+    from hierface.cluster.budget import thread_budget
     from hierface.corpus.build import build_corpus
 
+    with thread_budget(args.jobs):
+        return _build_in_budget(args, build_corpus)
+
+
+def _build_in_budget(args: argparse.Namespace, build_corpus) -> int:
     report = build_corpus(
         args.videos, args.out, align_dir=args.align_dir, landmarker=args.landmarker, jobs=args.jobs,
         seed_landmarks=args.seed_landmarks, store_frames=args.store_frames,

@@ -68,6 +68,14 @@ def _same_model(manifest: dict, spec_dict: dict, corpus_path: str, settings: dic
 
 
 def _train(args: argparse.Namespace) -> int:
+    from hierface.cluster.budget import thread_budget
+
+    # each of the --jobs threads gets cores // jobs BLAS/OpenMP threads (no oversubscription)
+    with thread_budget(args.jobs):
+        return _train_in_budget(args)
+
+
+def _train_in_budget(args: argparse.Namespace) -> int:
     from hierface.corpus.store import Corpus
     from hierface.errors import ModelFileError
     from hierface.hierarchy.build import TrainSettings, train_hierarchy

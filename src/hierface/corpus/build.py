@@ -82,10 +82,13 @@ class BuildReport:
 _WORKER_LANDMARKER = None
 
 
-def _init_worker(redetect_every: int, upsample: int) -> None:
+def _init_worker(redetect_every: int, upsample: int, blas_threads: int = 1) -> None:
     global _WORKER_LANDMARKER
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from threadpoolctl import threadpool_limits
+
     from hierface.landmarks.dlib68 import DlibLandmarker
+
+    threadpool_limits(limits=blas_threads)  # for the life of the worker process
 
     _WORKER_LANDMARKER = DlibLandmarker(redetect_every=redetect_every, upsample=upsample)
 
@@ -366,9 +369,11 @@ def _run_units(units: Sequence[_Unit], jobs: int, redetect_every: int, upsample:
         for u in units:
             yield _landmark_unit(u)
         return
+    from hierface.cluster.budget import threads_per_job
+
     ctx = mp.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                                initargs=(redetect_every, upsample)) as pool:
+                                initargs=(redetect_every, upsample, threads_per_job(jobs))) as pool:
         futures = [pool.submit(_landmark_unit, u) for u in units]
         try:
             for fut in cf.as_completed(futures):

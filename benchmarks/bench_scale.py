@@ -1,0 +1,194 @@
+"""Benchmark `hierface train` as a user runs it: wall time, CPU time, peak RSS, stage shares.
+
+Every run is the command exactly as the README gives it (``hierface train CORPUS --hierarchy
+model1 --out DIR``), under ``/usr/bin/time -v`` in a fresh output directory. Usage::
+
+    python benchmarks/bench_scale.py threads CORPUS [--hierface EXE] [--repeats 1]
+        # the README command with no environment variables against the same command with
+        # OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1, alternating, in one run
+    python benchmarks/bench_scale.py train CORPUS [--hierface EXE ...] [--label L ...] [--repeats 1]
+        # one or more hierface executables (e.g. another checkout's .venv/bin/hierface as a baseline),
+        # alternating, on the same corpus; ratios against the first
+    python benchmarks/bench_scale.py subset CORPUS OUT --observations N
+        # a corpus holding the first N observations of CORPUS (landmarks copied, frames still
+        # decoded from the source videos), for the 3-minute point
+
+Wall times on a shared host are noisy: compare ratios within one run, and the CPU times.
+Results are printed and written as JSON to ``benchmarks/results/`` (``--json`` to choose).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+THREAD_VARS = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def timed(cmd: list[str], *, env: dict[str, str] | None = None, log: Path | None = None) -> dict:
+    """Run ``cmd`` under ``/usr/bin/time -v``; wall, user+system CPU seconds and peak RSS (GiB)."""
+    full_env = {k: v for k, v in os.environ.items() if k not in THREAD_VARS}
+    full_env.update(env or {})
+    t0 = time.perf_counter()
+    proc = subprocess.run(["/usr/bin/time", "-v", *cmd], capture_output=True, text=True, env=full_env)
+    wall = time.perf_counter() - t0
+    if log is not None:
+        log.write_text(proc.stdout + "\n" + proc.stderr)
+    if proc.returncode:
+        sys.stderr.write(proc.stderr[-4000:])
+        raise SystemExit(f"command failed ({proc.returncode}): {' '.join(cmd)}")
+    grab = lambda pat: float(re.search(pat, proc.stderr).group(1))  # noqa: E731
+    return {"wall_s": round(wall, 1),
+            "cpu_s": round(grab(r"User time \(seconds\): ([\d.]+)") + grab(r"System time \(seconds\): ([\d.]+)"), 1),
+            "peak_rss_gib": round(grab(r"Maximum resident set size \(kbytes\): (\d+)") / 1024**2, 3)}
+
+
+def stage_times(model_dir: Path) -> dict:
+    """Hierarchy pass times and the speech stage's time from a trained model's manifest."""
+    man = json.loads((model_dir / "manifest.json").read_text())
+    out = {"hierarchy_s": man.get("timings", {}).get("total_s"),
+           "hierarchy_passes_s": {k: v for k, v in man.get("timings", {}).items() if k != "total_s"},
+           "n_used": man.get("n_used")}
+    speech = man.get("stages", {}).get("speech", {})
+    t = speech.get("timings") or speech.get("settings", {}).get("timings")
+    if t is None:
+        synth = model_dir / "speech" / "synth.json"
+        if synth.exists():
+            t = json.loads(synth.read_text()).get("settings", {}).get("timings")
+    if t:
+        out["speech_stage_s"] = round(sum(float(v) for v in t.values()), 1)
+    return out
+
+
+def train_once(exe: str, corpus: str, *, env: dict | None, work: Path, tag: str) -> dict:
+    out = work / tag
+    shutil.rmtree(out, ignore_errors=True)
+    row = timed([exe, "train", corpus, "--hierarchy", "model1", "--out", str(out)], env=env,
+                log=work / f"{tag}.log")
+    row.update(stage_times(out))
+    return row
+
+
+def _median(xs: list[float]) -> float:
+    s = sorted(xs)
+    return s[len(s) // 2] if len(s) % 2 else 0.5 * (s[len(s) // 2 - 1] + s[len(s) // 2])
+
+
+def _summarise(runs: dict[str, list[dict]], base: str) -> dict:
+    med = {k: {m: _median([r[m] for r in v]) for m in ("wall_s", "cpu_s", "peak_rss_gib")} for k, v in runs.items()}
+    for k, v in med.items():
+        v["wall_ratio_to_" + base] = round(v["wall_s"] / med[base]["wall_s"], 3)
+        v["cpu_ratio_to_" + base] = round(v["cpu_s"] / med[base]["cpu_s"], 3)
+    return med
+
+
+def _write(name: str, result: dict, path: str | None) -> None:
+    RESULTS.mkdir(exist_ok=True)
+    dest = Path(path) if path else RESULTS / f"{name}.json"
+    dest.write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps(result["summary"], indent=1))
+    print(f"wrote {dest}")
+
+
+def _header(args: argparse.Namespace) -> dict:
+    return {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "cpu": cpu_model(),
+            "cores": os.cpu_count(), "commit": git_commit(), "corpus": args.corpus}
+
+
+def cmd_threads(args: argparse.Namespace) -> None:
+    work = Path(args.work or tempfile.mkdtemp(prefix="bench_threads_"))
+    runs: dict[str, list[dict]] = {"readme_command": [], "thread_env_vars": []}
+    for i in range(args.repeats):
+        for tag, env in (("readme_command", None), ("thread_env_vars", THREAD_VARS)):
+            r = train_once(args.hierface, args.corpus, env=env, work=work, tag=f"{tag}{i}")
+            runs[tag].append(r)
+            print(tag, r, flush=True)
+    res = {**_header(args), "command": f"{args.hierface} train CORPUS --hierarchy model1 --out DIR",
+           "runs": runs, "summary": _summarise(runs, "thread_env_vars")}
+    _write("threads_" + Path(args.corpus).name, res, args.json)
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    exes = args.hierface or [str(Path(sys.executable).with_name("hierface"))]
+    labels = args.label or [f"exe{i}" for i in range(len(exes))]
+    if len(labels) != len(exes):
+        raise SystemExit("give one --label per --hierface")
+    work = Path(args.work or tempfile.mkdtemp(prefix="bench_train_"))
+    runs: dict[str, list[dict]] = {lab: [] for lab in labels}
+    for i in range(args.repeats):
+        for lab, exe in zip(labels, exes):
+            r = train_once(exe, args.corpus, env=None, work=work, tag=f"{lab}{i}")
+            runs[lab].append(r)
+            print(lab, r, flush=True)
+    res = {**_header(args), "command": "hierface train CORPUS --hierarchy model1 --out DIR",
+           "executables": dict(zip(labels, exes)), "runs": runs, "summary": _summarise(runs, labels[0])}
+    _write(args.name or "train_" + Path(args.corpus).name, res, args.json)
+
+
+def cmd_subset(args: argparse.Namespace) -> None:
+    from hierface.corpus.store import write_subset
+
+    c = write_subset(args.corpus, args.out, observations=args.observations)
+    print(f"wrote {args.out}: {c.n_frames} frames ({c.n_frames / c.fps / 60:.1f} min)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    default_exe = str(Path(sys.executable).with_name("hierface"))
+    t = sub.add_parser("threads")
+    t.add_argument("corpus")
+    t.add_argument("--hierface", default=default_exe)
+    t.add_argument("--repeats", type=int, default=1)
+    t.add_argument("--work", help="folder for the trained models and logs (default: a temporary folder)")
+    t.add_argument("--json")
+    t.set_defaults(func=cmd_threads)
+    r = sub.add_parser("train")
+    r.add_argument("corpus")
+    r.add_argument("--hierface", action="append")
+    r.add_argument("--label", action="append")
+    r.add_argument("--repeats", type=int, default=1)
+    r.add_argument("--work")
+    r.add_argument("--name")
+    r.add_argument("--json")
+    r.set_defaults(func=cmd_train)
+    s = sub.add_parser("subset")
+    s.add_argument("corpus")
+    s.add_argument("out")
+    s.add_argument("--observations", type=int, required=True)
+    s.set_defaults(func=cmd_subset)
+    args = ap.parse_args()
+    args.func(args)
+
+
+if __name__ == "__main__":
+    main()

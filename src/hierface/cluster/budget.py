@@ -1,0 +1,48 @@
+"""The thread budget of a command: BLAS and OpenMP threads per worker thread.
+
+A command that runs ``jobs`` threads of numpy work on a machine with ``C`` cores should give
+each BLAS (and OpenMP) call ``max(1, C // jobs)`` threads: with BLAS's default of a thread per
+core, two ``--jobs`` threads each start a multi-threaded BLAS and fight over the same cores
+(``hierface train`` of model1 on the 1-minute GRID dev corpus, 2 cores: 1.46x slower than with
+``OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1``). The commands set this themselves, so nobody needs
+the environment variables.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Iterator
+
+__all__ = ["available_cores", "threads_per_job", "thread_budget"]
+
+log = logging.getLogger(__name__)
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the OS reports it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def threads_per_job(jobs: int, *, cores: int | None = None) -> int:
+    """BLAS/OpenMP threads for each of ``jobs`` concurrent workers: ``max(1, cores // jobs)``."""
+    cores = available_cores() if cores is None else int(cores)
+    return max(1, cores // max(1, int(jobs)))
+
+
+@contextlib.contextmanager
+def thread_budget(jobs: int, *, cores: int | None = None) -> Iterator[int]:
+    """Limit BLAS and OpenMP thread pools for ``jobs`` concurrent workers inside the block.
+
+    Yields the per-call thread count; the previous limits are restored on exit.
+    """
+    from threadpoolctl import threadpool_limits
+
+    n = threads_per_job(jobs, cores=cores)
+    log.debug("thread budget: %d job(s), %d BLAS/OpenMP thread(s) each", jobs, n)
+    with threadpool_limits(limits=n):
+        yield n
