@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -40,11 +41,12 @@ from pathlib import Path
 
 import numpy as np
 
+from hierface.cluster.tree import TreeReducer
 from hierface.corpus.store import Corpus
 from hierface.errors import CorpusError, SpecError
 from hierface.hierarchy.lut import ColourLUT, LUTValueWriter, colour_outlier_scores, quantisation_range
 from hierface.hierarchy.node import DEFAULT_MARGIN, PARAM_KINDS, NodeModel, TextureSampler, frame_to_float
-from hierface.io.files import write_npz
+from hierface.io.files import read_npz, write_npz
 from hierface.hierarchy.spec import HierarchySpec, NodeSpec, check_geometry
 from hierface.models.appearance import AppearanceModel
 from hierface.models.pca import NEGLIGIBLE_RTOL, PCAModel, n_components_for_energy
@@ -58,6 +60,8 @@ log = logging.getLogger(__name__)
 
 #: texture channels modelled per node: name -> what is fed to the PCA
 CHANNELS = ("glm", "lum", "hue", "sat")
+#: folder (inside the model directory) for partial models waiting in the merge tree; removed after the pass
+SPILL_DIR = ".stream"
 
 
 @dataclass(frozen=True)
@@ -174,9 +178,11 @@ def chunk_pca(X: np.ndarray, *, keep_energy: float | None = None, max_components
     w, V = w[:k], V[:, :k]
     if d >= n:
         comps = (V.T @ G) / np.sqrt(w)[:, None]
-        # one Gram-Schmidt pass (QR) restores orthonormality lost to round-off
-        q, _ = np.linalg.qr(comps.T)
-        comps = np.ascontiguousarray((q * np.sign(np.einsum("ij,ji->i", comps, q))).T)
+        if k and w[k - 1] < _QR_BELOW * w[0]:
+            # tiny kept eigenvalues: their snapshot vectors lose orthogonality (round-off grows as
+            # w[0] / w[i]); one Gram-Schmidt pass (QR) restores it. Truncated chunks skip this cost.
+            q, _ = np.linalg.qr(comps.T)
+            comps = np.ascontiguousarray((q * np.sign(np.einsum("ij,ji->i", comps, q))).T)
     else:
         comps = np.ascontiguousarray(V.T)
     if k:
@@ -185,32 +191,83 @@ def chunk_pca(X: np.ndarray, *, keep_energy: float | None = None, max_components
     return PCAModel(mean, comps, w / (n - 1), n, total_variance=total / (n - 1))
 
 
-class StreamingPCA:
-    """A running PCA fed chunk by chunk (App. A.1.3), truncated after every merge."""
+#: snapshot components are re-orthonormalised when the smallest kept eigenvalue is below this
+#: fraction of the largest (the loss of orthogonality is about 1e-16 times their ratio).
+_QR_BELOW = 1e-8
 
-    def __init__(self, *, merge_energy: float | None, max_components: int | None) -> None:
+
+def save_pca(path: str | os.PathLike, model: PCAModel) -> Path:
+    """Write a PCA model to an uncompressed ``.npz`` (a spilled or distributed partial model)."""
+    write_npz(path, model.to_arrays(), compress=False)
+    return Path(path)
+
+
+def load_pca(path: str | os.PathLike) -> PCAModel:
+    """Read a model written by :func:`save_pca`."""
+    return PCAModel.from_arrays(read_npz(path), source=str(path))
+
+
+class StreamingPCA:
+    """A running PCA fed chunk by chunk (App. A.1.3), merged along a fixed binary tree.
+
+    Every chunk becomes a chunk model (:func:`chunk_pca`, truncated to ``merge_energy`` and
+    ``max_components``); chunk models are merged by eigenspace addition along the tree of
+    :func:`hierface.cluster.tree.merge_plan` (neighbours first), and every merged model is
+    truncated the same way before its components are formed. The tree is the same one a
+    cluster uses (:mod:`hierface.cluster.dask_run`), so both give the same model.
+
+    Parameters
+    ----------
+    merge_energy, max_components : truncation of every chunk and merged model (``None``: none).
+    spill_dir : optional folder; models waiting for their merge partner are written there
+        instead of being held in memory (at most ``log2(chunks)`` of them).
+    """
+
+    def __init__(self, *, merge_energy: float | None, max_components: int | None,
+                 spill_dir: str | os.PathLike | None = None) -> None:
         self.merge_energy = merge_energy
         self.max_components = max_components
-        self.model: PCAModel | None = None
         self.n_chunks = 0
         self.peak_components = 0
+        self._spill_dir = None if spill_dir is None else Path(spill_dir)
+        self._spilled = 0
+        self._tree: TreeReducer = TreeReducer(self._merge, release=self._release,
+                                              spill=self._spill if spill_dir is not None else None)
+
+    def _load(self, item: "PCAModel | Path") -> PCAModel:
+        return load_pca(item) if isinstance(item, Path) else item
+
+    def _merge(self, a: "PCAModel | Path", b: "PCAModel | Path") -> PCAModel:
+        m = self._load(a).merge(self._load(b), energy=self.merge_energy, n_components=self.max_components)
+        self.peak_components = max(self.peak_components, m.n_components)
+        return m
+
+    def _spill(self, item: "PCAModel | Path") -> Path:
+        if isinstance(item, Path):
+            return item
+        self._spilled += 1
+        return save_pca(self._spill_dir / f"part{self._spilled}.npz", item)
+
+    @staticmethod
+    def _release(item: "PCAModel | Path") -> None:
+        if isinstance(item, Path):
+            item.unlink(missing_ok=True)
 
     def add(self, X: np.ndarray) -> None:
+        """Model one chunk of rows and fold it into the tree."""
         part = chunk_pca(X, keep_energy=self.merge_energy, max_components=self.max_components)
-        old, self.model = self.model, None
-        model = part if old is None else old.merge(part)
-        del part, old  # the previous running model is freed before the truncated copy is made
-        if self.merge_energy is not None or self.max_components is not None:
-            self.peak_components = max(self.peak_components, model.n_components)
-            model = model.truncate(energy=self.merge_energy, n_components=self.max_components)
-        self.peak_components = max(self.peak_components, model.n_components)
-        self.model = model
+        self.peak_components = max(self.peak_components, part.n_components)
+        self._tree.add(part)
         self.n_chunks += 1
 
     def result(self, energy: float) -> PCAModel:
-        if self.model is None:
+        """The merged model truncated to ``energy`` of the total variance."""
+        if self.n_chunks == 0:
             raise ValueError("no data was added")
-        return self.model.truncate(energy=energy)
+        root = self._tree.result()
+        model = self._load(root)
+        self._release(root)
+        return model.truncate(energy=energy)
 
 
 # --------------------------------------------------------------------------------------
@@ -365,9 +422,10 @@ def train_hierarchy(
     t0 = time.perf_counter()
     children = [n.name for n in spec.nodes if n.parent is not None] if settings.luts else []
     lut_tmp = out / LUT_DIR
+    spill = out / SPILL_DIR
     for name, st in states.items():
-        st.streams = {ch: StreamingPCA(merge_energy=settings.merge_energy, max_components=settings.max_components)
-                      for ch in CHANNELS}
+        st.streams = {ch: StreamingPCA(merge_energy=settings.merge_energy, max_components=settings.max_components,
+                                       spill_dir=spill / f"{name}.{ch}") for ch in CHANNELS}
         st.alpha = np.empty(n_used)
         st.beta = np.empty(n_used)
         if name in children:
@@ -432,6 +490,7 @@ def train_hierarchy(
                         "hue": st.streams["hue"].result(st.energy), "sat": st.streams["sat"].result(st.energy),
                         "peak": {ch: s.peak_components for ch, s in st.streams.items()}}
         st.streams = {}
+    shutil.rmtree(spill, ignore_errors=True)
 
     # ---- pass 4: encode every used frame -----------------------------------------------
     t0 = time.perf_counter()

@@ -407,69 +407,67 @@ class PCAModel:
 
     # ------------------------------------------------------------------ eigenspace addition
 
-    def merge(self, other: "PCAModel") -> "PCAModel":
+    def merge(self, other: "PCAModel", *, energy: float | None = None,
+              n_components: int | None = None) -> "PCAModel":
         """Eigenspace addition ``self (+) other`` (Hall, Marshall & Martin 2000).
 
         The merged model is computed from the two models only: ``N_z = N_x +
-        N_y``, ``mu_z = (N_x mu_x + N_y mu_y) / N_z`` (A.8, A.9); the new
-        eigenvectors are combinations of a basis ``B`` spanning both
-        eigenspaces and the mean difference ``mu_x - mu_y``, and the new
-        eigenvalues are those of the small ``m x m`` matrix
-        ``B (S_x + S_y + N_x N_y / N_z d d^T) B^T`` (``S`` = scatter). Exact
-        if neither model was truncated; otherwise the truncated variance of
-        each model is missing from the result, as Hall et al. note.
-        Negligible components are dropped; nothing else is truncated.
+        N_y``, ``mu_z = (N_x mu_x + N_y mu_y) / N_z`` (A.8, A.9), and the merged
+        scatter ``S_z = A^T A`` with the ``m = k_x + k_y + 1`` rows
+        ``A = [sqrt(s_x) U_x; sqrt(s_y) U_y; sqrt(N_x N_y / N_z) (mu_x - mu_y)]``
+        (``s`` = scatter eigenvalues). Its eigenvalues are those of the small
+        ``m x m`` Gram matrix ``K = A A^T``, which needs only the cross products
+        ``U_x U_y^T``, ``U_x d``, ``U_y d`` (the bases are orthonormal), and its
+        eigenvectors are ``W^(-1/2) V^T A`` - the merge works in the
+        low-dimensional span of the two bases and never orthogonalises a
+        ``D``-dimensional basis (cost ``O(k_x k_y D + k m D + m^3)``).
+
+        Exact if neither model was truncated; otherwise the truncated variance
+        of each model is missing from the result, as Hall et al. note.
+        Negligible components are dropped. ``energy`` / ``n_components``
+        truncate the result (as :meth:`truncate`, against the merged total
+        variance) *before* its components are formed, which is where the time
+        goes.
         """
         if other.mean_.size != self.mean_.size:
             raise ValueError(f"cannot merge models of dimension {self.mean_.size} and {other.mean_.size}")
         nx, ny = self.n_samples_, other.n_samples_
         nz = nx + ny
-        if nx == 0:
-            return other.truncate()
-        if ny == 0:
-            return self.truncate()
+        if nx == 0 or ny == 0:
+            return (other if nx == 0 else self).truncate(energy=energy, n_components=n_components)
         mu_z = (nx * self.mean_ + ny * other.mean_) / nz
         d = self.mean_ - other.mean_
         c = nx * ny / nz
-        sx = self.eigenvalues_ * max(nx - 1, 0)
-        sy = other.eigenvalues_ * max(ny - 1, 0)
+        rx = np.sqrt(self.eigenvalues_ * max(nx - 1, 0))
+        ry = np.sqrt(other.eigenvalues_ * max(ny - 1, 0))
         total_scatter = (
             self.total_variance_ * max(nx - 1, 0) + other.total_variance_ * max(ny - 1, 0) + c * float(d @ d)
         )
         Ux, Uy = self.components_, other.components_
-        # new directions: the part of [U_y; d] outside span(U_x)
-        dn = np.linalg.norm(d)
-        extra = [Uy]
-        if dn > 0:
-            extra.append((d / dn)[None, :])
-        E = np.vstack(extra) if len(extra) > 1 else Uy.copy()
-        if Ux.shape[0]:
-            E -= (E @ Ux.T) @ Ux
-            E -= (E @ Ux.T) @ Ux  # second pass (re-orthogonalisation)
-        if E.shape[0]:
-            _, s, Vt = np.linalg.svd(E, full_matrices=False)
-            del E
-            B = np.vstack([Ux, Vt[s > 1e-8]])
-            del Vt
-        else:
-            B = Ux
-        m = B.shape[0]
-        M = np.zeros((m, m))
-        M[: Ux.shape[0], : Ux.shape[0]] = np.diag(sx)
-        if Uy.shape[0]:
-            Cy = Uy @ B.T  # (q, m)
-            M += (Cy.T * sy) @ Cy
-        g = B @ d
-        M += c * np.outer(g, g)
-        M = 0.5 * (M + M.T)
-        w, R = np.linalg.eigh(M)
-        order = np.argsort(w)[::-1]
-        w, R = w[order], R[:, order]
+        kx, ky = Ux.shape[0], Uy.shape[0]
+        dz = d * np.sqrt(c)
+        K = np.empty((kx + ky + 1, kx + ky + 1))
+        K[:kx, :kx] = np.diag(rx**2)
+        K[kx:-1, kx:-1] = np.diag(ry**2)
+        K[:kx, kx:-1] = (Ux @ Uy.T) * rx[:, None] * ry[None, :]
+        K[kx:-1, :kx] = K[:kx, kx:-1].T
+        K[:kx, -1] = rx * (Ux @ dz)
+        K[kx:-1, -1] = ry * (Uy @ dz)
+        K[-1, :-1] = K[:-1, -1]
+        K[-1, -1] = float(dz @ dz)
+        w, V = np.linalg.eigh(K)
+        w, V = w[::-1], V[:, ::-1]
         floor = ABS_RTOL * (total_scatter + nz * float(mu_z @ mu_z))
         k = _keep_nonnegligible(w, floor)
-        w, R = w[:k], R[:, :k]
-        comps = R.T @ B
-        del B
+        if energy is not None and k:
+            k = min(k, n_components_for_energy(w[:k], energy, total_scatter))
+        if n_components is not None:
+            k = min(k, max(0, int(n_components)))
+        w, V = w[:k], V[:, :k] / np.sqrt(w[:k])
+        # rows of W^(-1/2) V^T A, formed only for the kept eigenvalues
+        comps = (V[:kx].T * rx) @ Ux
+        comps += (V[kx:-1].T * ry) @ Uy
+        comps += np.outer(V[-1], dz)
         comps = _fix_signs(comps)
         return PCAModel(mu_z, comps, w / (nz - 1), nz, total_variance=total_scatter / (nz - 1))
 
