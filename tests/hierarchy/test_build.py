@@ -221,6 +221,35 @@ def test_save_load_round_trip_is_identical(model1_dir, tmp_path):
     assert a.manifest["nodes"] == b.manifest["nodes"]
 
 
+def test_parameters_are_float32_files_read_lazily(model1_dir):
+    m = HierarchicalModel.load(model1_dir)
+    assert m.manifest["version"] == 2
+    c = m.params("mouth")["c"]
+    assert c.dtype == np.float32 and isinstance(c, np.memmap) and not c.flags.writeable
+    assert (model1_dir / "params" / "mouth.c.npy").is_file() and not (model1_dir / "params.npz").exists()
+    assert not (model1_dir / ".stream").exists()  # the merge tree's spill folder is cleaned up
+
+
+def test_version_1_model_still_loads_and_converts(model1_dir, tmp_path):
+    """A model in the old layout (float64 parameters in one params.npz, version 1) loads and re-saves as version 2."""
+    d = _copy(model1_dir, tmp_path / "v1")
+    new = HierarchicalModel.load(model1_dir)
+    arrays = {p.stem: np.load(p).astype(np.float64 if p.stem != "used" else bool) for p in (d / "params").iterdir()}
+    shutil.rmtree(d / "params")
+    write_npz(d / "params.npz", arrays)
+    man = json.loads((d / "manifest.json").read_text())
+    man["version"] = 1
+    (d / "manifest.json").write_text(json.dumps(man))
+    old = HierarchicalModel.load(d)
+    assert old.params("mouth")["c"].dtype == np.float64
+    np.testing.assert_array_equal(old.params("mouth")["c"], new.params("mouth")["c"])
+    np.testing.assert_array_equal(old.used, new.used)
+    old.save(tmp_path / "v2")
+    again = HierarchicalModel.load(tmp_path / "v2")
+    assert again.manifest["version"] == 2
+    np.testing.assert_array_equal(again.params("face")["b_g"], new.params("face")["b_g"])
+
+
 def _copy(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst)
     return dst
@@ -237,8 +266,8 @@ def test_mismatched_array_names_the_array(model1_dir, tmp_path):
 
 def test_corrupt_and_missing_files_give_model_file_errors(model1_dir, tmp_path):
     d = _copy(model1_dir, tmp_path / "bad")
-    (d / "params.npz").write_bytes(b"not a zip file")
-    with pytest.raises(ModelFileError, match="params.npz"):
+    (d / "params" / "mouth.c.npy").write_bytes(b"not an array file")
+    with pytest.raises(ModelFileError, match=r"params/mouth\.c\.npy: not a readable"):
         HierarchicalModel.load(d)
     d2 = _copy(model1_dir, tmp_path / "bad2")
     (d2 / "lut" / "mouth.values.npy").unlink()
@@ -251,11 +280,13 @@ def test_corrupt_and_missing_files_give_model_file_errors(model1_dir, tmp_path):
     with pytest.raises(ModelFileError, match="version 99"):
         HierarchicalModel.load(d3)
     d4 = _copy(model1_dir, tmp_path / "bad4")
-    arrays = read_npz(d4 / "params.npz")
-    arrays["face.c"] = arrays["face.c"][:, :-1]
-    write_npz(d4 / "params.npz", arrays)
+    np.save(d4 / "params" / "face.c.npy", np.load(d4 / "params" / "face.c.npy")[:, :-1])
     with pytest.raises(ModelFileError, match="array 'face.c' has shape"):
         HierarchicalModel.load(d4)
+    d5 = _copy(model1_dir, tmp_path / "bad5")
+    (d5 / "params" / "face.pose.npy").unlink()
+    with pytest.raises(ModelFileError, match=r"face\.pose\.npy: file is missing"):
+        HierarchicalModel.load(d5)
     with pytest.raises(ModelFileError, match="no such model"):
         HierarchicalModel.load(tmp_path / "nothing")
 

@@ -88,3 +88,25 @@ def test_input_checks():
     am = AppearanceModel.fit(sp.project(shapes), tp.project(textures), shape_pca=sp, texture_pca=tp)
     with pytest.raises(ValueError, match="appearance parameters"):
         am.decode(np.zeros(am.n_components + 1))
+
+
+def test_from_scatter_equals_fit_on_the_same_rows():
+    """The streamed build accumulates B^T B chunk by chunk; the model equals fitting the rows at once."""
+    rng = np.random.default_rng(11)
+    X = rng.standard_normal((120, 8)) @ rng.standard_normal((8, 8)) * 5
+    G = rng.standard_normal((120, 30)) * np.linspace(1, 0.05, 30) * 0.1
+    spca, tpca = PCAModel.fit(X), PCAModel.fit(G, n_components=12)
+    bx, bg = spca.project(X), tpca.project(G)
+    ref = AppearanceModel.fit(bx, bg, shape_pca=spca, texture_pca=tpca, energy=0.95)
+    r = shape_weight(spca.eigenvalues_, tpca.eigenvalues_)
+    S = np.zeros((bx.shape[1] + bg.shape[1],) * 2)
+    for i in range(0, 120, 50):  # in chunks, as training does
+        B = np.hstack([r * bx[i:i + 50], bg[i:i + 50]])
+        S += B.T @ B
+    got = AppearanceModel.from_scatter(S, 120, shape_weight_r=r, shape_pca=spca, texture_pca=tpca, energy=0.95)
+    assert got.n_components == ref.n_components
+    np.testing.assert_allclose(got.eigenvalues_, ref.eigenvalues_, rtol=1e-9)
+    np.testing.assert_allclose(got.Q_, ref.Q_, atol=1e-8)
+    np.testing.assert_allclose(got.encode(bx, bg), ref.encode(bx, bg), atol=1e-8)
+    with pytest.raises(ValueError, match="expected"):
+        AppearanceModel.from_scatter(S[:-1, :-1], 120, shape_weight_r=r, shape_pca=spca, texture_pca=tpca)

@@ -15,7 +15,7 @@ from pathlib import Path
 log = logging.getLogger("hierface")
 
 #: files a hierarchy build writes; an existing directory holding only these (no manifest) is an unfinished build.
-_OWN_NAMES = {"nodes", "lut", "params.npz", "manifest.json"}
+_OWN_NAMES = {"nodes", "lut", "params", "params.npz", "manifest.json"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:

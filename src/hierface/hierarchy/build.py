@@ -48,7 +48,7 @@ from hierface.hierarchy.lut import ColourLUT, LUTValueWriter, colour_outlier_sco
 from hierface.hierarchy.node import DEFAULT_MARGIN, PARAM_KINDS, NodeModel, TextureSampler, frame_to_float
 from hierface.io.files import read_npz, write_npz
 from hierface.hierarchy.spec import HierarchySpec, NodeSpec, check_geometry
-from hierface.models.appearance import AppearanceModel
+from hierface.models.appearance import AppearanceModel, shape_weight
 from hierface.models.pca import NEGLIGIBLE_RTOL, PCAModel, n_components_for_energy
 from hierface.models.pdm import PointDistributionModel
 from hierface.models.texture import GreyLevelModel, normalise_texture, normalise_textures
@@ -340,6 +340,108 @@ def _progress(iterable, *, total: int, desc: str, enabled: bool):
     return tqdm(iterable, total=total, desc=desc, unit="frame", leave=False, dynamic_ncols=True)
 
 
+class _ParamFiles:
+    """The per-frame parameter files of the model being trained (``params/NODE.KIND.npy``, float32).
+
+    Rows of used frames are written chunk by chunk; rows of unused frames are NaN.
+    """
+
+    def __init__(self, out: Path, n_frames: int, used_idx: np.ndarray) -> None:
+        self.out, self.n_frames, self.used_idx = out, n_frames, used_idx
+        self._writers: dict[str, object] = {}
+
+    def writer(self, key: str, width: int | None):
+        from hierface.hierarchy.model import PARAMS_DTYPE, param_path
+        from hierface.io.rowfile import NpyRowWriter
+
+        if key not in self._writers:
+            shape = (self.n_frames,) if width is None else (self.n_frames, int(width))
+            self._writers[key] = NpyRowWriter(param_path(self.out, key), shape, PARAMS_DTYPE)
+        return self._writers[key]
+
+    def write(self, key: str, first_row: int, values: np.ndarray) -> None:
+        """Rows ``first_row ..`` of the used frames."""
+        values = np.asarray(values)
+        w = self.writer(key, None if values.ndim == 1 else values.shape[1])
+        w.write_row_indices(self.used_idx[first_row:first_row + values.shape[0]], values)
+
+    def read(self, key: str, first_row: int, n_rows: int) -> np.ndarray:
+        """Rows ``first_row ..`` (of the used frames) read back from the unfinished file."""
+        w = self._writers[key]
+        frames = self.used_idx[first_row:first_row + n_rows]
+        a, b = int(frames[0]), int(frames[-1]) + 1
+        with open(w.tmp, "rb") as fh:
+            fh.seek(w.offset + a * w.row_bytes)
+            block = np.fromfile(fh, dtype=w.dtype, count=(b - a) * w.row_bytes // w.dtype.itemsize)
+        return block.reshape((b - a,) + w.shape[1:])[frames - a]
+
+    def close(self) -> None:
+        """NaN rows for the unused frames, ``used`` itself, and every file renamed into place."""
+        from hierface.hierarchy.model import PARAMS_DIR, _write_param_files
+
+        unused = np.setdiff1d(np.arange(self.n_frames), self.used_idx)
+        for w in self._writers.values():
+            w.write_row_indices(unused, np.full((unused.size,) + w.shape[1:], np.nan, dtype=w.dtype))
+            w.close()
+        used = np.zeros(self.n_frames, dtype=bool)
+        used[self.used_idx] = True
+        _write_param_files(self.out, {"used": used})
+        log.debug("wrote %d parameter files into %s", len(self._writers) + 1, self.out / PARAMS_DIR)
+
+    def abort(self) -> None:
+        for w in self._writers.values():
+            w.abort()
+
+
+class _NodeEncoding:
+    """Pass 4 for one node: per chunk its frames' weights go to the parameter files; what stays in
+    memory is the appearance scatter, and (look-up tables) the keys ``b_l``, residuals and colour scores."""
+
+    def __init__(self, st: "_NodeState", md: dict, files: _ParamFiles, n_used: int, *, lut: bool) -> None:
+        self.st, self.md, self.files, self.lut = st, md, files, lut
+        self.r = shape_weight(st.pdm.pca_.eigenvalues_, md["glm"].pca_.eigenvalues_)
+        kx, kg = st.pdm.pca_.n_components, md["glm"].n_components
+        self.scatter = np.zeros((kx + kg, kx + kg))
+        rows = n_used if lut else 0  # the look-up table keys are the only per-frame arrays kept in memory
+        self.b_l = np.empty((rows, md["lum"].n_components), dtype=np.float32)
+        self.res2 = np.empty(rows)
+        self.colour_z = np.empty(rows, dtype=np.float32)
+        name = st.spec.name
+        for kind, values in (("b_x", st.b_x), ("pose", st.pose), ("alpha", st.alpha), ("beta", st.beta)):
+            files.write(f"{name}.{kind}", 0, values)
+
+    def encode_chunk(self, B: np.ndarray, first_row: int) -> None:
+        st, md, name = self.st, self.md, self.st.spec.name
+        sl = slice(first_row, first_row + B.shape[0])
+        Y = B[:, :, 0].astype(np.float64)
+        bg, _, _ = md["glm"].encode(Y)
+        bl = md["lum"].project(Y)
+        bh, bs = md["hue"].project(B[:, :, 1]), md["sat"].project(B[:, :, 2])
+        if self.lut:
+            D = Y - md["lum"].mean_
+            self.res2[sl] = np.maximum(np.einsum("ij,ij->i", D, D) - np.einsum("ij,ij->i", bl, bl), 0.0)
+            del D
+            self.b_l[sl] = bl
+            self.colour_z[sl] = colour_outlier_scores(bh, bs, md["hue"].std_, md["sat"].std_)
+        del Y
+        for kind, v in (("b_g", bg), ("b_l", bl), ("b_h", bh), ("b_s", bs)):
+            self.files.write(f"{name}.{kind}", first_row, v)
+        rows = np.hstack([self.r * st.b_x[sl], bg])
+        self.scatter += rows.T @ rows
+
+    def appearance_model(self, energy: float) -> AppearanceModel:
+        return AppearanceModel.from_scatter(self.scatter, self.st.b_x.shape[0], shape_weight_r=self.r,
+                                            shape_pca=self.st.pdm.pca_, texture_pca=self.md["glm"].pca_,
+                                            energy=energy)
+
+    def write_c(self, app: AppearanceModel, chunk: int) -> None:
+        name = self.st.spec.name
+        for first in range(0, self.st.b_x.shape[0], chunk):
+            bx = self.st.b_x[first:first + chunk]
+            bg = self.files.read(f"{name}.b_g", first, bx.shape[0]).astype(np.float64)
+            self.files.write(f"{name}.c", first, app.encode(bx, bg))
+
+
 def train_hierarchy(
     corpus: Corpus | str | os.PathLike,
     spec: HierarchySpec,
@@ -492,58 +594,39 @@ def train_hierarchy(
         st.streams = {}
     shutil.rmtree(spill, ignore_errors=True)
 
-    # ---- pass 4: encode every used frame -----------------------------------------------
+    # ---- pass 4: encode every used frame, parameters written chunk by chunk -------------
     t0 = time.perf_counter()
-    enc = {name: {k: np.empty((n_used, models[name][ch].n_components))
-                  for k, ch in (("b_g", "lum"), ("b_l", "lum"), ("b_h", "hue"), ("b_s", "sat"))}
-           for name in states}
-    for name in states:
-        enc[name]["b_g"] = np.empty((n_used, models[name]["glm"].n_components))
-        enc[name]["res2"] = np.empty(n_used)
-    bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
-
-    def encode_chunk(n_rows: int, first_row: int) -> None:
-        sl = slice(first_row, first_row + n_rows)
-        for name in states:
-            md, e = models[name], enc[name]
-            B = bufs[name][:n_rows]
-            Y = B[:, :, 0].astype(np.float64)
-            bg, _, _ = md["glm"].encode(Y)
-            e["b_g"][sl] = bg
-            bl = md["lum"].project(Y)
-            e["b_l"][sl] = bl
-            D = Y - md["lum"].mean_
-            e["res2"][sl] = np.maximum(np.einsum("ij,ij->i", D, D) - np.einsum("ij,ij->i", bl, bl), 0.0)
-            e["b_h"][sl] = md["hue"].project(B[:, :, 1])
-            e["b_s"][sl] = md["sat"].project(B[:, :, 2])
-
-    for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="encoding", progress=progress):
-        encode_chunk(n_rows, first_row)
-    del bufs
-
-    # appearance models and c
     F = corpus.n_frames
-    params: dict[str, np.ndarray] = {"used": used}
-    nodes: dict[str, NodeModel] = {}
-    for name, st in states.items():
-        md, e = models[name], enc[name]
-        app = AppearanceModel.fit(st.b_x, e["b_g"], shape_pca=st.pdm.pca_, texture_pca=md["glm"].pca_, energy=st.energy)
-        node = NodeModel(st.spec, st.pdm, st.warp, md["glm"], app, md["lum"], md["hue"], md["sat"])
-        nodes[name] = node
-        per = {"c": app.encode(st.b_x, e["b_g"]), "b_x": st.b_x, "b_g": e["b_g"], "b_l": e["b_l"], "b_h": e["b_h"],
-               "b_s": e["b_s"], "pose": st.pose, "alpha": st.alpha, "beta": st.beta}
-        for kind in PARAM_KINDS:
-            v = per[kind]
-            full = np.full((F,) + v.shape[1:], np.nan)
-            full[used_idx] = v
-            params[f"{name}.{kind}"] = full
-        if name in children:
-            lo, sc = st.lut_range
-            z = colour_outlier_scores(e["b_h"], e["b_s"], md["hue"].std_, md["sat"].std_)
-            arrays = ColourLUT.key_arrays(e["b_l"], e["res2"], used_idx, lo, sc, colour_z=z)
-            write_npz(out / LUT_DIR / f"{name}.keys.npz", arrays, compress=False)  # read at every render
-            if st.lut_writer is not None and st.lut_writer.clipped:
-                log.info("node %s: %d I/Q values clipped to the look-up table's range", name, st.lut_writer.clipped)
+    files = _ParamFiles(out, F, used_idx)
+    try:
+        enc = {name: _NodeEncoding(st, models[name], files, n_used, lut=name in children)
+               for name, st in states.items()}
+        bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+        for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="encoding",
+                                                 progress=progress):
+            for name in states:
+                enc[name].encode_chunk(bufs[name][:n_rows], first_row)
+        del bufs
+        # appearance models (from the accumulated scatter of [r b_x; b_g]) and c, chunk by chunk
+        nodes: dict[str, NodeModel] = {}
+        for name, st in states.items():
+            app = enc[name].appearance_model(st.energy)
+            nodes[name] = NodeModel(st.spec, st.pdm, st.warp, models[name]["glm"], app, models[name]["lum"],
+                                    models[name]["hue"], models[name]["sat"])
+            enc[name].write_c(app, cs)
+            if name in children:
+                lo, sc = st.lut_range
+                arrays = ColourLUT.key_arrays(enc[name].b_l, enc[name].res2, used_idx, lo, sc,
+                                              colour_z=enc[name].colour_z)
+                write_npz(out / LUT_DIR / f"{name}.keys.npz", arrays, compress=False)  # read at every render
+                if st.lut_writer is not None and st.lut_writer.clipped:
+                    log.info("node %s: %d I/Q values clipped to the look-up table's range", name,
+                             st.lut_writer.clipped)
+            enc[name].b_l = None
+        files.close()
+    except BaseException:
+        files.abort()
+        raise
     timings["encode_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_all
 
@@ -564,8 +647,8 @@ def train_hierarchy(
                  name, info["shape"], info["grey_level"], info["appearance"], info["luminance"], info["hue"],
                  info["saturation"])
     model = HierarchicalModel.from_parts(
-        spec, nodes, params, corpus=corpus, settings=settings, node_info=node_info, timings=timings,
-        n_used=n_used,
+        spec, nodes, None, corpus=corpus, settings=settings, node_info=node_info, timings=timings,
+        n_used=n_used, root=out,
     )
     model.save(out)
     return HierarchicalModel.load(out)

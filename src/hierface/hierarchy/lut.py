@@ -89,33 +89,41 @@ def dequantise(codes: np.ndarray, lo: np.ndarray, scale: np.ndarray) -> np.ndarr
 
 
 class LUTValueWriter:
-    """Streams quantised I/Q rows into ``NODE.values.npy`` (written to a temp file, renamed by :meth:`close`)."""
+    """Streams quantised I/Q rows into ``NODE.values.npy`` (written to a temp file, renamed by :meth:`close`).
+
+    Rows go to the file with ordinary writes (:class:`~hierface.io.rowfile.NpyRowWriter`), so the
+    table, which grows with the corpus, is never held in the training process's memory.
+    """
 
     def __init__(self, path: str | os.PathLike, n_rows: int, n_pixels: int, lo: np.ndarray, scale: np.ndarray) -> None:
+        from hierface.io.rowfile import NpyRowWriter
+
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp.npy")
         self.lo, self.scale = np.asarray(lo, dtype=np.float64), np.asarray(scale, dtype=np.float64)
-        self._mm = np.lib.format.open_memmap(self.tmp, mode="w+", dtype=np.uint8, shape=(n_rows, n_pixels, 2))
+        self._file = NpyRowWriter(self.path, (n_rows, n_pixels, 2), np.uint8)
+        self.tmp = self._file.tmp
         self.n_rows = n_rows
         self.clipped = 0
 
-    def write(self, row: int, iq: np.ndarray) -> None:
-        """Store row ``row`` from an (n_pixels, 2) I/Q texture."""
+    def quantise(self, iq: np.ndarray) -> np.ndarray:
+        """uint8 codes of (..., n_pixels, 2) I/Q values (counting the clipped ones)."""
         q = (np.asarray(iq, dtype=np.float64) - self.lo) / self.scale
         self.clipped += int(np.count_nonzero((q < -0.5) | (q > 255.5)))
-        self._mm[row] = np.clip(np.rint(q), 0, 255).astype(np.uint8)
+        return np.clip(np.rint(q), 0, 255).astype(np.uint8)
+
+    def write(self, row: int, iq: np.ndarray) -> None:
+        """Store row ``row`` from an (n_pixels, 2) I/Q texture."""
+        self._file.write_rows(row, self.quantise(iq)[None])
+
+    def write_block(self, first_row: int, iq: np.ndarray) -> None:
+        """Store rows ``first_row ..`` from (n, n_pixels, 2) I/Q textures."""
+        self._file.write_rows(first_row, self.quantise(iq))
 
     def close(self) -> None:
-        self._mm.flush()
-        del self._mm
-        os.replace(self.tmp, self.path)
+        self._file.close()
 
     def abort(self) -> None:
-        if hasattr(self, "_mm"):
-            del self._mm
-        if self.tmp.exists():
-            self.tmp.unlink()
+        self._file.abort()
 
 
 class ColourLUT:

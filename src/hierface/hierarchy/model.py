@@ -7,10 +7,13 @@ Layout of a model directory::
                            component counts, timings, and "stages" (what has been trained
                            into this directory: "hierarchy" now; speech models add theirs)
     nodes/NODE.npz         the node's six models + reference frame (NodeModel.to_arrays)
-    params.npz             per corpus frame: "used" (F,) bool and, per node,
-                           "NODE.c", "NODE.b_x", "NODE.b_g", "NODE.b_l", "NODE.b_h",
-                           "NODE.b_s" (F, k), "NODE.pose" (F, 4), "NODE.alpha"/"NODE.beta" (F,);
-                           NaN rows for frames not used in training
+    params/KEY.npy         per corpus frame, one float32 .npy per array (format version 2):
+                           "used" (F,) bool and, per node, "NODE.c", "NODE.b_x", "NODE.b_g",
+                           "NODE.b_l", "NODE.b_h", "NODE.b_s" (F, k), "NODE.pose" (F, 4),
+                           "NODE.alpha"/"NODE.beta" (F,); NaN rows for frames not used in
+                           training; written chunk by chunk during training, memory-mapped
+                           when read. (Version 1 models kept them float64 in one params.npz;
+                           they still load.)
     lut/NODE.keys.npz      colour look-up table keys (child nodes; see hierarchy.lut)
     lut/NODE.values.npy    its uint8 hue/saturation rows (memory-mapped)
 
@@ -47,10 +50,49 @@ __all__ = ["HierarchicalModel", "FORMAT_NAME", "FORMAT_VERSION", "spec_from_dict
 log = logging.getLogger(__name__)
 
 FORMAT_NAME = "hierface-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: versions this hierface reads (1: parameters in one float64 params.npz)
+READABLE_VERSIONS = (1, 2)
 NODE_DIR = "nodes"
 LUT_DIR = "lut"
 PARAMS_FILE = "params.npz"
+PARAMS_DIR = "params"
+#: dtype of the stored per-frame parameters (format version 2)
+PARAMS_DTYPE = np.float32
+
+
+def param_path(root: str | os.PathLike, key: str) -> Path:
+    """File of per-frame array ``key`` (``"used"`` or ``"NODE.KIND"``) in a version-2 model directory."""
+    return Path(root) / PARAMS_DIR / f"{key}.npy"
+
+
+def _check_param_files(root: Path, expected: dict[str, tuple]) -> None:
+    """Check the header (shape, dtype) of every version-2 parameter file."""
+    from hierface.io.rowfile import npy_data_offset
+
+    for key, shape in expected.items():
+        path = param_path(root, key)
+        try:
+            _, got, dtype = npy_data_offset(path)
+        except FileNotFoundError:
+            raise ModelFileError(f"{path}: file is missing; the model directory is incomplete - retrain it") from None
+        except (OSError, ValueError, EOFError) as exc:
+            raise ModelFileError(f"{path}: not a readable .npy array ({exc}); retrain the model") from None
+        if dtype.kind not in "bf":
+            raise ModelFileError(f"{path}: array {key!r} has dtype {dtype}, expected float32 (or bool)")
+        if len(got) != len(shape) or any(w is not None and g != w for g, w in zip(got, shape)):
+            raise ModelFileError(f"{path}: array {key!r} has shape {got}, expected {_fmt(shape)}")
+
+
+def _write_param_files(out: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """Write per-frame arrays as version-2 parameter files (float32; ``used`` bool), atomically each."""
+    from hierface.io.files import atomic_path
+
+    (out / PARAMS_DIR).mkdir(parents=True, exist_ok=True)
+    for key, arr in arrays.items():
+        arr = np.asarray(arr, dtype=bool if key == "used" else PARAMS_DTYPE)
+        with atomic_path(param_path(out, key)) as tmp:
+            np.save(tmp, arr, allow_pickle=False)
 
 
 def spec_from_dict(d: dict) -> HierarchySpec:
@@ -159,8 +201,10 @@ class HierarchicalModel:
     # ------------------------------------------------------------------ construction
 
     @classmethod
-    def from_parts(cls, spec: HierarchySpec, nodes: dict[str, NodeModel], params: dict[str, np.ndarray], *,
-                   corpus, settings, node_info: dict, timings: dict, n_used: int) -> "HierarchicalModel":
+    def from_parts(cls, spec: HierarchySpec, nodes: dict[str, NodeModel], params: dict[str, np.ndarray] | None, *,
+                   corpus, settings, node_info: dict, timings: dict, n_used: int,
+                   root: Path | None = None) -> "HierarchicalModel":
+        """A model from trained parts; ``params=None`` with ``root``: the parameter files are already in ``root``."""
         from hierface import __version__
 
         manifest = {
@@ -180,9 +224,9 @@ class HierarchicalModel:
             "n_used": int(n_used),
             "nodes": node_info,
             "timings": {k: round(float(v), 3) for k, v in timings.items()},
-            "stages": {"hierarchy": {"files": [PARAMS_FILE, NODE_DIR + "/", LUT_DIR + "/"]}},
+            "stages": {"hierarchy": {"files": [PARAMS_DIR + "/", NODE_DIR + "/", LUT_DIR + "/"]}},
         }
-        return cls(spec, manifest, nodes=nodes, params=params)
+        return cls(spec, manifest, nodes=nodes, params=params, root=root)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "HierarchicalModel":
@@ -205,10 +249,10 @@ class HierarchicalModel:
             raise ModelFileError(str(exc)) from None
         if manifest.get("format") != FORMAT_NAME:
             raise ModelFileError(f"{mpath}: format is {manifest.get('format')!r}, expected {FORMAT_NAME!r}")
-        if manifest.get("version") != FORMAT_VERSION:
+        if manifest.get("version") not in READABLE_VERSIONS:
             raise ModelFileError(
                 f"{mpath}: model format version {manifest.get('version')} is not supported (this hierface reads "
-                f"version {FORMAT_VERSION}); retrain the model"
+                f"versions {', '.join(map(str, READABLE_VERSIONS))}); retrain the model"
             )
         for key in ("spec", "nodes", "n_frames", "n_used"):
             if key not in manifest:
@@ -242,8 +286,11 @@ class HierarchicalModel:
                     raise ModelFileError(f"{vpath}: array 'values' has shape {v.shape} and dtype {v.dtype}, "
                                          f"expected {want} uint8")
                 del v
-        ppath = root / PARAMS_FILE
-        _check_headers(ppath, _npz_headers(ppath), pexp)
+        if manifest["version"] == 1:
+            ppath = root / PARAMS_FILE
+            _check_headers(ppath, _npz_headers(ppath), pexp)
+        else:
+            _check_param_files(root, pexp)
         return cls(spec, manifest, root=root)
 
     # ------------------------------------------------------------------ saving
@@ -261,7 +308,7 @@ class HierarchicalModel:
         for node in self.spec.nodes:
             write_npz(out / NODE_DIR / f"{node.name}.npz", self.node_model(node.name).to_arrays(), compress=False)
         if not same:
-            write_npz(out / PARAMS_FILE, self._all_params())
+            self._save_params(out)
             for node in self.spec.nodes:
                 if not self.manifest["nodes"][node.name].get("lut"):
                     continue
@@ -274,10 +321,19 @@ class HierarchicalModel:
                         shutil.copyfile(src / f"{node.name}{suffix}", tmp)
                         os.replace(tmp, dst / f"{node.name}{suffix}")
         elif self._params is not None and len(self._params) > 1:
-            write_npz(out / PARAMS_FILE, self._all_params())
+            self._save_params(out)
         write_json(out / "manifest.json", self.manifest)
         if self.root is None:
             self.root = out
+
+    def _save_params(self, out: Path) -> None:
+        """Write every per-frame array into ``out`` in the current format (a version-1 model is converted)."""
+        _write_param_files(out, self._all_params())
+        if self.manifest.get("version") != FORMAT_VERSION:
+            self.manifest["version"] = FORMAT_VERSION
+            files = self.manifest.get("stages", {}).get("hierarchy", {}).get("files")
+            if files and PARAMS_FILE in files:
+                files[files.index(PARAMS_FILE)] = PARAMS_DIR + "/"
 
     def _lut_dir(self) -> Path | None:
         return None if self.root is None else self.root / LUT_DIR
@@ -329,6 +385,9 @@ class HierarchicalModel:
         if key not in self._params:
             if self.root is None:
                 raise ModelFileError(f"the model has no parameter array {key!r} and no directory")
+            if self.manifest.get("version", FORMAT_VERSION) >= 2:
+                self._params[key] = _read_param_file(self.root, key)
+                return self._params[key]
             path = self.root / PARAMS_FILE
             try:
                 with np.load(path, allow_pickle=False) as data:
@@ -441,6 +500,17 @@ class HierarchicalModel:
 
     def __repr__(self) -> str:
         return f"HierarchicalModel({self.spec.name}, nodes={self.node_names}, root={self.root})"
+
+
+def _read_param_file(root: Path, key: str) -> np.ndarray:
+    """A version-2 per-frame array, memory-mapped read-only."""
+    path = param_path(root, key)
+    try:
+        return np.load(path, mmap_mode="r", allow_pickle=False)
+    except FileNotFoundError:
+        raise ModelFileError(f"{path}: array {key!r} is missing; retrain the model") from None
+    except (OSError, ValueError) as exc:
+        raise ModelFileError(f"{path}: not a readable .npy array ({exc}); retrain the model") from None
 
 
 class NodeParams(Mapping):

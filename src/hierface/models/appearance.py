@@ -139,14 +139,52 @@ class AppearanceModel:
         B = np.hstack([r * bx, bg])
         # PCA about the origin: b has zero mean by construction (Sec. 4.1.3)
         _, s, Vt = np.linalg.svd(B, full_matrices=False)
-        lam = s**2 / (n - 1)
-        total = float(np.sum(B * B)) / (n - 1)
+        return cls._from_spectrum(r, s**2, Vt.T, float(np.sum(B * B)), n, shape_pca=shape_pca,
+                                  texture_pca=texture_pca, energy=energy, n_components=n_components)
+
+    @classmethod
+    def from_scatter(
+        cls,
+        scatter: np.ndarray,
+        n_samples: int,
+        *,
+        shape_weight_r: float,
+        shape_pca: PCAModel,
+        texture_pca: PCAModel,
+        energy: float | None = 0.98,
+        n_components: int | None = None,
+    ) -> "AppearanceModel":
+        """Build the model from the scatter ``B^T B`` of the rows ``b = [r b_x; b_g]`` (accumulated in chunks).
+
+        The same model as :meth:`fit` on those rows (eigenvectors of the scatter instead of an SVD
+        of the data), for training sets whose parameters are never all in memory at once.
+        ``shape_weight_r`` is the ``r`` the rows were built with (:func:`shape_weight`).
+        """
+        S = np.asarray(scatter, dtype=np.float64)
+        kx, kg = shape_pca.n_components, texture_pca.n_components
+        if S.shape != (kx + kg, kx + kg):
+            raise ValueError(f"scatter has shape {S.shape}, expected ({kx + kg}, {kx + kg})")
+        if n_samples < 2:
+            raise ValueError("need at least 2 training images")
+        w, V = np.linalg.eigh(0.5 * (S + S.T))
+        w, V = np.maximum(w[::-1], 0.0), V[:, ::-1]
+        return cls._from_spectrum(float(shape_weight_r), w, V, float(np.trace(S)), int(n_samples),
+                                  shape_pca=shape_pca, texture_pca=texture_pca, energy=energy,
+                                  n_components=n_components)
+
+    @classmethod
+    def _from_spectrum(cls, r: float, scatter_eig: np.ndarray, V: np.ndarray, total_scatter: float, n: int, *,
+                       shape_pca: PCAModel, texture_pca: PCAModel, energy: float | None,
+                       n_components: int | None) -> "AppearanceModel":
+        """Truncate (energy / count) the scatter's eigenpairs and fix the signs; ``V`` columns are eigenvectors."""
+        lam = scatter_eig / (n - 1)
+        total = total_scatter / (n - 1)
         keep = int(np.count_nonzero(lam > 1e-12 * (lam[0] if lam.size else 0.0)))
         if energy is not None:
             keep = min(keep, n_components_for_energy(lam[:keep], energy, total))
         if n_components is not None:
             keep = min(keep, int(n_components))
-        Q = Vt[:keep].T
+        Q = V[:, :keep]
         # deterministic signs: largest-magnitude entry of each column positive
         if keep:
             idx = np.argmax(np.abs(Q), axis=0)
@@ -155,7 +193,7 @@ class AppearanceModel:
             r,
             Q,
             lam[:keep],
-            bx.shape[1],
+            shape_pca.n_components,
             n_samples=n,
             total_variance=total,
             shape_pca=shape_pca,
