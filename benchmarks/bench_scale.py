@@ -32,6 +32,8 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+import numpy as np
+
 RESULTS = Path(__file__).resolve().parent / "results"
 THREAD_VARS = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
@@ -155,10 +157,27 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 
 def cmd_subset(args: argparse.Namespace) -> None:
-    from hierface.corpus.store import write_subset
+    """A corpus of the first N observations (one source per observation, as `corpus build` makes)."""
+    from hierface.corpus.build import _write_audio
+    from hierface.corpus.store import Corpus
+    from hierface.io.files import read_npz, write_json, write_npz
 
-    c = write_subset(args.corpus, args.out, observations=args.observations)
-    print(f"wrote {args.out}: {c.n_frames} frames ({c.n_frames / c.fps / 60:.1f} min)")
+    src, out, n = Corpus(args.corpus), Path(args.out), args.observations
+    obs = src.observations[:n]
+    stop, samples = obs[-1].frame_stop, obs[-1].sample_stop
+    if [o.source for o in obs] != list(range(n)):
+        raise SystemExit("subset expects one source per observation")
+    out.mkdir(parents=True, exist_ok=True)
+    write_npz(out / "landmarks.npz", {k: v[:stop] for k, v in read_npz(args.corpus + "/landmarks.npz").items()})
+    write_json(out / "observations.json", {"observations": [o.to_dict() for o in obs]})
+    _write_audio(out / "audio.flac", src.audio[:samples], src.audio_sample_rate)
+    man = dict(src.manifest)
+    man["identity"] = {**man["identity"], "sources": man["identity"]["sources"][:n], "subset_of": str(src.root)}
+    man.update(sources=man["sources"][:n], n_frames=stop, n_audio_samples=samples, n_observations=n,
+               n_frames_without_face=int(np.asarray(src.no_face[:stop]).sum()))
+    write_json(out / "manifest.json", man)
+    c = Corpus(out)
+    print(f"wrote {out}: {c.n_frames} frames ({c.n_frames / c.fps / 60:.1f} min), {len(c.observations)} observations")
 
 
 def main() -> None:
