@@ -6,6 +6,8 @@ import argparse
 import json
 import logging
 
+from hierface.cluster.dask_run import add_cluster_options
+
 log = logging.getLogger("hierface")
 
 
@@ -29,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(frame,x0,y0,...,x67,y67) or a folder of FRAME.pts files")
     b.add_argument("--jobs", type=int, default=2, metavar="N", help="worker processes (default 2)")
     b.add_argument("--store-frames", action="store_true", help="also store all decoded frames (large)")
+    add_cluster_options(b)
     b.add_argument("--redetect-every", type=int, default=25, metavar="N",
                    help="run the face detector at least every N frames (default 25)")
     b.add_argument("--upsample", type=int, default=0, metavar="N", help="face detector upsampling for small faces")
@@ -78,12 +81,20 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _build_in_budget(args: argparse.Namespace, build_corpus) -> int:
+    from hierface.cluster.dask_run import open_client
+
+    with open_client(scheduler=args.scheduler, workers=args.workers) as client:
+        return _build_with(args, build_corpus, client)
+
+
+def _build_with(args: argparse.Namespace, build_corpus, client) -> int:
     report = build_corpus(
         args.videos, args.out, align_dir=args.align_dir, landmarker=args.landmarker, jobs=args.jobs,
         seed_landmarks=args.seed_landmarks, store_frames=args.store_frames,
         redetect_every=args.redetect_every, upsample=args.upsample, progress=not args.quiet,
         dsm_options={k: v for k, v in (("r", args.dsm_r), ("k", args.dsm_k), ("patch_step", args.dsm_patch_step))
                      if v is not None} if args.landmarker == "dsm" else None,
+        client=client,
     )
     info = report.corpus.info()
     if report.did_work:

@@ -12,6 +12,8 @@ import json
 import logging
 from pathlib import Path
 
+from hierface.cluster.dask_run import add_cluster_options
+
 log = logging.getLogger("hierface")
 
 #: files a hierarchy build writes; an existing directory holding only these (no manifest) is an unfinished build.
@@ -58,6 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="append N orders of delta (regression) coefficients to the speech vectors (option; "
                         "0 = the thesis's per-frame MFCC; 1 improved held-out accuracy, docs/synthesis.md)")
     p.add_argument("--force", action="store_true", help="replace an existing, different model at --out")
+    add_cluster_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_train)
 
@@ -118,7 +121,11 @@ def _train_in_budget(args: argparse.Namespace) -> int:
         if foreign and not args.force:
             raise ModelFileError(f"{out}: is a non-empty directory that is not a hierface model "
                                  f"(holds {', '.join(sorted(foreign)[:3])} ...); choose another --out")
-    model = train_hierarchy(corpus, spec, out, settings=settings, jobs=args.jobs, progress=not args.quiet)
+    from hierface.cluster.dask_run import open_client
+
+    with open_client(scheduler=args.scheduler, workers=args.workers) as client:
+        model = train_hierarchy(corpus, spec, out, settings=settings, jobs=args.jobs, progress=not args.quiet,
+                                client=client)
     t = model.manifest["timings"]
     print(f"trained {spec.name} into {out}: {len(spec.nodes)} nodes, {model.manifest['n_used']} of "
           f"{model.n_frames} frames, {t['total_s']:.1f} s")

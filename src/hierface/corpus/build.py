@@ -80,10 +80,11 @@ class BuildReport:
 
 # -- worker side -------------------------------------------------------------------
 _WORKER_LANDMARKER = None
+_WORKER_SETTINGS: tuple[int, int] | None = None
 
 
 def _init_worker(redetect_every: int, upsample: int, blas_threads: int = 1) -> None:
-    global _WORKER_LANDMARKER
+    global _WORKER_LANDMARKER, _WORKER_SETTINGS
     from threadpoolctl import threadpool_limits
 
     from hierface.landmarks.dlib68 import DlibLandmarker
@@ -91,6 +92,7 @@ def _init_worker(redetect_every: int, upsample: int, blas_threads: int = 1) -> N
     threadpool_limits(limits=blas_threads)  # for the life of the worker process
 
     _WORKER_LANDMARKER = DlibLandmarker(redetect_every=redetect_every, upsample=upsample)
+    _WORKER_SETTINGS = (redetect_every, upsample)
 
 
 def _landmark_unit(unit: _Unit) -> tuple[str, int]:
@@ -198,6 +200,7 @@ def build_corpus(
     unit_frames: int = 1500,
     progress: bool = True,
     dsm_options: dict | None = None,
+    client=None,
 ) -> BuildReport:
     """Build (or resume, or confirm) the corpus of ``videos`` in ``out_dir``.
 
@@ -212,6 +215,9 @@ def build_corpus(
     jobs : worker processes for landmarking.
     seed_landmarks : landmark CSV file or folder of ``.pts`` files (``--landmarker dsm``).
     store_frames : also store every decoded frame in ``frames.npy`` (large).
+    client : a ``dask.distributed.Client`` (or ``hierface.cluster.dask_run.SYNC``): landmark the units as tasks on its workers (one task
+        per unit; each worker loads the predictor once; a unit lost with its worker is retried;
+        finished units are kept, so a rerun resumes). ``jobs`` is then unused.
     """
     t_start = time.perf_counter()
     if landmarker not in LANDMARKERS:
@@ -272,7 +278,9 @@ def build_corpus(
         log.info("landmarking %d of %d unit(s) with %d job(s)", len(todo), len(units), jobs)
         with _progress(est_total, "landmarks", progress) as bar:
             bar.update(est_total - sum(_unit_estimate(u, infos) for u in todo))
-            for _, n in _run_units(todo, jobs, redetect_every, upsample):
+            run = _run_units(todo, jobs, redetect_every, upsample) if client is None else \
+                _run_units_on_cluster(client, todo, redetect_every, upsample)
+            for _, n in run:
                 done_frames += n
                 bar.update(n)
     t_lm = time.perf_counter() - t_lm
@@ -382,6 +390,24 @@ def _run_units(units: Sequence[_Unit], jobs: int, redetect_every: int, upsample:
             for fut in futures:
                 fut.cancel()
             raise
+
+
+def landmark_unit_task(unit: _Unit, redetect_every: int, upsample: int) -> tuple[str, int]:
+    """A cluster task: landmark one unit, loading the worker process's predictor on first use."""
+    if _WORKER_LANDMARKER is None or _WORKER_SETTINGS != (redetect_every, upsample):
+        _init_worker(redetect_every, upsample)
+    return _landmark_unit(unit)
+
+
+def _run_units_on_cluster(client, units: Sequence[_Unit], redetect_every: int, upsample: int):
+    from dask import delayed
+
+    from hierface.cluster.dask_run import as_completed_results
+
+    tasks = [delayed(landmark_unit_task, pure=False)(u, redetect_every, upsample,
+                                                     dask_key_name=f"hierface-landmarks-{Path(u.out_file).stem}")
+             for u in units]
+    yield from as_completed_results(client, tasks, retries=2)
 
 
 def _seed_sha1(seed_landmarks) -> str | None:

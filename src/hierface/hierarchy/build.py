@@ -340,6 +340,79 @@ def _progress(iterable, *, total: int, desc: str, enabled: bool):
     return tqdm(iterable, total=total, desc=desc, unit="frame", leave=False, dynamic_ncols=True)
 
 
+def channel_data(B: np.ndarray, ch: str, norm_mean: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """What channel ``ch`` of a node models, from a chunk of (n, pixels, 3) YIQ textures.
+
+    ``glm``: the photometrically normalised Y (and each row's ``alpha, beta``); ``lum``/``hue``/``sat``:
+    raw Y, I, Q (``None`` for alpha and beta).
+    """
+    if ch == "glm":
+        return normalise_texture(B[:, :, 0].astype(np.float64), norm_mean)
+    return B[:, :, {"lum": 0, "hue": 1, "sat": 2}[ch]], None, None
+
+
+def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, settings: TrainSettings, out: Path,
+                        children: list[str], cs: int, *, jobs: int, progress: bool):
+    """Pass 3 in this process: one sequential decode; per chunk the (node, channel) chunk PCAs in ``jobs``
+    threads, each folded into its fixed merge tree. Returns per node the final models and peak sizes."""
+    from hierface.hierarchy.model import LUT_DIR
+
+    n_used = used_idx.size
+    spill = out / SPILL_DIR
+    for name, st in states.items():
+        st.streams = {ch: StreamingPCA(merge_energy=settings.merge_energy, max_components=settings.max_components,
+                                       spill_dir=spill / f"{name}.{ch}") for ch in CHANNELS}
+        st.alpha = np.empty(n_used)
+        st.beta = np.empty(n_used)
+        if name in children:
+            lo, sc = st.lut_range
+            st.lut_writer = LUTValueWriter(out / LUT_DIR / f"{name}.values.npy", n_used, st.warp.n_pixels, lo, sc)
+    bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+    pool = ThreadPoolExecutor(max_workers=max(1, jobs)) if jobs > 1 else None
+
+    def flush(n_rows: int, first_row: int) -> None:
+        # textures are converted to float64 inside each task, so only the running tasks' copies exist at once
+        def run(task: tuple[str, str]) -> None:
+            name, ch = task
+            st = states[name]
+            X, a, b = channel_data(bufs[name][:n_rows], ch, st.norm_mean)
+            if a is not None:
+                st.alpha[first_row:first_row + n_rows] = a
+                st.beta[first_row:first_row + n_rows] = b
+            st.streams[ch].add(X)
+
+        # biggest first so two threads finish together
+        tasks = sorted(((name, ch) for name in states for ch in CHANNELS), key=lambda t: -states[t[0]].warp.n_pixels)
+        if pool is None:
+            for task in tasks:
+                run(task)
+        else:
+            list(pool.map(run, tasks))
+
+    try:
+        for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="textures",
+                                                 progress=progress):
+            for name in children:
+                states[name].lut_writer.write_block(first_row, bufs[name][:n_rows, :, 1:])
+            flush(n_rows, first_row)
+        for st in states.values():
+            if st.lut_writer is not None:
+                st.lut_writer.close()
+    except BaseException:
+        for st in states.values():
+            if st.lut_writer is not None:
+                st.lut_writer.abort()
+        raise
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    finals = {name: {ch: st.streams[ch].result(1.0) for ch in CHANNELS} for name, st in states.items()}
+    peaks = {name: {ch: st.streams[ch].peak_components for ch in CHANNELS} for name, st in states.items()}
+    for st in states.values():
+        st.streams = {}
+    return finals, peaks
+
+
 class _ParamFiles:
     """The per-frame parameter files of the model being trained (``params/NODE.KIND.npy``, float32).
 
@@ -450,6 +523,7 @@ def train_hierarchy(
     settings: TrainSettings | None = None,
     jobs: int = 1,
     progress: bool = False,
+    client=None,
 ):
     """Build and save every node of ``spec`` from ``corpus`` into the model directory ``out``.
 
@@ -463,6 +537,9 @@ def train_hierarchy(
         Threads for the per-chunk PCAs (numpy releases the GIL).
     progress : bool
         tqdm bars on stderr.
+    client : dask.distributed.Client or hierface.cluster.dask_run.SYNC, optional
+        Run the texture pass's chunk PCAs and merges on this cluster (same chunks, same merge
+        tree, so the same model within round-off; :mod:`hierface.cluster`).
 
     Returns
     -------
@@ -523,76 +600,26 @@ def train_hierarchy(
     # ---- pass 3: streamed texture PCAs ----------------------------------------------
     t0 = time.perf_counter()
     children = [n.name for n in spec.nodes if n.parent is not None] if settings.luts else []
-    lut_tmp = out / LUT_DIR
-    spill = out / SPILL_DIR
-    for name, st in states.items():
-        st.streams = {ch: StreamingPCA(merge_energy=settings.merge_energy, max_components=settings.max_components,
-                                       spill_dir=spill / f"{name}.{ch}") for ch in CHANNELS}
-        st.alpha = np.empty(n_used)
-        st.beta = np.empty(n_used)
-        if name in children:
-            lo, sc = st.lut_range
-            st.lut_writer = LUTValueWriter(lut_tmp / f"{name}.values.npy", n_used, st.warp.n_pixels, lo, sc)
     cs = min(settings.chunk_size, n_used)
-    bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
-    pool = ThreadPoolExecutor(max_workers=max(1, jobs)) if jobs > 1 else None
+    if client is None:
+        finals, peaks = _texture_pass_local(corpus, states, used_idx, settings, out, children, cs, jobs=jobs,
+                                            progress=progress)
+    else:
+        from hierface.cluster.train_tasks import texture_pass_on_cluster
 
-    def flush(n_rows: int, first_row: int) -> None:
-        # textures are converted to float64 inside each task, so only the running tasks' copies exist at once
-        def feed(name: str, ch: str) -> np.ndarray:
-            st, B = states[name], bufs[name][:n_rows]
-            if ch == "glm":
-                Yn, a, b = normalise_texture(B[:, :, 0].astype(np.float64), st.norm_mean)
-                st.alpha[first_row:first_row + n_rows] = a
-                st.beta[first_row:first_row + n_rows] = b
-                return Yn
-            return B[:, :, {"lum": 0, "hue": 1, "sat": 2}[ch]]
-
-        tasks = [(name, ch) for name in states for ch in CHANNELS]
-        # biggest first so two threads finish together
-        tasks.sort(key=lambda t: -states[t[0]].warp.n_pixels)
-
-        def run(task: tuple[str, str]) -> None:
-            states[task[0]].streams[task[1]].add(feed(*task))
-
-        if pool is None:
-            for task in tasks:
-                run(task)
-        else:
-            list(pool.map(run, tasks))
-
-    try:
-        def keep_lut_row(name: str, row: int, tex: np.ndarray) -> None:
-            if states[name].lut_writer is not None:
-                states[name].lut_writer.write(row, tex[:, 1:])
-
-        for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="textures",
-                                                 progress=progress, on_texture=keep_lut_row):
-            flush(n_rows, first_row)
-        for st in states.values():
-            if st.lut_writer is not None:
-                st.lut_writer.close()
-    except BaseException:
-        for st in states.values():
-            if st.lut_writer is not None:
-                st.lut_writer.abort()
-        raise
-    finally:
-        if pool is not None:
-            pool.shutdown()
-    del bufs
+        finals, peaks = texture_pass_on_cluster(client, corpus, spec, states, used_idx, settings, out, children, cs,
+                                                progress=progress)
     timings["texture_s"] = time.perf_counter() - t0
 
     models: dict[str, dict] = {}
     for name, st in states.items():
         glm = GreyLevelModel(energy=st.energy, normalise=True)
-        glm.pca_ = st.streams["glm"].result(st.energy)
+        glm.pca_ = finals[name]["glm"].truncate(energy=st.energy)
         glm.mean_texture_, glm.alphas_, glm.betas_ = st.norm_mean, st.alpha, st.beta
-        models[name] = {"glm": glm, "lum": st.streams["lum"].result(st.energy),
-                        "hue": st.streams["hue"].result(st.energy), "sat": st.streams["sat"].result(st.energy),
-                        "peak": {ch: s.peak_components for ch, s in st.streams.items()}}
-        st.streams = {}
-    shutil.rmtree(spill, ignore_errors=True)
+        models[name] = {"glm": glm, **{ch: finals[name][ch].truncate(energy=st.energy) for ch in CHANNELS[1:]},
+                        "peak": peaks[name]}
+    del finals
+    shutil.rmtree(out / SPILL_DIR, ignore_errors=True)
 
     # ---- pass 4: encode every used frame, parameters written chunk by chunk -------------
     t0 = time.perf_counter()

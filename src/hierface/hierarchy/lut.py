@@ -95,12 +95,14 @@ class LUTValueWriter:
     table, which grows with the corpus, is never held in the training process's memory.
     """
 
-    def __init__(self, path: str | os.PathLike, n_rows: int, n_pixels: int, lo: np.ndarray, scale: np.ndarray) -> None:
+    def __init__(self, path: str | os.PathLike, n_rows: int, n_pixels: int, lo: np.ndarray, scale: np.ndarray, *,
+                 create: bool = True) -> None:
         from hierface.io.rowfile import NpyRowWriter
 
         self.path = Path(path)
         self.lo, self.scale = np.asarray(lo, dtype=np.float64), np.asarray(scale, dtype=np.float64)
-        self._file = NpyRowWriter(self.path, (n_rows, n_pixels, 2), np.uint8)
+        # create=False: write rows into a file another process created (a cluster worker's chunk)
+        self._file = NpyRowWriter(self.path, (n_rows, n_pixels, 2), np.uint8, create=create)
         self.tmp = self._file.tmp
         self.n_rows = n_rows
         self.clipped = 0
@@ -121,6 +123,10 @@ class LUTValueWriter:
 
     def close(self) -> None:
         self._file.close()
+
+    def detach(self) -> None:
+        """Close this handle, leaving the file unfinished for its creator to close."""
+        self._file.detach()
 
     def abort(self) -> None:
         self._file.abort()

@@ -1,0 +1,98 @@
+"""Corpus build and training on Dask: the synchronous scheduler, then real worker processes.
+
+Both are compared with the single-process path on the same small real corpus (two GRID clips,
+trained in chunks of 50 frames so the texture pass has a merge tree of three chunk models).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hierface.cluster.dask_run import SYNC, ClusterError, open_client
+from hierface.corpus.build import build_corpus
+from hierface.corpus.store import Corpus
+from hierface.hierarchy.build import TrainSettings, train_hierarchy
+from hierface.hierarchy.model import HierarchicalModel
+from hierface.hierarchy.spec import load_spec
+
+SETTINGS = TrainSettings(chunk_size=50, subsample=40, merge_energy=0.99, max_components=60)
+
+
+@pytest.fixture(scope="module")
+def two_clips(grid_clips) -> list[str]:
+    return [str(c) for c in grid_clips[:2]]
+
+
+@pytest.fixture(scope="module")
+def local_corpus(two_clips, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("dask") / "corpus_local"
+    build_corpus(two_clips, out, jobs=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def local_model(local_corpus, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("dask") / "model_local"
+    train_hierarchy(local_corpus, load_spec("model2"), out, settings=SETTINGS, jobs=1)
+    return out
+
+
+def _assert_same_corpus(a: Path, b: Path) -> None:
+    ca, cb = Corpus(a), Corpus(b)
+    assert ca.n_frames == cb.n_frames > 100
+    np.testing.assert_array_equal(ca.landmarks, cb.landmarks)
+    np.testing.assert_array_equal(ca.no_face, cb.no_face)
+    assert [o.name for o in ca.observations] == [o.name for o in cb.observations]
+
+
+def _assert_same_model(a: Path, b: Path) -> None:
+    ma, mb = HierarchicalModel.load(a), HierarchicalModel.load(b)
+    assert ma.manifest["nodes"].keys() == mb.manifest["nodes"].keys()
+    for name in ma.node_names:
+        na, nb = ma.node_model(name), mb.node_model(name)
+        for pa, pb in ((na.luminance, nb.luminance), (na.hue, nb.hue), (na.saturation, nb.saturation),
+                       (na.glm.pca_, nb.glm.pca_)):
+            assert pa.n_components == pb.n_components
+            np.testing.assert_allclose(pa.eigenvalues_, pb.eigenvalues_, rtol=1e-6)
+            np.testing.assert_allclose(np.abs(np.sum(pa.components_[:5] * pb.components_[:5], axis=1)), 1, atol=1e-6)
+        pa, pb = ma.params(name), mb.params(name)
+        for kind in ("b_l", "alpha", "pose"):
+            np.testing.assert_allclose(np.abs(pa[kind]), np.abs(pb[kind]), rtol=1e-4, atol=1e-5, equal_nan=True)
+        if ma.node_info(name)["lut"]:
+            np.testing.assert_array_equal(np.asarray(ma.lut(name).values), np.asarray(mb.lut(name).values))
+
+
+def test_synchronous_scheduler_builds_and_trains_the_same(two_clips, local_corpus, local_model, tmp_path):
+    build_corpus(two_clips, tmp_path / "corpus", progress=False, client=SYNC)
+    _assert_same_corpus(local_corpus, tmp_path / "corpus")
+    train_hierarchy(tmp_path / "corpus", load_spec("model2"), tmp_path / "model", settings=SETTINGS, client=SYNC)
+    _assert_same_model(local_model, tmp_path / "model")
+    assert not (tmp_path / "model" / ".stream").exists()
+
+
+def test_local_cluster_of_two_worker_processes_gives_the_same(two_clips, local_corpus, local_model, tmp_path):
+    with open_client(workers=2, say=lambda m: None) as client:
+        assert len(client.scheduler_info()["workers"]) == 2
+        build_corpus(two_clips, tmp_path / "corpus", progress=False, client=client)
+        train_hierarchy(tmp_path / "corpus", load_spec("model2"), tmp_path / "model", settings=SETTINGS,
+                        client=client)
+    _assert_same_corpus(local_corpus, tmp_path / "corpus")
+    _assert_same_model(local_model, tmp_path / "model")
+
+
+def test_cluster_options_are_checked(monkeypatch):
+    with open_client() as client:
+        assert client is None
+    with pytest.raises(ClusterError, match="not both"):
+        with open_client(scheduler="tcp://127.0.0.1:1", workers=2):
+            pass
+    with pytest.raises(ClusterError, match=">= 1"):
+        with open_client(workers=0):
+            pass
+    monkeypatch.setenv("DASK_SCHEDULER_ADDRESS", "tcp://127.0.0.1:9")  # nothing listens there
+    with pytest.raises(ClusterError, match="cannot reach the Dask scheduler at tcp://127.0.0.1:9"):
+        with open_client(timeout=1.0):
+            pass
