@@ -91,10 +91,11 @@ def stage_times(model_dir: Path) -> dict:
     return out
 
 
-def train_once(exe: str, corpus: str, *, env: dict | None, work: Path, tag: str) -> dict:
+def train_once(exe: str, corpus: str, *, env: dict | None, work: Path, tag: str, extra: list[str] = ()) -> dict:
     out = work / tag
     shutil.rmtree(out, ignore_errors=True)
-    row = timed([exe, "train", corpus, "--hierarchy", "model1", "--out", str(out)], env=env,
+    work.mkdir(parents=True, exist_ok=True)
+    row = timed([exe, "train", corpus, "--hierarchy", "model1", "--out", str(out), *extra], env=env,
                 log=work / f"{tag}.log")
     row.update(stage_times(out))
     return row
@@ -142,17 +143,18 @@ def cmd_threads(args: argparse.Namespace) -> None:
 def cmd_train(args: argparse.Namespace) -> None:
     exes = args.hierface or [str(Path(sys.executable).with_name("hierface"))]
     labels = args.label or [f"exe{i}" for i in range(len(exes))]
-    if len(labels) != len(exes):
-        raise SystemExit("give one --label per --hierface")
+    extras = [a.split() for a in (args.args or [""] * len(exes))]
+    if not len(labels) == len(exes) == len(extras):
+        raise SystemExit("give one --label (and one --args, if any) per --hierface")
     work = Path(args.work or tempfile.mkdtemp(prefix="bench_train_"))
     runs: dict[str, list[dict]] = {lab: [] for lab in labels}
     for i in range(args.repeats):
-        for lab, exe in zip(labels, exes):
-            r = train_once(exe, args.corpus, env=None, work=work, tag=f"{lab}{i}")
+        for lab, exe, extra in zip(labels, exes, extras):
+            r = train_once(exe, args.corpus, env=None, work=work, tag=f"{lab}{i}", extra=extra)
             runs[lab].append(r)
             print(lab, r, flush=True)
-    res = {**_header(args), "command": "hierface train CORPUS --hierarchy model1 --out DIR",
-           "executables": dict(zip(labels, exes)), "runs": runs, "summary": _summarise(runs, labels[0])}
+    res = {**_header(args), "command": "hierface train CORPUS --hierarchy model1 --out DIR [ARGS]",
+           "executables": dict(zip(labels, exes)), "args": dict(zip(labels, args.args or [""] * len(exes))), "runs": runs, "summary": _summarise(runs, labels[0])}
     _write(args.name or "train_" + Path(args.corpus).name, res, args.json)
 
 
@@ -195,6 +197,8 @@ def main() -> None:
     r.add_argument("corpus")
     r.add_argument("--hierface", action="append")
     r.add_argument("--label", action="append")
+    r.add_argument("--args", action="append", help="extra arguments of the train command, one string per --hierface "
+                   "(e.g. '--workers 2')")
     r.add_argument("--repeats", type=int, default=1)
     r.add_argument("--work")
     r.add_argument("--name")
