@@ -1,0 +1,127 @@
+"""Paper estimate of training on a Dask cluster: task durations and sizes measured here, scaled up.
+
+Trains model1 (hierarchy only) on a corpus through Dask's synchronous scheduler with every
+texture-pass task timed (CPU seconds, `time.process_time`) and every partial-model file sized,
+then predicts, for a corpus of ``--hours`` of 25 fps video and W workers, the wall time of the
+texture pass (critical path of the fixed merge tree vs total work / W), the serial parts that
+run in the command's own process (shape models, subsample, the encoding pass, measured per
+frame here), and the bytes moved through the shared file system. Usage::
+
+    python benchmarks/estimate_cluster.py CORPUS [--hours 10] [--workers 16 64]
+
+Prints a table and writes ``benchmarks/results/estimate_cluster.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import tempfile
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def measure(corpus: str, work: Path) -> dict:
+    from threadpoolctl import threadpool_limits
+
+    import hierface.cluster.train_tasks as tt
+    from hierface.cluster.dask_run import SYNC
+    from hierface.hierarchy.build import TrainSettings, train_hierarchy
+    from hierface.hierarchy.spec import load_spec
+
+    log = {"chunk": [], "merge": []}
+    chunk_task, merge_task = tt.texture_chunk_task, tt.merge_task
+
+    def timed_chunk(plan, j):
+        t = time.process_time()
+        r = chunk_task(plan, j)
+        size = sum(Path(p).stat().st_size for p in r["leaves"].values())
+        log["chunk"].append({"rows": len(next(iter(r["alpha"].values()))), "cpu_s": time.process_time() - t,
+                             "leaf_bytes": size})
+        return r
+
+    def timed_merge(a, b, key, out, *rest):
+        t = time.process_time()
+        r = merge_task(a, b, key, out, *rest)
+        log["merge"].append({"key": key, "cpu_s": time.process_time() - t, "out_bytes": Path(out).stat().st_size})
+        return r
+
+    tt.texture_chunk_task, tt.merge_task = timed_chunk, timed_merge
+    try:
+        t0 = time.process_time()
+        with threadpool_limits(1):
+            m = train_hierarchy(corpus, load_spec("model1"), work / "model", settings=TrainSettings(), client=SYNC)
+        total = time.process_time() - t0
+    finally:
+        tt.texture_chunk_task, tt.merge_task = chunk_task, merge_task
+    tasks = sum(x["cpu_s"] for x in log["chunk"] + log["merge"])
+    return {"n_used": m.manifest["n_used"], "timings": m.manifest["timings"], "total_cpu_s": total,
+            "texture_task_cpu_s": tasks, "serial_cpu_s": total - tasks, **log}
+
+
+def estimate(meas: dict, *, hours: float, workers: list[int], fps: float = 25.0, chunk: int = 1000) -> dict:
+    frames = int(hours * 3600 * fps)
+    n_chunks = math.ceil(frames / chunk)
+    full = [c for c in meas["chunk"] if c["rows"] == max(x["rows"] for x in meas["chunk"])]
+    t_chunk = max(c["cpu_s"] for c in full) * chunk / full[0]["rows"]
+    keys = sorted({m["key"] for m in meas["merge"]})
+    per_key = {k: max(m["cpu_s"] for m in meas["merge"] if m["key"] == k) for k in keys}
+    # a merge above level 1 joins two capped models (up to 800 + 800 components): ~1.6x a level-1 merge
+    t_merge_sum = sum(per_key.values())          # one merge of every (node, channel)
+    t_merge_max = max(per_key.values())          # the slowest channel's merge
+    depth = math.ceil(math.log2(max(n_chunks, 2)))
+    work = n_chunks * t_chunk + (n_chunks - 1) * t_merge_sum * 1.3
+    critical = t_chunk + depth * t_merge_max * 1.6
+    serial_per_frame = meas["serial_cpu_s"] / meas["n_used"]
+    serial = serial_per_frame * frames
+    leaf = sum(c["leaf_bytes"] for c in full) / len(full)
+    merged = sum(m["out_bytes"] for m in meas["merge"]) / max(1, len(meas["merge"]) // max(1, len(keys)))
+    # every leaf written once and read once; every merge reads two files and writes one
+    transfer = n_chunks * leaf * 2 + (n_chunks - 1) * merged * 3
+    t1 = work + serial
+    rows = {}
+    for w in workers:
+        texture = max(work / w, critical)
+        wall = texture + serial
+        rows[str(w)] = {"texture_pass_s": round(texture), "serial_s": round(serial), "wall_s": round(wall),
+                        "efficiency": round(t1 / (w * wall), 3),
+                        "texture_pass_efficiency": round(work / (w * texture), 3),
+                        "transfer_gb_per_s": round(transfer / texture / 1e9, 3)}
+    return {"hours": hours, "frames": frames, "chunks": n_chunks, "tree_depth": depth,
+            "chunk_task_cpu_s": round(t_chunk, 1), "merge_cpu_s_per_channel": {k: round(v, 2) for k, v in per_key.items()},
+            "texture_work_cpu_s": round(work), "critical_path_s": round(critical),
+            "serial_cpu_s_per_frame": round(serial_per_frame, 4), "transfer_gb": round(transfer / 1e9, 1),
+            "one_process_s": round(t1), "workers": rows}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("corpus")
+    ap.add_argument("--hours", type=float, default=10.0)
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 16, 64])
+    ap.add_argument("--json")
+    args = ap.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="estimate_cluster_"))
+    try:
+        meas = measure(args.corpus, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    est = estimate(meas, hours=args.hours, workers=args.workers)
+    from bench_scale import cpu_model, git_commit  # same folder
+
+    out = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "cpu": cpu_model(),
+           "commit": git_commit(), "corpus": args.corpus, "measured": meas, "estimate": est}
+    print(json.dumps(est, indent=1))
+    RESULTS.mkdir(exist_ok=True)
+    dest = Path(args.json) if args.json else RESULTS / "estimate_cluster.json"
+    dest.write_text(json.dumps(out, indent=1) + "\n")
+    print(f"wrote {dest}")
+
+
+if __name__ == "__main__":
+    main()
