@@ -50,12 +50,6 @@ def merge_plan(n_leaves: int) -> list[Merge]:
     return plan
 
 
-def root_id(n_leaves: int) -> int:
-    """Id of the tree's root item."""
-    plan = merge_plan(n_leaves)
-    return plan[-1].out if plan else 0
-
-
 class TreeReducer(Generic[T]):
     """Evaluate the fixed tree of :func:`merge_plan` while leaves arrive in order.
 

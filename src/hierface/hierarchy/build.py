@@ -12,21 +12,24 @@ of all frames:
    value range of hue/saturation for the look-up tables' uint8 codes.
 3. **texture** (decoding every used frame): per node, shape-free Y, I, Q
    textures are buffered in chunks of ``chunk_size`` frames; each full chunk
-   becomes four chunk PCAs (normalised Y, raw Y, I, Q) merged into running
-   models by eigenspace addition (:meth:`~hierface.models.pca.PCAModel.merge`).
-   After every merge the running model is truncated to ``merge_energy`` of
-   the variance seen so far (and at most ``max_components``), which bounds
-   memory and time; the chunk model is truncated the same way before merging.
-   The look-up tables' I/Q rows are written to disk as they are sampled.
-   Finally every PCA is truncated to the node's energy (98 %).
-4. **encoding** (decoding again): every used frame's ``b_g, b_l, b_h, b_s``
-   and photometric ``alpha, beta``; then the combined appearance model
-   (:class:`~hierface.models.appearance.AppearanceModel`) on ``[r b_x; b_g]``
-   of all used frames (small: parameters only) and each frame's ``c``; the
-   look-up tables' keys.
+   becomes four chunk PCAs (normalised Y, raw Y, I, Q), and per (node, channel)
+   the chunk models are merged by eigenspace addition
+   (:meth:`~hierface.models.pca.PCAModel.merge`) along the fixed binary tree of
+   :mod:`hierface.cluster.tree` (:class:`StreamingPCA`; on a Dask cluster the
+   same chunks and tree run as tasks, :mod:`hierface.cluster.train_tasks`).
+   Every chunk and merged model is truncated to ``merge_energy`` of its variance
+   (and at most ``max_components``) before its components are formed, which
+   bounds memory and time. The look-up tables' I/Q rows are written to disk chunk
+   by chunk. Finally every PCA is truncated to the node's energy (98 %).
+4. **encoding** (decoding again): per chunk, every used frame's ``b_g, b_l, b_h,
+   b_s`` go to the parameter files (``params/NODE.KIND.npy``, float32) and the
+   scatter of ``[r b_x; b_g]`` is accumulated; then the combined appearance model
+   (:meth:`~hierface.models.appearance.AppearanceModel.from_scatter`), each frame's
+   ``c`` (chunk by chunk from the stored ``b_g``) and the look-up tables' keys.
 
-Per-frame parameter arrays (and the LUT files on disk) are the only things
-that grow with the corpus.
+What stays in memory grows only by a few KB per frame (landmarks, node points,
+``b_x``, pose, ``alpha``/``beta`` and the child nodes' look-up keys); the
+per-frame parameters and the look-up tables are on disk.
 """
 
 from __future__ import annotations
@@ -54,7 +57,8 @@ from hierface.models.pdm import PointDistributionModel
 from hierface.models.texture import GreyLevelModel, normalise_texture, normalise_textures
 from hierface.models.warp import PiecewiseAffineWarp
 
-__all__ = ["TrainSettings", "train_hierarchy", "select_frames", "chunk_pca", "StreamingPCA", "node_energy"]
+__all__ = ["TrainSettings", "train_hierarchy", "select_frames", "chunk_pca", "StreamingPCA", "node_energy",
+           "channel_data", "save_pca", "load_pca"]
 
 log = logging.getLogger(__name__)
 
@@ -309,20 +313,17 @@ def _iter_used(corpus: Corpus, used_idx: np.ndarray, wanted: np.ndarray | None =
 
 
 def _texture_chunks(corpus: Corpus, used_idx: np.ndarray, states: dict, bufs: dict, chunk: int, *, desc: str,
-                    progress: bool, on_texture=None):
+                    progress: bool):
     """Decode the used frames once, sampling every node's YIQ texture into ``bufs``.
 
     Yields ``(n_rows, first_row)`` each time ``chunk`` rows (or the last, shorter
-    run) are in the buffers; ``on_texture(node, row, texture)`` sees every texture.
+    run) are in the buffers.
     """
     fill = first = 0
     for row, _i, frame in _progress(_iter_used(corpus, used_idx), total=len(used_idx), desc=desc, enabled=progress):
         f = frame_to_float(frame)
         for name, st in states.items():
-            tex = st.sampler.sample(f, st.points[row])
-            bufs[name][fill] = tex
-            if on_texture is not None:
-                on_texture(name, row, tex)
+            bufs[name][fill] = st.sampler.sample(f, st.points[row])
         fill += 1
         if fill == chunk:
             yield fill, first
