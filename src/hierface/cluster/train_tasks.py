@@ -121,9 +121,12 @@ def texture_chunk_task(plan_path: str, j: int) -> dict:
     return result
 
 
-def merge_task(a: "str | dict", b: "str | dict", key: str, out: str, merge_energy: float | None,
-               max_components: int | None) -> tuple[str, int]:
-    """Merge two partial models (file names, or chunk-task results holding them under ``key``) into ``out``.
+def merge_task(a: "tuple[str, int] | dict", b: "tuple[str, int] | dict", key: str, out: str,
+               merge_energy: float | None, max_components: int | None) -> tuple[str, int]:
+    """Merge two partial models into the file ``out``.
+
+    ``a`` and ``b`` are earlier results: a chunk task's (the leaf file under ``leaves[key]``) or a
+    merge task's ``(file, components)``.
 
     Returns ``(out, components)``; the two input files are deleted.
     """
