@@ -132,12 +132,13 @@ def cmd_threads(args: argparse.Namespace) -> None:
     runs: dict[str, list[dict]] = {"readme_command": [], "thread_env_vars": []}
     for i in range(args.repeats):
         for tag, env in (("readme_command", None), ("thread_env_vars", THREAD_VARS)):
-            r = train_once(args.hierface, args.corpus, env=env, work=work, tag=f"{tag}{i}")
+            r = train_once(args.hierface, args.corpus, env=env, work=work, tag=f"{tag}{i}",
+                           extra=(args.args or "").split())
             runs[tag].append(r)
             print(tag, r, flush=True)
-    res = {**_header(args), "command": f"{args.hierface} train CORPUS --hierarchy model1 --out DIR",
+    res = {**_header(args), "command": f"hierface train CORPUS --hierarchy model1 --out DIR {args.args or ''}",
            "runs": runs, "summary": _summarise(runs, "thread_env_vars")}
-    _write("threads_" + Path(args.corpus).name, res, args.json)
+    _write(args.name or "threads_" + Path(args.corpus).name, res, args.json)
 
 
 def cmd_train(args: argparse.Namespace) -> None:
@@ -190,8 +191,10 @@ def main() -> None:
     t.add_argument("corpus")
     t.add_argument("--hierface", default=default_exe)
     t.add_argument("--repeats", type=int, default=1)
+    t.add_argument("--args", help="extra arguments of the train command (e.g. '--synth none --observations 5')")
     t.add_argument("--work", help="folder for the trained models and logs (default: a temporary folder)")
     t.add_argument("--json")
+    t.add_argument("--name")
     t.set_defaults(func=cmd_threads)
     r = sub.add_parser("train")
     r.add_argument("corpus")
