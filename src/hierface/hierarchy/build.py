@@ -12,27 +12,31 @@ of all frames:
    value range of hue/saturation for the look-up tables' uint8 codes.
 3. **texture** (decoding every used frame): per node, shape-free Y, I, Q
    textures are buffered in chunks of ``chunk_size`` frames; each full chunk
-   becomes four chunk PCAs (normalised Y, raw Y, I, Q) merged into running
-   models by eigenspace addition (:meth:`~hierface.models.pca.PCAModel.merge`).
-   After every merge the running model is truncated to ``merge_energy`` of
-   the variance seen so far (and at most ``max_components``), which bounds
-   memory and time; the chunk model is truncated the same way before merging.
-   The look-up tables' I/Q rows are written to disk as they are sampled.
-   Finally every PCA is truncated to the node's energy (98 %).
-4. **encoding** (decoding again): every used frame's ``b_g, b_l, b_h, b_s``
-   and photometric ``alpha, beta``; then the combined appearance model
-   (:class:`~hierface.models.appearance.AppearanceModel`) on ``[r b_x; b_g]``
-   of all used frames (small: parameters only) and each frame's ``c``; the
-   look-up tables' keys.
+   becomes four chunk PCAs (normalised Y, raw Y, I, Q), and per (node, channel)
+   the chunk models are merged by eigenspace addition
+   (:meth:`~hierface.models.pca.PCAModel.merge`) along the fixed binary tree of
+   :mod:`hierface.cluster.tree` (:class:`StreamingPCA`; on a Dask cluster the
+   same chunks and tree run as tasks, :mod:`hierface.cluster.train_tasks`).
+   Every chunk and merged model is truncated to ``merge_energy`` of its variance
+   (and at most ``max_components``) before its components are formed, which
+   bounds memory and time. The look-up tables' I/Q rows are written to disk chunk
+   by chunk. Finally every PCA is truncated to the node's energy (98 %).
+4. **encoding** (decoding again): per chunk, every used frame's ``b_g, b_l, b_h,
+   b_s`` go to the parameter files (``params/NODE.KIND.npy``, float32) and the
+   scatter of ``[r b_x; b_g]`` is accumulated; then the combined appearance model
+   (:meth:`~hierface.models.appearance.AppearanceModel.from_scatter`), each frame's
+   ``c`` (chunk by chunk from the stored ``b_g``) and the look-up tables' keys.
 
-Per-frame parameter arrays (and the LUT files on disk) are the only things
-that grow with the corpus.
+What stays in memory grows only by a few KB per frame (landmarks, node points,
+``b_x``, pose, ``alpha``/``beta`` and the child nodes' look-up keys); the
+per-frame parameters and the look-up tables are on disk.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -40,24 +44,28 @@ from pathlib import Path
 
 import numpy as np
 
+from hierface.cluster.tree import TreeReducer
 from hierface.corpus.store import Corpus
 from hierface.errors import CorpusError, SpecError
 from hierface.hierarchy.lut import ColourLUT, LUTValueWriter, colour_outlier_scores, quantisation_range
 from hierface.hierarchy.node import DEFAULT_MARGIN, PARAM_KINDS, NodeModel, TextureSampler, frame_to_float
-from hierface.io.files import write_npz
+from hierface.io.files import read_npz, write_npz
 from hierface.hierarchy.spec import HierarchySpec, NodeSpec, check_geometry
-from hierface.models.appearance import AppearanceModel
+from hierface.models.appearance import AppearanceModel, shape_weight
 from hierface.models.pca import NEGLIGIBLE_RTOL, PCAModel, n_components_for_energy
 from hierface.models.pdm import PointDistributionModel
 from hierface.models.texture import GreyLevelModel, normalise_texture, normalise_textures
 from hierface.models.warp import PiecewiseAffineWarp
 
-__all__ = ["TrainSettings", "train_hierarchy", "select_frames", "chunk_pca", "StreamingPCA", "node_energy"]
+__all__ = ["TrainSettings", "train_hierarchy", "select_frames", "chunk_pca", "StreamingPCA", "node_energy",
+           "channel_data", "save_pca", "load_pca"]
 
 log = logging.getLogger(__name__)
 
 #: texture channels modelled per node: name -> what is fed to the PCA
 CHANNELS = ("glm", "lum", "hue", "sat")
+#: folder (inside the model directory) for partial models waiting in the merge tree; removed after the pass
+SPILL_DIR = ".stream"
 
 
 @dataclass(frozen=True)
@@ -174,9 +182,11 @@ def chunk_pca(X: np.ndarray, *, keep_energy: float | None = None, max_components
     w, V = w[:k], V[:, :k]
     if d >= n:
         comps = (V.T @ G) / np.sqrt(w)[:, None]
-        # one Gram-Schmidt pass (QR) restores orthonormality lost to round-off
-        q, _ = np.linalg.qr(comps.T)
-        comps = np.ascontiguousarray((q * np.sign(np.einsum("ij,ji->i", comps, q))).T)
+        if k and w[k - 1] < _QR_BELOW * w[0]:
+            # tiny kept eigenvalues: their snapshot vectors lose orthogonality (round-off grows as
+            # w[0] / w[i]); one Gram-Schmidt pass (QR) restores it. Truncated chunks skip this cost.
+            q, _ = np.linalg.qr(comps.T)
+            comps = np.ascontiguousarray((q * np.sign(np.einsum("ij,ji->i", comps, q))).T)
     else:
         comps = np.ascontiguousarray(V.T)
     if k:
@@ -185,32 +195,83 @@ def chunk_pca(X: np.ndarray, *, keep_energy: float | None = None, max_components
     return PCAModel(mean, comps, w / (n - 1), n, total_variance=total / (n - 1))
 
 
-class StreamingPCA:
-    """A running PCA fed chunk by chunk (App. A.1.3), truncated after every merge."""
+#: snapshot components are re-orthonormalised when the smallest kept eigenvalue is below this
+#: fraction of the largest (the loss of orthogonality is about 1e-16 times their ratio).
+_QR_BELOW = 1e-8
 
-    def __init__(self, *, merge_energy: float | None, max_components: int | None) -> None:
+
+def save_pca(path: str | os.PathLike, model: PCAModel) -> Path:
+    """Write a PCA model to an uncompressed ``.npz`` (a spilled or distributed partial model)."""
+    write_npz(path, model.to_arrays(), compress=False)
+    return Path(path)
+
+
+def load_pca(path: str | os.PathLike) -> PCAModel:
+    """Read a model written by :func:`save_pca`."""
+    return PCAModel.from_arrays(read_npz(path), source=str(path))
+
+
+class StreamingPCA:
+    """A running PCA fed chunk by chunk (App. A.1.3), merged along a fixed binary tree.
+
+    Every chunk becomes a chunk model (:func:`chunk_pca`, truncated to ``merge_energy`` and
+    ``max_components``); chunk models are merged by eigenspace addition along the tree of
+    :func:`hierface.cluster.tree.merge_plan` (neighbours first), and every merged model is
+    truncated the same way before its components are formed. The tree is the same one a
+    cluster uses (:mod:`hierface.cluster.dask_run`), so both give the same model.
+
+    Parameters
+    ----------
+    merge_energy, max_components : truncation of every chunk and merged model (``None``: none).
+    spill_dir : optional folder; models waiting for their merge partner are written there
+        instead of being held in memory (at most ``log2(chunks)`` of them).
+    """
+
+    def __init__(self, *, merge_energy: float | None, max_components: int | None,
+                 spill_dir: str | os.PathLike | None = None) -> None:
         self.merge_energy = merge_energy
         self.max_components = max_components
-        self.model: PCAModel | None = None
         self.n_chunks = 0
         self.peak_components = 0
+        self._spill_dir = None if spill_dir is None else Path(spill_dir)
+        self._spilled = 0
+        self._tree: TreeReducer = TreeReducer(self._merge, release=self._release,
+                                              spill=self._spill if spill_dir is not None else None)
+
+    def _load(self, item: "PCAModel | Path") -> PCAModel:
+        return load_pca(item) if isinstance(item, Path) else item
+
+    def _merge(self, a: "PCAModel | Path", b: "PCAModel | Path") -> PCAModel:
+        m = self._load(a).merge(self._load(b), energy=self.merge_energy, n_components=self.max_components)
+        self.peak_components = max(self.peak_components, m.n_components)
+        return m
+
+    def _spill(self, item: "PCAModel | Path") -> Path:
+        if isinstance(item, Path):
+            return item
+        self._spilled += 1
+        return save_pca(self._spill_dir / f"part{self._spilled}.npz", item)
+
+    @staticmethod
+    def _release(item: "PCAModel | Path") -> None:
+        if isinstance(item, Path):
+            item.unlink(missing_ok=True)
 
     def add(self, X: np.ndarray) -> None:
+        """Model one chunk of rows and fold it into the tree."""
         part = chunk_pca(X, keep_energy=self.merge_energy, max_components=self.max_components)
-        old, self.model = self.model, None
-        model = part if old is None else old.merge(part)
-        del part, old  # the previous running model is freed before the truncated copy is made
-        if self.merge_energy is not None or self.max_components is not None:
-            self.peak_components = max(self.peak_components, model.n_components)
-            model = model.truncate(energy=self.merge_energy, n_components=self.max_components)
-        self.peak_components = max(self.peak_components, model.n_components)
-        self.model = model
+        self.peak_components = max(self.peak_components, part.n_components)
+        self._tree.add(part)
         self.n_chunks += 1
 
     def result(self, energy: float) -> PCAModel:
-        if self.model is None:
+        """The merged model truncated to ``energy`` of the total variance."""
+        if self.n_chunks == 0:
             raise ValueError("no data was added")
-        return self.model.truncate(energy=energy)
+        root = self._tree.result()
+        model = self._load(root)
+        self._release(root)
+        return model.truncate(energy=energy)
 
 
 # --------------------------------------------------------------------------------------
@@ -252,20 +313,17 @@ def _iter_used(corpus: Corpus, used_idx: np.ndarray, wanted: np.ndarray | None =
 
 
 def _texture_chunks(corpus: Corpus, used_idx: np.ndarray, states: dict, bufs: dict, chunk: int, *, desc: str,
-                    progress: bool, on_texture=None):
+                    progress: bool):
     """Decode the used frames once, sampling every node's YIQ texture into ``bufs``.
 
     Yields ``(n_rows, first_row)`` each time ``chunk`` rows (or the last, shorter
-    run) are in the buffers; ``on_texture(node, row, texture)`` sees every texture.
+    run) are in the buffers.
     """
     fill = first = 0
     for row, _i, frame in _progress(_iter_used(corpus, used_idx), total=len(used_idx), desc=desc, enabled=progress):
         f = frame_to_float(frame)
         for name, st in states.items():
-            tex = st.sampler.sample(f, st.points[row])
-            bufs[name][fill] = tex
-            if on_texture is not None:
-                on_texture(name, row, tex)
+            bufs[name][fill] = st.sampler.sample(f, st.points[row])
         fill += 1
         if fill == chunk:
             yield fill, first
@@ -283,6 +341,181 @@ def _progress(iterable, *, total: int, desc: str, enabled: bool):
     return tqdm(iterable, total=total, desc=desc, unit="frame", leave=False, dynamic_ncols=True)
 
 
+def channel_data(B: np.ndarray, ch: str, norm_mean: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """What channel ``ch`` of a node models, from a chunk of (n, pixels, 3) YIQ textures.
+
+    ``glm``: the photometrically normalised Y (and each row's ``alpha, beta``); ``lum``/``hue``/``sat``:
+    raw Y, I, Q (``None`` for alpha and beta).
+    """
+    if ch == "glm":
+        return normalise_texture(B[:, :, 0].astype(np.float64), norm_mean)
+    return B[:, :, {"lum": 0, "hue": 1, "sat": 2}[ch]], None, None
+
+
+def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, settings: TrainSettings, out: Path,
+                        children: list[str], cs: int, *, jobs: int, progress: bool):
+    """Pass 3 in this process: one sequential decode; per chunk the (node, channel) chunk PCAs in ``jobs``
+    threads, each folded into its fixed merge tree. Returns per node the final models and peak sizes."""
+    from hierface.hierarchy.model import LUT_DIR
+
+    n_used = used_idx.size
+    spill = out / SPILL_DIR
+    for name, st in states.items():
+        st.streams = {ch: StreamingPCA(merge_energy=settings.merge_energy, max_components=settings.max_components,
+                                       spill_dir=spill / f"{name}.{ch}") for ch in CHANNELS}
+        st.alpha = np.empty(n_used)
+        st.beta = np.empty(n_used)
+        if name in children:
+            lo, sc = st.lut_range
+            st.lut_writer = LUTValueWriter(out / LUT_DIR / f"{name}.values.npy", n_used, st.warp.n_pixels, lo, sc)
+    bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+    pool = ThreadPoolExecutor(max_workers=max(1, jobs)) if jobs > 1 else None
+
+    def flush(n_rows: int, first_row: int) -> None:
+        # textures are converted to float64 inside each task, so only the running tasks' copies exist at once
+        def run(task: tuple[str, str]) -> None:
+            name, ch = task
+            st = states[name]
+            X, a, b = channel_data(bufs[name][:n_rows], ch, st.norm_mean)
+            if a is not None:
+                st.alpha[first_row:first_row + n_rows] = a
+                st.beta[first_row:first_row + n_rows] = b
+            st.streams[ch].add(X)
+
+        # biggest first so two threads finish together
+        tasks = sorted(((name, ch) for name in states for ch in CHANNELS), key=lambda t: -states[t[0]].warp.n_pixels)
+        if pool is None:
+            for task in tasks:
+                run(task)
+        else:
+            list(pool.map(run, tasks))
+
+    try:
+        for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="textures",
+                                                 progress=progress):
+            for name in children:
+                states[name].lut_writer.write_block(first_row, bufs[name][:n_rows, :, 1:])
+            flush(n_rows, first_row)
+        for st in states.values():
+            if st.lut_writer is not None:
+                st.lut_writer.close()
+    except BaseException:
+        for st in states.values():
+            if st.lut_writer is not None:
+                st.lut_writer.abort()
+        raise
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    finals = {name: {ch: st.streams[ch].result(1.0) for ch in CHANNELS} for name, st in states.items()}
+    peaks = {name: {ch: st.streams[ch].peak_components for ch in CHANNELS} for name, st in states.items()}
+    for st in states.values():
+        st.streams = {}
+    return finals, peaks
+
+
+class _ParamFiles:
+    """The per-frame parameter files of the model being trained (``params/NODE.KIND.npy``, float32).
+
+    Rows of used frames are written chunk by chunk; rows of unused frames are NaN.
+    """
+
+    def __init__(self, out: Path, n_frames: int, used_idx: np.ndarray) -> None:
+        self.out, self.n_frames, self.used_idx = out, n_frames, used_idx
+        self._writers: dict[str, object] = {}
+
+    def writer(self, key: str, width: int | None):
+        from hierface.hierarchy.model import PARAMS_DTYPE, param_path
+        from hierface.io.rowfile import NpyRowWriter
+
+        if key not in self._writers:
+            shape = (self.n_frames,) if width is None else (self.n_frames, int(width))
+            self._writers[key] = NpyRowWriter(param_path(self.out, key), shape, PARAMS_DTYPE)
+        return self._writers[key]
+
+    def write(self, key: str, first_row: int, values: np.ndarray) -> None:
+        """Rows ``first_row ..`` of the used frames."""
+        values = np.asarray(values)
+        w = self.writer(key, None if values.ndim == 1 else values.shape[1])
+        w.write_row_indices(self.used_idx[first_row:first_row + values.shape[0]], values)
+
+    def read(self, key: str, first_row: int, n_rows: int) -> np.ndarray:
+        """Rows ``first_row ..`` (of the used frames) read back from the unfinished file."""
+        w = self._writers[key]
+        frames = self.used_idx[first_row:first_row + n_rows]
+        a, b = int(frames[0]), int(frames[-1]) + 1
+        with open(w.tmp, "rb") as fh:
+            fh.seek(w.offset + a * w.row_bytes)
+            block = np.fromfile(fh, dtype=w.dtype, count=(b - a) * w.row_bytes // w.dtype.itemsize)
+        return block.reshape((b - a,) + w.shape[1:])[frames - a]
+
+    def close(self) -> None:
+        """NaN rows for the unused frames, ``used`` itself, and every file renamed into place."""
+        from hierface.hierarchy.model import PARAMS_DIR, _write_param_files
+
+        unused = np.setdiff1d(np.arange(self.n_frames), self.used_idx)
+        for w in self._writers.values():
+            w.write_row_indices(unused, np.full((unused.size,) + w.shape[1:], np.nan, dtype=w.dtype))
+            w.close()
+        used = np.zeros(self.n_frames, dtype=bool)
+        used[self.used_idx] = True
+        _write_param_files(self.out, {"used": used})
+        log.debug("wrote %d parameter files into %s", len(self._writers) + 1, self.out / PARAMS_DIR)
+
+    def abort(self) -> None:
+        for w in self._writers.values():
+            w.abort()
+
+
+class _NodeEncoding:
+    """Pass 4 for one node: per chunk its frames' weights go to the parameter files; what stays in
+    memory is the appearance scatter, and (look-up tables) the keys ``b_l``, residuals and colour scores."""
+
+    def __init__(self, st: "_NodeState", md: dict, files: _ParamFiles, n_used: int, *, lut: bool) -> None:
+        self.st, self.md, self.files, self.lut = st, md, files, lut
+        self.r = shape_weight(st.pdm.pca_.eigenvalues_, md["glm"].pca_.eigenvalues_)
+        kx, kg = st.pdm.pca_.n_components, md["glm"].n_components
+        self.scatter = np.zeros((kx + kg, kx + kg))
+        rows = n_used if lut else 0  # the look-up table keys are the only per-frame arrays kept in memory
+        self.b_l = np.empty((rows, md["lum"].n_components), dtype=np.float32)
+        self.res2 = np.empty(rows)
+        self.colour_z = np.empty(rows, dtype=np.float32)
+        name = st.spec.name
+        for kind, values in (("b_x", st.b_x), ("pose", st.pose), ("alpha", st.alpha), ("beta", st.beta)):
+            files.write(f"{name}.{kind}", 0, values)
+
+    def encode_chunk(self, B: np.ndarray, first_row: int) -> None:
+        st, md, name = self.st, self.md, self.st.spec.name
+        sl = slice(first_row, first_row + B.shape[0])
+        Y = B[:, :, 0].astype(np.float64)
+        bg, _, _ = md["glm"].encode(Y)
+        bl = md["lum"].project(Y)
+        bh, bs = md["hue"].project(B[:, :, 1]), md["sat"].project(B[:, :, 2])
+        if self.lut:
+            D = Y - md["lum"].mean_
+            self.res2[sl] = np.maximum(np.einsum("ij,ij->i", D, D) - np.einsum("ij,ij->i", bl, bl), 0.0)
+            del D
+            self.b_l[sl] = bl
+            self.colour_z[sl] = colour_outlier_scores(bh, bs, md["hue"].std_, md["sat"].std_)
+        del Y
+        for kind, v in (("b_g", bg), ("b_l", bl), ("b_h", bh), ("b_s", bs)):
+            self.files.write(f"{name}.{kind}", first_row, v)
+        rows = np.hstack([self.r * st.b_x[sl], bg])
+        self.scatter += rows.T @ rows
+
+    def appearance_model(self, energy: float) -> AppearanceModel:
+        return AppearanceModel.from_scatter(self.scatter, self.st.b_x.shape[0], shape_weight_r=self.r,
+                                            shape_pca=self.st.pdm.pca_, texture_pca=self.md["glm"].pca_,
+                                            energy=energy)
+
+    def write_c(self, app: AppearanceModel, chunk: int) -> None:
+        name = self.st.spec.name
+        for first in range(0, self.st.b_x.shape[0], chunk):
+            bx = self.st.b_x[first:first + chunk]
+            bg = self.files.read(f"{name}.b_g", first, bx.shape[0]).astype(np.float64)
+            self.files.write(f"{name}.c", first, app.encode(bx, bg))
+
+
 def train_hierarchy(
     corpus: Corpus | str | os.PathLike,
     spec: HierarchySpec,
@@ -291,6 +524,7 @@ def train_hierarchy(
     settings: TrainSettings | None = None,
     jobs: int = 1,
     progress: bool = False,
+    client=None,
 ):
     """Build and save every node of ``spec`` from ``corpus`` into the model directory ``out``.
 
@@ -304,6 +538,9 @@ def train_hierarchy(
         Threads for the per-chunk PCAs (numpy releases the GIL).
     progress : bool
         tqdm bars on stderr.
+    client : dask.distributed.Client or hierface.cluster.dask_run.SYNC, optional
+        Run the texture pass's chunk PCAs and merges on this cluster (same chunks, same merge
+        tree, so the same model within round-off; :mod:`hierface.cluster`).
 
     Returns
     -------
@@ -364,127 +601,60 @@ def train_hierarchy(
     # ---- pass 3: streamed texture PCAs ----------------------------------------------
     t0 = time.perf_counter()
     children = [n.name for n in spec.nodes if n.parent is not None] if settings.luts else []
-    lut_tmp = out / LUT_DIR
-    for name, st in states.items():
-        st.streams = {ch: StreamingPCA(merge_energy=settings.merge_energy, max_components=settings.max_components)
-                      for ch in CHANNELS}
-        st.alpha = np.empty(n_used)
-        st.beta = np.empty(n_used)
-        if name in children:
-            lo, sc = st.lut_range
-            st.lut_writer = LUTValueWriter(lut_tmp / f"{name}.values.npy", n_used, st.warp.n_pixels, lo, sc)
     cs = min(settings.chunk_size, n_used)
-    bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
-    pool = ThreadPoolExecutor(max_workers=max(1, jobs)) if jobs > 1 else None
+    if client is None:
+        finals, peaks = _texture_pass_local(corpus, states, used_idx, settings, out, children, cs, jobs=jobs,
+                                            progress=progress)
+    else:
+        from hierface.cluster.train_tasks import texture_pass_on_cluster
 
-    def flush(n_rows: int, first_row: int) -> None:
-        # textures are converted to float64 inside each task, so only the running tasks' copies exist at once
-        def feed(name: str, ch: str) -> np.ndarray:
-            st, B = states[name], bufs[name][:n_rows]
-            if ch == "glm":
-                Yn, a, b = normalise_texture(B[:, :, 0].astype(np.float64), st.norm_mean)
-                st.alpha[first_row:first_row + n_rows] = a
-                st.beta[first_row:first_row + n_rows] = b
-                return Yn
-            return B[:, :, {"lum": 0, "hue": 1, "sat": 2}[ch]]
-
-        tasks = [(name, ch) for name in states for ch in CHANNELS]
-        # biggest first so two threads finish together
-        tasks.sort(key=lambda t: -states[t[0]].warp.n_pixels)
-
-        def run(task: tuple[str, str]) -> None:
-            states[task[0]].streams[task[1]].add(feed(*task))
-
-        if pool is None:
-            for task in tasks:
-                run(task)
-        else:
-            list(pool.map(run, tasks))
-
-    try:
-        def keep_lut_row(name: str, row: int, tex: np.ndarray) -> None:
-            if states[name].lut_writer is not None:
-                states[name].lut_writer.write(row, tex[:, 1:])
-
-        for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="textures",
-                                                 progress=progress, on_texture=keep_lut_row):
-            flush(n_rows, first_row)
-        for st in states.values():
-            if st.lut_writer is not None:
-                st.lut_writer.close()
-    except BaseException:
-        for st in states.values():
-            if st.lut_writer is not None:
-                st.lut_writer.abort()
-        raise
-    finally:
-        if pool is not None:
-            pool.shutdown()
-    del bufs
+        finals, peaks = texture_pass_on_cluster(client, corpus, spec, states, used_idx, settings, out, children, cs,
+                                                progress=progress)
     timings["texture_s"] = time.perf_counter() - t0
 
     models: dict[str, dict] = {}
     for name, st in states.items():
         glm = GreyLevelModel(energy=st.energy, normalise=True)
-        glm.pca_ = st.streams["glm"].result(st.energy)
+        glm.pca_ = finals[name]["glm"].truncate(energy=st.energy)
         glm.mean_texture_, glm.alphas_, glm.betas_ = st.norm_mean, st.alpha, st.beta
-        models[name] = {"glm": glm, "lum": st.streams["lum"].result(st.energy),
-                        "hue": st.streams["hue"].result(st.energy), "sat": st.streams["sat"].result(st.energy),
-                        "peak": {ch: s.peak_components for ch, s in st.streams.items()}}
-        st.streams = {}
+        models[name] = {"glm": glm, **{ch: finals[name][ch].truncate(energy=st.energy) for ch in CHANNELS[1:]},
+                        "peak": peaks[name]}
+    del finals
+    shutil.rmtree(out / SPILL_DIR, ignore_errors=True)
 
-    # ---- pass 4: encode every used frame -----------------------------------------------
+    # ---- pass 4: encode every used frame, parameters written chunk by chunk -------------
     t0 = time.perf_counter()
-    enc = {name: {k: np.empty((n_used, models[name][ch].n_components))
-                  for k, ch in (("b_g", "lum"), ("b_l", "lum"), ("b_h", "hue"), ("b_s", "sat"))}
-           for name in states}
-    for name in states:
-        enc[name]["b_g"] = np.empty((n_used, models[name]["glm"].n_components))
-        enc[name]["res2"] = np.empty(n_used)
-    bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
-
-    def encode_chunk(n_rows: int, first_row: int) -> None:
-        sl = slice(first_row, first_row + n_rows)
-        for name in states:
-            md, e = models[name], enc[name]
-            B = bufs[name][:n_rows]
-            Y = B[:, :, 0].astype(np.float64)
-            bg, _, _ = md["glm"].encode(Y)
-            e["b_g"][sl] = bg
-            bl = md["lum"].project(Y)
-            e["b_l"][sl] = bl
-            D = Y - md["lum"].mean_
-            e["res2"][sl] = np.maximum(np.einsum("ij,ij->i", D, D) - np.einsum("ij,ij->i", bl, bl), 0.0)
-            e["b_h"][sl] = md["hue"].project(B[:, :, 1])
-            e["b_s"][sl] = md["sat"].project(B[:, :, 2])
-
-    for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="encoding", progress=progress):
-        encode_chunk(n_rows, first_row)
-    del bufs
-
-    # appearance models and c
     F = corpus.n_frames
-    params: dict[str, np.ndarray] = {"used": used}
-    nodes: dict[str, NodeModel] = {}
-    for name, st in states.items():
-        md, e = models[name], enc[name]
-        app = AppearanceModel.fit(st.b_x, e["b_g"], shape_pca=st.pdm.pca_, texture_pca=md["glm"].pca_, energy=st.energy)
-        node = NodeModel(st.spec, st.pdm, st.warp, md["glm"], app, md["lum"], md["hue"], md["sat"])
-        nodes[name] = node
-        per = {"c": app.encode(st.b_x, e["b_g"]), "b_x": st.b_x, "b_g": e["b_g"], "b_l": e["b_l"], "b_h": e["b_h"],
-               "b_s": e["b_s"], "pose": st.pose, "alpha": st.alpha, "beta": st.beta}
-        for kind in PARAM_KINDS:
-            v = per[kind]
-            full = np.full((F,) + v.shape[1:], np.nan)
-            full[used_idx] = v
-            params[f"{name}.{kind}"] = full
-        if name in children:
-            lo, sc = st.lut_range
-            z = colour_outlier_scores(e["b_h"], e["b_s"], md["hue"].std_, md["sat"].std_)
-            arrays = ColourLUT.key_arrays(e["b_l"], e["res2"], used_idx, lo, sc, colour_z=z)
-            write_npz(out / LUT_DIR / f"{name}.keys.npz", arrays, compress=False)  # read at every render
-            if st.lut_writer is not None and st.lut_writer.clipped:
-                log.info("node %s: %d I/Q values clipped to the look-up table's range", name, st.lut_writer.clipped)
+    files = _ParamFiles(out, F, used_idx)
+    try:
+        enc = {name: _NodeEncoding(st, models[name], files, n_used, lut=name in children)
+               for name, st in states.items()}
+        bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+        for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="encoding",
+                                                 progress=progress):
+            for name in states:
+                enc[name].encode_chunk(bufs[name][:n_rows], first_row)
+        del bufs
+        # appearance models (from the accumulated scatter of [r b_x; b_g]) and c, chunk by chunk
+        nodes: dict[str, NodeModel] = {}
+        for name, st in states.items():
+            app = enc[name].appearance_model(st.energy)
+            nodes[name] = NodeModel(st.spec, st.pdm, st.warp, models[name]["glm"], app, models[name]["lum"],
+                                    models[name]["hue"], models[name]["sat"])
+            enc[name].write_c(app, cs)
+            if name in children:
+                lo, sc = st.lut_range
+                arrays = ColourLUT.key_arrays(enc[name].b_l, enc[name].res2, used_idx, lo, sc,
+                                              colour_z=enc[name].colour_z)
+                write_npz(out / LUT_DIR / f"{name}.keys.npz", arrays, compress=False)  # read at every render
+                if st.lut_writer is not None and st.lut_writer.clipped:
+                    log.info("node %s: %d I/Q values clipped to the look-up table's range", name,
+                             st.lut_writer.clipped)
+            enc[name].b_l = None
+        files.close()
+    except BaseException:
+        files.abort()
+        raise
     timings["encode_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_all
 
@@ -505,8 +675,8 @@ def train_hierarchy(
                  name, info["shape"], info["grey_level"], info["appearance"], info["luminance"], info["hue"],
                  info["saturation"])
     model = HierarchicalModel.from_parts(
-        spec, nodes, params, corpus=corpus, settings=settings, node_info=node_info, timings=timings,
-        n_used=n_used,
+        spec, nodes, None, corpus=corpus, settings=settings, node_info=node_info, timings=timings,
+        n_used=n_used, root=out,
     )
     model.save(out)
     return HierarchicalModel.load(out)
