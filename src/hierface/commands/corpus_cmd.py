@@ -16,8 +16,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     csub = p.add_subparsers(dest="corpus_command", metavar="ACTION", required=True)
 
     b = csub.add_parser("build", help="landmark video clips into a corpus directory",
-                        description="Decode every frame, landmark it, extract the mono audio and write a corpus "
-                                    "directory. One observation per clip, named by file stem. Resumable: run the "
+                        description="Check the inputs, decode every frame, landmark it, extract the mono audio and "
+                                    "write a corpus directory. One observation per clip, named by file stem; clips "
+                                    "longer than 20 s are cut into utterances at pauses (--split). Resumable: run the "
                                     "same command again after an interruption; a finished corpus is not rebuilt.")
     b.add_argument("videos", nargs="+", metavar="VIDEO", help="input video clips (any format FFmpeg reads)")
     b.add_argument("--out", required=True, metavar="DIR", help="corpus directory to create")
@@ -32,6 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--redetect-every", type=int, default=25, metavar="N",
                    help="run the face detector at least every N frames (default 25)")
     b.add_argument("--upsample", type=int, default=0, metavar="N", help="face detector upsampling for small faces")
+    b.add_argument("--split", default="auto", metavar="auto|none|SECONDS",
+                   help="how clips become observations: auto (default) cuts clips longer than 20 s at the pauses "
+                        "of their speech; none keeps one observation per clip; SECONDS cuts about every SECONDS s")
     b.add_argument("--dsm-r", type=int, metavar="R", help="DSM: patch size r for every region (default: Table 4.1)")
     b.add_argument("--dsm-k", type=int, metavar="K", help="DSM: k-means starts for every region (default: Table 4.1)")
     b.add_argument("--dsm-patch-step", type=int, default=2, metavar="S",
@@ -75,7 +79,7 @@ def _build(args: argparse.Namespace) -> int:
     report = build_corpus(
         args.videos, args.out, align_dir=args.align_dir, landmarker=args.landmarker, jobs=args.jobs,
         seed_landmarks=args.seed_landmarks, store_frames=args.store_frames,
-        redetect_every=args.redetect_every, upsample=args.upsample, progress=not args.quiet,
+        redetect_every=args.redetect_every, upsample=args.upsample, progress=not args.quiet, split=args.split,
         dsm_options={k: v for k, v in (("r", args.dsm_r), ("k", args.dsm_k), ("patch_step", args.dsm_patch_step))
                      if v is not None} if args.landmarker == "dsm" else None,
     )
@@ -104,6 +108,13 @@ def _info(args: argparse.Namespace) -> int:
     print(f"landmarks     {info['landmark_scheme']} by {info['landmarker'].get('landmarker')}, "
           f"mean confidence {info['mean_confidence']:.2f}")
     print(f"no face       {info['n_frames_without_face']} frame(s); several faces: {info['n_frames_multiple_faces']}")
+    split = info.get("split")
+    if split:
+        per = split["observations_per_source"]
+        how = {"auto": f"auto (clips over {split['auto_above_s']:g} s cut at pauses)", "none": "none",
+               "fixed": f"about every {split['seconds']:g} s"}.get(split["mode"], split["mode"])
+        print(f"split         {how}: {sum(1 for n in per if n > 1)} of {len(per)} clip(s) split, "
+              f"{sum(per)} observations")
     return 0
 
 

@@ -34,6 +34,8 @@ import numpy as np
 
 from hierface import __version__
 from hierface.corpus.alignment import AlignedWord, check_fits, parse_align, transcript
+from hierface.corpus.precheck import FACE_FRAMES, ClipCheck, check_inputs
+from hierface.corpus.split import Segment, SplitOptions, parse_split, plan_split, words_in
 from hierface.corpus.store import FORMAT_NAME, FORMAT_VERSION, Corpus, Observation, Source
 from hierface.errors import CorpusError, MediaError
 from hierface.io import media
@@ -123,29 +125,7 @@ def _progress(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr, dynamic_ncols=True)
 
 
-def _check_sources(videos: Sequence[Path]) -> list[media.QuickInfo]:
-    if not videos:
-        raise CorpusError("no input videos given")
-    stems = [p.stem for p in videos]
-    dupes = sorted({s for s in stems if stems.count(s) > 1})
-    if dupes:
-        raise CorpusError(f"several input videos share a file stem ({', '.join(dupes)}); observations are named by stem")
-    infos = [media.quick_info(p) for p in videos]
-    for info in infos:
-        if info.audio_rate is None:
-            raise MediaError(f"{info.path}: has no audio stream; a corpus needs the speech that goes with the video")
-    first = infos[0]
-    for info in infos[1:]:
-        if info.fps != first.fps:
-            raise CorpusError(f"{info.path}: frame rate {info.fps} differs from {first.path}'s {first.fps}")
-        if (info.width, info.height) != (first.width, first.height):
-            raise CorpusError(f"{info.path}: frame size {info.width}x{info.height} differs from {first.path}'s")
-        if info.audio_rate != first.audio_rate:
-            raise CorpusError(f"{info.path}: audio rate {info.audio_rate} Hz differs from {first.path}'s {first.audio_rate} Hz")
-    return infos
-
-
-def _read_alignments(videos: Sequence[Path], infos: Sequence[media.QuickInfo], align_dir: Path | None):
+def _read_alignments(videos: Sequence[Path], infos: Sequence[ClipCheck], align_dir: Path | None):
     alignments: list[list[AlignedWord] | None] = []
     missing = []
     for path, info in zip(videos, infos):
@@ -195,6 +175,8 @@ def build_corpus(
     unit_frames: int = 1500,
     progress: bool = True,
     dsm_options: dict | None = None,
+    split: str | float | SplitOptions | None = "auto",
+    face_check: bool = True,
 ) -> BuildReport:
     """Build (or resume, or confirm) the corpus of ``videos`` in ``out_dir``.
 
@@ -209,6 +191,11 @@ def build_corpus(
     jobs : worker processes for landmarking.
     seed_landmarks : landmark CSV file or folder of ``.pts`` files (``--landmarker dsm``).
     store_frames : also store every decoded frame in ``frames.npy`` (large).
+    split : how clips become observations (:mod:`hierface.corpus.split`): ``"auto"``
+        (long clips are cut at pauses), ``"none"`` (one observation per clip) or a
+        length in seconds.
+    face_check : detect the face on a few sampled frames first and refuse faces the
+        hierarchy cannot model (:func:`hierface.corpus.precheck.check_inputs`).
     """
     t_start = time.perf_counter()
     if landmarker not in LANDMARKERS:
@@ -222,30 +209,42 @@ def build_corpus(
     if align_path is not None and not align_path.is_dir():
         raise CorpusError(f"{align_path}: --align-dir is not a directory")
 
-    infos = _check_sources(videos)
+    split_options = split if isinstance(split, SplitOptions) else parse_split(split)
+    infos = check_inputs(videos, face_frames=FACE_FRAMES if face_check else 0).clips
+    alignments = _read_alignments(videos, infos, align_path)
     sha1s = [sha1_of_file(p) for p in videos]
     settings = BuildSettings(
         landmarker=landmarker, redetect_every=redetect_every, upsample=upsample,
         seed_landmarks_sha1=_seed_sha1(seed_landmarks),
     )
-    identity = {"sources": sha1s, "settings": settings.to_dict(), "align": align_path is not None,
-                "store_frames": store_frames}
+    identity = {"sources": sha1s, "settings": settings.to_dict(), "store_frames": store_frames}
     if landmarker == "dsm":
         identity["dsm_options"] = dict(sorted((dsm_options or {}).items()))
+    inputs = _input_record(videos, sha1s, align_path, seed_landmarks, split_options)
 
     manifest_path = out / "manifest.json"
+    work = out / "work"
+    reuse_landmarks = False
     if manifest_path.exists():
         existing = read_json(manifest_path)
-        if existing.get("identity") == identity:
+        if existing.get("identity") != identity:
+            raise CorpusError(
+                f"{out} already holds a different corpus (other videos or settings); "
+                "choose a new --out folder or delete the old one"
+            )
+        if existing.get("inputs") == inputs:
             log.info("%s is up to date; nothing to do", out)
             return BuildReport(Corpus(out), False, time.perf_counter() - t_start, 0)
-        raise CorpusError(
-            f"{out} already holds a different corpus (other videos or settings); "
-            "choose a new --out folder or delete the old one"
-        )
-    if out.exists() and any(out.iterdir()) and not (out / "work").exists():
+        changed = _changed_inputs(existing.get("inputs", {}), inputs)
+        log.warning("%s: %s changed since the corpus was built; rebuilding its observations (landmarks kept)",
+                    out, changed)
+        _landmarks_to_units(Corpus(out), videos, sha1s, infos, work, unit_frames)
+        reuse_landmarks = True
+    elif out.exists() and not out.is_dir():
+        raise CorpusError(f"{out} exists and is not a folder; choose a new --out folder")
+    elif out.exists() and any(out.iterdir()) and not (out / "work").exists():
         raise CorpusError(f"{out} exists and is not a corpus folder; choose a new --out folder")
-    work = out / "work"
+    # every check has passed: only now is anything written (a refused build leaves nothing behind)
     work.mkdir(parents=True, exist_ok=True)
     state_path = work / "build_state.json"
     if state_path.exists():
@@ -256,8 +255,6 @@ def build_corpus(
         log.info("resuming the unfinished build in %s", out)
     else:
         write_json(state_path, identity)
-
-    alignments = _read_alignments(videos, infos, align_path)
 
     # -- landmarks, per unit, resumable ---------------------------------------------
     units = _plan_units(videos, sha1s, infos, work, unit_frames)
@@ -303,17 +300,16 @@ def build_corpus(
         if words is not None:
             check_fits(words, duration_s=duration, path=align_path / f"{path.stem}.align")
         sources.append(Source(str(path.resolve()), sha1, path.stat().st_size, n_frames, frame_offset, len(audio), sample_offset))
-        observations.append(Observation(
-            name=path.stem, source=k, frame_start=frame_offset, frame_stop=frame_offset + n_frames,
-            sample_start=sample_offset, sample_stop=sample_offset + len(audio),
-            transcript=transcript(words) if words else "", words=tuple(words or ()),
-        ))
+        segments = plan_split(audio, rate, duration_s=duration, options=split_options)
+        observations += _observations_of(k, path.stem, segments, words, fps=float(infos[k].fps), rate=rate,
+                                         n_frames=n_frames, n_samples=len(audio), frame_offset=frame_offset,
+                                         sample_offset=sample_offset)
         frame_offset += n_frames
         sample_offset += len(audio)
 
     lm = {k: np.concatenate(v) for k, v in arrays.items()}
     _report_faces(lm, sources, videos)
-    if landmarker == "dsm":
+    if landmarker == "dsm" and not reuse_landmarks:
         from hierface.corpus.dsm_pass import run_dsm_pass
 
         lm = run_dsm_pass(videos, sources, lm, seed_landmarks=seed_landmarks, work=work,
@@ -332,6 +328,9 @@ def build_corpus(
         "created_by": f"hierface {__version__}",
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "identity": identity,
+        "inputs": inputs,
+        "split": {**split_options.to_dict(),
+                  "observations_per_source": [sum(1 for o in observations if o.source == k) for k in range(len(videos))]},
         "sources": [s.to_dict() for s in sources],
         "fps": float(infos[0].fps),
         "fps_fraction": [infos[0].fps.numerator, infos[0].fps.denominator],
@@ -351,6 +350,81 @@ def build_corpus(
     write_json(manifest_path, manifest)
     shutil.rmtree(work, ignore_errors=True)
     return BuildReport(Corpus(out), True, time.perf_counter() - t_start, done_frames)
+
+
+def _observations_of(source: int, stem: str, segments: Sequence[Segment], words: list[AlignedWord] | None, *,
+                     fps: float, rate: int, n_frames: int, n_samples: int, frame_offset: int,
+                     sample_offset: int) -> list[Observation]:
+    """The observations of one source: one per segment, named ``STEM`` (whole clip) or ``STEM_NNN``."""
+    out = []
+    for j, seg in enumerate(segments):
+        f0 = min(n_frames, int(round(seg.start_s * fps)))
+        f1 = n_frames if seg.stop_s * fps >= n_frames - 0.5 else min(n_frames, int(round(seg.stop_s * fps)))
+        if f1 <= f0:
+            continue
+        s0 = min(n_samples, int(round(f0 / fps * rate)))
+        s1 = n_samples if f1 == n_frames else min(n_samples, int(round(f1 / fps * rate)))
+        mine = words_in(words, f0 / fps, f1 / fps) if len(segments) > 1 else words
+        out.append(Observation(
+            name=stem if len(segments) == 1 else f"{stem}_{j:03d}", source=source,
+            frame_start=frame_offset + f0, frame_stop=frame_offset + f1,
+            sample_start=sample_offset + s0, sample_stop=sample_offset + s1,
+            transcript=transcript(mine) if mine else "", words=tuple(mine or ()),
+        ))
+    return out
+
+
+def _file_record(path: Path) -> dict:
+    st = path.stat()
+    return {"path": str(path.resolve()), "size": st.st_size, "sha1": sha1_of_file(path)}
+
+
+def _input_record(videos: Sequence[Path], sha1s: Sequence[str], align_dir: Path | None, seed_landmarks,
+                  split_options: SplitOptions) -> dict:
+    """What each input that shapes the corpus was: videos, alignment files, seed landmarks (path, size,
+    content hash) and the observation options."""
+    rec: dict = {
+        "videos": [{"path": str(p.resolve()), "size": p.stat().st_size, "sha1": h} for p, h in zip(videos, sha1s)],
+        "alignments": {},
+        "split": split_options.to_dict(),
+    }
+    if align_dir is not None:
+        for p in videos:
+            f = align_dir / f"{p.stem}.align"
+            rec["alignments"][p.stem] = _file_record(f) if f.exists() else None
+    if seed_landmarks is not None:
+        seed = Path(seed_landmarks)
+        files = sorted(seed.glob("*.pts")) if seed.is_dir() else [seed]
+        rec["seed_landmarks"] = [_file_record(f) for f in files]
+    return rec
+
+
+def _changed_inputs(old: dict, new: dict) -> str:
+    """A short description of what differs between two input records."""
+    parts = []
+    old_al, new_al = old.get("alignments", {}), new.get("alignments", {})
+    changed = sorted(k for k in set(old_al) | set(new_al) if old_al.get(k) != new_al.get(k))
+    if changed:
+        parts.append(f"the alignment of {len(changed)} clip(s) ({', '.join(changed[:3])})")
+    if old.get("split") != new.get("split"):
+        parts.append("the --split option")
+    for key in ("videos", "seed_landmarks"):
+        if old.get(key) != new.get(key):
+            parts.append(f"the {key.replace('_', ' ')} record")
+    return " and ".join(parts) or "the input record"
+
+
+def _landmarks_to_units(corpus: Corpus, videos: Sequence[Path], sha1s: Sequence[str], infos, work: Path,
+                        unit_frames: int) -> None:
+    """Write a finished corpus's landmarks back as finished units (to re-assemble without landmarking again)."""
+    lm = corpus.landmark_arrays()
+    work.mkdir(parents=True, exist_ok=True)
+    for unit in _plan_units(videos, sha1s, infos, work, unit_frames):
+        src = corpus.sources[unit.source_index]
+        stop = src.n_frames if unit.stop is None else min(unit.stop, src.n_frames)
+        sl = slice(src.frame_offset + unit.start, src.frame_offset + stop)
+        write_npz(unit.out_file, {**{key: np.asarray(a[sl]) for key, a in lm.items()}, "start": np.array(unit.start)},
+                  compress=False)
 
 
 def _unit_estimate(unit: _Unit, infos) -> int:

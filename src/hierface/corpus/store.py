@@ -166,6 +166,10 @@ class Corpus:
                 raise CorpusError(str(exc)) from None
         return arrays
 
+    def landmark_arrays(self) -> dict[str, np.ndarray]:
+        """Every per-frame landmark array (:data:`LANDMARK_ARRAYS`) by name."""
+        return {k: self._landmark_arrays[k] for k in LANDMARK_ARRAYS}
+
     @property
     def landmarks(self) -> np.ndarray:
         """(F, 68, 2) float32 pixel (x, y); NaN on frames without a face."""
@@ -291,4 +295,5 @@ class Corpus:
             "n_frames_multiple_faces": int(self.manifest["n_frames_multiple_faces"]),
             "mean_confidence": float(self.manifest.get("mean_confidence", float("nan"))),
             "frames_stored": self._stored_frames is not None,
+            "split": self.manifest.get("split"),
         }

@@ -71,7 +71,8 @@ def _open(path: str | os.PathLike) -> av.container.InputContainer:
     try:
         return av.open(str(path))
     except _AV_ERRORS as exc:
-        raise MediaError(f"{path}: cannot be opened as a video ({exc})") from None
+        raise MediaError(f"{path}: cannot be read as a video: the file is truncated, damaged or not a video "
+                         f"({exc}); re-export or re-copy it") from None
 
 
 def _video_stream(container: av.container.InputContainer, path: Path) -> av.video.stream.VideoStream:
@@ -231,3 +232,95 @@ def quick_info(path: str | os.PathLike) -> QuickInfo:
             rate, channels = a.sample_rate, a.channels
         return QuickInfo(path, Fraction(fps), stream.codec_context.width, stream.codec_context.height,
                          rate, channels, duration)
+
+
+@dataclass(frozen=True)
+class StreamScan:
+    """What a quick pass over a file's packets finds (video is demuxed, not decoded; audio is decoded).
+
+    Attributes
+    ----------
+    path : Path
+    fps : Fraction
+    width, height : int
+    container_duration_s : float or None
+        The duration the container header states.
+    video_end_s : float
+        End time of the last video packet (start time of the stream = 0).
+    n_video_packets : int
+        Video packets read (one per frame for the usual codecs).
+    audio_rate : int or None
+        ``None`` when the file has no audio stream.
+    audio : ndarray (n,) float32 or None
+        Decoded mono audio (mean of the channels) in [-1, 1].
+    error : str or None
+        Why reading stopped early, if it did.
+    """
+
+    path: Path
+    fps: Fraction
+    width: int
+    height: int
+    container_duration_s: float | None
+    video_end_s: float
+    n_video_packets: int
+    audio_rate: int | None
+    audio: np.ndarray | None
+    error: str | None = None
+
+    @property
+    def audio_s(self) -> float:
+        """Seconds of decoded audio (0 without an audio stream)."""
+        return 0.0 if self.audio is None or not self.audio_rate else len(self.audio) / self.audio_rate
+
+
+def _frame_to_mono(frame) -> np.ndarray:
+    """One decoded audio frame as mono float32 in [-1, 1], for packed or planar int/float formats."""
+    a = frame.to_ndarray()
+    n_ch = max(1, len(frame.layout.channels))
+    if not frame.format.is_planar:
+        a = a.reshape(-1, n_ch).T
+    if np.issubdtype(a.dtype, np.integer):
+        info = np.iinfo(a.dtype)
+        a = (a.astype(np.float32) - (info.max + 1 + info.min) / 2) / (info.max + 1)
+    return a.astype(np.float32, copy=False).mean(axis=0)
+
+
+def scan(path: str | os.PathLike) -> StreamScan:
+    """Read every packet of ``path`` once: video timing without decoding, audio decoded.
+
+    Much faster than :func:`probe` (no video decoding), so it suits checking
+    inputs before long work. A read error part-way is recorded in
+    :attr:`StreamScan.error` rather than raised, so the caller can say how far
+    the file is readable.
+    """
+    path = Path(path)
+    with _open(path) as container:
+        vstream = _video_stream(container, path)
+        fps = _frame_rate(vstream, path)
+        duration = None
+        if vstream.duration is not None and vstream.time_base is not None:
+            duration = float(vstream.duration * vstream.time_base)
+        elif container.duration is not None:
+            duration = container.duration / 1_000_000
+        astream = container.streams.audio[0] if container.streams.audio else None
+        tb = vstream.time_base
+        t0 = vstream.start_time or 0
+        end, n_packets, chunks, error = 0.0, 0, [], None
+        streams = [vstream] + ([astream] if astream is not None else [])
+        try:
+            for packet in container.demux(*streams):
+                if packet.stream.index == vstream.index:
+                    if packet.pts is None or packet.size == 0:
+                        continue
+                    n_packets += 1
+                    step = float(packet.duration * tb) if packet.duration else 1.0 / float(fps)
+                    end = max(end, float((packet.pts - t0) * tb) + step)
+                else:
+                    for frame in packet.decode():
+                        chunks.append(_frame_to_mono(frame))
+        except _AV_ERRORS as exc:
+            error = str(exc)
+        audio = np.concatenate(chunks) if chunks else (np.zeros(0, np.float32) if astream is not None else None)
+        return StreamScan(path, fps, vstream.codec_context.width, vstream.codec_context.height, duration, end,
+                          n_packets, astream.codec_context.sample_rate if astream is not None else None, audio, error)
