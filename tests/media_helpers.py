@@ -60,3 +60,31 @@ def frame_index_of(frame: np.ndarray) -> int:
     tens = (float(frame[:, 4: w // 2 - 4].mean()) - 20) / 20
     units = (float(frame[:, w // 2 + 4: -4].mean()) - 20) / 20
     return int(round(tens)) * 10 + int(round(units))
+
+
+def ffmpeg(*args: str) -> None:
+    """Run the FFmpeg shipped by ``imageio-ffmpeg`` (quiet; raises on failure)."""
+    import subprocess
+
+    import imageio_ffmpeg
+
+    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", *args], check=True)
+
+
+def join_clips(clips: list[Path], out: Path, *, height: int | None = None, fps: int | None = None,
+               width: int | None = None) -> Path:
+    """Concatenate ``clips`` into one H.264/AAC recording; optionally scaled to ``height`` (padded to ``width``)
+    and resampled to ``fps``."""
+    listing = out.with_suffix(".txt")
+    listing.write_text("".join(f"file '{Path(c).resolve()}'\n" for c in clips))
+    filters = []
+    if height is not None:
+        filters.append(f"scale=-2:{height}")
+        if width is not None:
+            filters.append(f"pad={width}:{height}:(ow-iw)/2:0")
+    if fps is not None:
+        filters.append(f"fps={fps}")
+    ffmpeg("-f", "concat", "-safe", "0", "-i", str(listing), *(["-vf", ",".join(filters)] if filters else []),
+           "-c:v", "libx264", "-preset", "veryfast", "-crf", "20", "-pix_fmt", "yuv420p", "-c:a", "aac", "-ac", "1",
+           "-movflags", "+faststart", str(out))
+    return out

@@ -20,15 +20,18 @@ is refused rather than overwritten.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import logging
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -85,8 +88,15 @@ _WORKER_LANDMARKER = None
 
 
 def _init_worker(redetect_every: int, upsample: int) -> None:
-    global _WORKER_LANDMARKER
+    """Initialiser of a worker process."""
+    # the main process decides when to stop: Ctrl-C (sent to the whole process group) must not raise here
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _make_landmarker(redetect_every, upsample)
+
+
+def _make_landmarker(redetect_every: int, upsample: int) -> None:
+    global _WORKER_LANDMARKER
     from hierface.landmarks.dlib68 import DlibLandmarker
 
     _WORKER_LANDMARKER = DlibLandmarker(redetect_every=redetect_every, upsample=upsample)
@@ -266,9 +276,10 @@ def build_corpus(
         log.info("landmarking %d of %d unit(s) with %d job(s)", len(todo), len(units), jobs)
         with _progress(est_total, "landmarks", progress) as bar:
             bar.update(est_total - sum(_unit_estimate(u, infos) for u in todo))
-            for _, n in _run_units(todo, jobs, redetect_every, upsample):
-                done_frames += n
-                bar.update(n)
+            with _sigterm_as_interrupt():
+                for _, n in _run_units(todo, jobs, redetect_every, upsample):
+                    done_frames += n
+                    bar.update(n)
     t_lm = time.perf_counter() - t_lm
 
     # -- assemble ----------------------------------------------------------------------
@@ -436,21 +447,53 @@ def _unit_estimate(unit: _Unit, infos) -> int:
 
 def _run_units(units: Sequence[_Unit], jobs: int, redetect_every: int, upsample: int):
     if jobs == 1:
-        _init_worker(redetect_every, upsample)
+        _make_landmarker(redetect_every, upsample)
         for u in units:
             yield _landmark_unit(u)
         return
     ctx = mp.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                                initargs=(redetect_every, upsample)) as pool:
+    pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                                  initargs=(redetect_every, upsample))
+    try:
         futures = [pool.submit(_landmark_unit, u) for u in units]
-        try:
-            for fut in cf.as_completed(futures):
-                yield fut.result()
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+        for fut in cf.as_completed(futures):
+            yield fut.result()
+    except BaseException:
+        # interrupted (Ctrl-C, SIGTERM) or failed: stop the workers now; finished units are already saved
+        _stop_workers(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
+    """Terminate a pool's worker processes and wait for them (no orphans, no worker tracebacks)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in procs:
+        proc.join(timeout=5)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=5)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Within the block, SIGTERM raises KeyboardInterrupt in the main thread (like Ctrl-C), so clean-up runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _seed_sha1(seed_landmarks) -> str | None:
