@@ -73,18 +73,19 @@ def ffmpeg(*args: str) -> None:
 
 def join_clips(clips: list[Path], out: Path, *, height: int | None = None, fps: int | None = None,
                width: int | None = None) -> Path:
-    """Concatenate ``clips`` into one H.264/AAC recording; optionally scaled to ``height`` (padded to ``width``)
-    and resampled to ``fps``."""
-    listing = out.with_suffix(".txt")
-    listing.write_text("".join(f"file '{Path(c).resolve()}'\n" for c in clips))
-    filters = []
+    """Concatenate ``clips`` (every frame and sample, FFmpeg's concat filter) into one H.264/AAC mono recording;
+    optionally scaled to ``height`` (padded to ``width``) and resampled to ``fps``."""
+    inputs = [a for c in clips for a in ("-i", str(c))]
+    chain = "".join(f"[{k}:v:0][{k}:a:0]" for k in range(len(clips))) + f"concat=n={len(clips)}:v=1:a=1[v][a]"
+    post = []
     if height is not None:
-        filters.append(f"scale=-2:{height}")
+        post.append(f"scale=-2:{height}")
         if width is not None:
-            filters.append(f"pad={width}:{height}:(ow-iw)/2:0")
+            post.append(f"pad={width}:{height}:(ow-iw)/2:0")
     if fps is not None:
-        filters.append(f"fps={fps}")
-    ffmpeg("-f", "concat", "-safe", "0", "-i", str(listing), *(["-vf", ",".join(filters)] if filters else []),
+        post.append(f"fps={fps}")
+    graph = chain + (f";[v]{','.join(post)}[vo]" if post else "")
+    ffmpeg(*inputs, "-filter_complex", graph, "-map", "[vo]" if post else "[v]", "-map", "[a]",
            "-c:v", "libx264", "-preset", "veryfast", "-crf", "20", "-pix_fmt", "yuv420p", "-c:a", "aac", "-ac", "1",
            "-movflags", "+faststart", str(out))
     return out

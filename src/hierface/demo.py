@@ -138,20 +138,13 @@ def _concat_audio(corpus, names: Sequence[str]) -> np.ndarray:
 
 def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] = (), minutes: float = 1.5,
              seed: int = 0, jobs: int = 2, progress: bool = True, hierarchy: str = "model1") -> Path:
-    """Run the whole pipeline and write ``OUT/report.md``; return its path."""
-    from hierface.corpus.build import build_corpus
-    from hierface.corpus.show import show_frame
-    from hierface.evaluation.report import markdown_table, write_evaluation
-    from hierface.evaluation.speech_eval import (NodeGeometry, cross_validate, synthetic_true_opening,
-                                                 truth_opening_correlation)
-    from hierface.hierarchy.build import train_hierarchy
-    from hierface.hierarchy.model import HierarchicalModel
-    from hierface.hierarchy.semantics import describe_modes, ensure_semantics
-    from hierface.hierarchy.spec import load_spec
-    from hierface.render.renderer import render_video
-    from hierface.synthesis.animate import animation_tracks
-    from hierface.synthesis.stage import load_speech_stage, speech_node, train_speech_stage
+    """Run the whole pipeline and write ``OUT/report.md``; return its path.
 
+    With ``videos`` (the user's own clips; one long recording is enough) the inputs are checked first
+    (:func:`hierface.corpus.precheck.check_inputs`: a recording that cannot work is refused in seconds),
+    long clips are cut into utterance observations and the last observations are held out.
+    The report ends with what went wrong (errors and warnings), if anything did.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -159,31 +152,141 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     lines = ["# hierface demo", ""]
 
     # 1. input ---------------------------------------------------------------------
+    problems = _WarningLog()
+    logging.getLogger("hierface").addHandler(problems)
+    try:
+        return _run(out, lines, timings, t0, problems, videos=videos, minutes=minutes, seed=seed, jobs=jobs,
+                    progress=progress, hierarchy=hierarchy)
+    except HierfaceError as exc:
+        problems.errors.append(str(exc))
+        _write_report(out, lines + ["(stopped here)", ""], problems)
+        raise
+    finally:
+        logging.getLogger("hierface").removeHandler(problems)
+
+
+class _WarningLog(logging.Handler):
+    """Collects the warnings logged while the demo runs, for the report's "what went wrong"."""
+
+    def __init__(self) -> None:
+        super().__init__(level=logging.WARNING)
+        self.warnings: list[str] = []
+        self.errors: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        msg = record.getMessage()
+        if msg not in self.warnings:
+            self.warnings.append(msg)
+
+
+def _write_report(out: Path, lines: list[str], problems: _WarningLog) -> Path:
+    said = ["## What went wrong", ""]
+    said += [f"- **error**: {e}" for e in problems.errors] + [f"- warning: {w}" for w in problems.warnings]
+    if len(said) == 2:
+        said.append("Nothing: every stage ran without an error or a warning.")
+    report_path = out / "report.md"
+    report_path.write_text("\n".join(lines + said) + "\n", encoding="utf-8")
+    return report_path
+
+
+def _held_out_names(corpus, n_test: int) -> tuple[list[str], list[str]]:
+    names = [o.name for o in corpus.observations]
+    return names[:-n_test], names[-n_test:]
+
+
+def _real_strip(corpus, names: Sequence[str], out_png: Path, *, every_s: float, n: int,
+                crop: tuple[int, int, int, int], height: int) -> None:
+    """The real frames of observations ``names`` (one every ``every_s`` s), as :func:`frame_strip` draws the animation."""
+    import cv2
+
+    from hierface.io.files import atomic_path
+
+    frames = [i for name in names for i in range(corpus.observation(name).frame_start,
+                                                    corpus.observation(name).frame_stop)]
+    picks = []
+    for k in range(n):
+        j = int(round(k * every_s * corpus.fps))
+        if j >= len(frames):
+            break
+        img = corpus.frame(frames[j])
+        x0, y0, x1, y1 = crop
+        img = np.ascontiguousarray(img[max(0, y0):y1, max(0, x0):x1])
+        scale = height / img.shape[0]
+        img = cv2.resize(img, (int(img.shape[1] * scale), height), interpolation=cv2.INTER_AREA)
+        cv2.putText(img, f"{k * every_s:.2f}s", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+        picks.append(img)
+    if not picks:
+        raise HierfaceError("no held-out frames to make a strip from")
+    with atomic_path(out_png, suffix=".png") as tmp:
+        cv2.imwrite(str(tmp), cv2.cvtColor(np.hstack(picks), cv2.COLOR_RGB2BGR))
+
+
+#: speech (voice-activity seconds) the demo needs in the user's own video: a model, its speech stage and a held-out part
+DEMO_MIN_SPEECH_S = 20.0
+
+
+def _run(out: Path, lines: list[str], timings: dict, t0: float, problems: _WarningLog, *, videos, minutes: float,
+         seed: int, jobs: int, progress: bool, hierarchy: str) -> Path:
+    from hierface.corpus.build import build_corpus
+    from hierface.corpus.precheck import check_inputs
+    from hierface.corpus.show import show_frame
+    from hierface.evaluation.report import markdown_table, write_evaluation
+    from hierface.evaluation.speech_eval import (NodeGeometry, cross_validate, synthetic_true_opening,
+                                                 truth_opening_correlation)
+    from hierface.hierarchy.build import TrainSettings, train_hierarchy
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.hierarchy.semantics import describe_modes, ensure_semantics
+    from hierface.hierarchy.spec import load_spec
+    from hierface.render.renderer import render_video
+    from hierface.synthesis.animate import animation_tracks
+    from hierface.synthesis.stage import load_speech_stage, speech_node, train_speech_stage
+
     if videos:
-        clips, align_dir, source = [Path(v) for v in videos], None, "your video(s)"
+        clips, align_dir = [Path(v) for v in videos], None
+        _say(progress, "checking your video(s)")
+        check = check_inputs(clips, min_speech_s=DEMO_MIN_SPEECH_S,
+                             purpose="the demo (a model, its speech synthesis and a held-out test)")
+        source = (f"your video(s) ({check.duration_s:.1f} s, {check.speech_s:.1f} s of speech, face "
+                  f"{np.median(check.face_widths_px):.0f} px wide)")
     else:
         _say(progress, f"generating a {minutes:g}-minute synthetic speaker")
         clips, align_dir = _synthetic_clips(out, minutes=minutes, seed=seed, progress=progress)
         source = f"the built-in synthetic speaker ({minutes:g} min, seed {seed}; espeak-ng speech, astronaut photo)"
-    n_test = max(1, min(3, len(clips) // 8)) if len(clips) > 1 else 0
-    train_clips, test_clips = (clips[:-n_test], clips[-n_test:]) if n_test else (clips, clips)
     timings["input"] = time.perf_counter() - t0
-    held = (f"{len(test_clips)} held out ({', '.join(c.stem for c in test_clips)})" if n_test else
-            "none held out (one clip only: the animation re-uses its own speech, and the evaluation is skipped)")
-    lines += [f"Input: {source}: {len(train_clips)} training clip(s), {held}.", ""]
 
     # 2. acquire -------------------------------------------------------------------
     t = time.perf_counter()
     _say(progress, "Acquire: building the corpus (landmarks on every frame)")
-    corpus = build_corpus(train_clips, out / "corpus", align_dir=align_dir, jobs=jobs, progress=progress).corpus
-    test_corpus = (build_corpus(test_clips, out / "test_corpus", align_dir=align_dir, jobs=jobs,
-                                progress=progress).corpus if n_test else corpus)
+    train_settings = None
+    if videos:
+        # the user's clips become one corpus; long clips are cut into utterances, and the last are held out
+        corpus = build_corpus(clips, out / "corpus", jobs=jobs, progress=progress, face_check=False).corpus
+        n_obs = len(corpus.observations)
+        n_test = max(1, min(3, n_obs // 8)) if n_obs > 1 else 0
+        train_names, test_names = _held_out_names(corpus, n_test) if n_test else ([o.name for o in corpus.observations],) * 2
+        test_corpus = corpus
+        if n_test:
+            train_settings = TrainSettings(observations=len(train_names))
+    else:
+        n_test = max(1, min(3, len(clips) // 8))
+        corpus = build_corpus(clips[:-n_test], out / "corpus", align_dir=align_dir, jobs=jobs, progress=progress).corpus
+        test_corpus = build_corpus(clips[-n_test:], out / "test_corpus", align_dir=align_dir, jobs=jobs,
+                                   progress=progress).corpus
+        train_names = [o.name for o in corpus.observations]
+        test_names = [o.name for o in test_corpus.observations]
     timings["acquire"] = time.perf_counter() - t
+    held = (f"{len(test_names)} held out ({', '.join(test_names)})" if n_test else
+            "none held out (one observation only: the animation re-uses its own speech, and the evaluation is skipped)")
+    lines += [f"Input: {source}: {len(train_names)} training observation(s), {held}.", ""]
     info = corpus.info()
+    split = info.get("split") or {}
     lines += ["## 1. Acquire", "",
               f"- corpus: {info['n_observations']} observations, {info['n_frames']} frames at {info['fps']:g} fps "
               f"({info['duration_s']:.1f} s), {info['frame_size'][0]}x{info['frame_size'][1]}, audio "
               f"{info['audio_sample_rate']} Hz; frames without a face: {info['n_frames_without_face']}"]
+    if videos and split:
+        lines.append(f"- observations: {split['mode']} split, {' + '.join(map(str, split['observations_per_source']))} "
+                     f"from {len(clips)} clip(s)")
     truth_path = out / "speaker" / "truth.npz"
     if not videos and truth_path.exists():
         truth = np.load(truth_path)
@@ -199,7 +302,7 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     model_dir = out / "model"
     if not (model_dir / "manifest.json").exists():
         _say(progress, f"Learn: training hierarchical {hierarchy} (every node's shape, appearance and colour models)")
-        train_hierarchy(corpus, load_spec(hierarchy), model_dir, jobs=jobs, progress=progress)
+        train_hierarchy(corpus, load_spec(hierarchy), model_dir, settings=train_settings, jobs=jobs, progress=progress)
     model = HierarchicalModel.load(model_dir)
     if "speech" not in model.manifest.get("stages", {}):
         _say(progress, "Learn: speech model, SAM and HMCM")
@@ -222,8 +325,7 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     speech_wav = out / "held_out_speech.wav"
     import soundfile as sf
 
-    sf.write(str(speech_wav), _concat_audio(test_corpus, [o.name for o in test_corpus.observations]),
-             test_corpus.audio_sample_rate)
+    sf.write(str(speech_wav), _concat_audio(test_corpus, test_names), test_corpus.audio_sample_rate)
     kf = out / "keyframes.toml"
     from hierface.synthesis.animate import data_limits, load_mode_map
 
@@ -234,28 +336,34 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
     close = round(min(extents), 2) if extents else 3.0  # fully closed, as far as the corpus shows
     kf.write_text(DEMO_KEYFRAMES.format(close=close), encoding="utf-8")
     anim = animation_tracks(model, speech=speech_wav, method="hmcm", keyframes=kf)
-    render_video(model, anim.tracks, out / "out.mp4", rate=anim.rate, fps=50, audio=anim.audio,
+    out_fps = corpus.fps if videos else 50  # your own video: its own frame rate (and, from the corpus, its size)
+    render_video(model, anim.tracks, out / "out.mp4", rate=anim.rate, fps=out_fps, audio=anim.audio,
                  audio_rate=anim.audio_rate, background="corpus", background_mode="pingpong", progress=progress)
     timings["animate"] = time.perf_counter() - t
     face_box = _face_box(corpus)
     frame_strip(out / "out.mp4", out / "strip.png", every_s=0.12, n=12, crop=face_box, height=160)
     frame_strip(out / "out.mp4", out / "strip_blink.png", every_s=0.04, n=12, start_s=0.48, crop=face_box,
                 height=160)
-    lines += ["## 3. Animate", "", f"- `out.mp4`: {anim.duration_s:.1f} s at 50 fps, HMCM mouth from the held-out "
-              "speech, a blink, a wink and brow movements from keyframes, pasted on the training video, "
-              f"rendered in {timings['animate']:.1f} s", "", "![frames](strip.png)", "",
+    _real_strip(test_corpus, test_names, out / "strip_real.png", every_s=0.12, n=12, crop=face_box, height=160)
+    w, h = corpus.frame_size
+    lines += ["## 3. Animate", "", f"- `out.mp4`: {anim.duration_s:.1f} s at {out_fps:g} fps, {w}x{h}, HMCM mouth from "
+              "the held-out speech, a blink, a wink and brow movements from keyframes, pasted on the training video, "
+              f"rendered in {timings['animate']:.1f} s", "", "Animation (every 0.12 s):", "", "![frames](strip.png)", "",
+              "The real held-out frames at the same times (the recording the speech came from):", "",
+              "![real frames](strip_real.png)", "",
               "Frames around the keyframed blink (every 40 ms):", "", "![blink](strip_blink.png)", ""]
 
     # 5. evaluate -----------------------------------------------------------------
-    if len(corpus.observations) < 4:
-        lines += ["## 4. Evaluate", "", "Skipped: cross-validation needs at least 4 observations (clips).", ""]
-        report_path = out / "report.md"
-        report_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-        return report_path
+    eval_corpus = corpus.subset(train_names) if videos else corpus
+    if len(eval_corpus.observations) < 4:
+        problems.errors.append(f"evaluation skipped: cross-validation needs at least 4 training observations, the "
+                               f"corpus has {len(eval_corpus.observations)}; record more speech (or use --split)")
+        lines += ["## 4. Evaluate", "", "Skipped: cross-validation needs at least 4 observations.", ""]
+        return _write_report(out, lines, problems)
     t = time.perf_counter()
     _say(progress, "Evaluate: HMCM, SAM and baselines on held-out observations")
     node = speech_node(model)
-    result = cross_validate(model, corpus, node=node, methods=["hmcm", "sam", "nearest_frame", "mean_mouth",
+    result = cross_validate(model, eval_corpus, node=node, methods=["hmcm", "sam", "nearest_frame", "mean_mouth",
                                                                "mismatched_audio"],
                             folds=4, max_folds=1, n_states=DEMO_SPEECH["n_states"],
                             n_clusters=DEMO_SPEECH["n_clusters"], appearance_energy=DEMO_SPEECH["appearance_energy"],
@@ -277,7 +385,7 @@ def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] 
 
     timings["total"] = time.perf_counter() - t0
     lines += ["## Timings", "", "| stage | seconds |", "|---|---|"] + [f"| {k} | {v:.1f} |" for k, v in timings.items()]
-    (out / "metrics.json").write_text(json.dumps({"evaluation": doc, "timings_s": timings}, indent=2, default=float))
-    report_path = out / "report.md"
-    report_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return report_path
+    (out / "metrics.json").write_text(json.dumps({"evaluation": doc, "timings_s": timings,
+                                                  "problems": problems.errors + problems.warnings},
+                                                 indent=2, default=float))
+    return _write_report(out, lines, problems)

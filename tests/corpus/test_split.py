@@ -42,7 +42,7 @@ def test_auto_split_cuts_in_the_pauses_with_context():
     segs = plan_split(x, RATE, duration_s=25.0)
     assert len(segs) == len(SPANS)
     for seg, (a, b) in zip(segs, SPANS):
-        assert seg.start_s == pytest.approx(a - 0.2, abs=0.05) and seg.stop_s == pytest.approx(b + 0.2, abs=0.05)
+        assert seg.start_s == pytest.approx(a - 0.3, abs=0.05) and seg.stop_s == pytest.approx(b + 0.3, abs=0.05)
     assert all(s1.stop_s <= s2.start_s for s1, s2 in zip(segs, segs[1:]))
 
 

@@ -85,6 +85,10 @@ def _train(args: argparse.Namespace) -> int:
     )
     settings.check()
     out = check_output_dir(args.out)
+    if args.synth.strip() != "none" and any(n.animation == "speech" for n in spec.nodes):
+        from hierface.corpus.precheck import check_corpus_for_speech
+
+        check_corpus_for_speech(corpus)  # before hours of training, not after
     corpus_path = str(Path(corpus.root).resolve())
     if (out / "manifest.json").exists():
         try:

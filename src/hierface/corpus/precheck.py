@@ -179,18 +179,23 @@ def face_widths(videos: Sequence[Path], durations: Sequence[float], *, n: int = 
                 picks.append((v, t))
                 break
             t -= d
-    lm = DlibLandmarker(redetect_every=1, upsample=upsample)
+    detectors: dict[int, DlibLandmarker] = {}
+
+    def detect(image: np.ndarray, up: int):
+        if up not in detectors:
+            detectors[up] = DlibLandmarker(redetect_every=1, upsample=up)
+        return detectors[up].detect(image)
+
     out = []
     for v, t in picks:
-        info = media.quick_info(v)
-        frame = media.read_frame(v, int(t * float(info.fps)))
+        frame = media.frame_near(v, t)
         h, w = frame.shape[:2]
         scale = min(1.0, DETECT_HEIGHT / h)
         small = cv2.resize(frame, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_AREA) \
             if scale < 1 else frame
-        found = lm.detect(small)
+        found = detect(small, upsample)
         if not found.has_face and upsample == 0:
-            found = DlibLandmarker(redetect_every=1, upsample=1).detect(small)
+            found = detect(small, 1)
         if not found.has_face:
             out.append((v, t, None, False))
             continue
@@ -254,3 +259,20 @@ def check_inputs(videos: Sequence[str | os.PathLike], *, min_clip_s: float = MIN
                               "the hierarchy needs the whole face; record from further away")
         result = InputCheck(tuple(clips), tuple(widths))
     return result
+
+
+def check_corpus_for_speech(corpus, *, min_observations: int = 2, max_missing: float = 0.2) -> int:
+    """Refuse, before any training, a corpus with too few observations for the speech models.
+
+    An observation counts when at most ``max_missing`` of its frames lack a face (the speech stage's
+    own rule). Returns the number that count.
+    """
+    no_face = np.asarray(corpus.no_face, dtype=bool)
+    usable = sum(1 for o in corpus.observations
+                 if o.n_frames >= 3 and no_face[o.frame_start:o.frame_stop].mean() <= max_missing)
+    if usable < min_observations:
+        raise CorpusError(
+            f"{corpus.root}: only {usable} usable observation(s) for the speech models, which need at least "
+            f"{min_observations}; rebuild the corpus with --split auto (or --split SECONDS) to cut a long recording "
+            "into utterances, or train with --synth none")
+    return usable

@@ -64,7 +64,7 @@ class SplitOptions:
     min_s: float = 0.8
     max_s: float = 8.0
     min_pause_s: float = 0.25
-    context_s: float = 0.2
+    context_s: float = 0.3
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)

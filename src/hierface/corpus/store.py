@@ -25,7 +25,7 @@ import os
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -193,6 +193,20 @@ class Corpus:
     def observations(self) -> list[Observation]:
         data = read_json(self.root / "observations.json")
         return [Observation.from_dict(d) for d in data["observations"]]
+
+    def subset(self, names: Sequence[str]) -> "Corpus":
+        """A view of this corpus that holds only the observations ``names`` (in corpus order).
+
+        Frames, landmarks and audio are shared and unchanged (global frame indices stay valid); only
+        :attr:`observations` is restricted, e.g. to leave held-out observations out of an evaluation.
+        """
+        wanted = set(names)
+        missing = wanted - {o.name for o in self.observations}
+        if missing:
+            raise CorpusError(f"{self.root}: no observation named {sorted(missing)[0]!r}")
+        view = Corpus(self.root)
+        view.__dict__["observations"] = [o for o in self.observations if o.name in wanted]
+        return view
 
     def observation(self, name: str) -> Observation:
         for obs in self.observations:

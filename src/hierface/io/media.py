@@ -169,6 +169,24 @@ def read_frame(path: str | os.PathLike, index: int) -> np.ndarray:
     raise MediaError(f"{path}: has no frame {index}")
 
 
+def frame_near(path: str | os.PathLike, seconds: float) -> np.ndarray:
+    """The first frame decodable at or before ``seconds`` (a keyframe; fast, but not frame-exact)."""
+    path = Path(path)
+    with _open(path) as container:
+        stream = _video_stream(container, path)
+        t0 = stream.start_time if stream.start_time is not None else 0
+        try:
+            if seconds > 0:
+                container.seek(int(seconds / stream.time_base) + t0, stream=stream, backward=True, any_frame=False)
+            for frame in container.decode(stream):
+                return frame.to_ndarray(format="rgb24")
+        except _AV_ERRORS as exc:
+            raise MediaError(f"{path}: video cannot be decoded near {seconds:.2f} s ({exc}); the file is damaged") from None
+    if seconds > 0:
+        return frame_near(path, 0.0)
+    raise MediaError(f"{path}: no video frame can be decoded; the file is truncated or damaged")
+
+
 def read_audio(path: str | os.PathLike) -> tuple[np.ndarray, int]:
     """Decode the first audio stream as mono float32 at its native rate.
 
