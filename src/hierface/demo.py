@@ -172,9 +172,13 @@ class _WarningLog(logging.Handler):
         super().__init__(level=logging.WARNING)
         self.warnings: list[str] = []
         self.errors: list[str] = []
+        self.held_out: list[str] = []
 
     def emit(self, record: logging.LogRecord) -> None:
         msg = record.getMessage()
+        if msg.startswith(f"left out {len(self.held_out)} observation(s)") and self.held_out and \
+                all(name in msg for name in self.held_out):
+            return  # the held-out observations are left out of training on purpose
         if msg not in self.warnings:
             self.warnings.append(msg)
 
@@ -265,6 +269,7 @@ def _run(out: Path, lines: list[str], timings: dict, t0: float, problems: _Warni
         n_test = max(1, min(3, n_obs // 8)) if n_obs > 1 else 0
         train_names, test_names = _held_out_names(corpus, n_test) if n_test else ([o.name for o in corpus.observations],) * 2
         test_corpus = corpus
+        problems.held_out = list(test_names) if n_test else []
         if n_test:
             train_settings = TrainSettings(observations=len(train_names))
     else:

@@ -317,3 +317,48 @@ def test_cli_train_summary_up_to_date_and_refusals(corpus_dir, tmp_path, capsys)
     (tmp_path / "other" / "notes.txt").write_text("mine")
     with pytest.raises(ModelFileError, match="not a hierface model"):
         _run(["-q", "train", str(corpus_dir), "--out", str(tmp_path / "other")])
+
+
+def test_reference_scale_caps_the_face_width():
+    from hierface.hierarchy.build import reference_scale
+
+    spec = load_spec("model1")
+    rng = np.random.default_rng(0)
+    face = rng.uniform(0, 100, size=(68, 2))
+    face[:, 0] = np.linspace(0, 100, 68)  # 100 px wide
+    lm = np.stack([face + rng.normal(scale=0.5, size=face.shape) for _ in range(10)])
+    assert reference_scale(spec, lm, max_face_px=128) == 1.0
+    assert reference_scale(spec, lm * 4, max_face_px=128) == pytest.approx(128 / 400, rel=0.02)
+    assert reference_scale(spec, lm * 4, max_face_px=None) == 1.0
+    with pytest.raises(SpecError, match="max_face_px"):
+        TrainSettings(max_face_px=0).check()
+
+
+def test_capped_reference_frames_still_render_the_face_in_place(model1_dir, corpus_dir, tmp_path):
+    """A model whose reference frames are shrunk (as for an HD face) renders its training frames as well as the
+    uncapped one, at the source size and position."""
+    from hierface.corpus.store import Corpus
+    from hierface.render.renderer import render_frames
+
+    corpus = Corpus(corpus_dir)
+    capped = train_hierarchy(corpus, load_spec("model1"), tmp_path / "capped",
+                             settings=TrainSettings(chunk_size=100, subsample=80, merge_energy=0.999, max_face_px=60),
+                             jobs=1, progress=False)
+    full = HierarchicalModel.load(model1_dir)
+    root = full.spec.root.name
+    assert capped.node_model(root).pdm.frame_scale < 0.7
+    assert capped.node_model(root).n_pixels < 0.55 * full.node_model(root).n_pixels
+    obs = corpus.observations[0]
+    lm = corpus.landmarks[obs.frame_start:obs.frame_stop]
+    x0, y0 = np.nanmin(lm, axis=(0, 1)).astype(int)
+    x1, y1 = np.nanmax(lm, axis=(0, 1)).astype(int)
+    errors = {}
+    for name, model in (("full", full), ("capped", capped)):
+        tracks = {n: np.asarray(model.params(n)["c"][obs.frame_start:obs.frame_stop]) for n in model.node_names}
+        frames = list(render_frames(model, tracks, rate=corpus.fps, fps=corpus.fps, background="corpus",
+                                    background_observation=obs.name, n_frames=20))
+        assert frames[0].shape == (corpus.frame_size[1], corpus.frame_size[0], 3)
+        real = [corpus.frame(obs.frame_start + i) for i in range(20)]
+        errors[name] = np.mean([np.abs(f[y0:y1, x0:x1].astype(float) - r[y0:y1, x0:x1]).mean()
+                                for f, r in zip(frames, real)])
+    assert errors["capped"] < 1.5 * errors["full"] + 1.0, errors

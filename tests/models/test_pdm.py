@@ -151,3 +151,26 @@ def test_errors_and_serialisation():
     bad = dict(arrays, **{"brow.pca.mean": np.zeros(15)})
     with pytest.raises(ModelFileError, match=r"'brow.pca.components' has shape \(\d+, 16\), expected \(\d+, 15\)"):
         PointDistributionModel.from_arrays(bad, "brow.", source="x.npz")
+
+
+def test_frame_scale_shrinks_the_model_frame_and_round_trips():
+    shapes = _training_shapes(5, noise=2.0)
+    full = PointDistributionModel(energy=1.0).fit(shapes)
+    half = PointDistributionModel(energy=1.0, frame_scale=0.5).fit(shapes)
+    assert_allclose(half.mean_shape_, 0.5 * full.mean_shape_, atol=1e-6)
+    for sh in shapes[:5]:
+        b, pose = half.encode(sh)
+        assert pose.scale == pytest.approx(2.0)
+        assert_allclose(half.decode(b, pose), sh, atol=1e-8)
+        b_full, pose_full = full.encode(sh)
+        assert_allclose([pose.tx, pose.ty, pose.theta], [pose_full.tx, pose_full.ty, pose_full.theta], atol=1e-9)
+    back = PointDistributionModel.from_arrays(half.to_arrays("p."), "p.")
+    assert back.frame_scale == 0.5
+    assert "p.frame_scale" not in full.to_arrays("p.")  # unscaled models keep their old file layout
+    assert PointDistributionModel.from_arrays(full.to_arrays("p."), "p.").frame_scale == 1.0
+    bad = half.to_arrays("p.")
+    bad["p.frame_scale"] = np.asarray(7.0)
+    with pytest.raises(ModelFileError, match="frame_scale"):
+        PointDistributionModel.from_arrays(bad, "p.")
+    with pytest.raises(ValueError):
+        PointDistributionModel(frame_scale=0.0)

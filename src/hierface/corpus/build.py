@@ -242,7 +242,7 @@ def build_corpus(
                 f"{out} already holds a different corpus (other videos or settings); "
                 "choose a new --out folder or delete the old one"
             )
-        if existing.get("inputs") == inputs:
+        if _content(existing.get("inputs", {})) == _content(inputs):
             log.info("%s is up to date; nothing to do", out)
             return BuildReport(Corpus(out), False, time.perf_counter() - t_start, 0)
         changed = _changed_inputs(existing.get("inputs", {}), inputs)
@@ -410,8 +410,21 @@ def _input_record(videos: Sequence[Path], sha1s: Sequence[str], align_dir: Path 
     return rec
 
 
+def _content(record: dict) -> dict:
+    """An input record without the alignment and seed files' paths: moving a file does not change the corpus."""
+    def strip(entry):
+        return None if entry is None else {k: v for k, v in entry.items() if k != "path"}
+
+    out = dict(record)
+    out["alignments"] = {k: strip(v) for k, v in record.get("alignments", {}).items()}
+    if "seed_landmarks" in record:
+        out["seed_landmarks"] = [strip(e) for e in record["seed_landmarks"]]
+    return out
+
+
 def _changed_inputs(old: dict, new: dict) -> str:
     """A short description of what differs between two input records."""
+    old, new = _content(old), _content(new)
     parts = []
     old_al, new_al = old.get("alignments", {}), new.get("alignments", {})
     changed = sorted(k for k in set(old_al) | set(new_al) if old_al.get(k) != new_al.get(k))
@@ -455,7 +468,14 @@ def _run_units(units: Sequence[_Unit], jobs: int, redetect_every: int, upsample:
     pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
                                   initargs=(redetect_every, upsample))
     try:
-        futures = [pool.submit(_landmark_unit, u) for u in units]
+        # workers are started by the first submits; started with SIGINT ignored they inherit that, so a Ctrl-C
+        # to the process group during their start-up gives no traceback (the main process stops them)
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _in_main_thread() else None
+        try:
+            futures = [pool.submit(_landmark_unit, u) for u in units]
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
         for fut in cf.as_completed(futures):
             yield fut.result()
     except BaseException:
@@ -479,10 +499,14 @@ def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
             proc.join(timeout=5)
 
 
+def _in_main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
 @contextlib.contextmanager
 def _sigterm_as_interrupt() -> Iterator[None]:
     """Within the block, SIGTERM raises KeyboardInterrupt in the main thread (like Ctrl-C), so clean-up runs."""
-    if threading.current_thread() is not threading.main_thread():
+    if not _in_main_thread():
         yield
         return
 

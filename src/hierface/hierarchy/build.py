@@ -60,6 +60,10 @@ log = logging.getLogger(__name__)
 CHANNELS = ("glm", "lum", "hue", "sat")
 
 
+#: default cap on the face width in the reference frames (pixels); GRID's ~100-px face is below it
+MAX_FACE_PX = 128.0
+
+
 @dataclass(frozen=True)
 class TrainSettings:
     """Options of :func:`train_hierarchy` (stored in the model manifest).
@@ -88,6 +92,12 @@ class TrainSettings:
         Seed of the subsample.
     margin : int
         Pixels around the mean shape in each reference frame.
+    max_face_px : float or None
+        Cap on the face's width in the reference frames (the root node's mean
+        landmark extent, default 128 px): a larger (HD) face is modelled in
+        frames shrunk to this width (:attr:`PointDistributionModel.frame_scale`),
+        so texture sizes, memory and time stay bounded; output is still drawn at
+        the source resolution. ``None``: no cap (reference frames in pixels).
     luts : bool
         Build the colour look-up tables of the child nodes.
     """
@@ -101,11 +111,17 @@ class TrainSettings:
     seed: int = 0
     margin: int = DEFAULT_MARGIN
     luts: bool = True
+    max_face_px: float | None = MAX_FACE_PX
 
     def to_dict(self) -> dict:
-        return dict(self.__dict__)
+        d = dict(self.__dict__)
+        if d["max_face_px"] == MAX_FACE_PX:
+            del d["max_face_px"]  # the default (models from before the cap compare equal); nodes record frame_scale
+        return d
 
     def check(self) -> None:
+        if self.max_face_px is not None and not (np.isfinite(self.max_face_px) and self.max_face_px >= 16):
+            raise SpecError(f"max_face_px must be at least 16 (or None), got {self.max_face_px}")
         if self.energy is not None and not 0 < self.energy <= 1:
             raise SpecError(f"energy must be in (0, 1], got {self.energy}")
         if not 2 <= self.chunk_size <= 1000:
@@ -123,6 +139,19 @@ def node_energy(node: NodeSpec, settings: TrainSettings) -> float:
     if settings.energy is not None:
         return float(settings.energy)
     return float(node.energy) if node.energy is not None else 0.98
+
+
+def reference_scale(spec: HierarchySpec, landmarks: np.ndarray, *, max_face_px: float | None = MAX_FACE_PX) -> float:
+    """Reference-frame scale (<= 1) that keeps the root's median face width within ``max_face_px``.
+
+    ``landmarks`` (N, 68, 2) of the training frames; the width is the root node's
+    landmark extent along x.
+    """
+    if max_face_px is None:
+        return 1.0
+    pts = spec.root.points(np.asarray(landmarks, dtype=np.float64))
+    width = float(np.median(np.ptp(pts[..., 0], axis=-1)))
+    return 1.0 if width <= max_face_px else float(max_face_px / width)
 
 
 def select_frames(corpus: Corpus, *, observations: int | None = None) -> np.ndarray:
@@ -332,10 +361,13 @@ def train_hierarchy(
     # ---- pass 1: shape models ------------------------------------------------------
     t0 = time.perf_counter()
     states: dict[str, _NodeState] = {}
+    frame_scale = reference_scale(spec, lm[used_idx], max_face_px=settings.max_face_px)
+    if frame_scale < 1:
+        log.info("face wider than %g px: reference frames at %.3f x the image scale", settings.max_face_px, frame_scale)
     for node in spec.top_down():
         e = node_energy(node, settings)
         pts = node.points(lm[used_idx])
-        pdm = PointDistributionModel(scale=node.scale_alignment, energy=e).fit(pts)
+        pdm = PointDistributionModel(scale=node.scale_alignment, energy=e, frame_scale=frame_scale).fit(pts)
         b_x, pose = pdm.encode_many(pts)
         warp = PiecewiseAffineWarp.from_shape(pdm.mean_shape_, margin=settings.margin)
         states[node.name] = _NodeState(node, e, pdm, warp, pts.astype(np.float32), b_x, pose,

@@ -210,6 +210,12 @@ class PointDistributionModel:
         Align scale as well as translation and rotation.
     energy : float, default 0.98
         Fraction of the aligned shapes' variance to retain (eq. 4.5).
+    frame_scale : float, default 1.0
+        Fixed size of the model frame relative to image pixels: shapes are
+        scaled by this constant before alignment, and every pose carries
+        ``scale = 1 / frame_scale`` (times the fitted scale with ``scale=True``).
+        Below 1 it shrinks the reference frames of a large (HD) face, and with
+        them every texture model, without normalising any shape change away.
 
     Attributes
     ----------
@@ -220,9 +226,12 @@ class PointDistributionModel:
     mean_shape_: np.ndarray
     pca_: PCAModel
 
-    def __init__(self, *, scale: bool = False, energy: float = 0.98) -> None:
+    def __init__(self, *, scale: bool = False, energy: float = 0.98, frame_scale: float = 1.0) -> None:
+        if not (np.isfinite(frame_scale) and frame_scale > 0):
+            raise ValueError(f"frame_scale must be a positive number, got {frame_scale}")
         self.scale = scale
         self.energy = energy
+        self.frame_scale = float(frame_scale)
 
     @property
     def n_points(self) -> int:
@@ -234,7 +243,7 @@ class PointDistributionModel:
 
     def fit(self, shapes: np.ndarray) -> "PointDistributionModel":
         """Align ``shapes`` (N, P, 2) and build the PCA model. Returns self."""
-        aligned, _ = align_shapes(shapes, scale=self.scale)
+        aligned, _ = align_shapes(np.asarray(shapes, dtype=np.float64) * self.frame_scale, scale=self.scale)
         n, p, _ = aligned.shape
         self.pca_ = PCAModel.fit(aligned.reshape(n, 2 * p), energy=self.energy)
         self.mean_shape_ = self.pca_.mean_.reshape(p, 2).copy()
@@ -250,6 +259,8 @@ class PointDistributionModel:
         """The pose taking the model frame onto ``shape`` (inverse of its alignment to the mean)."""
         pts = self._check_points(shape)
         s, R, _ = fit_similarity(pts, self.mean_shape_, scale=self.scale)
+        if not self.scale:
+            s = self.frame_scale
         c = pts.mean(axis=0)
         return Pose(float(c[0]), float(c[1]), -_theta_of(R), 1.0 / s)
 
@@ -294,6 +305,8 @@ class PointDistributionModel:
             f"{prefix}scale": np.asarray(bool(self.scale)),
             f"{prefix}energy": np.asarray(float(self.energy)),
         }
+        if self.frame_scale != 1.0:
+            out[f"{prefix}frame_scale"] = np.asarray(self.frame_scale)
         out.update(self.pca_.to_arrays(prefix + "pca."))
         return out
 
@@ -310,7 +323,11 @@ class PointDistributionModel:
                 f"{source or 'model arrays'}: array {prefix + 'pca.mean'!r} has shape {pca.mean_.shape}, "
                 "expected an even length (x, y pairs)"
             )
-        model = cls(scale=bool(sc), energy=float(en))
+        fs = float(require_array(arrays, f"{prefix}frame_scale", (), source=source)) \
+            if f"{prefix}frame_scale" in arrays else 1.0
+        if not (np.isfinite(fs) and 0 < fs <= 1):
+            raise ModelFileError(f"{source or 'model arrays'}: {prefix}frame_scale is {fs}, expected 0 < value <= 1")
+        model = cls(scale=bool(sc), energy=float(en), frame_scale=fs)
         model.pca_ = pca
         model.mean_shape_ = pca.mean_.reshape(-1, 2).copy()
         return model

@@ -324,6 +324,8 @@ class Renderer:
         self.plain[:] = np.asarray(colour, dtype=np.uint8)
         self.plain_pose = _mean_root_pose(model)
         self._ref_offset = root.ref_offset
+        # reference-frame units per image pixel (below 1 for a capped HD face, models.pdm.frame_scale)
+        self._frame_scale = float(getattr(root.pdm, "frame_scale", 1.0))
         self._frames: dict[tuple[int, tuple[int, int]], _FrameData] = {}
 
     # ------------------------------------------------------------------ pieces
@@ -499,12 +501,14 @@ class Renderer:
         """
         if landmarks is None:
             return self.plain_pose.apply(rec.shape - self._ref_offset)
+        # the rigid fit onto the background needs image-pixel units
+        px = rec.shape if self._frame_scale == 1.0 else rec.shape / self._frame_scale
         if data is not None and data.finite:
-            shape = self._aligned(rec.shape, data)
+            shape = self._aligned(px, data)
             if shape is not None:
                 return shape
-        R, t = align_to_background(rec.shape[: self.n_lm], self._root_landmarks(landmarks), points=self.align_points)
-        return apply_rigid(rec.shape, R, t)
+        R, t = align_to_background(px[: self.n_lm], self._root_landmarks(landmarks), points=self.align_points)
+        return apply_rigid(px, R, t)
 
     def _aligned(self, shape: np.ndarray, data: _FrameData) -> np.ndarray | None:
         """``apply_rigid(shape, *align_to_background(shape[:n_lm], landmarks, points=align_points))``
