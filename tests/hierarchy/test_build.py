@@ -111,8 +111,10 @@ def test_select_frames_skips_no_face_and_limits_observations():
     obs = [SimpleNamespace(frame_start=0, frame_stop=6), SimpleNamespace(frame_start=6, frame_stop=10)]
     no_face = np.zeros(10, bool)
     no_face[1] = True
-    corpus = SimpleNamespace(landmarks=lm, no_face=no_face, observations=obs, root="c")
-    assert np.flatnonzero(select_frames(corpus)).tolist() == [0, 2, 4, 5, 6, 7, 8, 9]
+    unusable = no_face.astype(np.int8)
+    unusable[8] = 2  # turned away: flagged at corpus build, left out of training
+    corpus = SimpleNamespace(landmarks=lm, no_face=no_face, unusable=unusable, observations=obs, root="c")
+    assert np.flatnonzero(select_frames(corpus)).tolist() == [0, 2, 4, 5, 6, 7, 9]
     assert np.flatnonzero(select_frames(corpus, observations=1)).tolist() == [0, 2, 4, 5]
     with pytest.raises(CorpusError, match="only 2"):
         select_frames(corpus, observations=3)

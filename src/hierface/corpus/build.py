@@ -38,6 +38,7 @@ import numpy as np
 from hierface import __version__
 from hierface.corpus.alignment import AlignedWord, check_fits, parse_align, transcript
 from hierface.corpus.precheck import FACE_FRAMES, ClipCheck, check_inputs
+from hierface.corpus.quality import REASONS, count_reasons, frame_quality
 from hierface.corpus.split import Segment, SplitOptions, parse_split, plan_split, words_in
 from hierface.corpus.store import FORMAT_NAME, FORMAT_VERSION, Corpus, Observation, Source
 from hierface.errors import CorpusError, MediaError
@@ -325,6 +326,10 @@ def build_corpus(
 
         lm = run_dsm_pass(videos, sources, lm, seed_landmarks=seed_landmarks, work=work,
                           progress=progress, options=dsm_options or {})
+    lm["unusable"] = frame_quality(lm["landmarks"], lm["no_face"])
+    turned_or_off = {k: v for k, v in count_reasons(lm["unusable"]).items() if k != REASONS[1]}
+    if turned_or_off:
+        log.warning("%s: flagged and left out of training", ", ".join(f"{v} frame(s) {k}" for k, v in turned_or_off.items()))
 
     write_npz(out / "landmarks.npz", lm)
     write_json(out / "observations.json", {"observations": [o.to_dict() for o in observations]})
@@ -355,6 +360,8 @@ def build_corpus(
         "landmarker": settings.to_dict(),
         "n_frames_without_face": int(no_face.sum()),
         "n_frames_multiple_faces": int((lm["n_faces"] > 1).sum()),
+        "n_frames_unusable": int((lm["unusable"] > 0).sum()),
+        "unusable_frames": count_reasons(lm["unusable"]),
         "mean_confidence": float(np.nanmean(np.where(no_face, np.nan, lm["confidence"]))) if (~no_face).any() else 0.0,
         "timing_s": {"landmarks": round(t_lm, 3), "total": round(time.perf_counter() - t_start, 3)},
     }

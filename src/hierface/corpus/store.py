@@ -157,6 +157,8 @@ class Corpus:
         n = self.n_frames
         shapes = {"landmarks": (n, 68, 2), "confidence": (n,), "no_face": (n,), "n_faces": (n,),
                   "detected": (n,), "box": (n, 4)}
+        if "unusable" in arrays:
+            shapes["unusable"] = (n,)
         for name, shape in shapes.items():
             if name not in arrays:
                 raise CorpusError(f"{path}: array {name!r} is missing")
@@ -182,6 +184,15 @@ class Corpus:
     @property
     def no_face(self) -> np.ndarray:
         return self._landmark_arrays["no_face"]
+
+    @property
+    def unusable(self) -> np.ndarray:
+        """(F,) int8 codes of :data:`hierface.corpus.quality.REASONS`: 0 for a frame the face model can learn
+        from (corpora built before these flags: derived from ``no_face``)."""
+        arrays = self._landmark_arrays
+        if "unusable" in arrays:
+            return arrays["unusable"]
+        return np.asarray(self.no_face, dtype=np.int8)
 
     @property
     def n_faces(self) -> np.ndarray:
@@ -307,6 +318,8 @@ class Corpus:
             "landmarker": self.manifest.get("landmarker", {}),
             "n_frames_without_face": int(self.manifest["n_frames_without_face"]),
             "n_frames_multiple_faces": int(self.manifest["n_frames_multiple_faces"]),
+            "n_frames_unusable": int(self.manifest.get("n_frames_unusable", self.manifest["n_frames_without_face"])),
+            "unusable_frames": dict(self.manifest.get("unusable_frames", {})),
             "mean_confidence": float(self.manifest.get("mean_confidence", float("nan"))),
             "frames_stored": self._stored_frames is not None,
             "split": self.manifest.get("split"),

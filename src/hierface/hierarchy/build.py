@@ -155,9 +155,11 @@ def reference_scale(spec: HierarchySpec, landmarks: np.ndarray, *, max_face_px: 
 
 
 def select_frames(corpus: Corpus, *, observations: int | None = None) -> np.ndarray:
-    """Boolean (F,) mask of the frames to train on: with a face, finite landmarks, in the chosen observations."""
+    """Boolean (F,) mask of the frames to train on: with a face, finite landmarks, not flagged unusable
+    (:mod:`hierface.corpus.quality`), in the chosen observations."""
     lm = corpus.landmarks
     used = ~np.asarray(corpus.no_face, dtype=bool) & np.all(np.isfinite(lm), axis=(1, 2))
+    used &= np.asarray(corpus.unusable) == 0
     if observations is not None:
         obs = corpus.observations
         if observations > len(obs):
