@@ -11,7 +11,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "own recording, and write OUT/report.md with images.")
     p.add_argument("--out", default="demo", metavar="DIR", help="output folder (default: demo)")
     p.add_argument("--video", action="append", default=[], metavar="VIDEO",
-                   help="your own clip(s) of one speaker, front-on (repeat for several)")
+                   help="your own recording(s) of one speaker, front-on (repeat for several); one take of a "
+                        "minute or more is enough: it is checked first, cut into utterances and the last are held out")
     p.add_argument("--minutes", type=float, default=1.5, help="length of the synthetic speaker (default 1.5)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=2)
