@@ -91,27 +91,38 @@ def frame_strip(video: str | os.PathLike, out_png: str | os.PathLike, *, every_s
     ``crop`` = (x0, y0, x1, y1) cuts each frame (e.g. to the face) before scaling.
     """
     import av
-    import cv2
-
-    from hierface.io.files import atomic_path
 
     picks, t_next = [], start_s
     with av.open(str(video)) as c:
         for f in c.decode(video=0):
             if f.time is not None and f.time + 1e-6 >= t_next:
-                img = f.to_ndarray(format="rgb24")
-                if crop is not None:
-                    x0, y0, x1, y1 = crop
-                    img = np.ascontiguousarray(img[max(0, y0):y1, max(0, x0):x1])
-                scale = height / img.shape[0]
-                img = cv2.resize(img, (int(img.shape[1] * scale), height), interpolation=cv2.INTER_AREA)
-                cv2.putText(img, f"{f.time:.2f}s", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
-                picks.append(img)
+                picks.append(_strip_tile(f.to_ndarray(format="rgb24"), f"{f.time:.2f}s", crop=crop, height=height))
                 t_next += every_s
                 if len(picks) == n:
                     break
+    _write_strip(picks, out_png, what=str(video))
+
+
+def _strip_tile(img: np.ndarray, label: str, *, crop: tuple[int, int, int, int] | None, height: int) -> np.ndarray:
+    """One frame of a strip: cropped, scaled to ``height`` and labelled."""
+    import cv2
+
+    if crop is not None:
+        x0, y0, x1, y1 = crop
+        img = np.ascontiguousarray(img[max(0, y0):y1, max(0, x0):x1])
+    scale = height / img.shape[0]
+    img = cv2.resize(img, (int(img.shape[1] * scale), height), interpolation=cv2.INTER_AREA)
+    cv2.putText(img, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+    return img
+
+
+def _write_strip(picks: list[np.ndarray], out_png: str | os.PathLike, *, what: str) -> None:
+    import cv2
+
+    from hierface.io.files import atomic_path
+
     if not picks:
-        raise HierfaceError(f"{video}: no frames to make a strip from")
+        raise HierfaceError(f"{what}: no frames to make a strip from")
     with atomic_path(out_png, suffix=".png") as tmp:
         cv2.imwrite(str(tmp), cv2.cvtColor(np.hstack(picks), cv2.COLOR_RGB2BGR))
 
@@ -201,10 +212,6 @@ def _held_out_names(corpus, n_test: int) -> tuple[list[str], list[str]]:
 def _real_strip(corpus, names: Sequence[str], out_png: Path, *, every_s: float, n: int,
                 crop: tuple[int, int, int, int], height: int) -> None:
     """The real frames of observations ``names`` (one every ``every_s`` s), as :func:`frame_strip` draws the animation."""
-    import cv2
-
-    from hierface.io.files import atomic_path
-
     frames = [i for name in names for i in range(corpus.observation(name).frame_start,
                                                     corpus.observation(name).frame_stop)]
     picks = []
@@ -212,17 +219,8 @@ def _real_strip(corpus, names: Sequence[str], out_png: Path, *, every_s: float, 
         j = int(round(k * every_s * corpus.fps))
         if j >= len(frames):
             break
-        img = corpus.frame(frames[j])
-        x0, y0, x1, y1 = crop
-        img = np.ascontiguousarray(img[max(0, y0):y1, max(0, x0):x1])
-        scale = height / img.shape[0]
-        img = cv2.resize(img, (int(img.shape[1] * scale), height), interpolation=cv2.INTER_AREA)
-        cv2.putText(img, f"{k * every_s:.2f}s", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
-        picks.append(img)
-    if not picks:
-        raise HierfaceError("no held-out frames to make a strip from")
-    with atomic_path(out_png, suffix=".png") as tmp:
-        cv2.imwrite(str(tmp), cv2.cvtColor(np.hstack(picks), cv2.COLOR_RGB2BGR))
+        picks.append(_strip_tile(corpus.frame(frames[j]), f"{k * every_s:.2f}s", crop=crop, height=height))
+    _write_strip(picks, out_png, what="the held-out observations")
 
 
 #: speech (voice-activity seconds) the demo needs in the user's own video: a model, its speech stage and a held-out part

@@ -136,3 +136,24 @@ def test_signal_during_build_stops_workers_and_rerun_completes(sig, grid_clips, 
     c = Corpus(out)
     np.testing.assert_array_equal(c.landmarks, reference.landmarks)
     assert [o.to_dict() for o in c.observations] == [o.to_dict() for o in reference.observations]
+
+
+def test_train_refuses_a_corpus_too_short_for_the_speech_models_at_once(grid_clips, tmp_path, capsys):
+    from hierface.cli import main
+
+    corpus = tmp_path / "one"
+    build_corpus(grid_clips[:1], corpus, progress=False)
+    t = time.perf_counter()
+    assert main(["-q", "train", str(corpus), "--out", str(tmp_path / "m")]) != 0
+    assert time.perf_counter() - t < 10
+    err = capsys.readouterr().err
+    assert err.count("hierface: error:") == 1 and "--split" in err and "Traceback" not in err
+    assert not (tmp_path / "m").exists()
+
+
+def test_cli_info_reports_the_split(long_corpus, capsys):
+    from hierface.cli import main
+
+    assert main(["corpus", "info", str(long_corpus.root)]) == 0
+    out = capsys.readouterr().out
+    assert f"1 of 1 clip(s) split, {len(long_corpus.observations)} observations" in out

@@ -114,8 +114,8 @@ def _info(args: argparse.Namespace) -> int:
     split = info.get("split")
     if split:
         per = split["observations_per_source"]
-        how = {"auto": f"auto (clips over {split['auto_above_s']:g} s cut at pauses)", "none": "none",
-               "fixed": f"about every {split['seconds']:g} s"}.get(split["mode"], split["mode"])
+        how = (f"about every {split['seconds']:g} s" if split["mode"] == "fixed" else
+               f"auto (clips over {split['auto_above_s']:g} s cut at pauses)" if split["mode"] == "auto" else "none")
         print(f"split         {how}: {sum(1 for n in per if n > 1)} of {len(per)} clip(s) split, "
               f"{sum(per)} observations")
     return 0

@@ -11,6 +11,8 @@ landmarking. Per clip (:func:`check_clip`), from one pass over its packets
 - it has an audio stream with sound in it;
 - its frame rate is between :data:`MIN_FPS` and :data:`MAX_FPS`;
 - it is at least ``min_clip_s`` long;
+- every packet reads and every audio packet decodes (a damaged stream is
+  refused now rather than after landmarking);
 - the video stream runs as long as the container says (warning: the file
   looks truncated, the frames that decode are used);
 - the audio is not clipped, absurdly loud or DC only (warnings).
@@ -140,9 +142,10 @@ def check_clip(path: str | os.PathLike, *, min_clip_s: float = MIN_CLIP_S) -> Cl
                          "to a usual rate (e.g. 25 or 30 fps)")
     warnings = []
     stated = s.container_duration_s
-    if s.error is not None:
-        warnings.append(f"{path}: reading stopped at {s.video_end_s:.2f} s ({s.error}); only what decodes is used")
-    elif stated is not None and s.video_end_s < stated - max(END_TOLERANCE_S, 2.0 / fps):
+    if s.error is not None:  # decoding would fail the same way after landmarking: say so now
+        raise MediaError(f"{path}: cannot be read past {s.video_end_s:.2f} s of video / {s.audio_s:.2f} s of audio "
+                         f"({s.error}): the file is damaged; copy or export it again")
+    if stated is not None and s.video_end_s < stated - max(END_TOLERANCE_S, 2.0 / fps):
         warnings.append(f"{path}: the video stream ends at {s.video_end_s:.2f} s but the file says it lasts "
                         f"{stated:.2f} s: it looks truncated; only the {s.n_video_packets} frames that decode are used")
     duration = s.video_end_s

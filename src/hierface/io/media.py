@@ -233,17 +233,22 @@ class QuickInfo:
     duration_s: float | None
 
 
+def _stated_duration(container, stream) -> float | None:
+    """The duration the header states: the video stream's, else the container's (seconds), else None."""
+    if stream.duration is not None and stream.time_base is not None:
+        return float(stream.duration * stream.time_base)
+    if container.duration is not None:
+        return container.duration / 1_000_000
+    return None
+
+
 def quick_info(path: str | os.PathLike) -> QuickInfo:
     """Open ``path`` and read its stream parameters (fast; frame counts are not exact)."""
     path = Path(path)
     with _open(path) as container:
         stream = _video_stream(container, path)
         fps = _frame_rate(stream, path)
-        duration = None
-        if stream.duration is not None and stream.time_base is not None:
-            duration = float(stream.duration * stream.time_base)
-        elif container.duration is not None:
-            duration = container.duration / 1_000_000
+        duration = _stated_duration(container, stream)
         rate = channels = None
         if container.streams.audio:
             a = container.streams.audio[0].codec_context
@@ -316,11 +321,7 @@ def scan(path: str | os.PathLike) -> StreamScan:
     with _open(path) as container:
         vstream = _video_stream(container, path)
         fps = _frame_rate(vstream, path)
-        duration = None
-        if vstream.duration is not None and vstream.time_base is not None:
-            duration = float(vstream.duration * vstream.time_base)
-        elif container.duration is not None:
-            duration = container.duration / 1_000_000
+        duration = _stated_duration(container, vstream)
         astream = container.streams.audio[0] if container.streams.audio else None
         tb = vstream.time_base
         t0 = vstream.start_time or 0
