@@ -157,3 +157,24 @@ def test_cli_info_reports_the_split(long_corpus, capsys):
     assert main(["corpus", "info", str(long_corpus.root)]) == 0
     out = capsys.readouterr().out
     assert f"1 of 1 clip(s) split, {len(long_corpus.observations)} observations" in out
+
+
+def test_a_replaced_video_is_landmarked_again_alone(grid_clips, shared_data, tmp_path, monkeypatch):
+    clips = []
+    for c in grid_clips:
+        shutil.copy(c, tmp_path / c.name)
+        clips.append(tmp_path / c.name)
+    out = tmp_path / "c"
+    first = build_corpus(clips, out, jobs=1, progress=False).corpus
+    other = sorted((shared_data / "grid_s1" / "dev").glob("*.mpg"))[0]
+    shutil.copy(other, clips[1])  # the same path, new content
+    real, calls = build_mod._landmark_unit, []
+    monkeypatch.setattr(build_mod, "_landmark_unit", lambda u: (calls.append(u.path), real(u))[1])
+    again = build_corpus(clips, out, jobs=1, progress=False)
+    assert again.did_work and calls == [str(clips[1])]
+    c = again.corpus
+    s0, s1 = c.sources[0], c.sources[1]
+    np.testing.assert_array_equal(c.landmarks[:s0.n_frames], first.landmarks[:s0.n_frames])
+    alone = build_corpus([other], tmp_path / "alone", jobs=1, progress=False).corpus
+    np.testing.assert_array_equal(c.landmarks[s1.frame_offset:s1.frame_offset + s1.n_frames], alone.landmarks)
+    assert c.sources[1].sha1 != first.sources[1].sha1

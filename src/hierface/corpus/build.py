@@ -238,19 +238,19 @@ def build_corpus(
     reuse_landmarks = False
     if manifest_path.exists():
         existing = read_json(manifest_path)
-        if existing.get("identity") != identity:
-            raise CorpusError(
-                f"{out} already holds a different corpus (other videos or settings); "
-                "choose a new --out folder or delete the old one"
-            )
-        if _content(existing.get("inputs", {})) == _content(inputs):
+        keep = _reusable_sources(existing, identity, videos, out)
+        if len(keep) == len(videos) and _content(existing.get("inputs", {})) == _content(inputs):
             log.info("%s is up to date; nothing to do", out)
             return BuildReport(Corpus(out), False, time.perf_counter() - t_start, 0)
-        changed = _changed_inputs(existing.get("inputs", {}), inputs)
-        log.warning("%s: %s changed since the corpus was built; rebuilding its observations (landmarks kept)",
-                    out, changed)
-        _landmarks_to_units(Corpus(out), videos, sha1s, infos, work, unit_frames)
-        reuse_landmarks = True
+        if landmarker == "dsm" and len(keep) < len(videos):
+            raise CorpusError(f"{out}: a video changed and --landmarker dsm refines the whole corpus together; "
+                              "build into a new --out folder")
+        log.warning("%s: %s changed since the corpus was built; rebuilding %s", out,
+                    _changed_inputs(existing.get("inputs", {}), inputs),
+                    "its observations (landmarks kept)" if len(keep) == len(videos) else
+                    f"the landmarks of {len(videos) - len(keep)} video(s) and the observations")
+        _landmarks_to_units(Corpus(out), videos, sha1s, infos, work, unit_frames, keep=keep)
+        reuse_landmarks = len(keep) == len(videos)
     elif out.exists() and not out.is_dir():
         raise CorpusError(f"{out} exists and is not a folder; choose a new --out folder")
     elif out.exists() and any(out.iterdir()) and not (out / "work").exists():
@@ -445,12 +445,35 @@ def _changed_inputs(old: dict, new: dict) -> str:
     return " and ".join(parts) or "the input record"
 
 
+def _reusable_sources(existing: dict, identity: dict, videos: Sequence[Path], out: Path) -> list[int]:
+    """Indices of the sources whose landmarks a finished corpus can give back.
+
+    The corpus must have the same landmarker settings and the same video paths in the same order
+    (or exactly the same videos); otherwise it is a different corpus and is refused.
+    """
+    old = existing.get("identity", {})
+    old_sha1s = old.get("sources", [])
+    old_paths = [v.get("path") for v in existing.get("inputs", {}).get("videos", [])]
+    same_settings = {k: v for k, v in old.items() if k != "sources"} == \
+        {k: v for k, v in identity.items() if k != "sources"}
+    same_videos = old_sha1s == identity["sources"] or old_paths == [str(p.resolve()) for p in videos]
+    if not (same_settings and same_videos):
+        raise CorpusError(
+            f"{out} already holds a different corpus (other videos or settings); "
+            "choose a new --out folder or delete the old one"
+        )
+    return [k for k, h in enumerate(identity["sources"]) if k < len(old_sha1s) and old_sha1s[k] == h]
+
+
 def _landmarks_to_units(corpus: Corpus, videos: Sequence[Path], sha1s: Sequence[str], infos, work: Path,
-                        unit_frames: int) -> None:
-    """Write a finished corpus's landmarks back as finished units (to re-assemble without landmarking again)."""
+                        unit_frames: int, *, keep: Sequence[int]) -> None:
+    """Write a finished corpus's landmarks of sources ``keep`` back as finished units (to re-assemble
+    without landmarking them again)."""
     lm = corpus.landmark_arrays()
     work.mkdir(parents=True, exist_ok=True)
     for unit in _plan_units(videos, sha1s, infos, work, unit_frames):
+        if unit.source_index not in keep:
+            continue
         src = corpus.sources[unit.source_index]
         stop = src.n_frames if unit.stop is None else min(unit.stop, src.n_frames)
         sl = slice(src.frame_offset + unit.start, src.frame_offset + stop)
