@@ -20,8 +20,8 @@ landmarking. Per clip (:func:`check_clip`), from one pass over its packets
 Across clips (:func:`check_inputs`): frame rates, sizes and audio rates
 agree; with ``min_speech_s`` there is enough speech for the speech models;
 with ``face_frames`` a face detection on a few frames sampled across the
-clips finds a face of a size the hierarchy can model
-(:data:`MIN_FACE_PX` wide or more, and wholly inside the frame).
+clips (:func:`face_widths`) finds a face of a size the hierarchy can model
+(about :data:`MIN_FACE_PX` wide or more, and inside the frame).
 """
 
 from __future__ import annotations
@@ -54,6 +54,8 @@ END_TOLERANCE_S = 0.25
 FACE_FRAMES = 4
 #: frames are shrunk to at most this height before the face check's detection (speed on HD video)
 DETECT_HEIGHT = 480
+#: landmark extent (jaw width) per Haar-cascade face-box width, measured on GRID s1 (median 0.74)
+LANDMARKS_PER_BOX = 0.74
 
 
 @dataclass(frozen=True)
@@ -161,17 +163,19 @@ def check_clip(path: str | os.PathLike, *, min_clip_s: float = MIN_CLIP_S) -> Cl
                      speech_seconds(s.audio, s.audio_rate), tuple(warnings))
 
 
-def face_widths(videos: Sequence[Path], durations: Sequence[float], *, n: int = FACE_FRAMES,
-                upsample: int = 0) -> list[tuple[Path, float, float | None, bool]]:
+def face_widths(videos: Sequence[Path], durations: Sequence[float], *,
+                n: int = FACE_FRAMES) -> list[tuple[Path, float, float | None, bool]]:
     """Detect the face on ``n`` frames spread over ``videos``.
 
-    Returns ``(video, time_s, width_px, inside)`` per sampled frame: the
-    landmark extent's width in source pixels (``None`` when no face was found)
-    and whether every landmark lies inside the frame.
+    Uses OpenCV's frontal-face Haar cascade (shipped with ``opencv-python``; it loads in a
+    fraction of a second, where dlib's detector and predictor take seconds on a busy machine):
+    this is a size check, not the landmarking.
+
+    Returns ``(video, time_s, width_px, inside)`` per sampled frame: the face's width in source
+    pixels, estimated as :data:`LANDMARKS_PER_BOX` times the largest detection box's width (``None``
+    when no face was found), and whether the box lies inside the frame.
     """
     import cv2
-
-    from hierface.landmarks.dlib68 import DlibLandmarker
 
     total = float(sum(durations))
     picks = []
@@ -182,29 +186,24 @@ def face_widths(videos: Sequence[Path], durations: Sequence[float], *, n: int = 
                 picks.append((v, t))
                 break
             t -= d
-    detectors: dict[int, DlibLandmarker] = {}
-
-    def detect(image: np.ndarray, up: int):
-        if up not in detectors:
-            detectors[up] = DlibLandmarker(redetect_every=1, upsample=up)
-        return detectors[up].detect(image)
-
+    cascade = cv2.CascadeClassifier(str(Path(cv2.data.haarcascades) / "haarcascade_frontalface_default.xml"))
+    if cascade.empty():  # pragma: no cover - a broken OpenCV install
+        raise CorpusError("OpenCV's face cascade file is missing; reinstall opencv-python (make install)")
     out = []
     for v, t in picks:
         frame = media.frame_near(v, t)
         h, w = frame.shape[:2]
         scale = min(1.0, DETECT_HEIGHT / h)
-        small = cv2.resize(frame, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_AREA) \
-            if scale < 1 else frame
-        found = detect(small, upsample)
-        if not found.has_face and upsample == 0:
-            found = detect(small, 1)
-        if not found.has_face:
+        grey = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+        if scale < 1:
+            grey = cv2.resize(grey, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_AREA)
+        boxes = cascade.detectMultiScale(grey, scaleFactor=1.1, minNeighbors=5, minSize=(20, 20))
+        if len(boxes) == 0:
             out.append((v, t, None, False))
             continue
-        pts = found.points / scale
-        inside = bool((pts >= 0).all() and (pts[:, 0] < w).all() and (pts[:, 1] < h).all())
-        out.append((v, t, float(np.ptp(pts[:, 0])), inside))
+        x, y, bw, bh = (float(c) / scale for c in max(boxes, key=lambda b: b[2] * b[3]))
+        inside = x >= 0 and y >= 0 and x + bw < w and y + bh < h
+        out.append((v, t, LANDMARKS_PER_BOX * bw, bool(inside)))
     return out
 
 

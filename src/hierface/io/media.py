@@ -297,16 +297,15 @@ class StreamScan:
         return 0.0 if self.audio is None or not self.audio_rate else len(self.audio) / self.audio_rate
 
 
-def _frame_to_mono(frame) -> np.ndarray:
-    """One decoded audio frame as mono float32 in [-1, 1], for packed or planar int/float formats."""
-    a = frame.to_ndarray()
-    n_ch = max(1, len(frame.layout.channels))
-    if not frame.format.is_planar:
-        a = a.reshape(-1, n_ch).T
+def _to_mono(arrays: list[np.ndarray], *, planar: bool, n_channels: int) -> np.ndarray:
+    """Decoded audio frames' arrays (one stream, one format) as mono float32 in [-1, 1]."""
+    a = np.concatenate(arrays, axis=1)
+    if not planar:
+        a = a.reshape(-1, max(1, n_channels)).T
     if np.issubdtype(a.dtype, np.integer):
         info = np.iinfo(a.dtype)
         a = (a.astype(np.float32) - (info.max + 1 + info.min) / 2) / (info.max + 1)
-    return a.astype(np.float32, copy=False).mean(axis=0)
+    return a.astype(np.float32, copy=False).mean(axis=0, dtype=np.float32)
 
 
 def scan(path: str | os.PathLike) -> StreamScan:
@@ -325,7 +324,7 @@ def scan(path: str | os.PathLike) -> StreamScan:
         astream = container.streams.audio[0] if container.streams.audio else None
         tb = vstream.time_base
         t0 = vstream.start_time or 0
-        end, n_packets, chunks, error = 0.0, 0, [], None
+        end, n_packets, chunks, error, layout = 0.0, 0, [], None, None
         streams = [vstream] + ([astream] if astream is not None else [])
         try:
             for packet in container.demux(*streams):
@@ -337,9 +336,13 @@ def scan(path: str | os.PathLike) -> StreamScan:
                     end = max(end, float((packet.pts - t0) * tb) + step)
                 else:
                     for frame in packet.decode():
-                        chunks.append(_frame_to_mono(frame))
+                        if layout is None:
+                            layout = (frame.format.is_planar, len(frame.layout.channels))
+                        chunks.append(frame.to_ndarray())
         except _AV_ERRORS as exc:
             error = str(exc)
-        audio = np.concatenate(chunks) if chunks else (np.zeros(0, np.float32) if astream is not None else None)
+        audio = None if astream is None else np.zeros(0, np.float32)
+        if chunks:
+            audio = _to_mono(chunks, planar=layout[0], n_channels=layout[1])
         return StreamScan(path, fps, vstream.codec_context.width, vstream.codec_context.height, duration, end,
                           n_packets, astream.codec_context.sample_rate if astream is not None else None, audio, error)
