@@ -2,16 +2,21 @@
 
 The build is resumable and idempotent:
 
-1. Inputs are checked first (every video opens and has audio, frame rates and
-   sizes agree, every ``.align`` file parses and fits its clip), so bad input
-   fails before any long work starts.
+1. Inputs are checked first (:mod:`hierface.corpus.precheck`: every video opens,
+   has sound, a usable frame rate and a face of a usable size; frame rates and
+   sizes agree; every ``.align`` file parses and fits its clip), so bad input
+   fails in seconds, before any long work starts and before anything is written.
 2. Landmarking runs in *units* (a clip, or a segment of at most
    ``unit_frames`` frames of a long video), in parallel over ``jobs``
    processes. Each finished unit is saved at once under ``OUT/work/``; an
    interrupted build started again skips finished units.
-3. When every unit is done, the arrays, observations and audio are written
-   and ``manifest.json`` last: its presence means the corpus is complete. A
-   re-run with the same inputs then does no work at all.
+3. When every unit is done, the observations are made (long clips cut at
+   pauses, :mod:`hierface.corpus.split`), frames the face model cannot learn
+   from are flagged (:mod:`hierface.corpus.quality`), the arrays, observations
+   and audio are written and ``manifest.json`` last: its presence means the
+   corpus is complete. It records every input (path, size, SHA-1) and option; a
+   re-run with the same inputs does no work at all, and one with a corrected
+   alignment, another ``split`` or a replaced video redoes only what changed.
 
 An output folder that holds a *different* corpus (other sources or settings)
 is refused rather than overwritten.
@@ -193,7 +198,7 @@ def build_corpus(
 
     Parameters
     ----------
-    videos : paths of the input clips; one observation per clip, named by file stem.
+    videos : paths of the input clips; observations are named by file stem (``STEM_NNN`` when split).
     out_dir : corpus directory to create.
     align_dir : folder holding GRID-style ``STEM.align`` word alignments.
     landmarker : ``"dlib"`` (pretrained detector, tracked) or ``"dsm"`` (the thesis's
