@@ -108,9 +108,8 @@ def _info(args: argparse.Namespace) -> int:
     print(f"landmarks     {info['landmark_scheme']} by {info['landmarker'].get('landmarker')}, "
           f"mean confidence {info['mean_confidence']:.2f}")
     print(f"no face       {info['n_frames_without_face']} frame(s); several faces: {info['n_frames_multiple_faces']}")
-    if info["unusable_frames"]:
-        reasons = ", ".join(f"{n} {why}" for why, n in info["unusable_frames"].items())
-        print(f"unusable      {info['n_frames_unusable']} frame(s) left out of training ({reasons})")
+    reasons = ", ".join(f"{n} {why}" for why, n in info["unusable_frames"].items())
+    print(f"unusable      {info['n_frames_unusable']} frame(s) left out of training" + (f" ({reasons})" if reasons else ""))
     split = info.get("split")
     if split:
         per = split["observations_per_source"]
