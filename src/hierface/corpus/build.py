@@ -456,7 +456,8 @@ def _reusable_sources(existing: dict, identity: dict, videos: Sequence[Path], ou
     The corpus must have the same landmarker settings and the same video paths in the same order
     (or exactly the same videos); otherwise it is a different corpus and is refused.
     """
-    old = existing.get("identity", {})
+    # corpora built before the per-input record kept only whether alignments were used ("align")
+    old = {k: v for k, v in existing.get("identity", {}).items() if k != "align"}
     old_sha1s = old.get("sources", [])
     old_paths = [v.get("path") for v in existing.get("inputs", {}).get("videos", [])]
     same_settings = {k: v for k, v in old.items() if k != "sources"} == \
