@@ -178,3 +178,18 @@ def test_a_replaced_video_is_landmarked_again_alone(grid_clips, shared_data, tmp
     alone = build_corpus([other], tmp_path / "alone", jobs=1, progress=False).corpus
     np.testing.assert_array_equal(c.landmarks[s1.frame_offset:s1.frame_offset + s1.n_frames], alone.landmarks)
     assert c.sources[1].sha1 != first.sources[1].sha1
+
+
+def test_a_corpus_from_before_the_input_record_is_updated_not_refused(grid_clips, tmp_path, monkeypatch):
+    from hierface.io.files import read_json, write_json
+
+    out = tmp_path / "c"
+    build_corpus(grid_clips[:1], out, align_dir=grid_clips[0].parent, progress=False)
+    manifest = read_json(out / "manifest.json")
+    manifest["identity"]["align"] = True  # the old identity: alignments used, not which
+    del manifest["inputs"]
+    write_json(out / "manifest.json", manifest)
+    monkeypatch.setattr(build_mod, "_run_units", lambda *a, **k: pytest.fail("landmarked again"))
+    report = build_corpus(grid_clips[:1], out, align_dir=grid_clips[0].parent, progress=False)
+    assert report.did_work and "inputs" in read_json(out / "manifest.json")
+    assert not build_corpus(grid_clips[:1], out, align_dir=grid_clips[0].parent, progress=False).did_work
