@@ -272,8 +272,7 @@ CASES = [
     # other engineers' items, as they are on this branch
     Case("corpus-build-truncated-video", lambda e: ["corpus", "build", str(e.tmp / "cut.mp4"), "--out",
                                                     str(e.tmp / "c")], lambda e: "cut.mp4",
-         prepare=lambda e: (e.tmp / "cut.mp4").write_bytes(e.clip.read_bytes()[:20_000]), subprocess=True,
-         xfail="issue 18 item 7 (engineer footage): a truncated file is reported as 'has no audio stream'"),
+         prepare=lambda e: (e.tmp / "cut.mp4").write_bytes(e.clip.read_bytes()[:20_000]), subprocess=True),
     Case("corpus-build-bad-alignment-dir-writes-nothing", lambda e: [
         "corpus", "build", str(e.clip), "--out", str(e.tmp / "c"), "--align-dir", str(e.tmp / "no_such_dir")],
         lambda e: "no_such_dir", subprocess=True),
