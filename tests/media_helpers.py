@@ -60,3 +60,32 @@ def frame_index_of(frame: np.ndarray) -> int:
     tens = (float(frame[:, 4: w // 2 - 4].mean()) - 20) / 20
     units = (float(frame[:, w // 2 + 4: -4].mean()) - 20) / 20
     return int(round(tens)) * 10 + int(round(units))
+
+
+def ffmpeg(*args: str) -> None:
+    """Run the FFmpeg shipped by ``imageio-ffmpeg`` (quiet; raises on failure)."""
+    import subprocess
+
+    import imageio_ffmpeg
+
+    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", *args], check=True)
+
+
+def join_clips(clips: list[Path], out: Path, *, height: int | None = None, fps: int | None = None,
+               width: int | None = None) -> Path:
+    """Concatenate ``clips`` (every frame and sample, FFmpeg's concat filter) into one H.264/AAC mono recording;
+    optionally scaled to ``height`` (padded to ``width``) and resampled to ``fps``."""
+    inputs = [a for c in clips for a in ("-i", str(c))]
+    chain = "".join(f"[{k}:v:0][{k}:a:0]" for k in range(len(clips))) + f"concat=n={len(clips)}:v=1:a=1[v][a]"
+    post = []
+    if height is not None:
+        post.append(f"scale=-2:{height}")
+        if width is not None:
+            post.append(f"pad={width}:{height}:(ow-iw)/2:0")
+    if fps is not None:
+        post.append(f"fps={fps}")
+    graph = chain + (f";[v]{','.join(post)}[vo]" if post else "")
+    ffmpeg(*inputs, "-filter_complex", graph, "-map", "[vo]" if post else "[v]", "-map", "[a]",
+           "-c:v", "libx264", "-preset", "veryfast", "-crf", "20", "-pix_fmt", "yuv420p", "-c:a", "aac", "-ac", "1",
+           "-movflags", "+faststart", str(out))
+    return out

@@ -2,16 +2,21 @@
 
 The build is resumable and idempotent:
 
-1. Inputs are checked first (every video opens and has audio, frame rates and
-   sizes agree, every ``.align`` file parses and fits its clip), so bad input
-   fails before any long work starts.
+1. Inputs are checked first (:mod:`hierface.corpus.precheck`: every video opens,
+   has sound, a usable frame rate and a face of a usable size; frame rates and
+   sizes agree; every ``.align`` file parses and fits its clip), so bad input
+   fails in seconds, before any long work starts and before anything is written.
 2. Landmarking runs in *units* (a clip, or a segment of at most
    ``unit_frames`` frames of a long video), in parallel over ``jobs``
    processes. Each finished unit is saved at once under ``OUT/work/``; an
    interrupted build started again skips finished units.
-3. When every unit is done, the arrays, observations and audio are written
-   and ``manifest.json`` last: its presence means the corpus is complete. A
-   re-run with the same inputs then does no work at all.
+3. When every unit is done, the observations are made (long clips cut at
+   pauses, :mod:`hierface.corpus.split`), frames the face model cannot learn
+   from are flagged (:mod:`hierface.corpus.quality`), the arrays, observations
+   and audio are written and ``manifest.json`` last: its presence means the
+   corpus is complete. It records every input (path, size, SHA-1) and option; a
+   re-run with the same inputs does no work at all, and one with a corrected
+   alignment, another ``split`` or a replaced video redoes only what changed.
 
 An output folder that holds a *different* corpus (other sources or settings)
 is refused rather than overwritten.
@@ -20,20 +25,26 @@ is refused rather than overwritten.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import logging
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 
 from hierface import __version__
 from hierface.corpus.alignment import AlignedWord, check_fits, parse_align, transcript
+from hierface.corpus.precheck import FACE_FRAMES, ClipCheck, check_inputs
+from hierface.corpus.quality import REASONS, count_reasons, frame_quality
+from hierface.corpus.split import Segment, SplitOptions, parse_split, plan_split, words_in
 from hierface.corpus.store import FORMAT_NAME, FORMAT_VERSION, Corpus, Observation, Source
 from hierface.errors import CorpusError, MediaError
 from hierface.io import media
@@ -84,12 +95,18 @@ _WORKER_SETTINGS: tuple[int, int] | None = None
 
 
 def _init_worker(redetect_every: int, upsample: int, blas_threads: int = 1) -> None:
-    global _WORKER_LANDMARKER, _WORKER_SETTINGS
+    """Initialiser of a worker process."""
     from threadpoolctl import threadpool_limits
 
-    from hierface.landmarks.dlib68 import DlibLandmarker
-
+    # the main process decides when to stop: Ctrl-C (sent to the whole process group) must not raise here
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     threadpool_limits(limits=blas_threads)  # for the life of the worker process
+    _make_landmarker(redetect_every, upsample)
+
+
+def _make_landmarker(redetect_every: int, upsample: int) -> None:
+    global _WORKER_LANDMARKER, _WORKER_SETTINGS
+    from hierface.landmarks.dlib68 import DlibLandmarker
 
     _WORKER_LANDMARKER = DlibLandmarker(redetect_every=redetect_every, upsample=upsample)
     _WORKER_SETTINGS = (redetect_every, upsample)
@@ -128,29 +145,7 @@ def _progress(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr, dynamic_ncols=True)
 
 
-def _check_sources(videos: Sequence[Path]) -> list[media.QuickInfo]:
-    if not videos:
-        raise CorpusError("no input videos given")
-    stems = [p.stem for p in videos]
-    dupes = sorted({s for s in stems if stems.count(s) > 1})
-    if dupes:
-        raise CorpusError(f"several input videos share a file stem ({', '.join(dupes)}); observations are named by stem")
-    infos = [media.quick_info(p) for p in videos]
-    for info in infos:
-        if info.audio_rate is None:
-            raise MediaError(f"{info.path}: has no audio stream; a corpus needs the speech that goes with the video")
-    first = infos[0]
-    for info in infos[1:]:
-        if info.fps != first.fps:
-            raise CorpusError(f"{info.path}: frame rate {info.fps} differs from {first.path}'s {first.fps}")
-        if (info.width, info.height) != (first.width, first.height):
-            raise CorpusError(f"{info.path}: frame size {info.width}x{info.height} differs from {first.path}'s")
-        if info.audio_rate != first.audio_rate:
-            raise CorpusError(f"{info.path}: audio rate {info.audio_rate} Hz differs from {first.path}'s {first.audio_rate} Hz")
-    return infos
-
-
-def _read_alignments(videos: Sequence[Path], infos: Sequence[media.QuickInfo], align_dir: Path | None):
+def _read_alignments(videos: Sequence[Path], infos: Sequence[ClipCheck], align_dir: Path | None):
     alignments: list[list[AlignedWord] | None] = []
     missing = []
     for path, info in zip(videos, infos):
@@ -201,12 +196,14 @@ def build_corpus(
     progress: bool = True,
     dsm_options: dict | None = None,
     client=None,
+    split: str | float | SplitOptions | None = "auto",
+    face_check: bool = True,
 ) -> BuildReport:
     """Build (or resume, or confirm) the corpus of ``videos`` in ``out_dir``.
 
     Parameters
     ----------
-    videos : paths of the input clips; one observation per clip, named by file stem.
+    videos : paths of the input clips; observations are named by file stem (``STEM_NNN`` when split).
     out_dir : corpus directory to create.
     align_dir : folder holding GRID-style ``STEM.align`` word alignments.
     landmarker : ``"dlib"`` (pretrained detector, tracked) or ``"dsm"`` (the thesis's
@@ -218,6 +215,11 @@ def build_corpus(
     client : a ``dask.distributed.Client`` (or ``hierface.cluster.dask_run.SYNC``): landmark the units as tasks on its workers (one task
         per unit; each worker loads the predictor once; a unit lost with its worker is retried;
         finished units are kept, so a rerun resumes). ``jobs`` is then unused.
+    split : how clips become observations (:mod:`hierface.corpus.split`): ``"auto"``
+        (long clips are cut at pauses), ``"none"`` (one observation per clip) or a
+        length in seconds.
+    face_check : detect the face on a few sampled frames first and refuse faces the
+        hierarchy cannot model (:func:`hierface.corpus.precheck.check_inputs`).
     """
     t_start = time.perf_counter()
     if landmarker not in LANDMARKERS:
@@ -231,30 +233,42 @@ def build_corpus(
     if align_path is not None and not align_path.is_dir():
         raise CorpusError(f"{align_path}: --align-dir is not a directory")
 
-    infos = _check_sources(videos)
+    split_options = split if isinstance(split, SplitOptions) else parse_split(split)
+    infos = check_inputs(videos, face_frames=FACE_FRAMES if face_check else 0).clips
+    alignments = _read_alignments(videos, infos, align_path)
     sha1s = [sha1_of_file(p) for p in videos]
     settings = BuildSettings(
         landmarker=landmarker, redetect_every=redetect_every, upsample=upsample,
         seed_landmarks_sha1=_seed_sha1(seed_landmarks),
     )
-    identity = {"sources": sha1s, "settings": settings.to_dict(), "align": align_path is not None,
-                "store_frames": store_frames}
+    identity = {"sources": sha1s, "settings": settings.to_dict(), "store_frames": store_frames}
     if landmarker == "dsm":
         identity["dsm_options"] = dict(sorted((dsm_options or {}).items()))
+    inputs = _input_record(videos, sha1s, align_path, seed_landmarks, split_options)
 
     manifest_path = out / "manifest.json"
+    work = out / "work"
+    reuse_landmarks = False
     if manifest_path.exists():
         existing = read_json(manifest_path)
-        if existing.get("identity") == identity:
+        keep = _reusable_sources(existing, identity, videos, out)
+        if len(keep) == len(videos) and _content(existing.get("inputs", {})) == _content(inputs):
             log.info("%s is up to date; nothing to do", out)
             return BuildReport(Corpus(out), False, time.perf_counter() - t_start, 0)
-        raise CorpusError(
-            f"{out} already holds a different corpus (other videos or settings); "
-            "choose a new --out folder or delete the old one"
-        )
-    if out.exists() and any(out.iterdir()) and not (out / "work").exists():
+        if landmarker == "dsm" and len(keep) < len(videos):
+            raise CorpusError(f"{out}: a video changed and --landmarker dsm refines the whole corpus together; "
+                              "build into a new --out folder")
+        log.warning("%s: %s changed since the corpus was built; rebuilding %s", out,
+                    _changed_inputs(existing.get("inputs", {}), inputs),
+                    "its observations (landmarks kept)" if len(keep) == len(videos) else
+                    f"the landmarks of {len(videos) - len(keep)} video(s) and the observations")
+        _landmarks_to_units(Corpus(out), videos, sha1s, infos, work, unit_frames, keep=keep)
+        reuse_landmarks = len(keep) == len(videos)
+    elif out.exists() and not out.is_dir():
+        raise CorpusError(f"{out} exists and is not a folder; choose a new --out folder")
+    elif out.exists() and any(out.iterdir()) and not (out / "work").exists():
         raise CorpusError(f"{out} exists and is not a corpus folder; choose a new --out folder")
-    work = out / "work"
+    # every check has passed: only now is anything written (a refused build leaves nothing behind)
     work.mkdir(parents=True, exist_ok=True)
     state_path = work / "build_state.json"
     if state_path.exists():
@@ -266,8 +280,6 @@ def build_corpus(
     else:
         write_json(state_path, identity)
 
-    alignments = _read_alignments(videos, infos, align_path)
-
     # -- landmarks, per unit, resumable ---------------------------------------------
     units = _plan_units(videos, sha1s, infos, work, unit_frames)
     todo = [u for u in units if not Path(u.out_file).exists()]
@@ -278,11 +290,12 @@ def build_corpus(
         log.info("landmarking %d of %d unit(s) with %d job(s)", len(todo), len(units), jobs)
         with _progress(est_total, "landmarks", progress) as bar:
             bar.update(est_total - sum(_unit_estimate(u, infos) for u in todo))
-            run = _run_units(todo, jobs, redetect_every, upsample) if client is None else \
-                _run_units_on_cluster(client, todo, redetect_every, upsample)
-            for _, n in run:
-                done_frames += n
-                bar.update(n)
+            with _sigterm_as_interrupt():
+                run = _run_units(todo, jobs, redetect_every, upsample) if client is None else \
+                    _run_units_on_cluster(client, todo, redetect_every, upsample)
+                for _, n in run:
+                    done_frames += n
+                    bar.update(n)
     t_lm = time.perf_counter() - t_lm
 
     # -- assemble ----------------------------------------------------------------------
@@ -314,21 +327,24 @@ def build_corpus(
         if words is not None:
             check_fits(words, duration_s=duration, path=align_path / f"{path.stem}.align")
         sources.append(Source(str(path.resolve()), sha1, path.stat().st_size, n_frames, frame_offset, len(audio), sample_offset))
-        observations.append(Observation(
-            name=path.stem, source=k, frame_start=frame_offset, frame_stop=frame_offset + n_frames,
-            sample_start=sample_offset, sample_stop=sample_offset + len(audio),
-            transcript=transcript(words) if words else "", words=tuple(words or ()),
-        ))
+        segments = plan_split(audio, rate, duration_s=duration, options=split_options)
+        observations += _observations_of(k, path.stem, segments, words, fps=float(infos[k].fps), rate=rate,
+                                         n_frames=n_frames, n_samples=len(audio), frame_offset=frame_offset,
+                                         sample_offset=sample_offset)
         frame_offset += n_frames
         sample_offset += len(audio)
 
     lm = {k: np.concatenate(v) for k, v in arrays.items()}
     _report_faces(lm, sources, videos)
-    if landmarker == "dsm":
+    if landmarker == "dsm" and not reuse_landmarks:
         from hierface.corpus.dsm_pass import run_dsm_pass
 
         lm = run_dsm_pass(videos, sources, lm, seed_landmarks=seed_landmarks, work=work,
                           progress=progress, options=dsm_options or {})
+    lm["unusable"] = frame_quality(lm["landmarks"], lm["no_face"])
+    turned_or_off = {k: v for k, v in count_reasons(lm["unusable"]).items() if k != REASONS[1]}
+    if turned_or_off:
+        log.warning("%s: flagged and left out of training", ", ".join(f"{v} frame(s) {k}" for k, v in turned_or_off.items()))
 
     write_npz(out / "landmarks.npz", lm)
     write_json(out / "observations.json", {"observations": [o.to_dict() for o in observations]})
@@ -343,6 +359,9 @@ def build_corpus(
         "created_by": f"hierface {__version__}",
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "identity": identity,
+        "inputs": inputs,
+        "split": {**split_options.to_dict(),
+                  "observations_per_source": [sum(1 for o in observations if o.source == k) for k in range(len(videos))]},
         "sources": [s.to_dict() for s in sources],
         "fps": float(infos[0].fps),
         "fps_fraction": [infos[0].fps.numerator, infos[0].fps.denominator],
@@ -356,12 +375,126 @@ def build_corpus(
         "landmarker": settings.to_dict(),
         "n_frames_without_face": int(no_face.sum()),
         "n_frames_multiple_faces": int((lm["n_faces"] > 1).sum()),
+        "n_frames_unusable": int((lm["unusable"] > 0).sum()),
+        "unusable_frames": count_reasons(lm["unusable"]),
         "mean_confidence": float(np.nanmean(np.where(no_face, np.nan, lm["confidence"]))) if (~no_face).any() else 0.0,
         "timing_s": {"landmarks": round(t_lm, 3), "total": round(time.perf_counter() - t_start, 3)},
     }
     write_json(manifest_path, manifest)
     shutil.rmtree(work, ignore_errors=True)
     return BuildReport(Corpus(out), True, time.perf_counter() - t_start, done_frames)
+
+
+def _observations_of(source: int, stem: str, segments: Sequence[Segment], words: list[AlignedWord] | None, *,
+                     fps: float, rate: int, n_frames: int, n_samples: int, frame_offset: int,
+                     sample_offset: int) -> list[Observation]:
+    """The observations of one source: one per segment, named ``STEM`` (whole clip) or ``STEM_NNN``."""
+    out = []
+    for j, seg in enumerate(segments):
+        f0 = min(n_frames, int(round(seg.start_s * fps)))
+        f1 = n_frames if seg.stop_s * fps >= n_frames - 0.5 else min(n_frames, int(round(seg.stop_s * fps)))
+        if f1 <= f0:
+            continue
+        s0 = min(n_samples, int(round(f0 / fps * rate)))
+        s1 = n_samples if f1 == n_frames else min(n_samples, int(round(f1 / fps * rate)))
+        mine = words_in(words, f0 / fps, f1 / fps) if len(segments) > 1 else words
+        out.append(Observation(
+            name=stem if len(segments) == 1 else f"{stem}_{j:03d}", source=source,
+            frame_start=frame_offset + f0, frame_stop=frame_offset + f1,
+            sample_start=sample_offset + s0, sample_stop=sample_offset + s1,
+            transcript=transcript(mine) if mine else "", words=tuple(mine or ()),
+        ))
+    return out
+
+
+def _file_record(path: Path) -> dict:
+    st = path.stat()
+    return {"path": str(path.resolve()), "size": st.st_size, "sha1": sha1_of_file(path)}
+
+
+def _input_record(videos: Sequence[Path], sha1s: Sequence[str], align_dir: Path | None, seed_landmarks,
+                  split_options: SplitOptions) -> dict:
+    """What each input that shapes the corpus was: videos, alignment files, seed landmarks (path, size,
+    content hash) and the observation options."""
+    rec: dict = {
+        "videos": [{"path": str(p.resolve()), "size": p.stat().st_size, "sha1": h} for p, h in zip(videos, sha1s)],
+        "alignments": {},
+        "split": split_options.to_dict(),
+    }
+    if align_dir is not None:
+        for p in videos:
+            f = align_dir / f"{p.stem}.align"
+            rec["alignments"][p.stem] = _file_record(f) if f.exists() else None
+    if seed_landmarks is not None:
+        seed = Path(seed_landmarks)
+        files = sorted(seed.glob("*.pts")) if seed.is_dir() else [seed]
+        rec["seed_landmarks"] = [_file_record(f) for f in files]
+    return rec
+
+
+def _content(record: dict) -> dict:
+    """An input record without the alignment and seed files' paths: moving a file does not change the corpus."""
+    def strip(entry):
+        return None if entry is None else {k: v for k, v in entry.items() if k != "path"}
+
+    out = dict(record)
+    out["alignments"] = {k: strip(v) for k, v in record.get("alignments", {}).items()}
+    if "seed_landmarks" in record:
+        out["seed_landmarks"] = [strip(e) for e in record["seed_landmarks"]]
+    return out
+
+
+def _changed_inputs(old: dict, new: dict) -> str:
+    """A short description of what differs between two input records."""
+    old, new = _content(old), _content(new)
+    parts = []
+    old_al, new_al = old.get("alignments", {}), new.get("alignments", {})
+    changed = sorted(k for k in set(old_al) | set(new_al) if old_al.get(k) != new_al.get(k))
+    if changed:
+        parts.append(f"the alignment of {len(changed)} clip(s) ({', '.join(changed[:3])})")
+    if old.get("split") != new.get("split"):
+        parts.append("the --split option")
+    for key in ("videos", "seed_landmarks"):
+        if old.get(key) != new.get(key):
+            parts.append(f"the {key.replace('_', ' ')} record")
+    return " and ".join(parts) or "the input record"
+
+
+def _reusable_sources(existing: dict, identity: dict, videos: Sequence[Path], out: Path) -> list[int]:
+    """Indices of the sources whose landmarks a finished corpus can give back.
+
+    The corpus must have the same landmarker settings and the same video paths in the same order
+    (or exactly the same videos); otherwise it is a different corpus and is refused.
+    """
+    # corpora built before the per-input record kept only whether alignments were used ("align")
+    old = {k: v for k, v in existing.get("identity", {}).items() if k != "align"}
+    old_sha1s = old.get("sources", [])
+    old_paths = [v.get("path") for v in existing.get("inputs", {}).get("videos", [])]
+    same_settings = {k: v for k, v in old.items() if k != "sources"} == \
+        {k: v for k, v in identity.items() if k != "sources"}
+    same_videos = old_sha1s == identity["sources"] or old_paths == [str(p.resolve()) for p in videos]
+    if not (same_settings and same_videos):
+        raise CorpusError(
+            f"{out} already holds a different corpus (other videos or settings); "
+            "choose a new --out folder or delete the old one"
+        )
+    return [k for k, h in enumerate(identity["sources"]) if k < len(old_sha1s) and old_sha1s[k] == h]
+
+
+def _landmarks_to_units(corpus: Corpus, videos: Sequence[Path], sha1s: Sequence[str], infos, work: Path,
+                        unit_frames: int, *, keep: Sequence[int]) -> None:
+    """Write a finished corpus's landmarks of sources ``keep`` back as finished units (to re-assemble
+    without landmarking them again)."""
+    lm = corpus.landmark_arrays()
+    work.mkdir(parents=True, exist_ok=True)
+    for unit in _plan_units(videos, sha1s, infos, work, unit_frames):
+        if unit.source_index not in keep:
+            continue
+        src = corpus.sources[unit.source_index]
+        stop = src.n_frames if unit.stop is None else min(unit.stop, src.n_frames)
+        sl = slice(src.frame_offset + unit.start, src.frame_offset + stop)
+        write_npz(unit.out_file, {**{key: np.asarray(a[sl]) for key, a in lm.items()}, "start": np.array(unit.start)},
+                  compress=False)
 
 
 def _unit_estimate(unit: _Unit, infos) -> int:
@@ -373,29 +506,75 @@ def _unit_estimate(unit: _Unit, infos) -> int:
 
 def _run_units(units: Sequence[_Unit], jobs: int, redetect_every: int, upsample: int):
     if jobs == 1:
-        _init_worker(redetect_every, upsample)
+        _make_landmarker(redetect_every, upsample)
         for u in units:
             yield _landmark_unit(u)
         return
     from hierface.cluster.budget import threads_per_job
 
     ctx = mp.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                                initargs=(redetect_every, upsample, threads_per_job(jobs))) as pool:
-        futures = [pool.submit(_landmark_unit, u) for u in units]
+    pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                                  initargs=(redetect_every, upsample, threads_per_job(jobs)))
+    try:
+        # workers are started by the first submits; started with SIGINT ignored they inherit that, so a Ctrl-C
+        # to the process group during their start-up gives no traceback (the main process stops them)
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _in_main_thread() else None
         try:
-            for fut in cf.as_completed(futures):
-                yield fut.result()
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+            futures = [pool.submit(_landmark_unit, u) for u in units]
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+        for fut in cf.as_completed(futures):
+            yield fut.result()
+    except BaseException:
+        # interrupted (Ctrl-C, SIGTERM) or failed: stop the workers now; finished units are already saved
+        _stop_workers(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
+    """Terminate a pool's worker processes and wait for them (no orphans, no worker tracebacks)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in procs:
+        proc.join(timeout=5)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=5)
+
+
+def _in_main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Within the block, SIGTERM raises KeyboardInterrupt in the main thread (like Ctrl-C), so clean-up runs."""
+    if not _in_main_thread():
+        yield
+        return
+
+    def handler(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def landmark_unit_task(unit: _Unit, redetect_every: int, upsample: int) -> tuple[str, int]:
     """A cluster task: landmark one unit, loading the worker process's predictor on first use."""
     if _WORKER_LANDMARKER is None or _WORKER_SETTINGS != (redetect_every, upsample):
-        _init_worker(redetect_every, upsample)
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=1)  # for the life of the worker process (tasks run in its threads: no signals here)
+        _make_landmarker(redetect_every, upsample)
     return _landmark_unit(unit)
 
 

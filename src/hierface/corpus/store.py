@@ -25,7 +25,7 @@ import os
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -157,6 +157,8 @@ class Corpus:
         n = self.n_frames
         shapes = {"landmarks": (n, 68, 2), "confidence": (n,), "no_face": (n,), "n_faces": (n,),
                   "detected": (n,), "box": (n, 4)}
+        if "unusable" in arrays:
+            shapes["unusable"] = (n,)
         for name, shape in shapes.items():
             if name not in arrays:
                 raise CorpusError(f"{path}: array {name!r} is missing")
@@ -165,6 +167,10 @@ class Corpus:
             except InputFileError as exc:
                 raise CorpusError(str(exc)) from None
         return arrays
+
+    def landmark_arrays(self) -> dict[str, np.ndarray]:
+        """Every per-frame landmark array (:data:`LANDMARK_ARRAYS`) by name."""
+        return {k: self._landmark_arrays[k] for k in LANDMARK_ARRAYS}
 
     @property
     def landmarks(self) -> np.ndarray:
@@ -180,6 +186,15 @@ class Corpus:
         return self._landmark_arrays["no_face"]
 
     @property
+    def unusable(self) -> np.ndarray:
+        """(F,) int8 codes of :data:`hierface.corpus.quality.REASONS`: 0 for a frame the face model can learn
+        from (corpora built before these flags: derived from ``no_face``)."""
+        arrays = self._landmark_arrays
+        if "unusable" in arrays:
+            return arrays["unusable"]
+        return np.asarray(self.no_face, dtype=np.int8)
+
+    @property
     def n_faces(self) -> np.ndarray:
         """Faces the detector saw on each frame it ran on; -1 on tracked frames."""
         return self._landmark_arrays["n_faces"]
@@ -189,6 +204,20 @@ class Corpus:
     def observations(self) -> list[Observation]:
         data = read_json(self.root / "observations.json")
         return [Observation.from_dict(d) for d in data["observations"]]
+
+    def subset(self, names: Sequence[str]) -> "Corpus":
+        """A view of this corpus that holds only the observations ``names`` (in corpus order).
+
+        Frames, landmarks and audio are shared and unchanged (global frame indices stay valid); only
+        :attr:`observations` is restricted, e.g. to leave held-out observations out of an evaluation.
+        """
+        wanted = set(names)
+        missing = wanted - {o.name for o in self.observations}
+        if missing:
+            raise CorpusError(f"{self.root}: no observation named {sorted(missing)[0]!r}")
+        view = Corpus(self.root)
+        view.__dict__["observations"] = [o for o in self.observations if o.name in wanted]
+        return view
 
     def observation(self, name: str) -> Observation:
         for obs in self.observations:
@@ -289,6 +318,9 @@ class Corpus:
             "landmarker": self.manifest.get("landmarker", {}),
             "n_frames_without_face": int(self.manifest["n_frames_without_face"]),
             "n_frames_multiple_faces": int(self.manifest["n_frames_multiple_faces"]),
+            "n_frames_unusable": int(self.manifest.get("n_frames_unusable", self.manifest["n_frames_without_face"])),
+            "unusable_frames": dict(self.manifest.get("unusable_frames", {})),
             "mean_confidence": float(self.manifest.get("mean_confidence", float("nan"))),
             "frames_stored": self._stored_frames is not None,
+            "split": self.manifest.get("split"),
         }

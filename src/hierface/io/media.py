@@ -71,7 +71,8 @@ def _open(path: str | os.PathLike) -> av.container.InputContainer:
     try:
         return av.open(str(path))
     except _AV_ERRORS as exc:
-        raise MediaError(f"{path}: cannot be opened as a video ({exc})") from None
+        raise MediaError(f"{path}: cannot be read as a video: the file is truncated, damaged or not a video "
+                         f"({exc}); re-export or re-copy it") from None
 
 
 def _video_stream(container: av.container.InputContainer, path: Path) -> av.video.stream.VideoStream:
@@ -168,6 +169,24 @@ def read_frame(path: str | os.PathLike, index: int) -> np.ndarray:
     raise MediaError(f"{path}: has no frame {index}")
 
 
+def frame_near(path: str | os.PathLike, seconds: float) -> np.ndarray:
+    """The first frame decodable at or before ``seconds`` (a keyframe; fast, but not frame-exact)."""
+    path = Path(path)
+    with _open(path) as container:
+        stream = _video_stream(container, path)
+        t0 = stream.start_time if stream.start_time is not None else 0
+        try:
+            if seconds > 0:
+                container.seek(int(seconds / stream.time_base) + t0, stream=stream, backward=True, any_frame=False)
+            for frame in container.decode(stream):
+                return frame.to_ndarray(format="rgb24")
+        except _AV_ERRORS as exc:
+            raise MediaError(f"{path}: video cannot be decoded near {seconds:.2f} s ({exc}); the file is damaged") from None
+    if seconds > 0:
+        return frame_near(path, 0.0)
+    raise MediaError(f"{path}: no video frame can be decoded; the file is truncated or damaged")
+
+
 def read_audio(path: str | os.PathLike) -> tuple[np.ndarray, int]:
     """Decode the first audio stream as mono float32 at its native rate.
 
@@ -214,20 +233,116 @@ class QuickInfo:
     duration_s: float | None
 
 
+def _stated_duration(container, stream) -> float | None:
+    """The duration the header states: the video stream's, else the container's (seconds), else None."""
+    if stream.duration is not None and stream.time_base is not None:
+        return float(stream.duration * stream.time_base)
+    if container.duration is not None:
+        return container.duration / 1_000_000
+    return None
+
+
 def quick_info(path: str | os.PathLike) -> QuickInfo:
     """Open ``path`` and read its stream parameters (fast; frame counts are not exact)."""
     path = Path(path)
     with _open(path) as container:
         stream = _video_stream(container, path)
         fps = _frame_rate(stream, path)
-        duration = None
-        if stream.duration is not None and stream.time_base is not None:
-            duration = float(stream.duration * stream.time_base)
-        elif container.duration is not None:
-            duration = container.duration / 1_000_000
+        duration = _stated_duration(container, stream)
         rate = channels = None
         if container.streams.audio:
             a = container.streams.audio[0].codec_context
             rate, channels = a.sample_rate, a.channels
         return QuickInfo(path, Fraction(fps), stream.codec_context.width, stream.codec_context.height,
                          rate, channels, duration)
+
+
+@dataclass(frozen=True)
+class StreamScan:
+    """What a quick pass over a file's packets finds (video is demuxed, not decoded; audio is decoded).
+
+    Attributes
+    ----------
+    path : Path
+    fps : Fraction
+    width, height : int
+    container_duration_s : float or None
+        The duration the container header states.
+    video_end_s : float
+        End time of the last video packet (start time of the stream = 0).
+    n_video_packets : int
+        Video packets read (one per frame for the usual codecs).
+    audio_rate : int or None
+        ``None`` when the file has no audio stream.
+    audio : ndarray (n,) float32 or None
+        Decoded mono audio (mean of the channels) in [-1, 1].
+    error : str or None
+        Why reading stopped early, if it did.
+    """
+
+    path: Path
+    fps: Fraction
+    width: int
+    height: int
+    container_duration_s: float | None
+    video_end_s: float
+    n_video_packets: int
+    audio_rate: int | None
+    audio: np.ndarray | None
+    error: str | None = None
+
+    @property
+    def audio_s(self) -> float:
+        """Seconds of decoded audio (0 without an audio stream)."""
+        return 0.0 if self.audio is None or not self.audio_rate else len(self.audio) / self.audio_rate
+
+
+def _to_mono(arrays: list[np.ndarray], *, planar: bool, n_channels: int) -> np.ndarray:
+    """Decoded audio frames' arrays (one stream, one format) as mono float32 in [-1, 1]."""
+    a = np.concatenate(arrays, axis=1)
+    if not planar:
+        a = a.reshape(-1, max(1, n_channels)).T
+    if np.issubdtype(a.dtype, np.integer):
+        info = np.iinfo(a.dtype)
+        a = (a.astype(np.float32) - (info.max + 1 + info.min) / 2) / (info.max + 1)
+    return a.astype(np.float32, copy=False).mean(axis=0, dtype=np.float32)
+
+
+def scan(path: str | os.PathLike) -> StreamScan:
+    """Read every packet of ``path`` once: video timing without decoding, audio decoded.
+
+    Much faster than :func:`probe` (no video decoding), so it suits checking
+    inputs before long work. A read error part-way is recorded in
+    :attr:`StreamScan.error` rather than raised, so the caller can say how far
+    the file is readable.
+    """
+    path = Path(path)
+    with _open(path) as container:
+        vstream = _video_stream(container, path)
+        fps = _frame_rate(vstream, path)
+        duration = _stated_duration(container, vstream)
+        astream = container.streams.audio[0] if container.streams.audio else None
+        tb = vstream.time_base
+        t0 = vstream.start_time or 0
+        end, n_packets, chunks, error, layout = 0.0, 0, [], None, None
+        streams = [vstream] + ([astream] if astream is not None else [])
+        try:
+            for packet in container.demux(*streams):
+                if packet.stream.index == vstream.index:
+                    if packet.pts is None or packet.size == 0:
+                        continue
+                    n_packets += 1
+                    step = float(packet.duration * tb) if packet.duration else 1.0 / float(fps)
+                    end = max(end, float((packet.pts - t0) * tb) + step)
+                else:
+                    for frame in packet.decode():
+                        if layout is None:
+                            layout = (frame.format.is_planar, len(frame.layout.channels))
+                        chunks.append(frame.to_ndarray())
+        except _AV_ERRORS as exc:
+            error = str(exc)
+        audio = None if astream is None else np.zeros(0, np.float32)
+        if chunks:
+            audio = _to_mono(chunks, planar=layout[0], n_channels=layout[1])
+        return StreamScan(path, fps, vstream.codec_context.width, vstream.codec_context.height, duration, end,
+                          n_packets, astream.codec_context.sample_rate if astream is not None else None, audio, error)
