@@ -5,11 +5,11 @@ its last sentences out, and runs the whole pipeline:
 
 1. **Acquire** — corpus of the training clips (dlib landmarks), checked
    against the generator's true landmarks;
-2. **Learn** — hierarchical model 1, the speech model, SAM and HMCM;
+2. **Learn** — hierarchical model 1, the speech model, the trajectory regressor, SAM and HMCM;
 3. **Synthesise + Reconstruct** — the held-out sentences' speech drives the
    mouth, ``examples/keyframes.toml``-style keyframes drive a blink and the
    brows, rendered onto the training video → ``OUT/out.mp4``;
-4. **Evaluate** — HMCM, SAM and baselines on held-out observations
+4. **Evaluate** — the default method, the regressor, HMCM and baselines on held-out observations
    (``OUT/evaluation/metrics.json``) and the mouth opening of the animation
    against the generator's truth;
 
@@ -30,6 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from hierface.errors import HierfaceError
+from hierface.synthesis.pipeline import DEFAULT_METHOD
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +67,7 @@ intensity = 1.5
 # corpus of 1-2 minutes (the thesis's 120 need ~9 minutes), 90 % appearance energy for the
 # clustering (65 % kept mostly texture noise of the small synthetic corpus), and delta speech
 # features (option, not the thesis): +0.02-0.04 in the held-out correlation with the true opening.
+
 DEMO_SPEECH = {"n_states": 40, "n_clusters": 40, "appearance_energy": 0.9, "speech_deltas": 1}
 
 
@@ -308,7 +310,7 @@ def _run(out: Path, lines: list[str], timings: dict, t0: float, problems: _Warni
         train_hierarchy(corpus, load_spec(hierarchy), model_dir, settings=train_settings, jobs=jobs, progress=progress)
     model = HierarchicalModel.load(model_dir)
     if "speech" not in model.manifest.get("stages", {}):
-        _say(progress, "Learn: speech model, SAM and HMCM")
+        _say(progress, "Learn: speech model, trajectory regressor, SAM and HMCM")
         train_speech_stage(model, **DEMO_SPEECH, seed=seed)
         model = HierarchicalModel.load(model_dir)
     ensure_semantics(model)
@@ -338,7 +340,7 @@ def _run(out: Path, lines: list[str], timings: dict, t0: float, problems: _Warni
                for r in mode_map.eye_close.values() if (r.node, r.mode) in limits]
     close = round(min(extents), 2) if extents else 3.0  # fully closed, as far as the corpus shows
     kf.write_text(DEMO_KEYFRAMES.format(close=close), encoding="utf-8")
-    anim = animation_tracks(model, speech=speech_wav, method="hmcm", keyframes=kf)
+    anim = animation_tracks(model, speech=speech_wav, method=DEFAULT_METHOD, keyframes=kf)
     out_fps = corpus.fps if videos else 50  # your own video: its own frame rate (and, from the corpus, its size)
     render_video(model, anim.tracks, out / "out.mp4", rate=anim.rate, fps=out_fps, audio=anim.audio,
                  audio_rate=anim.audio_rate, background="corpus", background_mode="pingpong", progress=progress)
@@ -349,7 +351,7 @@ def _run(out: Path, lines: list[str], timings: dict, t0: float, problems: _Warni
                 height=160)
     _real_strip(test_corpus, test_names, out / "strip_real.png", every_s=0.12, n=12, crop=face_box, height=160)
     w, h = corpus.frame_size
-    lines += ["## 3. Animate", "", f"- `out.mp4`: {anim.duration_s:.1f} s at {out_fps:g} fps, {w}x{h}, HMCM mouth from "
+    lines += ["## 3. Animate", "", f"- `out.mp4`: {anim.duration_s:.1f} s at {out_fps:g} fps, {w}x{h}, {DEFAULT_METHOD} mouth from "
               "the held-out speech, a blink, a wink and brow movements from keyframes, pasted on the training video, "
               f"rendered in {timings['animate']:.1f} s", "", "Animation (every 0.12 s):", "", "![frames](strip.png)", "",
               "The real held-out frames at the same times (the recording the speech came from):", "",
@@ -364,10 +366,11 @@ def _run(out: Path, lines: list[str], timings: dict, t0: float, problems: _Warni
         lines += ["## 4. Evaluate", "", "Skipped: cross-validation needs at least 4 observations.", ""]
         return _write_report(out, lines, problems)
     t = time.perf_counter()
-    _say(progress, "Evaluate: HMCM, SAM and baselines on held-out observations")
+    _say(progress, f"Evaluate: {DEFAULT_METHOD}, regress, HMCM and baselines on held-out observations")
     node = speech_node(model)
-    result = cross_validate(model, eval_corpus, node=node, methods=["hmcm", "sam", "nearest_frame", "mean_mouth",
-                                                               "mismatched_audio"],
+    result = cross_validate(model, eval_corpus, node=node, methods=[DEFAULT_METHOD, "regress", "hmcm", "nearest_frame",
+                                                               "mean_mouth", "mismatched_audio"],
+                            mismatch_method=DEFAULT_METHOD,
                             folds=4, max_folds=1, n_states=DEMO_SPEECH["n_states"],
                             n_clusters=DEMO_SPEECH["n_clusters"], appearance_energy=DEMO_SPEECH["appearance_energy"],
                             seed=seed, fit_options={"speech_deltas": DEMO_SPEECH["speech_deltas"]})
@@ -375,12 +378,12 @@ def _run(out: Path, lines: list[str], timings: dict, t0: float, problems: _Warni
     doc = write_evaluation(result, out / "evaluation", geom=geom)
     if not videos and truth_path.exists():
         truth_r = truth_opening_correlation(model, load_speech_stage(model), test_corpus,
-                                            synthetic_true_opening(out / "speaker"))
+                                            synthetic_true_opening(out / "speaker"), method=DEFAULT_METHOD)
         doc["held_out_vs_truth_mouth_open_corr"] = truth_r["mean"]
         doc["held_out_vs_truth_mouth_open_corr_pooled"] = truth_r["pooled"]
         doc["held_out_vs_truth_mouth_open_corr_per_clip"] = truth_r["per_observation"]
         per = ", ".join(f"{k} {v:.2f}" for k, v in truth_r["per_observation"].items())
-        lines.append(f"- HMCM on the held-out sentences vs the generator's true mouth opening: r = {truth_r['mean']:.3f} "
+        lines.append(f"- {DEFAULT_METHOD} on the held-out sentences vs the generator's true mouth opening: r = {truth_r['mean']:.3f} "
                      f"(goal > 0.8; per sentence: {per}; all frames pooled: {truth_r['pooled']:.3f})")
     timings["evaluate"] = time.perf_counter() - t
     lines += ["## 4. Evaluate", "", markdown_table(result.summary()), "",

@@ -25,7 +25,8 @@ def test_demo_runs_every_stage(tmp_path):
         assert (out / f).exists(), f
     metrics = json.loads((out / "metrics.json").read_text())
     ev = metrics["evaluation"]
-    assert ev["hmcm"]["mouth_open_corr"]["mean"] > ev["mismatched_audio"]["mouth_open_corr"]["mean"]
+    for method in ("select", "regress"):  # the default and the regressor follow the held-out speech
+        assert ev[method]["mouth_open_corr"]["mean"] > ev["mismatched_audio"]["mouth_open_corr"]["mean"], method
     assert "held_out_vs_truth_mouth_open_corr" in ev
     assert "## What went wrong" in text
 

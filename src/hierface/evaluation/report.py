@@ -83,7 +83,8 @@ def _plt():
     return plt
 
 
-def plot_trajectories(result: EvaluationResult, geom: NodeGeometry, path: Path, *, methods=("hmcm", "sam")) -> None:
+def plot_trajectories(result: EvaluationResult, geom: NodeGeometry, path: Path, *,
+                      methods=("select", "regress", "hmcm", "sam")) -> None:
     """Ground truth vs synthetic first modes (c1, b_l1, b_x1) for a few observations (cf. Figs. 11.6-11.8)."""
     plt = _plt()
     names = list(result.tracks)[:3]
@@ -94,7 +95,7 @@ def plot_trajectories(result: EvaluationResult, geom: NodeGeometry, path: Path, 
         for col, key in enumerate(("c", "b_l", "b_x")):
             ax = axes[r, col]
             ax.plot(decoded["truth"][key][:, 0], color="red", lw=2, label="ground truth")
-            for m, colour in zip(methods, ("tab:blue", "tab:green")):
+            for m, colour in zip(methods, ("tab:blue", "tab:orange", "tab:green", "tab:purple")):
                 if m in decoded:
                     ax.plot(decoded[m][key][:, 0], color=colour, lw=1.2, label=m)
             ax.set_title(f"{name}: {key}[1]", fontsize=9)
@@ -106,11 +107,14 @@ def plot_trajectories(result: EvaluationResult, geom: NodeGeometry, path: Path, 
     plt.close(fig)
 
 
-def plot_rms_per_frame(result: EvaluationResult, geom: NodeGeometry, path: Path, *, method: str = "hmcm") -> None:
+def plot_rms_per_frame(result: EvaluationResult, geom: NodeGeometry, path: Path, *, method: str | None = None) -> None:
     """Luminance and shape RMS per frame for the kept observations (cf. Fig. 11.6)."""
     from hierface.evaluation.metrics import rms_per_frame
 
     plt = _plt()
+    if method is None:  # the first method that was kept, the default one first
+        kept = {m for tr in result.tracks.values() for m in tr}
+        method = next((m for m in ("select", "regress", "hmcm", "sam") if m in kept), "hmcm")
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 3.2))
     for name, tr in list(result.tracks.items())[:3]:
         if method not in tr:

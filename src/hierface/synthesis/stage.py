@@ -59,7 +59,7 @@ def node_observations(model, corpus: Corpus, node: str, *, names: Sequence[str] 
     return out
 
 
-def train_speech_stage(model, *, corpus: str | os.PathLike | None = None, methods: Sequence[str] = ("sam", "hmcm"),
+def train_speech_stage(model, *, corpus: str | os.PathLike | None = None, methods: Sequence[str] = ("sam", "hmcm", "regress"),
                        n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65,
                        speech_energy: float = 0.98, speech_deltas: int = 0, delta_window: int = 2, seed: int = 0,
                        progress=None) -> SpeechSynthesiser:
