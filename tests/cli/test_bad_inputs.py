@@ -278,9 +278,7 @@ CASES = [
         lambda e: "no_such_dir", subprocess=True),
     Case("mcgurk-serve-port-in-use", lambda e: ["mcgurk", "serve", str(_real_stimuli(e)), "--db",
                                                 str(e.tmp / "r.sqlite"), "--port", str(_busy_port(e))],
-         lambda e: "port", subprocess=True,
-         xfail="issue 18 item 6, `mcgurk serve` port case (engineer live): the one line is there, but the --db "
-               "file is created (with the stimuli loaded) before the port is tried"),
+         lambda e: "port", subprocess=True),
 ]
 
 

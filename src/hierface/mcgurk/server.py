@@ -47,7 +47,7 @@ from hierface.errors import HierfaceError, InputFileError
 from hierface.mcgurk.stimuli import load_manifest
 from hierface.web.auth import check_token
 from hierface.web.http import EXCEPTION_HANDLERS, RequestError, SecurityHeaders, read_json
-from hierface.web.server import REQUEST_TIMEOUT_S, WebServer
+from hierface.web.server import REQUEST_TIMEOUT_S, WebServer, bind_socket
 
 log = logging.getLogger(__name__)
 
@@ -447,9 +447,16 @@ def make_server(stimdir: str | os.PathLike, db: str | os.PathLike, *, host: str 
     token = admin_token if admin_token else secrets.token_urlsafe(24)
     if len(token) < 8:
         raise HierfaceError("the admin token is too short: use at least 8 characters (or leave it out for a random one)")
-    store = ExperimentStore(db, manifest)
+    sock = bind_socket(host, int(port))  # before the database: a busy port must leave no --db file behind
     try:
-        return ExperimentServer((host, int(port)), d.resolve(), store, token, request_timeout=request_timeout)
+        store = ExperimentStore(db, manifest)
+    except BaseException:
+        sock.close()
+        raise
+    try:
+        return ExperimentServer((host, int(port)), d.resolve(), store, token, request_timeout=request_timeout,
+                                sock=sock)
     except HierfaceError:
         store.close()
+        sock.close()
         raise
