@@ -75,8 +75,8 @@ def _interrupt(corpus: Path, out: Path, sig: int, after_s: float) -> tuple[int, 
 def _arrays(model: Path) -> dict:
     m = json.loads((model / "manifest.json").read_text())
     sums = {k: v for k, v in m["checksums"]["files"].items() if not k.endswith(".json")}
-    with np.load(model / "params.npz") as p:
-        params = {k: p[k] for k in p.files}
+    params = {f.name: np.load(f) for f in sorted((model / "params").glob("*.npy"))}  # format 2: one file per array
+    assert params, f"{model} has no per-frame parameter files"
     return {"checksums": sums, "params": params, "speech": m["stages"]["speech"]["n_states"]}
 
 
@@ -95,7 +95,9 @@ def test_interrupted_train_resumes_to_the_same_model(synthetic_corpus, tmp_path)
         code, err = _interrupt(corpus, out, sig, at)
         where = f"{signal.Signals(sig).name} at {at:.1f} s of {full:.1f} s (seed {seed})"
         assert "Traceback" not in err, f"{where}:\n{err}"
-        if code != 0:  # (finished before the signal came: nothing to check)
+        # 0 or killed by the signal itself (-2, -15): main() had already finished (its handler is removed on
+        # return) and the process was exiting; the final run below still has to give the same model
+        if code not in (0, -signal.SIGINT, -signal.SIGTERM):
             assert code in (130, 143), f"{where}: exit {code}\n{err}"
             assert err.strip().splitlines()[-1] == "hierface: interrupted; finished work has been kept", where
     final = _start(corpus, out)
