@@ -17,9 +17,8 @@ rewritten from those files. A capability whose JSON is missing keeps the row wri
 below (its original date and host, marked "kept").
 
 Models and corpora: ``visual_speech`` builds the GRID s1 corpora and a model2 under ``--work``
-(default ``bench_work/``); the other benchmarks that need a model use that model2 (and
-``model1`` trains one beside it), so run ``visual_speech`` first on a fresh clone (the default
-order does).
+(default ``bench_work/``); the other benchmarks that need a corpus or a model use those, so run
+``visual_speech`` first on a fresh clone (the default order does).
 """
 
 from __future__ import annotations
@@ -46,7 +45,7 @@ SENTENCE = f"{LIBRIVOX}/sense_and_sensibility_01_austen_64kb-0870.wav"
 
 def bench(work: str) -> list[dict]:
     """The headline benchmarks, in the order they run. ``cmd`` is a shell line run from the root."""
-    m2, m1 = f"{work}/m2", f"{work}/m1_bench"
+    m2 = f"{work}/m2"
     return [
         dict(name="visual_speech", capability="Synthesise: visual speech (held-out GRID s1 dev)",
              json="visual_speech.json", row=row_visual_speech,
@@ -54,10 +53,13 @@ def bench(work: str) -> list[dict]:
         dict(name="corpus_build", capability="Acquire: corpus build (GRID s1, 180 clips)",
              json="corpus_build.json", row=row_corpus_build,
              cmd=f"{PY} benchmarks/bench_corpus_build.py --jobs 2 --json benchmarks/results/corpus_build.json"),
-        dict(name="train", capability="Learn: train model1 (9 min of GRID s1)",
+        dict(name="train", capability="Learn: `hierface train` model1 as the README runs it (9 min of GRID s1)",
              json="train_model1.json", row=row_train,
-             cmd=f"{PY} benchmarks/bench_train.py train {work}/s1_train model1 {m1}"
-                 f" && cp {m1}.bench.json benchmarks/results/train_model1.json"),
+             cmd=f"{PY} benchmarks/bench_scale.py train {work}/s1_train --label readme"
+                 " --json benchmarks/results/train_model1.json"),
+        dict(name="footage", capability="Acquire + learn: your own footage, 1 minute (build + train model1)",
+             json="footage.json", row=row_footage,
+             cmd=f"{PY} benchmarks/bench_footage.py --sizes 360,720,1080 --json benchmarks/results/footage.json"),
         dict(name="pca_merge", capability="Learn: PCA by chunks (eigenspace merge)",
              json="pca_merge.json", row=row_pca_merge,
              cmd=f"OMP_NUM_THREADS=1 {PY} benchmarks/bench_pca_merge.py --n 2000 --d 4000 --chunk 500"
@@ -93,8 +95,9 @@ KEPT = {
                       "AMD EPYC, 2 CPUs, load 6-17", "2026-12-17", "e00ccc8"),
     "corpus_build": ("**242 frames/s**, 55.7 s, 364 MB peak (`--jobs 2`)", "dlib detect-every-frame ~100 frames/s "
                      "per core", "2-core x86_64 VM (CPU model not recorded), load ~2.8", "2026-12-12 (kept)", "-"),
-    "train": ("hierarchy only: **11.6 min, 3.03 GB** peak (goal 10 min / 3 GB: missed)", "9 min of footage",
-              "2-core Intel Xeon VM, load ~4", "2026-12-12 (kept)", "-"),
+    "train": ("**25 min, 3.0 GiB** peak (hierarchy + speech stage; before the cheap merges and float32 "
+              "parameter files: not re-measured since)", "9 min of footage", "AMD EPYC, 2 CPUs, heavily shared",
+              "2026-12-17 (kept)", "-"),
     "pca_merge": ("chunked exact merge **7.1 s**, 269 MB", "batch PCA 9.2 s, 459 MB (same run)",
                   "2-core x86_64 VM (CPU model not recorded)", "2026-12-12 (kept)", "-"),
     "mfcc": ("540 s of audio in **0.19 s**", "real time: **~2,800x**", "2-core x86_64 VM, one core",
@@ -103,10 +106,6 @@ KEPT = {
 
 # Rows that no script in this file re-measures at all (kept verbatim, after the measured ones).
 STATIC = [
-    ("Learn: whole `hierface train` model1 as the README runs it", "**25 min, 3.0 GiB** peak (hierarchy + speech "
-     "stage, no thread limits)", "9 min of footage", "AMD EPYC, 2 CPUs, heavily shared", "2026-12-17 (kept)", "-",
-     "`/usr/bin/time -v .venv/bin/hierface -q train bench_work/s1_train --hierarchy model1 --out bench_work/m1` "
-     "(corpus from `visual_speech`)"),
     ("Learn: speech stage of model2 (9 min)", "speech model 20 s, SAM 237 s, HMCM 513 s, regressor 386 s",
      "9 min of footage", "AMD EPYC, 2 CPUs, load ~15", "2026-12-17 (kept)", "e00ccc8",
      "part of `visual_speech` (log in `bench_work/bench_visual_speech.log`)"),
@@ -133,6 +132,8 @@ PRIOR = {
     "model_load": {"match": "2026-12-17 12:19", "host": "AMD EPYC, 2 CPUs, load ~15",
                    "commit": "dc18e09 (baseline b1180bf)"},
     "live": {"match": "2026-12-17", "host": "AMD EPYC, 2 CPUs, load 18.6"},
+    "visual_speech": {"match": "2026-12-17", "host": "AMD EPYC, 2 CPUs, load 6-17"},
+    "footage": {"match": "2026-12-17", "host": "AMD EPYC, 2 CPUs, heavily shared"},
 }
 
 
@@ -189,11 +190,20 @@ def row_corpus_build(d):
 
 
 def row_train(d):
-    wall = next((d[k] for k in ("wall_s", "wall", "seconds") if k in d), None)
-    rss = next((d[k] for k in ("peak_rss_gb", "max_rss_gb", "rss_gb") if k in d), None)
-    fig = (f"**{wall / 60:.1f} min**" if isinstance(wall, (int, float)) else "?") + \
-          (f", {rss:.2f} GB peak" if isinstance(rss, (int, float)) else "")
-    return fig, "9 min of footage"
+    s = next(iter(d["summary"].values()))
+    return (f"**{s['wall_s'] / 60:.1f} min** wall, {s['cpu_s'] / 60:.1f} min CPU, {s['peak_rss_gib']:.2f} GiB peak",
+            "9 min of footage")
+
+
+def row_footage(d):
+    r = d["rows"]
+    parts = [f"{k}p: {v['total_s'] / 60:.1f} min, {v['peak_rss_mib'] / 1024:.2f} GiB" if k != "360" else
+             f"360x288: **{v['total_s'] / 60:.1f} min**, {v['peak_rss_mib'] / 1024:.2f} GiB" for k, v in r.items()]
+    secs = next(iter(r.values()))["n_frames"] / next(iter(r.values()))["fps"]
+    floor = f"{secs:.0f} s of footage"
+    if "ratio_1080_vs_720" in d:
+        floor += f"; 1080p / 720p {d['ratio_1080_vs_720']:.2f}x"
+    return "; ".join(parts), floor
 
 
 def row_pca_merge(d):
