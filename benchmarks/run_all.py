@@ -116,8 +116,9 @@ STATIC = [
     ("Evaluate: synthetic speaker vs known truth", "opening r mean **0.802-0.807**, median 0.823-0.832",
      "other clip's speech r 0.26", "2-core x86_64 VM", "2026-12-12 (kept)", "-",
      "`.venv/bin/python -m pytest tests/synthesis/test_truth_opening.py`"),
-    ("Test suite, fresh clone", "565 passed in **400 s**", "-", "2-core x86_64 VM", "2026-12-12 (kept)", "7b388bc",
-     "`bash .ci/run`"),
+    ("Test suite, fresh clone (CI=true)", "766 passed, 1 failed (`test_train_interrupt`, fixed in 0ce2d31), 1 "
+     "skipped, 1 xfailed in **1044 s** of pytest", "-", "AMD EPYC, 2 CPUs, another test run in parallel",
+     "2026-12-17", "403b63f", "`CI=true bash .ci/run`"),
     ("Demo (`make demo`, fresh clone)", "**2 min 56 s**, held-out truth r = 0.765", "-", "2-core x86_64 VM",
      "2026-12-12 (kept)", "7b388bc", "`make demo`"),
 ]
