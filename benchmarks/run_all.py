@@ -119,8 +119,9 @@ STATIC = [
     ("Test suite, fresh clone (CI=true)", "766 passed, 1 failed (`test_train_interrupt`, fixed in 0ce2d31), 1 "
      "skipped, 1 xfailed in **1044 s** of pytest", "-", "AMD EPYC, 2 CPUs, another test run in parallel",
      "2026-12-17", "403b63f", "`CI=true bash .ci/run`"),
-    ("Demo (`make demo`, fresh clone)", "**2 min 56 s**, held-out truth r = 0.765", "-", "2-core x86_64 VM",
-     "2026-12-12 (kept)", "7b388bc", "`make demo`"),
+    ("Demo (`make demo`, fresh clone)", "**6 min 54 s** (a test run in parallel), exit 0; default `select` mouth vs "
+     "the generator's true opening r = 0.786", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765)",
+     "AMD EPYC, 2 CPUs, load ~4", "2026-12-17", "0ce2d31", "`make demo`"),
 ]
 
 
