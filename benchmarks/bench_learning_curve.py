@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_visual_speech import _commit, _cpu, ensure_corpus  # noqa: E402
 
 METHODS = ["select", "regress", "hmcm", "sam", "nearest_frame", "mean_mouth", "mismatched_audio"]
-COLUMNS = ("rms_shape_px", "rms_luminance", "mouth_open_corr", "opening_amplitude_ratio")
+COLUMNS = ("rms_shape_px", "rms_luminance", "mouth_open_corr", "opening_amplitude_ratio", "silence_opening_px")
 
 
 def main() -> None:
@@ -38,12 +38,15 @@ def main() -> None:
     from hierface.evaluation.speech_eval import (EvaluationResult, NearestFrame, NodeGeometry, corpus_silences,
                                                  encode_corpus_node, score_observations)
     from hierface.hierarchy.model import HierarchicalModel
+    from hierface.speech.activity import silent_frames
     from hierface.synthesis.pipeline import Observation, SpeechSynthesiser
     from hierface.synthesis.stage import node_observations, speech_node
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", default=str(ROOT / "bench_work"))
     ap.add_argument("--sizes", default="3,9,21", help="minutes: any of 3, 9, 21")
+    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "learning_curve.json"),
+                    help="results file (rewritten after every size, so a crash keeps the finished sizes)")
     args = ap.parse_args()
     work = Path(args.work)
     log = work / "bench_learning_curve.log"
@@ -61,7 +64,8 @@ def main() -> None:
         ec = Corpus(ensure_corpus(work, "extra", log))
         C = encode_corpus_node(model, ec, node, progress=True)
         extra = [Observation(o.name, C[o.frame_start:o.frame_stop], ec.observation_audio(o.name), ec.audio_sample_rate,
-                             ec.fps) for o in ec.observations]
+                             ec.fps, silent_frames(o.words, o.n_frames, fps=ec.fps) if o.words else None)
+                 for o in ec.observations]
     Cd = encode_corpus_node(model, dev_corpus, node, progress=True)
     dev = [Observation(o.name, Cd[o.frame_start:o.frame_stop], dev_corpus.observation_audio(o.name),
                        dev_corpus.audio_sample_rate, dev_corpus.fps) for o in dev_corpus.observations]
@@ -80,8 +84,16 @@ def main() -> None:
         out["sizes"][minutes] = {"n_observations": len(obs), "fit_s": round(fit_s, 1),
                                  "regress_window": list(synth.synths["regress"].context_),
                                  "methods": {m: {c: summary[m][c]["mean"] for c in COLUMNS} for m in summary}}
+        base = summary.get("mean_mouth")
+        if base:
+            for m, row in out["sizes"][minutes]["methods"].items():
+                row["shape_ratio"] = row["rms_shape_px"] / base["rms_shape_px"]["mean"]
+                row["luminance_ratio"] = row["rms_luminance"] / base["rms_luminance"]["mean"]
+        dest = Path(args.json)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        dest.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
         print(f"{minutes} min ({len(obs)} sentences): fitted in {fit_s:.0f} s", flush=True)
-    lines = ["| method | " + " | ".join(f"{m} min: shape px / lum / open r / amplitude" for m in sizes) + " |",
+    lines = ["| method | " + " | ".join(f"{m} min: shape px / lum / open r / amplitude / silence px" for m in sizes) + " |",
              "|---|" + "---|" * len(sizes)]
     for method in METHODS:
         cells = []
@@ -91,9 +103,7 @@ def main() -> None:
                                                           for c in COLUMNS))
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
     print("\n".join(lines))
-    dest = ROOT / "benchmarks" / "results" / "learning_curve.json"
-    dest.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {dest}")
+    print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":

@@ -121,3 +121,22 @@ def test_train_speech_deltas_retrains_only_the_speech_stage(trained, synthetic_c
     assert synth.speech_params(audio, synthetic_corpus.audio_sample_rate).shape[1] == 2 * n_static
     assert main(argv) == 0
     assert "speech synthesisers up to date" in capsys.readouterr().out
+
+
+def test_train_retrains_a_missing_synthesiser_of_a_model_without_checksums(trained, synthetic_corpus, tmp_path,
+                                                                          capsys):
+    import shutil
+
+    model_dir = tmp_path / "m2"
+    shutil.copytree(trained, model_dir)
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    manifest.pop("checksums", None)  # as written by an older hierface
+    (model_dir / "manifest.json").write_text(json.dumps(manifest))
+    (model_dir / "speech" / "regress.npz").unlink()
+    argv = ["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(model_dir),
+            "--states", "20", "--max-components", "150"]
+    capsys.readouterr()
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "speech synthesisers up to date" not in out and "retraining them" in out
+    assert (model_dir / "speech" / "regress.npz").exists()

@@ -159,3 +159,72 @@ def test_mlp_ensemble_is_the_mean_of_its_members():
     two = TrajectoryRegressor(random_state=1, **kw).fit(A, S)
     assert pair.hidden_weights_.shape[1] == 16
     np.testing.assert_allclose(pair.predict(S[0]), (one.predict(S[0]) + two.predict(S[0])) / 2, atol=1e-9)
+
+
+def _speech_and_pauses(n_obs=10, T=240, seed=3):
+    """Speech tracks whose first feature is a level: high in speech, low in the pauses.
+
+    The appearance is a linear map of the speech in speech frames; in pauses the spectrum is quiet
+    and the mouth sits at a rest value plus noise. Returns A, S, the pause masks and the rest."""
+    rng = np.random.default_rng(seed)
+    A, S, M = [], [], []
+    rest = np.array([0.0, 0.0])
+    for _ in range(n_obs):
+        pause = np.zeros(T, bool)
+        for a in rng.choice(T - 40, size=3, replace=False):
+            pause[a:a + 30] = True
+        level = np.where(pause, -3.0, 1.0) + 0.2 * rng.normal(size=T)
+        s = np.stack([level, rng.normal(size=T), rng.normal(size=T)], axis=1)
+        s[pause, 1:] *= 0.01  # a quiet spectrum in the pauses
+        a = np.stack([s[:, 1] + 0.5 * s[:, 2], s[:, 2]], axis=1)
+        a[pause] = rest + 0.05 * rng.normal(size=(pause.sum(), 2))
+        A.append(a)
+        S.append(s)
+        M.append(pause)
+    return A, S, M, rest
+
+
+def test_rest_gate_learns_the_rest_and_extrapolates_to_quieter_pauses():
+    A, S, M, rest = _speech_and_pauses()
+    reg = TrajectoryRegressor(windows=[(2, 2)], alphas=[1.0], stride=1, rest_modes=2).fit(A, S, silent=M)
+    assert reg.has_rest_gate
+    np.testing.assert_allclose(reg.rest_, rest, atol=0.05)
+    np.testing.assert_allclose(reg.rest_scale_, 0.05, rtol=0.3)  # the spread of the real resting mouths
+    # an unseen recording whose pause is far quieter and noisier than any training pause
+    rng = np.random.default_rng(9)
+    s = np.stack([np.r_[np.ones(60), np.full(60, -8.0), np.ones(60)], 3 * rng.normal(size=180),
+                  3 * rng.normal(size=180)], axis=1)
+    gated = reg.predict(s)
+    plain = TrajectoryRegressor.from_arrays({**reg.to_arrays(), "hp_rest_gate": np.asarray(False)}).predict(s)
+    inside = slice(65, 115)
+    # in the pause every mouth is within the range of the training rests
+    assert (reg._rest_distance(gated[inside]) <= reg.rest_radius_ * 1.01).all()
+    assert (reg._rest_distance(plain[inside]) > 3 * reg.rest_radius_).mean() > 0.5
+    np.testing.assert_allclose(gated[10:50], plain[10:50], atol=0.05)  # speech untouched
+
+
+def test_rest_gate_leaves_the_training_speakers_own_silences_alone():
+    A, S, M, rest = _speech_and_pauses(seed=4)
+    reg = TrajectoryRegressor(windows=[(2, 2)], alphas=[1.0], stride=1, rest_modes=2).fit(A, S, silent=M)
+    plain = TrajectoryRegressor.from_arrays({**reg.to_arrays(), "hp_rest_gate": np.asarray(False)})
+    A2, S2, M2, _ = _speech_and_pauses(n_obs=3, seed=5)  # new recordings of the same kind
+    for s, m in zip(S2, M2):
+        changed = np.abs(reg.predict(s) - plain.predict(s)).max(axis=1) > 1e-6
+        assert changed[m].mean() < 0.1  # its pauses' predictions already lie within the rest range
+
+
+def test_rest_gate_round_trip_and_older_files():
+    A, S, M, _ = _speech_and_pauses(n_obs=6)
+    reg = TrajectoryRegressor(windows=[(1, 1)], alphas=[1.0], stride=1).fit(A, S, silent=M)
+    arrays = reg.to_arrays()
+    back = TrajectoryRegressor.from_arrays(arrays)
+    np.testing.assert_array_equal(back.predict(S[0]), reg.predict(S[0]))
+    old = {k: v for k, v in arrays.items() if not k.startswith(("rest", "hp_rest"))}
+    assert not TrajectoryRegressor.from_arrays(old).has_rest_gate  # a file from before the gate
+    with pytest.raises(ModelFileError):
+        TrajectoryRegressor.from_arrays({**arrays, "rest_coef": arrays["rest_coef"][:-1]})
+    with pytest.raises(TrackError):
+        TrajectoryRegressor(windows=[(1, 1)], alphas=[1.0]).fit(A, S, silent=M[:-1])
+    # too few silent frames: no gate, no error
+    none = TrajectoryRegressor(windows=[(1, 1)], alphas=[1.0]).fit(A, S, silent=[np.zeros(len(a), bool) for a in A])
+    assert not none.has_rest_gate

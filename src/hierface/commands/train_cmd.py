@@ -158,7 +158,7 @@ def _write_semantics(model, args: argparse.Namespace) -> None:
 def _train_speech(model, args: argparse.Namespace) -> None:
     """The speech stage: speech model + SAM/HMCM for the speech node (skipped when up to date)."""
     from hierface.errors import HierfaceError
-    from hierface.synthesis.stage import train_speech_stage
+    from hierface.synthesis.stage import SPEECH_DIR, train_speech_stage
 
     methods = [m.strip() for m in args.synth.split(",") if m.strip() and m.strip() != "none"]
     from hierface.synthesis.pipeline import METHODS
@@ -175,7 +175,9 @@ def _train_speech(model, args: argparse.Namespace) -> None:
                     done.get(k, 0 if k == "speech_deltas" else None) == v for k, v in wanted.items()
                     if k != "n_states") and \
             done.get("requested_states", done.get("n_states")) == args.states:
-        if model.stage_intact("speech"):
+        speech_dir = Path(model.root) / SPEECH_DIR
+        stage_files = [speech_dir / f"{m}.npz" for m in methods] + [speech_dir / "synth.json"]
+        if model.stage_intact("speech") and all(f.exists() for f in stage_files):
             print("speech synthesisers up to date")
             return
         print("speech synthesisers: files damaged or from an interrupted run; retraining them")

@@ -41,6 +41,7 @@ import numpy as np
 
 from hierface.evaluation import metrics as M
 from hierface.models.interpolate import downsample_tracks
+from hierface.speech.activity import SILENCE_WORDS, silent_frames  # noqa: F401 - re-exported
 from hierface.synthesis.pipeline import PARAM_RATE, Observation, SpeechSynthesiser, build_training_set
 
 log = logging.getLogger(__name__)
@@ -48,7 +49,6 @@ log = logging.getLogger(__name__)
 METRICS = ("rms_luminance", "rms_shape_px", "rms_shape_rel", "rms_b_l", "rms_b_x", "rms_c",
            "mouth_open_corr", "av_offset_frames", "opening_amplitude_ratio", "silence_opening_px",
            "lmd_px", "lmd_rel", "mode1_corr", "mode2_corr", "mode3_corr", "mode4_corr", "mode5_corr")
-SILENCE_WORDS = ("sil",)
 VARIANTS: dict[str, tuple[str, dict]] = {
     "regress": ("regress", {"output": "regress"}),
     "select": ("regress", {"output": "select"}),
@@ -137,16 +137,6 @@ def observation_metrics(geom: NodeGeometry, truth: dict, pred: dict, *,
         "lmd_rel": lmd / geom.mean_width,
         **modes,
     }
-
-
-def silent_frames(words, n_frames: int, *, fps: float, silence_words: Sequence[str] = SILENCE_WORDS) -> np.ndarray:
-    """``(n_frames,)`` bool: video frames whose centre lies in a silence of the word alignment ``words``."""
-    centres = (np.arange(int(n_frames)) + 0.5) / float(fps)
-    out = np.zeros(int(n_frames), bool)
-    for w in words:
-        if w.word.lower() in silence_words:
-            out |= (centres >= w.start_s) & (centres < w.end_s)
-    return out
 
 
 def corpus_silences(corpus) -> dict[str, np.ndarray]:

@@ -33,6 +33,7 @@ import numpy as np
 
 from hierface.errors import AudioError, ModelFileError
 from hierface.io.files import read_json, read_npz, write_json, write_npz
+from hierface.speech.activity import energy_silence
 from hierface.speech.audio import check_speech, resample, SPEECH_RATE
 from hierface.speech.context import append_deltas
 from hierface.speech.model import SpeechModel
@@ -62,13 +63,17 @@ THESIS_METHOD = "hmcm"
 
 @dataclass
 class Observation:
-    """One training observation: appearance at ``fps`` and its mono audio at ``audio_rate``."""
+    """One training observation: appearance at ``fps`` and its mono audio at ``audio_rate``.
+
+    ``silent`` (optional): ``(N,)`` bool, the frames in a silence of its word alignment; without it
+    the silences are found from the audio's energy (:func:`hierface.speech.activity.energy_silence`)."""
 
     name: str
     appearance: np.ndarray  # (N, d), NaN rows allowed
     audio: np.ndarray  # (n,)
     audio_rate: int
     fps: float
+    silent: np.ndarray | None = None
 
 
 @dataclass
@@ -81,6 +86,7 @@ class TrainingSet:
     skipped: dict[str, str] = field(default_factory=dict)
     frames: list[np.ndarray] = field(default_factory=list)  # (N, d) at the video rate, gaps filled
     fps: float = 25.0
+    silent: list[np.ndarray] = field(default_factory=list)  # (T,) bool at 50 Hz: silence labels
 
 
 def fill_gaps(track: np.ndarray) -> tuple[np.ndarray, float]:
@@ -130,7 +136,7 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
         except AudioError as exc:
             skipped[obs.name] = str(exc)
             continue
-        kept.append((obs.name, a50, sig, len(a50), app))
+        kept.append((obs.name, a50, sig, len(a50), app, silence_labels(obs, sig, len(a50))))
     if skipped:
         log.warning("left out %d observation(s): %s", len(skipped), "; ".join(f"{k}: {v}" for k, v in list(skipped.items())[:3]))
     if len(kept) < 2:
@@ -141,8 +147,17 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
     speech = [append_deltas(speech_model.transform(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]),
                             order=speech_deltas, window=delta_window) for k in kept]
     fps = float(observations[0].fps) if observations else 25.0
-    return (TrainingSet([k[0] for k in kept], [k[1] for k in kept], speech, skipped, [k[4] for k in kept], fps),
-            speech_model)
+    return (TrainingSet([k[0] for k in kept], [k[1] for k in kept], speech, skipped, [k[4] for k in kept], fps,
+                        [k[5] for k in kept]), speech_model)
+
+
+def silence_labels(obs: Observation, signal: np.ndarray, n_frames: int) -> np.ndarray:
+    """``(n_frames,)`` bool at 50 Hz: ``obs``'s silent frames, from its alignment, else from the energy of
+    ``signal`` (its audio at :data:`SPEECH_RATE`)."""
+    if obs.silent is not None and len(obs.silent) == len(obs.appearance):
+        held = np.minimum(((np.arange(n_frames) + 0.5) * obs.fps / PARAM_RATE).astype(np.int64), len(obs.silent) - 1)
+        return np.asarray(obs.silent, bool)[held]
+    return energy_silence(signal, sample_rate=SPEECH_RATE, n_frames=n_frames)
 
 
 class SpeechSynthesiser:
@@ -191,7 +206,7 @@ class SpeechSynthesiser:
             if m == "regress":
                 opts = {**REGRESS_DEFAULTS, "deltas": 0 if speech_deltas else 1, **(regress_options or {})}
                 synths[m] = TrajectoryRegressor(random_state=seed, **opts).fit(
-                    data.appearance, data.speech, frames=data.frames, fps=data.fps)
+                    data.appearance, data.speech, frames=data.frames, fps=data.fps, silent=data.silent)
             elif m == "sam":
                 synths[m] = SAM(n_clusters=min(n_clusters, cap), appearance_energy=appearance_energy,
                                 random_state=seed).fit(data.appearance, data.speech)

@@ -40,10 +40,32 @@ between that natural successor and the candidate). Distances are Euclidean in
 ``c``, whose modes carry their own variance, so large modes count most. The
 chosen frames are held for the 50 Hz rows whose centres they cover.
 
-Silence needs no special case: the training data's silences (the GRID
-sentences start and end with one) teach the regression the speaker's resting
-mouth for silent speech frames, and the selection then picks real resting
-mouths.
+**Rest in silence** (the *rest gate*). The training data's silences teach the
+regression the speaker's resting mouth, but only for silences that sound like
+the training recordings' silences; in another recording's pauses (room noise,
+another microphone) a perceptron extrapolates and the mouth can stay half
+open. Two things are learned from the training labels (the word alignment's
+``sil`` frames, else an energy measure, :mod:`hierface.speech.activity`):
+
+* P(silence | speech context): a logistic regression on the same standardised
+  window. Linear in the window, it extrapolates monotonically: frames much
+  quieter than the training speech read as silence;
+* the range of the speaker's real resting mouths: their mean ``rest``, the
+  spread of the first ``rest_modes`` appearance modes over silent frames, and
+  the radius (``rest_quantile`` of the silent frames' distances from ``rest``
+  in those whitened modes) that holds most of them.
+
+Where the context sounds silent, a predicted mouth outside that range is drawn
+back onto its edge, in proportion to P(silence)::
+
+    c_t = r_t + p_t (rest + f_t (r_t - rest) - r_t),   f_t = min(1, radius / d_t)
+
+(``r_t`` the regression's output, ``d_t`` its whitened distance from ``rest``).
+A prediction inside the range -- as for the training speaker's own silences --
+is left alone, so accuracy on such speech is unchanged, while a speech-like
+mouth in another recording's pause closes to a resting one. ``rest_gate=False``
+turns it off; a regressor trained without labels (or read from an older model
+file) has none.
 """
 
 from __future__ import annotations
@@ -172,6 +194,12 @@ class TrajectoryRegressor:
         frames chosen along it (needs the ``frames`` given to :meth:`fit`).
     select_k, join_weight : int, float
         Candidates per frame and join-cost weight of the selection.
+    rest_gate : bool
+        Draw the trajectory back into the range of the speaker's resting mouths where the speech
+        context sounds silent (module notes; only when :meth:`fit` was given ``silent`` labels).
+    rest_modes, rest_quantile : int, float
+        Appearance modes that measure the distance from rest, and the fraction of the training
+        silences' real mouths that the range holds.
     random_state : int
         Seed of the fold split and the perceptron.
 
@@ -183,13 +211,18 @@ class TrajectoryRegressor:
         ``(past_, future_)``: output frame ``t`` depends on speech frames ``t-past_ .. t+future_``.
     cv_table_ : (n_windows, n_alphas) array
         Cross-validated mean squared error of ``c`` for every candidate (ridge).
+    rest_coef_, rest_bias_ : (n_window_inputs,), float
+        The rest gate's logistic weights and bias (empty: no gate).
+    rest_, rest_scale_, rest_radius_ : (d,), (rest_modes,), float
+        Mean resting appearance, spread of its first modes, and the range's radius.
     """
 
     def __init__(self, *, windows: Sequence[tuple[int, int]] = DEFAULT_WINDOWS,
                  alphas: Sequence[float] = DEFAULT_ALPHAS, stride: int = 2,
                  model: Literal["ridge", "mlp"] = "ridge", hidden: int = 256, mlp_alpha: float = 1e-2,
                  n_ensemble: int = 1, deltas: int = 0, delta_window: int = 2, cv_folds: int = 5, output: Literal["regress", "select"] = "regress", select_k: int = 10,
-                 join_weight: float = 1.0, random_state: int = 0) -> None:
+                 join_weight: float = 1.0, rest_gate: bool = True, rest_modes: int = 3, rest_quantile: float = 0.9,
+                 random_state: int = 0) -> None:
         self.windows = tuple((int(p), int(f)) for p, f in windows)
         self.alphas = tuple(float(a) for a in alphas)
         self.stride = int(stride)
@@ -203,6 +236,9 @@ class TrajectoryRegressor:
         self.output = output
         self.select_k = int(select_k)
         self.join_weight = float(join_weight)
+        self.rest_gate = bool(rest_gate)
+        self.rest_modes = int(rest_modes)
+        self.rest_quantile = float(rest_quantile)
         self.random_state = int(random_state)
 
     # ------------------------------------------------------------------ fitting
@@ -213,11 +249,13 @@ class TrajectoryRegressor:
         return np.concatenate([stack_window((s - self.s_mean_) / self.s_std_, offsets) for s in S_list])
 
     def fit(self, A_list: np.ndarray | Sequence[np.ndarray], S_list: np.ndarray | Sequence[np.ndarray], *,
-            frames: Sequence[np.ndarray] | None = None, fps: float | None = None) -> "TrajectoryRegressor":
+            frames: Sequence[np.ndarray] | None = None, fps: float | None = None,
+            silent: Sequence[np.ndarray] | None = None) -> "TrajectoryRegressor":
         """Fit on 50 Hz appearance tracks ``A_list`` and speech tracks ``S_list`` (one pair per observation).
 
         ``frames`` (optional): the same observations' appearance at the video rate ``fps``
-        (real frames, for ``output="select"``)."""
+        (real frames, for ``output="select"``). ``silent`` (optional): per observation, a 50 Hz
+        bool mask of its silent frames, for the rest gate (module notes)."""
         if self.model not in ("ridge", "mlp"):
             raise ValueError(f"model must be 'ridge' or 'mlp', got {self.model!r}")
         if not self.windows or not self.alphas:
@@ -282,6 +320,7 @@ class TrajectoryRegressor:
             self.hidden_bias_ = np.zeros(0)
         else:
             self._fit_mlp(Xc, Y)
+        self._fit_rest_gate(Xc, A_all, A, silent)
         self.n_features_in_ = n_in
         self.n_outputs_ = int(A[0].shape[1])
         self._store_frames(frames, fps)
@@ -321,6 +360,45 @@ class TrajectoryRegressor:
         self.coef_ = np.concatenate(coefs) * (y_scale / m)
         self.a_mean_ = self.a_mean_ + np.mean(intercepts, axis=0) * y_scale
 
+    def _fit_rest_gate(self, Xc: np.ndarray, A_all: np.ndarray, A: Sequence[np.ndarray],
+                       silent: Sequence[np.ndarray] | None) -> None:
+        """The logistic P(silence | window) and the mean resting appearance (module notes)."""
+        self._no_rest_gate()
+        if silent is None:
+            return
+        masks = [np.asarray(m, bool).ravel() for m in silent]
+        if len(masks) != len(A) or any(len(m) != len(a) for m, a in zip(masks, A)):
+            raise TrackError("silent must give one 50 Hz mask per observation, as long as its appearance track")
+        y = np.concatenate(masks)
+        n_sil = int(y.sum())
+        if min(n_sil, len(y) - n_sil) < 50:
+            log.info("rest gate: only %d silent and %d speech frames in the training data; no gate", n_sil,
+                     len(y) - n_sil)
+            return
+        from sklearn.exceptions import ConvergenceWarning
+        from sklearn.linear_model import LogisticRegression
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            gate = LogisticRegression(C=1.0, max_iter=500).fit(Xc.astype(np.float32), y)
+        self.rest_coef_ = np.asarray(gate.coef_[0], np.float64)
+        self.rest_bias_ = float(gate.intercept_[0])
+        resting = A_all[y]
+        self.rest_ = resting.mean(axis=0)
+        k = max(1, min(self.rest_modes, resting.shape[1]))
+        self.rest_scale_ = np.maximum(resting[:, :k].std(axis=0), 1e-9)
+        self.rest_radius_ = float(np.quantile(self._rest_distance(resting), self.rest_quantile))
+        log.info("rest gate: %d silent of %d frames, training accuracy %.3f, radius %.2f", n_sil, len(y),
+                 float(gate.score(Xc.astype(np.float32), y)), self.rest_radius_)
+
+    def _no_rest_gate(self) -> None:
+        self.rest_coef_, self.rest_bias_ = np.zeros(0), 0.0
+        self.rest_, self.rest_scale_, self.rest_radius_ = np.zeros(0), np.zeros(0), 0.0
+
+    def _rest_distance(self, C: np.ndarray) -> np.ndarray:
+        k = len(self.rest_scale_)
+        return np.linalg.norm((C[:, :k] - self.rest_[:k]) / self.rest_scale_, axis=1)
+
     def _store_frames(self, frames: Sequence[np.ndarray] | None, fps: float | None) -> None:
         if frames is None:
             self.frames_ = np.zeros((0, len(self.a_mean_)))
@@ -358,10 +436,29 @@ class TrajectoryRegressor:
                              f"{self.n_features_in_}")
         X = stack_window((self._features(S) - self.s_mean_) / self.s_std_,
                          window_offsets(self.past_, self.future_, self.stride))
-        X = X - self.x_mean_
-        if self.hidden_weights_.size:
-            X = np.maximum(X @ self.hidden_weights_ + self.hidden_bias_, 0.0)
-        return X @ self.coef_ + self.a_mean_
+        return self.predict_design(X - self.x_mean_)
+
+    def predict_design(self, X: np.ndarray) -> np.ndarray:
+        """The output ``(N, d)`` for centred window rows ``X`` ``(N, n_window_inputs)``: standardised speech
+        stacked over the window, minus ``x_mean_`` (what :meth:`regress` builds; a streaming caller that
+        stacks windows itself passes them here so that it gets the same perceptrons and rest gate)."""
+        H = np.maximum(X @ self.hidden_weights_ + self.hidden_bias_, 0.0) if self.hidden_weights_.size else X
+        C = H @ self.coef_ + self.a_mean_
+        if self.rest_gate and self.has_rest_gate:
+            p = self.silence_probability(X)
+            f = np.minimum(1.0, self.rest_radius_ / np.maximum(self._rest_distance(C), 1e-12))
+            C += (p * (f - 1.0))[:, None] * (C - self.rest_)  # = p (rest + f (C - rest) - C)
+        return C
+
+    @property
+    def has_rest_gate(self) -> bool:
+        """Whether a rest gate was learned (see the module notes)."""
+        return bool(getattr(self, "rest_coef_", np.zeros(0)).size)
+
+    def silence_probability(self, X: np.ndarray) -> np.ndarray:
+        """The rest gate's P(silence) for centred window rows ``X`` (:meth:`regress` builds them)."""
+        z = np.clip(X @ self.rest_coef_ + self.rest_bias_, -60.0, 60.0)
+        return 1.0 / (1.0 + np.exp(-z))
 
     def predict(self, S: np.ndarray, *, output: str | None = None) -> np.ndarray:
         """Appearance track ``(T, d)`` at 50 Hz for a ``(T, k)`` speech track."""
@@ -407,12 +504,17 @@ class TrajectoryRegressor:
             "hp_output": np.asarray(self.output),
             "hp_select_k": np.asarray(self.select_k),
             "hp_join_weight": np.asarray(self.join_weight),
+            "hp_rest_gate": np.asarray(self.rest_gate),
+            "hp_rest_modes": np.asarray(self.rest_modes),
+            "hp_rest_quantile": np.asarray(self.rest_quantile),
             "hp_random_state": np.asarray(self.random_state),
             "past": np.asarray(self.past_), "future": np.asarray(self.future_), "alpha": np.asarray(self.alpha_),
             "cv_table": self.cv_table_, "s_mean": self.s_mean_, "s_std": self.s_std_, "x_mean": self.x_mean_,
             "a_mean": self.a_mean_, "coef": self.coef_, "hidden_weights": self.hidden_weights_,
             "hidden_bias": self.hidden_bias_, "frames": self.frames_, "successor": self.successor_,
             "frames_fps": np.asarray(self.frames_fps_),
+            "rest_coef": self.rest_coef_, "rest_bias": np.asarray(self.rest_bias_), "rest": self.rest_,
+            "rest_scale": self.rest_scale_, "rest_radius": np.asarray(self.rest_radius_),
         }
 
     @classmethod
@@ -459,5 +561,17 @@ class TrajectoryRegressor:
         if len(obj.successor_) and (obj.successor_.min() < -1 or obj.successor_.max() >= len(obj.frames_)):
             raise ModelFileError(f"{source}: successor indices out of range")
         obj.frames_fps_ = float(s("frames_fps"))
+        if "hp_rest_gate" in arrays:
+            obj.rest_gate = bool(s("hp_rest_gate"))
+            obj.rest_modes, obj.rest_quantile = int(s("hp_rest_modes")), float(s("hp_rest_quantile"))
+        obj._no_rest_gate()
+        if "rest_coef" in arrays and np.asarray(arrays["rest_coef"]).size:  # older files have no gate
+            obj.rest_coef_ = check_model_array(arrays, "rest_coef", (n_in,), source=source).astype(np.float64)
+            obj.rest_bias_ = float(s("rest_bias"))
+            obj.rest_ = check_model_array(arrays, "rest", (d,), source=source).astype(np.float64)
+            obj.rest_scale_ = check_model_array(arrays, "rest_scale", (None,), source=source).astype(np.float64)
+            obj.rest_radius_ = float(s("rest_radius"))
+            if not 1 <= len(obj.rest_scale_) <= d or obj.rest_scale_.min() <= 0 or not obj.rest_radius_ >= 0:
+                raise ModelFileError(f"{source}: the rest gate's scale or radius is invalid")
         obj.n_features_in_, obj.n_outputs_ = int(k // (obj.deltas + 1)), int(d)
         return obj

@@ -18,6 +18,7 @@ import numpy as np
 
 from hierface.corpus.store import Corpus
 from hierface.errors import CorpusError, ModelFileError
+from hierface.speech.activity import silent_frames
 from hierface.synthesis.pipeline import Observation, SpeechSynthesiser
 
 log = logging.getLogger(__name__)
@@ -47,15 +48,17 @@ def model_corpus(model, corpus: str | os.PathLike | None = None) -> Corpus:
 
 def node_observations(model, corpus: Corpus, node: str, *, names: Sequence[str] | None = None,
                       key: str = "c") -> list[Observation]:
-    """Per-observation appearance tracks of ``node`` (video rate, NaN rows unused) with their audio."""
+    """Per-observation appearance tracks of ``node`` (video rate, NaN rows unused) with their audio and,
+    where the corpus has word alignments, their silent frames."""
     params = model.params(node)[key]
     wanted = None if names is None else set(names)
     out = []
     for o in corpus.observations:
         if wanted is not None and o.name not in wanted:
             continue
+        silent = silent_frames(o.words, o.n_frames, fps=corpus.fps) if o.words else None
         out.append(Observation(o.name, np.asarray(params[o.frame_start:o.frame_stop], np.float64),
-                               corpus.observation_audio(o.name), corpus.audio_sample_rate, corpus.fps))
+                               corpus.observation_audio(o.name), corpus.audio_sample_rate, corpus.fps, silent))
     return out
 
 
