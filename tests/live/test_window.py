@@ -7,7 +7,14 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from hierface.errors import HierfaceError
-from hierface.live.window import DeltaWindow, StreamingWindow, bounded_predict, check_lookahead
+from hierface.live.window import (
+    DeltaWindow,
+    RegressWindow,
+    StreamingWindow,
+    bounded_predict,
+    check_lookahead,
+    predict_rows,
+)
 from hierface.speech.context import append_deltas
 
 
@@ -82,3 +89,105 @@ def test_lookahead_checks():
     assert check_lookahead(pred, None) == 4 and check_lookahead(pred, 9) == 4 and check_lookahead(pred, 2) == 2
     with pytest.raises(HierfaceError, match=">= 0"):
         check_lookahead(pred, -1)
+
+
+def _per_window(pred, S, L):
+    """bounded_predict's definition, one predict() per row (the reference)."""
+    T, P = len(S), pred.past
+    return np.array([pred.predict(S[max(0, t - P): min(T, t + L + 1)])[t - max(0, t - P)] for t in range(T)])
+
+
+class _Counting:
+    """A predictor wrapper counting predict / predict_at calls."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.past, self.future = inner, inner.past, inner.future
+        self.calls = 0
+
+    def predict(self, S):
+        self.calls += 1
+        return self.inner.predict(S)
+
+    def predict_at(self, windows, index):
+        self.calls += 1
+        return self.inner.predict_at(windows, index)
+
+
+@pytest.fixture(scope="module", params=["ridge", "mlp"])
+def regress_window(request):
+    """A small trajectory regressor (internal deltas; ridge or perceptrons) as a window predictor."""
+    from hierface.synthesis.regress import TrajectoryRegressor
+
+    rng = np.random.default_rng(7)
+    S = [rng.standard_normal((60, 3)) for _ in range(4)]
+    A = [np.tanh(np.cumsum(s, axis=0)[:, :2] * 0.3) for s in S]
+    r = TrajectoryRegressor(windows=[(4, 6)], alphas=[1.0], stride=2, deltas=1, delta_window=2, model=request.param,
+                            hidden=16, random_state=0).fit(A, S)
+    return RegressWindow(r)
+
+
+@pytest.mark.parametrize("index", [0, 3, 8, 16])
+def test_regressor_predict_at_is_the_row_of_predict(regress_window, index):
+    windows = np.random.default_rng(index).standard_normal((6, 17, 3))
+    got = predict_rows(regress_window, windows, index)
+    want = np.stack([regress_window.predict(w)[index] for w in windows])
+    assert got.shape == (6, 2)
+    assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("lookahead", [0, 2, 5, 99])
+def test_bounded_predict_batches_the_windows(regress_window, lookahead):
+    S = np.random.default_rng(11).standard_normal((300, 3))
+    counting = _Counting(regress_window)
+    got = bounded_predict(counting, S, lookahead=lookahead)
+    assert_allclose(got, _per_window(regress_window, S, lookahead), rtol=0, atol=1e-12)
+    # one call per distinct (width, row) of window: the first `past` rows, the last L, one for the rest
+    L = min(lookahead, regress_window.future)
+    assert counting.calls == regress_window.past + L + 1
+    streamed = _stream(StreamingWindow(regress_window, lookahead=lookahead), S, 7)
+    assert_allclose(streamed, got, rtol=0, atol=1e-12)
+
+
+def test_delta_window_predict_at_gives_each_window_its_own_deltas():
+    from hierface.synthesis.regress import TrajectoryRegressor
+
+    rng = np.random.default_rng(8)
+    S = [rng.standard_normal((50, 3)) for _ in range(3)]
+    A = [np.cumsum(s, axis=0)[:, :2] * 0.1 for s in S]
+    r = TrajectoryRegressor(windows=[(3, 4)], alphas=[1.0], stride=1).fit(A, [append_deltas(s, order=1) for s in S])
+    dw = DeltaWindow(RegressWindow(r), order=1, window=2)  # the speech stage's deltas in front of the regressor
+    windows = rng.standard_normal((5, 13, 3))
+    assert_allclose(dw.predict_at(windows, 9), np.stack([dw.predict(w)[9] for w in windows]), rtol=0, atol=1e-12)
+    track = rng.standard_normal((80, 3))
+    assert_allclose(bounded_predict(dw, track, lookahead=2), _per_window(dw, track, 2), rtol=0, atol=1e-12)
+    with pytest.raises(HierfaceError, match="columns"):
+        RegressWindow(r).predict_at(windows, 0)  # 3 columns; the regressor takes 6 (speech + deltas)
+
+
+def test_bounded_predict_keeps_memory_bounded_on_a_long_track(regress_window, monkeypatch):
+    import hierface.live.window as window
+
+    monkeypatch.setattr(window, "BATCH_WINDOWS", 64)
+    counting = _Counting(regress_window)
+    S = np.random.default_rng(5).standard_normal((1000, 3))
+    got = bounded_predict(counting, S, lookahead=3)
+    assert counting.calls == regress_window.past + 3 + int(np.ceil((1000 - regress_window.past - 3) / 64))
+    assert_allclose(got[::37], _per_window(regress_window, S, 3)[::37], rtol=0, atol=1e-12)
+
+
+def test_real_speech_through_a_trained_regressor(live_model, shared_data):
+    """LibriVox speech through the model's speech features and trained regressor: the batched rows are
+    the per-window predictions."""
+    from hierface.live.features import causal_speech_params
+    from hierface.speech.audio import load_speech
+    from hierface.synthesis.pipeline import speech_signal
+
+    audio, rate = load_speech(sorted((shared_data / "speech" / "librivox").glob("*.wav"))[0])
+    S = causal_speech_params(live_model.synth.speech_model, speech_signal(audio, rate), live_model.prior_mean)
+    pred = live_model.predictor("regress")
+    L = live_model.lookahead_frames("regress", None)
+    got = bounded_predict(pred, S, lookahead=L)
+    want = _per_window(pred, S, L)
+    assert got.shape == want.shape and len(got) > 300
+    assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert np.std(got[:, 0]) > 0.05 * live_model.sds[live_model.node][0]  # not a constant track

@@ -45,3 +45,12 @@ def test_bad_arguments():
         deltas(np.zeros((5, 2)), window=0)
     with pytest.raises(ValueError):
         append_deltas(np.zeros((5, 2)), order=-1)
+
+
+def test_a_stack_of_tracks_gets_each_tracks_own_deltas():
+    rng = np.random.default_rng(3)
+    stack = rng.normal(size=(5, 9, 3))  # five 9-frame tracks: each with its own replicated ends
+    got = append_deltas(stack, order=2, window=2)
+    assert got.shape == (5, 9, 9)
+    for i in range(5):
+        np.testing.assert_array_equal(got[i], append_deltas(stack[i], order=2, window=2))

@@ -10,8 +10,15 @@ gives at t when the speech ends at frame t + L*: ``predict(S[t - P' : t + L + 1]
 ``t`` (``P'`` = ``past``). With ``L >= future`` that is exactly the full-context prediction.
 :class:`StreamingWindow` emits frame ``t`` as soon as frame ``t + L`` has arrived, keeping only
 the last ``past + L + 1`` rows; :func:`bounded_predict` computes the same on a whole track
-(the same rows through the same calls: they agree to the last bit). With ``L >= future``
-both equal ``predict(S)`` up to rounding.
+(the same windows through :func:`predict_rows`). With ``L >= future`` both equal ``predict(S)``
+up to rounding.
+
+Only one row of each window's prediction is wanted, so a predictor may offer
+``predict_at(windows, index)``: row ``index`` of ``predict(w)`` for each of a stack of equal windows
+``(N, W, k) -> (N, d)``, computing that row alone for the whole stack at once (the regressor's
+window is 21-39 rows, so this is 20-40x less work and one matrix product instead of N). Without
+it, :func:`predict_rows` calls ``predict`` window by window. The two agree to rounding (the same
+operations; a matrix product over N rows may round differently from one over W rows).
 
 Adapters: :class:`RegressWindow` (the context-window trajectory regressor, ``method="regress"``),
 :class:`SAMWindow` (the SAM: one frame's speech picks its cluster, plus an optional 3-frame
@@ -27,6 +34,7 @@ import numpy as np
 
 from hierface.errors import HierfaceError
 from hierface.speech.context import append_deltas
+from hierface.synthesis.regress import window_offsets
 
 #: methods usable live: their output depends on a bounded window of speech frames
 LIVE_METHODS = ("regress", "sam")
@@ -51,6 +59,25 @@ class RegressWindow:
     def predict(self, S: np.ndarray) -> np.ndarray:
         return self.regressor.regress(S)
 
+    def predict_at(self, windows: np.ndarray, index: int) -> np.ndarray:
+        """Row ``index`` of :meth:`predict` of each window ``(N, W, k)`` -> ``(N, d)``.
+
+        The regressor's steps (its deltas, standardisation, stacked context, perceptrons or ridge)
+        on the window rows that row ``index`` reads (its context offsets, clipped to the window as
+        ``stack_window`` clips them), for all N windows in one product.
+        """
+        r = self.regressor
+        W = np.asarray(windows, dtype=np.float64)
+        n, width, k = W.shape
+        if k != r.n_features_in_:
+            raise HierfaceError(f"speech windows have {k} columns; this regressor was trained on {r.n_features_in_}")
+        F = append_deltas(W, order=r.deltas, window=r.delta_window) if r.deltas else W
+        idx = np.clip(int(index) + window_offsets(r.past_, r.future_, r.stride), 0, width - 1)
+        X = ((F[:, idx, :] - r.s_mean_) / r.s_std_).reshape(n, -1) - r.x_mean_
+        if r.hidden_weights_.size:
+            X = np.maximum(X @ r.hidden_weights_ + r.hidden_bias_, 0.0)
+        return X @ r.coef_ + r.a_mean_
+
 
 class SAMWindow:
     """The SAM: cluster by the frame's own speech, local linear map, optional 3-frame median."""
@@ -73,6 +100,10 @@ class DeltaWindow:
 
     def predict(self, S: np.ndarray) -> np.ndarray:
         return self.inner.predict(append_deltas(S, order=self.order, window=self.window))
+
+    def predict_at(self, windows: np.ndarray, index: int) -> np.ndarray:
+        """Row ``index`` of :meth:`predict` of each window ``(N, W, k)`` (each with its own deltas)."""
+        return predict_rows(self.inner, append_deltas(windows, order=self.order, window=self.window), index)
 
 
 def window_predictor(synth, method: str) -> WindowPredictor:
@@ -114,18 +145,52 @@ def check_lookahead(predictor: WindowPredictor, lookahead: int | None) -> int:
     return min(L, int(predictor.future))
 
 
-def _row(predictor: WindowPredictor, rows: np.ndarray, t_in_rows: int) -> np.ndarray:
-    return np.asarray(predictor.predict(rows), dtype=np.float64)[t_in_rows]
+def predict_rows(predictor: WindowPredictor, windows: np.ndarray, index: int) -> np.ndarray:
+    """Row ``index`` of ``predictor.predict(w)`` for each window of ``windows`` ``(N, W, k)`` -> ``(N, d)``.
+
+    One call of the predictor's ``predict_at`` when it has one, else ``predict`` window by window.
+    """
+    at = getattr(predictor, "predict_at", None)
+    if at is not None:
+        return np.asarray(at(windows, index), dtype=np.float64)
+    return np.stack([np.asarray(predictor.predict(w), dtype=np.float64)[index] for w in windows])
+
+
+#: windows predicted together by :func:`bounded_predict` (bounds the memory of a long recording)
+BATCH_WINDOWS = 512
 
 
 def bounded_predict(predictor: WindowPredictor, S: np.ndarray, *, lookahead: int | None = None) -> np.ndarray:
-    """The whole-track form of :class:`StreamingWindow`: row t predicted with speech up to t + L only."""
+    """The whole-track form of :class:`StreamingWindow`: row t predicted with speech up to t + L only.
+
+    Row ``t`` is row ``t - lo`` of the prediction of the window ``S[lo : hi]``,
+    ``lo = max(0, t - past)``, ``hi = min(T, t + L + 1)``. Windows of the same width and row (all
+    but the first ``past`` and the last ``L`` rows share one) are predicted together
+    (:func:`predict_rows`, at most :data:`BATCH_WINDOWS` at a time).
+    """
     S = np.asarray(S, dtype=np.float64)
     L = check_lookahead(predictor, lookahead)
     T = len(S)
     P = int(predictor.past)
-    out = [_row(predictor, S[max(0, t - P): min(T, t + L + 1)], t - max(0, t - P)) for t in range(T)]
-    return np.asarray(out)
+    if T == 0:
+        return np.zeros((0, 0))
+    t = np.arange(T)
+    lo = np.maximum(0, t - P)
+    width = np.minimum(T, t + L + 1) - lo
+    groups: dict[tuple[int, int], list[int]] = {}
+    for ti, w, i in zip(t.tolist(), width.tolist(), (t - lo).tolist()):
+        groups.setdefault((w, i), []).append(ti)
+    out = None
+    for (w, i), ts in groups.items():
+        view = np.lib.stride_tricks.sliding_window_view(S, w, axis=0)  # (T - w + 1, k, w)
+        for b in range(0, len(ts), BATCH_WINDOWS):
+            rows = np.asarray(ts[b:b + BATCH_WINDOWS])
+            windows = np.ascontiguousarray(view[lo[rows]].transpose(0, 2, 1))  # (n, w, k)
+            pred = predict_rows(predictor, windows, i)
+            if out is None:
+                out = np.empty((T, pred.shape[1]))
+            out[rows] = pred
+    return out
 
 
 class StreamingWindow:
@@ -151,7 +216,7 @@ class StreamingWindow:
     def _emit(self, t: int, end: int) -> np.ndarray:
         lo = max(0, t - self.past)
         rows = np.asarray(self._rows[lo - self._first: end - self._first])
-        return _row(self.predictor, rows, t - lo)
+        return predict_rows(self.predictor, rows[None], t - lo)[0]
 
     def push(self, rows: np.ndarray) -> np.ndarray:
         """Add speech rows ``(k, n)``; return the output rows now complete ``(m, d)`` (m may be 0)."""

@@ -22,23 +22,29 @@ __all__ = ["deltas", "append_deltas"]
 
 
 def deltas(track: np.ndarray, *, window: int = 2) -> np.ndarray:
-    """Regression deltas of a (T, d) track over ``±window`` frames (ends replicated), (T, d)."""
+    """Regression deltas of a (T, d) track over ``±window`` frames (ends replicated), (T, d).
+
+    A stack of tracks (..., T, d) gives each track's own deltas (each with its own ends).
+    """
     x = np.asarray(track, dtype=np.float64)
-    if x.ndim != 2:
+    if x.ndim < 2:
         raise ValueError(f"expected a (T, d) track, got shape {x.shape}")
     N = int(window)
     if N < 1:
         raise ValueError(f"delta window must be >= 1, got {window}")
-    T = x.shape[0]
-    p = np.pad(x, ((N, N), (0, 0)), mode="edge")
+    T = x.shape[-2]
+    p = np.pad(x, ((0, 0),) * (x.ndim - 2) + ((N, N), (0, 0)), mode="edge")
     num = np.zeros_like(x)
     for n in range(1, N + 1):
-        num += n * (p[N + n : N + n + T] - p[N - n : N - n + T])
+        num += n * (p[..., N + n : N + n + T, :] - p[..., N - n : N - n + T, :])
     return num / (2.0 * sum(n * n for n in range(1, N + 1)))
 
 
 def append_deltas(track: np.ndarray, *, order: int = 1, window: int = 2) -> np.ndarray:
-    """``[x, dx, d2x, ...]`` up to ``order`` (0 returns the track unchanged), (T, d * (order + 1))."""
+    """``[x, dx, d2x, ...]`` up to ``order`` (0 returns the track unchanged), (T, d * (order + 1)).
+
+    A stack of tracks (..., T, d) gives (..., T, d * (order + 1)), each track on its own.
+    """
     x = np.asarray(track, dtype=np.float64)
     order = int(order)
     if order < 0:
@@ -46,4 +52,4 @@ def append_deltas(track: np.ndarray, *, order: int = 1, window: int = 2) -> np.n
     parts = [x]
     for _ in range(order):
         parts.append(deltas(parts[-1], window=window))
-    return np.hstack(parts) if order else x
+    return np.concatenate(parts, axis=-1) if order else x
