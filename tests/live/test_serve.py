@@ -218,6 +218,39 @@ def test_post_animate_returns_an_mp4(live_model, speech_clip):
         assert client.post("/animate?fps=30", content=buf.getvalue()).status_code == 400
 
 
+def _decoded(mp4: bytes) -> np.ndarray:
+    with av.open(io.BytesIO(mp4)) as c:
+        return np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
+
+
+def test_post_animate_keeps_its_renderer_and_renders_as_a_fresh_one(live_model, speech_clip, tmp_path):
+    from hierface.live.offline import animate_live
+
+    _, audio = speech_clip
+    buf = io.BytesIO()
+    sf.write(buf, audio, 16000, format="WAV", subtype="PCM_16")
+    wav = buf.getvalue()
+    client, service = _client(live_model)
+    with client:
+        first = client.post("/animate?fps=25", content=wav)
+        again = client.post("/animate?fps=25", content=wav)
+    assert first.status_code == again.status_code == 200
+    assert list(service._renderers) == [(25, "corpus")]  # made once, used twice
+    kept = service._renderers[(25, "corpus")]
+    assert service.batch_renderer(50, "none").rec is kept.rec  # one reconstructor for every renderer
+    # what a renderer made for this request alone gives (the same audio, as the endpoint reads it)
+    from hierface.speech.audio import load_speech
+
+    src = tmp_path / "speech.wav"
+    src.write_bytes(wav)
+    samples, rate = load_speech(src)
+    animate_live(live_model, samples, rate, tmp_path / "fresh.mp4", fps=25)
+    a, b, fresh = _decoded(first.content), _decoded(again.content), _decoded((tmp_path / "fresh.mp4").read_bytes())
+    assert a.shape == fresh.shape and len(a) > 50
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, fresh)
+
+
 def test_say_returns_speech(live_model):
     client, _ = _client(live_model)
     with client:

@@ -120,7 +120,12 @@ def parse_start(text: str):
 
 
 class LiveService:
-    """The loaded model and the sessions running on it (at most ``max_sessions``)."""
+    """The loaded model and the sessions running on it (at most ``max_sessions``).
+
+    ``POST /animate`` requests run one at a time (``batch_lock``) on renderers kept across requests
+    (:meth:`batch_renderer`): preparing one (the reconstruction's folded model arrays, the background
+    footage) costs about as much as rendering 8 s of speech.
+    """
 
     def __init__(self, live, *, max_sessions: int = 2, token: str | None = None, max_lag_s: float = MAX_LAG_S) -> None:
         self.live = live
@@ -130,6 +135,7 @@ class LiveService:
         self.sessions: set = set()
         self.lock = threading.Lock()
         self.batch_lock = threading.Lock()
+        self._renderers: dict[tuple[int, str], object] = {}
 
     def info(self) -> dict:
         live = self.live
@@ -140,6 +146,24 @@ class LiveService:
                 "fps": [25, 50], "sample_rate": SAMPLE_RATE, "frame_size": fs,
                 "behaviours": list(live.behaviours),
                 "sessions": len(self.sessions), "max_sessions": self.max_sessions}
+
+    def batch_renderer(self, fps: int, background: str):
+        """The :class:`~hierface.render.renderer.Renderer` ``POST /animate`` uses for ``fps`` and ``background``
+        ("corpus" or "none"), made on first use and kept; every one shares one reconstructor.
+
+        Call it holding ``batch_lock``: a renderer renders one video at a time.
+        """
+        from hierface.render.renderer import make_renderer
+
+        key = (int(fps), str(background))
+        renderer = self._renderers.get(key)
+        if renderer is None:
+            shared = next(iter(self._renderers.values()), None)
+            options = {} if shared is None else {"reconstructor": shared.rec}
+            renderer = make_renderer(self.live.model, fps=fps, background=background, background_mode="pingpong",
+                                     **options)
+            self._renderers[key] = renderer
+        return renderer
 
     def reserve(self, key) -> bool:
         with self.lock:
@@ -344,7 +368,7 @@ def live_app(service: LiveService) -> Starlette:
         if not service.batch_lock.acquire(blocking=False):
             raise RequestError(503, "server busy: another /animate is running; try again later")
         try:
-            mp4 = await run_in_threadpool(_animate_bytes, service.live, body, method=method, lookahead_ms=look,
+            mp4 = await run_in_threadpool(_animate_bytes, service, body, method=method, lookahead_ms=look,
                                           fps=fps, background=background)
         except HierfaceError as exc:
             raise RequestError(400, str(exc)) from None
@@ -376,12 +400,14 @@ def live_app(service: LiveService) -> Starlette:
     return app
 
 
-def _animate_bytes(live, body: bytes, *, method: str | None, lookahead_ms: float | None, fps: int,
+def _animate_bytes(service: LiveService, body: bytes, *, method: str | None, lookahead_ms: float | None, fps: int,
                    background: str) -> bytes:
-    """Audio file bytes -> MP4 bytes: the live computation for regress/sam, the offline one for hmcm."""
+    """Audio file bytes -> MP4 bytes: the live computation for regress/sam, the offline one for hmcm
+    (call it holding ``service.batch_lock``)."""
     from hierface.live.offline import animate_live
     from hierface.speech.audio import load_speech
 
+    live = service.live
     with tempfile.TemporaryDirectory(prefix="hierface-animate-") as tmp:
         src = Path(tmp) / "speech.audio"
         src.write_bytes(body)
@@ -393,11 +419,11 @@ def _animate_bytes(live, body: bytes, *, method: str | None, lookahead_ms: float
 
             anim = animation_tracks(live.model, speech=src, method="hmcm")
             render_video(live.model, anim.tracks, out, rate=anim.rate, fps=fps, audio=anim.audio,
-                         audio_rate=anim.audio_rate, background=background, background_mode="pingpong",
-                         progress=False)
+                         audio_rate=anim.audio_rate, progress=False, renderer=service.batch_renderer(fps, background))
         else:
             look = live.lookahead_frames(method, lookahead_ms)
-            animate_live(live, audio, rate, out, method=method, lookahead=look, fps=fps, background=background)
+            animate_live(live, audio, rate, out, method=method, lookahead=look, fps=fps,
+                         renderer=service.batch_renderer(fps, background))
         return out.read_bytes()
 
 
