@@ -2,9 +2,8 @@
 
 Usage::
 
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_animate.py \\
-        --model /tmp/grid_m1b [--speech clip.wav] [--keyframes examples/keyframes.toml] [--loops N] \\
-        --repeats 3 --json benchmarks/results/animate.json
+    .venv/bin/python benchmarks/bench_animate.py --model MODEL [--speech clip.wav ... [--seconds 60]] \\
+        [--keyframes examples/keyframes.toml] [--loops N] --repeats 3 --json benchmarks/results/animate.json
 
 The animation is the animate use case: the eyes and brows from the keyframe
 file (8 s by default), the mouth from the model's speech stage driven by
@@ -21,9 +20,14 @@ Measured in the same run, medians over ``--repeats``:
   own thread count (both are recorded);
 * ``render_video_s`` and ``ratio`` — :func:`render_video` with the prepared renderer
   (render + encode, as ``animate`` runs it) over encoding alone (issue 4's goal: <= 1.5);
-* with ``--speech``: ``animate_s`` — the whole ``hierface animate`` command (a child process:
-  start-up, model load, speech features, synthesis, rendering, encoding) and ``x_real_time``
-  = speech duration / ``animate_s`` (issue 7's goal: >= 5 at 50 fps).
+* with ``--speech``: ``animate_s`` — the whole ``hierface animate`` command as the README runs it
+  (a child process with the keyframes, the default method and background: start-up, model load,
+  speech features, synthesis, rendering, encoding), ``x_real_time`` = speech duration /
+  ``animate_s`` (issue 7's goal: >= 5 at 50 fps) and ``animate_ratio`` = ``animate_s`` over
+  encoding alone (issue 16's goal: <= 1.5 on 60 s of speech, model1, 50 fps).
+
+``--seconds S`` loops the speech (the files given, one after another) to S seconds. The
+commands set their own thread budget, so no thread variables are needed.
 """
 
 from __future__ import annotations
@@ -42,6 +46,24 @@ from pathlib import Path
 import numpy as np
 
 
+def _cpu_name() -> str:
+    try:
+        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
+            if line.startswith("Model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parents[1]).stdout.strip() or None
+    except OSError:
+        return None
+
+
 def _tracks(model, keyframes: str, speech: str | None):
     from hierface.synthesis.animate import animation_tracks
 
@@ -49,7 +71,7 @@ def _tracks(model, keyframes: str, speech: str | None):
         keyframes = None
     if speech is not None and "speech" in model.manifest.get("stages", {}):
         anim = animation_tracks(model, speech=speech, keyframes=keyframes)
-        return anim.tracks, "speech stage (HMCM)"
+        return anim.tracks, "speech stage (default method)"
     anim = animation_tracks(model, keyframes=keyframes, seconds=None if keyframes else 8.0)
     tracks = dict(anim.tracks)
     n = anim.n_frames
@@ -65,6 +87,8 @@ def main(argv=None) -> int:
     ap.add_argument("--speech", type=Path, nargs="+",
                     help="drive the mouth (and time `hierface animate`) with this audio (several files: their "
                          "concatenation, e.g. for a long input)")
+    ap.add_argument("--seconds", type=float,
+                    help="loop the speech to this many seconds (e.g. 60 from the few-second LibriVox sentences)")
     ap.add_argument("--keyframes", default="examples/keyframes.toml",
                     help="keyframe file for the eyes and brows ('none' for a model without those nodes, e.g. model2)")
     ap.add_argument("--loops", type=int, default=1,
@@ -81,15 +105,18 @@ def main(argv=None) -> int:
 
     model = HierarchicalModel.load(args.model)
     keep = tempfile.TemporaryDirectory()
-    if args.speech is not None and len(args.speech) > 1:
+    if args.speech is not None and (len(args.speech) > 1 or args.seconds is not None):
         import soundfile as sf
 
         from hierface.speech.audio import load_speech
 
         parts = [load_speech(p) for p in args.speech]
         rate = parts[0][1]
+        joined_audio = np.concatenate([a for a, r in parts if r == rate])
+        if args.seconds is not None:
+            joined_audio = np.resize(joined_audio, int(round(args.seconds * rate)))
         joined = Path(keep.name) / "speech.wav"
-        sf.write(joined, np.concatenate([a for a, r in parts if r == rate]), rate)
+        sf.write(joined, joined_audio, rate)
         args.speech = joined
     elif args.speech is not None:
         args.speech = args.speech[0]
@@ -141,18 +168,20 @@ def main(argv=None) -> int:
                 subprocess.run(cmd, check=True)
                 run["animate_s"] = time.perf_counter() - t0
                 run["x_real_time"] = (n / 50) / run["animate_s"]
+                run["animate_ratio"] = run["animate_s"] / encode_s
             runs.append(run)
             print(f"run {rep + 1}: " + ", ".join(f"{k} {v:.2f}" for k, v in run.items()), flush=True)
     med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-    result = {"machine": f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+    result = {"machine": f"{_cpu_name()}, {os.cpu_count()} cores",
               "date": time.strftime("%Y-%m-%d %H:%M"), "threads": os.environ.get("OMP_NUM_THREADS"),
               "model": str(args.model), "hierarchy": model.spec.name, "n_frames": int(n * args.fps / 50),
               "fps": args.fps, "mouth": mouth_source, "keyframes": args.keyframes, "median": med, "runs": runs,
-              "load_avg": os.getloadavg()}
+              "load_avg": os.getloadavg(), "commit": _commit(), "command": " ".join(sys.argv)}
     print(f"{model.spec.name}: {result['n_frames']} frames at {args.fps} fps ({mouth_source}); startup "
           f"{med['startup_s']:.2f} s; render {med['render_fps']:.1f} frames/s; encode alone {med['encode_fps']:.1f} "
           f"frames/s; render_video / encode alone = {med['ratio']:.2f}"
-          + (f"; animate {med['animate_s']:.2f} s = {med['x_real_time']:.2f}x real time" if "animate_s" in med else ""))
+          + (f"; animate {med['animate_s']:.2f} s = {med['x_real_time']:.2f}x real time = {med['animate_ratio']:.2f}x "
+             "encoding alone" if "animate_s" in med else ""))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=1, default=float))

@@ -24,8 +24,11 @@ Per session:
   the first and the last 10 s; ``drift_ms`` is their difference;
 * ``server_cpu`` -- the server's CPU time per frame and cores used (what the stream costs,
   independent of what else runs on the machine; ``load_average`` says how busy it was);
-* ``animate`` (``--animate-repeats N``) -- ``POST /animate`` of 8 s of speech with the model loaded:
-  median seconds and times real time;
+* ``animate`` (``--animate-repeats N``) -- ``POST /animate`` of 8 s of speech at 25 fps with the
+  model loaded: seconds of each request (the first also prepares the endpoint's renderer, which the
+  later ones reuse), the median over all but the first and times real time, and the server's CPU
+  seconds per request (what the request costs whatever else the machine runs; on 2 cores a request
+  can take no less than half its CPU time);
 * ``rss_mb`` -- the server's resident memory before the streams, 10 s into them (after each
   stream's one-off allocations: renderer, background frames) and at their end.
 """
@@ -81,6 +84,14 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=ROOT).stdout.strip() or None
+    except OSError:
+        return None
+
+
 def cpu_name() -> str:
     try:
         for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
@@ -107,25 +118,32 @@ def speech_pcm(seconds: float) -> np.ndarray:
     return np.clip(np.round(x * 32767), -32768, 32767).astype("<i2")
 
 
-def time_animate(port: int, repeats: int, *, seconds: float = 8.0) -> dict:
-    """POST /animate with ``seconds`` of LibriVox speech (a WAV), ``repeats`` times."""
+def time_animate(port: int, repeats: int, *, pid: int, seconds: float = 8.0) -> dict:
+    """POST /animate with ``seconds`` of LibriVox speech (a WAV), ``repeats`` times (server ``pid``)."""
     import io
     import urllib.request
 
     pcm = speech_pcm(seconds)
     buf = io.BytesIO()
     sf.write(buf, pcm, RATE, format="WAV", subtype="PCM_16")
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
+        c = cpu_seconds(pid)
         t = time.perf_counter()
         req = urllib.request.Request(f"http://127.0.0.1:{port}/animate?fps=25", data=buf.getvalue(),
                                      headers={"Content-Type": "audio/wav"})
         with urllib.request.urlopen(req, timeout=600) as r:
             mp4 = r.read()
         times.append(time.perf_counter() - t)
-    med = statistics.median(times)
-    return {"audio_s": seconds, "fps": 25, "seconds": [round(x, 2) for x in times], "median_s": round(med, 2),
-            "x_real_time": round(seconds / med, 2), "mp4_bytes": len(mp4)}
+        cpu.append(cpu_seconds(pid) - c)
+    warm = times[1:] or times
+    med = statistics.median(warm)
+    cpu_med = statistics.median(cpu[1:] or cpu)
+    return {"audio_s": seconds, "fps": 25, "seconds": [round(x, 2) for x in times],
+            "server_cpu_s": [round(x, 2) for x in cpu], "first_s": round(times[0], 2),
+            "median_s": round(med, 2), "x_real_time": round(seconds / med, 2),
+            "median_server_cpu_s": round(cpu_med, 2), "x_real_time_per_cpu_s": round(seconds / cpu_med, 2),
+            "mp4_bytes": len(mp4)}
 
 
 async def run_session(url: str, pcm: np.ndarray, *, lookahead_ms: float | None, t_start: float) -> dict:
@@ -259,7 +277,8 @@ def main() -> int:
     ap.add_argument("--lookahead-ms", type=float)
     ap.add_argument("--max-lag", type=float, default=2.0, help="the server's --max-lag (s)")
     ap.add_argument("--animate-repeats", type=int, default=0, metavar="N",
-                    help="first time POST /animate on 8 s of speech N times (median, x real time); 0 skips it")
+                    help="first time POST /animate on 8 s of speech N times (median of all but the first, x real time, "
+                         "server CPU); 0 skips it")
     ap.add_argument("--streams", action=argparse.BooleanOptionalAction, default=True,
                     help="run the streaming part (default yes)")
     ap.add_argument("--json", metavar="FILE")
@@ -277,10 +296,10 @@ def main() -> int:
             time.sleep(0.2)
         print(Path(log.name).read_text().strip())
         time.sleep(0.5)
-        animate = time_animate(port, args.animate_repeats) if args.animate_repeats else None
+        animate = time_animate(port, args.animate_repeats, pid=proc.pid) if args.animate_repeats else None
         if not args.streams:
-            emit({"model": args.model, "animate": animate, "cpu": cpu_name(), "date": time.strftime("%Y-%m-%d"),
-                  "load_average": Path("/proc/loadavg").read_text().split()[:3]}, args.json)
+            emit({"model": args.model, "animate": animate, "cpu": cpu_name(), "date": time.strftime("%Y-%m-%d %H:%M"),
+                  "commit": _commit(), "load_average": Path("/proc/loadavg").read_text().split()[:3]}, args.json)
             return 0
         rss0 = rss_mb(proc.pid)
         cpu0 = cpu_seconds(proc.pid)
@@ -299,11 +318,7 @@ def main() -> int:
            "rss_mb": {"start": round(rss0, 1), "at_10s": round(rss10, 1), "end": round(rss1, 1),
                       "growth": round(rss1 - rss0, 1), "growth_after_10s": round(rss1 - rss10, 1)},
            "per_session": [summarise(r, seconds=args.seconds) for r in results]}
-    try:
-        out["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                       cwd=ROOT).stdout.strip()
-    except OSError:
-        pass
+    out["commit"] = _commit()
     out["animate"] = animate
     n_frames = sum(p.get("frames", 0) for p in out["per_session"])
     streamed = max((p.get("streamed_s", 0) for p in out["per_session"]), default=0)

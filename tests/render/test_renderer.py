@@ -398,3 +398,21 @@ def test_triangle_remap_bbox_fast_path_equals_numpy():
     tgt = src + 5.0
     used = tgt[np.unique(part.triangles)]
     assert part.bbox(tgt, (150, 200))[:2] == tuple(np.floor(used.min(axis=0)).astype(int))
+
+
+def test_warm_up_and_reuse_leave_the_frames_unchanged(model1):
+    """A renderer warmed up, or used before, renders what a new one does (real GRID frames and model1)."""
+    from hierface.render.renderer import make_renderer
+
+    tracks = _tracks(model1, 20, start=30)
+
+    def render(renderer):
+        return np.stack(list(render_frames(model1, tracks, rate=25, fps=25, renderer=renderer)))
+
+    fresh = render(make_renderer(model1, fps=25, background="corpus", background_mode="pingpong"))
+    warmed = make_renderer(model1, fps=25, background="corpus", background_mode="pingpong")
+    warmed.warm_up()
+    assert warmed._frames  # the warm-up composited onto the first background frame
+    np.testing.assert_array_equal(render(warmed), fresh)
+    np.testing.assert_array_equal(render(warmed), fresh)  # and a second video on the same renderer
+    assert np.abs(np.diff(fresh.astype(int), axis=0)).mean() > 0.1  # the frames move

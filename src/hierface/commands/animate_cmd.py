@@ -50,8 +50,11 @@ def check_seconds(seconds: float | None) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from concurrent.futures import ThreadPoolExecutor
+
     import numpy as np
 
+    from hierface.cluster.budget import thread_budget
     from hierface.errors import HierfaceError
     from hierface.hierarchy.model import HierarchicalModel
     from hierface.io.files import check_output_file, write_npz
@@ -69,13 +72,29 @@ def _run(args: argparse.Namespace) -> int:
         raise HierfaceError("--trellis, --pathlet and --hybrid are HMCM options; use them with --method hmcm")
     method = args.method if args.method is not None else ("hmcm" if opts else None)
     model = HierarchicalModel.load(args.model)
-    anim = animation_tracks(model, speech=args.speech, method=method, keyframes=args.keyframes,
-                            seconds=args.seconds, synth_options=opts)
+    for name in model.node_names:  # read (and checked) once here: both threads below use every node
+        model.node_model(name)
+    # the renderer is prepared (folded model arrays, footage, compiled kernels) while the speech is
+    # synthesised: two jobs of numpy work, so one BLAS thread each
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="hierface-prepare") as pool, thread_budget(2):
+        prepared = pool.submit(_prepared_renderer, model, args)
+        anim = animation_tracks(model, speech=args.speech, method=method, keyframes=args.keyframes,
+                                seconds=args.seconds, synth_options=opts)
+        renderer = prepared.result()
     if args.params_out:
         write_npz(args.params_out, {f"{k}.c": v for k, v in anim.tracks.items()} | {"rate": np.float64(anim.rate)})
     render_video(model, anim.tracks, args.out, rate=anim.rate, fps=args.fps, audio=anim.audio,
-                 audio_rate=anim.audio_rate, background=args.background,
-                 background_observation=args.background_observation, background_mode=args.background_mode,
-                 progress=not args.quiet)
+                 audio_rate=anim.audio_rate, progress=not args.quiet, renderer=renderer)
     print(f"wrote {args.out}: {anim.duration_s:.2f} s at {args.fps} fps")
     return 0
+
+
+def _prepared_renderer(model, args: argparse.Namespace):
+    """The renderer of ``args``' frame rate and background, warmed up (:meth:`Renderer.warm_up`)."""
+    from hierface.render.renderer import make_renderer
+
+    renderer = make_renderer(model, fps=args.fps, background=args.background,
+                             background_observation=args.background_observation,
+                             background_mode=args.background_mode)
+    renderer.warm_up()
+    return renderer

@@ -63,14 +63,11 @@ class LiveModel:
         self.load_seconds = time.perf_counter() - t0
 
     def _warm_up(self) -> None:
-        """Reconstruct and composite two frames once, so the compiled kernels are ready before a
-        stream's first frame (they compile on first use)."""
+        """Render two frames once (:meth:`Renderer.warm_up`), so the compiled kernels are ready before a
+        stream's first frame (they load on first use)."""
         from hierface.render.renderer import make_renderer
 
-        r = make_renderer(self.model, fps=25, background=None, lut_smoothing=False)
-        zeros = [{n: np.zeros(len(sd)) for n, sd in self.sds.items()} for _ in range(2)]
-        for rec in r.rec.stream(iter(zeros), batch=1):
-            r.composite(rec, r.plain, None)
+        make_renderer(self.model, fps=25, background=None, lut_smoothing=False).warm_up()
 
     def _prior_mean(self) -> np.ndarray | None:
         from hierface.errors import CorpusError

@@ -590,18 +590,32 @@ class Renderer:
         if prefetch:
             recs = prefetched(recs, depth=96, name="hierface-reconstruct")
         for i, rec in enumerate(recs):
-            if self.background is None:
-                yield self.composite(rec, self.plain, None)
-                continue
-            k = int(np.floor(i * self.background_fps / self.fps + 1e-9))
-            bgf = self.background[k]
-            if bgf.landmarks is None:
-                img = bgf.image
-                if img.shape[:2] != (self.size[1], self.size[0]):
-                    img = np.broadcast_to(img[:1, :1], (self.size[1], self.size[0], 3))
-                yield self.composite(rec, np.asarray(img), None)
-            else:
-                yield self.composite(rec, bgf.image, bgf.landmarks, index=bgf.index)
+            yield self._output_frame(i, rec)
+
+    def _output_frame(self, i: int, rec: Reconstruction) -> RenderedFrame:
+        """Output frame ``i``: ``rec`` composited onto its background frame."""
+        if self.background is None:
+            return self.composite(rec, self.plain, None)
+        k = int(np.floor(i * self.background_fps / self.fps + 1e-9))
+        bgf = self.background[k]
+        if bgf.landmarks is None:
+            img = bgf.image
+            if img.shape[:2] != (self.size[1], self.size[0]):
+                img = np.broadcast_to(img[:1, :1], (self.size[1], self.size[0], 3))
+            return self.composite(rec, np.asarray(img), None)
+        return self.composite(rec, bgf.image, bgf.landmarks, index=bgf.index)
+
+    def warm_up(self) -> None:
+        """Render output frames 0 and 1 of the mean face once (one at a time) and drop them.
+
+        The compiled kernels load (from numba's disk cache) on their first call, the second frame
+        takes the paths of a frame that repeats the one before, and the footage opens on its first
+        frame: ~0.2-1.7 s that would otherwise delay the first real frame. Rendering afterwards gives
+        the same frames (what is kept is per background frame and checked, or read-only).
+        """
+        mean = {n: np.zeros(self.model.node_model(n).appearance.n_components) for n in self.model.node_names}
+        for i, rec in enumerate(self.rec.stream(iter([mean, mean]), batch=1)):
+            self._output_frame(i, rec)
 
 
 # ----------------------------------------------------------------------------- helpers
