@@ -24,7 +24,9 @@ Measured in the same run, medians over ``--repeats``:
   (a child process with the keyframes, the default method and background: start-up, model load,
   speech features, synthesis, rendering, encoding), ``x_real_time`` = speech duration /
   ``animate_s`` (issue 7's goal: >= 5 at 50 fps) and ``animate_ratio`` = ``animate_s`` over
-  encoding alone (issue 16's goal: <= 1.5 on 60 s of speech, model1, 50 fps).
+  encoding alone (issue 16's goal: <= 1.5 on 60 s of speech, model1, 50 fps);
+  ``animate_cpu_s`` and ``encode_1thread_cpu_s`` are their CPU seconds (all threads), which a busy
+  machine does not inflate as it does the wall-clock times.
 
 ``--seconds S`` loops the speech (the files given, one after another) to S seconds. The
 commands set their own thread budget, so no thread variables are needed.
@@ -35,7 +37,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -45,23 +46,16 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _cpu_name() -> str:
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-            if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_visual_speech import _commit, _cpu  # noqa: E402
 
 
-def _commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parents[1]).stdout.strip() or None
-    except OSError:
-        return None
+def _children_cpu() -> float:
+    """User + system CPU seconds of the finished child processes."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
 
 
 def _tracks(model, keyframes: str, speech: str | None):
@@ -101,6 +95,8 @@ def main(argv=None) -> int:
 
     from hierface.hierarchy.model import HierarchicalModel
     from hierface.io.encode import VideoWriter
+    from threadpoolctl import threadpool_limits
+
     from hierface.render.renderer import make_renderer, render_frames, render_video
 
     model = HierarchicalModel.load(args.model)
@@ -134,20 +130,22 @@ def main(argv=None) -> int:
             renderer = make_renderer(model, fps=args.fps)
             startup = time.perf_counter() - t0
             t0 = time.perf_counter()
-            frames = list(render_frames(model, tracks, rate=50, fps=args.fps, renderer=renderer))
+            with threadpool_limits(limits=1, user_api="blas"):  # render_video's own budget
+                frames = list(render_frames(model, tracks, rate=50, fps=args.fps, renderer=renderer))
             render_s = time.perf_counter() - t0
             n_out = len(frames)
             size = (frames[0].shape[1], frames[0].shape[0])
             # encoding alone, with render_video's settings: one x264 thread (its default) and x264's own
             # thread count; the ratio is taken against the faster of the two
-            enc = {}
+            enc, enc_cpu = {}, {}
             for threads in (1, None):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 with VideoWriter(Path(tmp) / "encode.mp4", fps=args.fps, size=size, crf=18, preset="veryfast",
                                  threads=threads) as vw:
                     for f in frames:
                         vw.write(f)
                 enc[threads] = time.perf_counter() - t0
+                enc_cpu[threads] = time.process_time() - c0
             encode_s = min(enc.values())
             del frames
             renderer = make_renderer(model, fps=args.fps)
@@ -157,6 +155,7 @@ def main(argv=None) -> int:
             video_s = time.perf_counter() - t0
             run = {"startup_s": startup, "render_fps": n_out / render_s, "encode_fps": n_out / encode_s,
                    "encode_s": encode_s, "encode_1thread_s": enc[1], "encode_auto_threads_s": enc[None],
+                   "encode_1thread_cpu_s": enc_cpu[1],
                    "render_video_s": video_s, "render_video_fps": n_out / video_s, "ratio": video_s / encode_s}
             if args.speech is not None and "speech" in model.manifest.get("stages", {}):
                 out = Path(tmp) / "animate.mp4"
@@ -164,15 +163,16 @@ def main(argv=None) -> int:
                        str(args.speech), "--fps", str(args.fps), "--out", str(out)]
                 if args.keyframes != "none":
                     cmd[-2:-2] = ["--keyframes", args.keyframes]
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), _children_cpu()
                 subprocess.run(cmd, check=True)
                 run["animate_s"] = time.perf_counter() - t0
+                run["animate_cpu_s"] = _children_cpu() - c0
                 run["x_real_time"] = (n / 50) / run["animate_s"]
                 run["animate_ratio"] = run["animate_s"] / encode_s
             runs.append(run)
             print(f"run {rep + 1}: " + ", ".join(f"{k} {v:.2f}" for k, v in run.items()), flush=True)
     med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-    result = {"machine": f"{_cpu_name()}, {os.cpu_count()} cores",
+    result = {"machine": _cpu(),
               "date": time.strftime("%Y-%m-%d %H:%M"), "threads": os.environ.get("OMP_NUM_THREADS"),
               "model": str(args.model), "hierarchy": model.spec.name, "n_frames": int(n * args.fps / 50),
               "fps": args.fps, "mouth": mouth_source, "keyframes": args.keyframes, "median": med, "runs": runs,

@@ -51,6 +51,8 @@ import numpy as np
 import soundfile as sf
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from bench_visual_speech import _commit  # noqa: E402
 SPEECH = ROOT.parent / "shared" / "data" / "speech" / "librivox"
 RATE, CHUNK = 16000, 320
 
@@ -82,14 +84,6 @@ def cpu_seconds(pid: int) -> float:
 
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=ROOT).stdout.strip() or None
-    except OSError:
-        return None
 
 
 def cpu_name() -> str:

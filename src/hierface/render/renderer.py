@@ -606,16 +606,20 @@ class Renderer:
         return self.composite(rec, bgf.image, bgf.landmarks, index=bgf.index)
 
     def warm_up(self) -> None:
-        """Render output frames 0 and 1 of the mean face once (one at a time) and drop them.
+        """Render a few frames once and drop them: every node a little off its mean (so the look-up
+        tables and the colour filter run), one at a time, then the same frame again (the paths of a
+        frame that repeats the one before), then a batch.
 
-        The compiled kernels load (from numba's disk cache) on their first call, the second frame
-        takes the paths of a frame that repeats the one before, and the footage opens on its first
-        frame: ~0.2-1.7 s that would otherwise delay the first real frame. Rendering afterwards gives
-        the same frames (what is kept is per background frame and checked, or read-only).
+        The compiled kernels load (from numba's disk cache) on their first call and the footage
+        opens on its first frame: ~0.2-1.7 s that would otherwise delay the first real frame.
+        Rendering afterwards gives the same frames (what is kept is per background frame and checked,
+        or read-only).
         """
-        mean = {n: np.zeros(self.model.node_model(n).appearance.n_components) for n in self.model.node_names}
-        for i, rec in enumerate(self.rec.stream(iter([mean, mean]), batch=1)):
-            self._output_frame(i, rec)
+        sds = {n: np.asarray(self.model.node_model(n).appearance.std_, np.float64) for n in self.model.node_names}
+        moved = [{n: 0.1 * (j + 1) * sd for n, sd in sds.items()} for j in range(3)]
+        for frames, batch in (([moved[0], moved[0]], 1), (moved, 3)):
+            for i, rec in enumerate(self.rec.stream(iter(frames), batch=batch)):
+                self._output_frame(i, rec)
 
 
 # ----------------------------------------------------------------------------- helpers
