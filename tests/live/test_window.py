@@ -113,26 +113,42 @@ class _Counting:
         return self.inner.predict_at(windows, index)
 
 
-@pytest.fixture(scope="module", params=["ridge", "mlp"])
+@pytest.fixture(scope="module", params=["ridge", "mlp", "mlp+rest gate"])
 def regress_window(request):
-    """A small trajectory regressor (internal deltas; ridge or perceptrons) as a window predictor."""
+    """A small trajectory regressor (internal deltas; ridge or perceptrons; with or without the rest
+    gate, learnt from the quiet first channel) as a window predictor."""
     from hierface.synthesis.regress import TrajectoryRegressor
 
     rng = np.random.default_rng(7)
     S = [rng.standard_normal((60, 3)) for _ in range(4)]
     A = [np.tanh(np.cumsum(s, axis=0)[:, :2] * 0.3) for s in S]
-    r = TrajectoryRegressor(windows=[(4, 6)], alphas=[1.0], stride=2, deltas=1, delta_window=2, model=request.param,
-                            hidden=16, random_state=0).fit(A, S)
+    gate = request.param.endswith("gate")
+    silent = [s[:, 0] < -0.3 for s in S] if gate else None
+    r = TrajectoryRegressor(windows=[(4, 6)], alphas=[1.0], stride=2, deltas=1, delta_window=2,
+                            model=request.param.split("+")[0], hidden=16, rest_modes=2,
+                            random_state=0).fit(A, S, silent=silent)
+    assert r.has_rest_gate == gate
+    if gate:
+        r.rest_radius_ *= 0.01  # a narrow range of resting mouths: the gate moves every silent-sounding row
     return RegressWindow(r)
 
 
 @pytest.mark.parametrize("index", [0, 3, 8, 16])
 def test_regressor_predict_at_is_the_row_of_predict(regress_window, index):
     windows = np.random.default_rng(index).standard_normal((6, 17, 3))
+    windows[:3, :, 0] -= 1.0  # half of them quiet in the channel the gate learnt silence from
     got = predict_rows(regress_window, windows, index)
     want = np.stack([regress_window.predict(w)[index] for w in windows])
     assert got.shape == (6, 2)
     assert_allclose(got, want, rtol=0, atol=1e-12)
+    r = regress_window.regressor
+    if r.has_rest_gate:  # the gate is part of the row (it moves these rows)
+        r.rest_gate = False
+        try:
+            ungated = predict_rows(regress_window, windows, index)
+        finally:
+            r.rest_gate = True
+        assert np.abs(got - ungated).max() > 1e-3
 
 
 @pytest.mark.parametrize("lookahead", [0, 2, 5, 99])

@@ -62,9 +62,11 @@ class RegressWindow:
     def predict_at(self, windows: np.ndarray, index: int) -> np.ndarray:
         """Row ``index`` of :meth:`predict` of each window ``(N, W, k)`` -> ``(N, d)``.
 
-        The regressor's steps (its deltas, standardisation, stacked context, perceptrons or ridge)
-        on the window rows that row ``index`` reads (its context offsets, clipped to the window as
-        ``stack_window`` clips them), for all N windows in one product.
+        The regressor's steps (its deltas and standardisation) on the window rows that row ``index``
+        reads (its context offsets, clipped to the window as ``stack_window`` clips them), stacked
+        and centred as :meth:`TrajectoryRegressor.regress` stacks them, then its
+        :meth:`~TrajectoryRegressor.predict_design` (perceptrons or ridge, rest gate) for all N
+        windows in one product.
         """
         r = self.regressor
         W = np.asarray(windows, dtype=np.float64)
@@ -73,10 +75,7 @@ class RegressWindow:
             raise HierfaceError(f"speech windows have {k} columns; this regressor was trained on {r.n_features_in_}")
         F = append_deltas(W, order=r.deltas, window=r.delta_window) if r.deltas else W
         idx = np.clip(int(index) + window_offsets(r.past_, r.future_, r.stride), 0, width - 1)
-        X = ((F[:, idx, :] - r.s_mean_) / r.s_std_).reshape(n, -1) - r.x_mean_
-        if r.hidden_weights_.size:
-            X = np.maximum(X @ r.hidden_weights_ + r.hidden_bias_, 0.0)
-        return X @ r.coef_ + r.a_mean_
+        return r.predict_design(((F[:, idx, :] - r.s_mean_) / r.s_std_).reshape(n, -1) - r.x_mean_)
 
 
 class SAMWindow:
