@@ -6,7 +6,11 @@
 * :func:`mahalanobis_sq` / :func:`mahalanobis_assign` -- squared Mahalanobis
   distances to a set of Gaussians and the strict minimum-distance assignment
   (5.3) (no priors, no log-determinant);
-* :func:`floor_covs` / :func:`regularise_covs` -- covariance flooring and ridge.
+* :func:`floor_covs` / :func:`regularise_covs` -- covariance flooring and ridge;
+* :func:`precision_cholesky`, :func:`log_gaussian_densities`, :func:`weighted_moments`,
+  :func:`weighted_covariances`, :func:`logsumexp_rows` -- the E- and M-step kernels of
+  full-covariance mixtures and HMMs, vectorised over all Gaussians at once (one batched
+  matrix product per block of rows instead of a Python loop over the components).
 """
 
 from __future__ import annotations
@@ -17,7 +21,12 @@ import numpy as np
 
 from hierface.io.model_arrays import check_model_array, scalar
 
-__all__ = ["EnergyPCA", "mahalanobis_sq", "mahalanobis_assign", "floor_covs", "regularise_covs"]
+__all__ = ["EnergyPCA", "mahalanobis_sq", "mahalanobis_assign", "floor_covs", "regularise_covs",
+           "precision_cholesky", "log_gaussian_densities", "weighted_moments", "weighted_covariances",
+           "logsumexp_rows"]
+
+#: elements of the (k, rows, d) temporary of the batched kernels (about 32 MB of float64)
+_BLOCK_ELEMENTS = 1 << 22
 
 
 # ----------------------------------------------------------------------------
@@ -129,20 +138,100 @@ def mahalanobis_sq(X: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.nda
     covs = np.asarray(covs, dtype=np.float64)
     if covs.ndim == 2:
         covs = covs[None]
-    k = means.shape[0]
-    out = np.empty((X.shape[0], k))
-    for j in range(k):
-        L = np.linalg.cholesky(covs[j])
-        # solve L y = (x - mu)^T  ->  |y|^2
-        y = _solve_lower(L, (X - means[j]).T)
-        out[:, j] = np.einsum("ij,ij->j", y, y)
-    return out
+    return _quadratic_forms(X, means, precision_cholesky(covs))
 
 
-def _solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    from scipy.linalg import solve_triangular
+def precision_cholesky(covs: np.ndarray) -> np.ndarray:
+    """(k, d, d) lower factors ``P_j`` with ``S_j^{-1} = P_j P_j^T`` (scikit-learn's ``precisions_cholesky_``).
 
-    return solve_triangular(L, B, lower=True, check_finite=False)
+    ``(x - mu_j)^T P_j`` has squared norm ``(x - mu_j)^T S_j^{-1} (x - mu_j)``.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If a covariance is not positive definite.
+    """
+    L = np.linalg.cholesky(np.asarray(covs, dtype=np.float64))
+    return np.swapaxes(np.linalg.inv(L), -1, -2)
+
+
+def _quadratic_forms(X: np.ndarray, means: np.ndarray, prec_chol: np.ndarray) -> np.ndarray:
+    """(N, k) ``(x_n - mu_j)^T Q_j (x_n - mu_j)`` with ``Q_j = P_j P_j^T``, for all rows and Gaussians.
+
+    Expanded as ``x^T Q x - 2 (Q mu)^T x + mu^T Q mu``: one matrix product of the rows' features
+    ``[x_a x_b (a <= b), x, 1]`` with the Gaussians' coefficients. For the centred, standardised
+    parameters this is used on, the cancellation is far below the distances' own round-off.
+    """
+    N, d = X.shape
+    Q = np.matmul(prec_chol, np.swapaxes(prec_chol, 1, 2))
+    ia, ib = np.triu_indices(d)
+    Qmu = np.einsum("kab,kb->ka", Q, means)
+    coef = np.concatenate([(Q[:, ia, ib] * np.where(ia == ib, 1.0, 2.0)).T, -2.0 * Qmu.T,
+                           np.einsum("ka,ka->k", means, Qmu)[None, :]], axis=0)  # (n_features, k)
+    out = np.empty((N, means.shape[0]))
+    step = max(1, _BLOCK_ELEMENTS // max(coef.shape[0], 1))
+    for s in range(0, N, step):
+        Xb = X[s:s + step]
+        feats = np.concatenate([Xb[:, ia] * Xb[:, ib], Xb, np.ones((Xb.shape[0], 1))], axis=1)
+        np.matmul(feats, coef, out=out[s:s + step])
+    return np.maximum(out, 0.0, out=out)
+
+
+def log_gaussian_densities(X: np.ndarray, means: np.ndarray, prec_chol: np.ndarray) -> np.ndarray:
+    """(N, k) ``log N(x_n; mu_j, S_j)`` given the precision factors of :func:`precision_cholesky`."""
+    X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+    d = X.shape[1]
+    half_logdet = np.log(np.diagonal(prec_chol, axis1=-2, axis2=-1)).sum(axis=1)
+    return -0.5 * (d * np.log(2.0 * np.pi) + _quadratic_forms(X, means, prec_chol)) + half_logdet
+
+
+def logsumexp_rows(A: np.ndarray) -> np.ndarray:
+    """``log sum_j exp(A[n, j])`` per row, stable (rows of only ``-inf`` give ``-inf``)."""
+    m = np.max(A, axis=1)
+    m = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(divide="ignore"):
+        return m + np.log(np.exp(A - m[:, None]).sum(axis=1))
+
+
+def weighted_moments(X: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Zeroth, first and second moments of the rows of ``X`` (N, d) under weights ``R`` (N, k).
+
+    Returns ``sum_n R[n, j]`` (k,), ``sum_n R[n, j] x_n`` (k, d) and ``sum_n R[n, j] x_n x_n^T``
+    (k, d, d), the last as one matrix product of ``R^T`` with the rows' outer products (in blocks).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64)
+    N, d = X.shape
+    k = R.shape[1]
+    sxx = np.zeros((k, d * d))
+    step = max(1, _BLOCK_ELEMENTS // max(d * d, 1))
+    for s in range(0, N, step):
+        Xb = X[s:s + step]
+        sxx += R[s:s + step].T @ (Xb[:, :, None] * Xb[:, None, :]).reshape(Xb.shape[0], d * d)
+    return R.sum(axis=0), R.T @ X, sxx.reshape(k, d, d)
+
+
+def weighted_covariances(X: np.ndarray, R: np.ndarray, *, mass_eps: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-column weighted means and (biased) covariances of the rows of ``X`` under weights ``R``.
+
+    ``mass = sum_n R[n, j] + mass_eps``; ``mu_j = sum_n R[n, j] x_n / mass_j``;
+    ``S_j = sum_n R[n, j] (x_n - mu_j)(x_n - mu_j)^T / mass_j``, expanded into the moments of
+    :func:`weighted_moments` (exact algebra; ``X`` should be roughly centred, as appearance and
+    speech parameters are, so that no large squared means cancel). Columns of zero mass need
+    ``mass_eps > 0`` (their mean and covariance are then 0).
+
+    Returns
+    -------
+    mass (k,), means (k, d), covs (k, d, d)
+    """
+    r, sx, sxx = weighted_moments(X, R)
+    mass = r + mass_eps
+    safe = np.where(mass > 0, mass, 1.0)
+    mu = sx / safe[:, None]
+    outer = mu[:, :, None] * sx[:, None, :]
+    covs = sxx - outer - np.swapaxes(outer, 1, 2) + r[:, None, None] * (mu[:, :, None] * mu[:, None, :])
+    covs /= safe[:, None, None]
+    return mass, mu, 0.5 * (covs + np.swapaxes(covs, 1, 2))
 
 
 def mahalanobis_assign(X: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:

@@ -14,13 +14,13 @@ Input tracks are lists of ``(T_i, d)`` float64 arrays (one per observation, at
 from __future__ import annotations
 
 import logging
-import warnings
 from collections.abc import Mapping
 
 import numpy as np
 
 from hierface.io.model_arrays import check_model_array, scalar
-from hierface.models.gaussian import mahalanobis_assign, mahalanobis_sq, regularise_covs
+from hierface.models.gaussian import (log_gaussian_densities, logsumexp_rows, mahalanobis_assign, mahalanobis_sq,
+                                      precision_cholesky, regularise_covs, weighted_covariances)
 from hierface.models.tracks import TrackError
 
 log = logging.getLogger(__name__)
@@ -81,9 +81,14 @@ class GMM:
         self.random_state = random_state
 
     def fit(self, X: np.ndarray) -> GMM:
-        """Fit the mixture on ``X`` (N, d); returns self."""
+        """Fit the mixture on ``X`` (N, d); returns self.
+
+        EM as scikit-learn's ``GaussianMixture`` runs it (same start, updates, ridge and stopping
+        rule), with the E- and M-steps vectorised over the components
+        (:func:`~hierface.models.gaussian.log_gaussian_densities`,
+        :func:`~hierface.models.gaussian.weighted_covariances`).
+        """
         from sklearn.cluster import KMeans
-        from sklearn.mixture import GaussianMixture
 
         X = np.asarray(X, dtype=np.float64)
         if X.ndim != 2:
@@ -99,38 +104,45 @@ class GMM:
             n_clusters=k, init="k-means++", n_init=1, max_iter=int(self.kmeans_iter), random_state=self.random_state
         )
         labels = km.fit_predict(X)
-        weights = np.bincount(labels, minlength=k).astype(np.float64)
-        means = np.asarray(km.cluster_centers_, dtype=np.float64)
-        covs = np.empty((k, d, d))
-        for j in range(k):
-            m = X[labels == j]
-            covs[j] = np.cov(m, rowvar=False, bias=True).reshape(d, d) if m.shape[0] > 1 else np.zeros((d, d))
+        shift = X.mean(axis=0)  # EM runs on centred data (no large squared means cancel); means shifted back
+        Xc = X - shift
+        onehot = np.zeros((N, k))
+        onehot[np.arange(N), labels] = 1.0
+        counts, means, covs = weighted_covariances(Xc, onehot)
+        covs[counts <= 1] = 0.0  # a singleton or empty k-means cluster starts from the ridge alone
         covs = regularise_covs(covs, reg)
-        weights = np.maximum(weights, 1e-3)
+        weights = np.maximum(counts, 1e-3)
         weights /= weights.sum()
+        means = np.asarray(km.cluster_centers_, dtype=np.float64) - shift
         precisions = np.linalg.inv(covs)
         precisions = 0.5 * (precisions + np.swapaxes(precisions, 1, 2))
-        gm = GaussianMixture(
-            n_components=k,
-            covariance_type="full",
-            tol=self.tol,
-            reg_covar=reg,
-            max_iter=int(self.max_iter),
-            init_params="random_from_data",  # overridden by the three *_init below
-            weights_init=weights,
-            means_init=means,
-            precisions_init=precisions,
-            random_state=self.random_state,
-        )
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # ConvergenceWarning: reported via converged_
-            gm.fit(X)
-        self.weights_ = np.asarray(gm.weights_, dtype=np.float64)
-        self.means_ = np.asarray(gm.means_, dtype=np.float64)
-        self.covariances_ = np.asarray(gm.covariances_, dtype=np.float64)
-        self.converged_ = bool(gm.converged_)
-        self.n_iter_ = int(gm.n_iter_)
-        self.nll_ = float(-gm.score(X) * N)
+        prec_chol = np.linalg.cholesky(precisions)
+        lower, converged, n_iter = -np.inf, False, 0
+        eye = np.eye(d)
+        for n_iter in range(1, int(self.max_iter) + 1):
+            prev = lower
+            wlp = log_gaussian_densities(Xc, means, prec_chol) + np.log(weights)
+            norm = logsumexp_rows(wlp)
+            lower = float(norm.mean())
+            resp = np.exp(wlp - norm[:, None])
+            del wlp
+            nk, means, covs = weighted_covariances(Xc, resp, mass_eps=10 * np.finfo(np.float64).eps)
+            covs += reg * eye
+            weights = nk / nk.sum()
+            try:
+                prec_chol = precision_cholesky(covs)
+            except np.linalg.LinAlgError:
+                raise TrackError(f"GMM(k={k}): a component's covariance became singular; use fewer clusters "
+                                 "or more training data") from None
+            if abs(lower - prev) < self.tol:
+                converged = True
+                break
+        self.weights_ = weights
+        self.means_ = means + shift
+        self.covariances_ = covs
+        self.converged_ = converged
+        self.n_iter_ = n_iter
+        self.nll_ = float(-logsumexp_rows(log_gaussian_densities(Xc, means, prec_chol) + np.log(weights)).sum())
         if not self.converged_:
             log.info("GMM(k=%d) did not converge in %d EM iterations", k, self.max_iter)
         return self

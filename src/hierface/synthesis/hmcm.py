@@ -112,7 +112,8 @@ def fit_gaussian_hmm(
     reg_covar: float = 1e-3,
     random_state: int = 0,
 ) -> Any:
-    """Train a full-covariance Gaussian HMM by Baum-Welch (hmmlearn, scaling implementation).
+    """Train a full-covariance Gaussian HMM by Baum-Welch (hmmlearn, scaling implementation, with the
+    E-step vectorised: :class:`~.gaussian_hmm.BatchedGaussianHMM`).
 
     Initial means: ``kmeans_iter`` iterations of k-means (k-means++ seed, one
     run, ``random_state``); initial covariances: the data covariance; uniform
@@ -129,8 +130,9 @@ def fit_gaussian_hmm(
         The fitted hmmlearn model, seen in the data's units; ``n_iter_`` Baum-Welch
         iterations were kept (``converged_`` when the gain fell below ``tol``).
     """
-    from hmmlearn.hmm import GaussianHMM
     from sklearn.cluster import KMeans
+
+    from .gaussian_hmm import BatchedGaussianHMM
 
     X = np.asarray(X, dtype=np.float64)
     if X.shape[0] < n_states:
@@ -155,7 +157,7 @@ def fit_gaussian_hmm(
     # *scalar* covars_prior (added to every entry: a rank-one matrix) with covars_weight = 1 is no ridge
     # at all, and a state that loses its frames gets a singular covariance (Baum-Welch then stopped after
     # 1-9 of its 20 iterations on the synthetic speaker). With this prior every update is positive definite.
-    hmm = GaussianHMM(
+    hmm = BatchedGaussianHMM(
         n_components=n_states,
         covariance_type="full",
         min_covar=reg,
