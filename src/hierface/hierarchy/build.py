@@ -514,14 +514,23 @@ class _NodeEncoding:
         name = st.spec.name
         for kind, values in (("b_x", st.b_x), ("pose", st.pose), ("alpha", st.alpha), ("beta", st.beta)):
             files.write(f"{name}.{kind}", 0, values)
+        # the weights are stored as float32: the projections run in float32 (half the time of float64)
+        self._bases = {ch: np.ascontiguousarray((md[ch].pca_ if ch == "glm" else md[ch]).components_.T,
+                                                dtype=np.float32) for ch in CHANNELS}
+
+    def _project(self, ch: str, X: np.ndarray) -> np.ndarray:
+        """``(x - mean) P`` of channel ``ch`` (float32 product, float64 result)."""
+        pca = self.md[ch].pca_ if ch == "glm" else self.md[ch]
+        D = (np.asarray(X, dtype=np.float64) - pca.mean_).astype(np.float32)
+        return (D @ self._bases[ch]).astype(np.float64)
 
     def encode_chunk(self, B: np.ndarray, first_row: int) -> None:
         st, md, name = self.st, self.md, self.st.spec.name
         sl = slice(first_row, first_row + B.shape[0])
         Y = B[:, :, 0].astype(np.float64)
-        bg, _, _ = md["glm"].encode(Y)
-        bl = md["lum"].project(Y)
-        bh, bs = md["hue"].project(B[:, :, 1]), md["sat"].project(B[:, :, 2])
+        bg = self._project("glm", md["glm"].normalise_texture(Y)[0])
+        bl = self._project("lum", Y)
+        bh, bs = self._project("hue", B[:, :, 1]), self._project("sat", B[:, :, 2])
         if self.lut:
             D = Y - md["lum"].mean_
             self.res2[sl] = np.maximum(np.einsum("ij,ij->i", D, D) - np.einsum("ij,ij->i", bl, bl), 0.0)
@@ -664,10 +673,12 @@ def train_hierarchy(
         enc = {name: _NodeEncoding(st, models[name], files, n_used, lut=name in children)
                for name, st in states.items()}
         bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
-        for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="encoding",
-                                                 progress=progress):
-            for name in states:
-                enc[name].encode_chunk(bufs[name][:n_rows], first_row)
+        # nodes encoded in ``jobs`` threads, biggest first (numpy releases the GIL in the products)
+        order = sorted(states, key=lambda n: -states[n].warp.n_pixels)
+        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+            for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="encoding",
+                                                     progress=progress):
+                list(pool.map(lambda name: enc[name].encode_chunk(bufs[name][:n_rows], first_row), order))
         del bufs
         # appearance models (from the accumulated scatter of [r b_x; b_g]) and c, chunk by chunk
         nodes: dict[str, NodeModel] = {}

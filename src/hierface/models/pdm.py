@@ -176,11 +176,8 @@ def align_shapes(
     if scale and sizes[0] > 0:
         x0 *= ref_size / sizes[0]
     mean = x0.copy()
-    aligned = Xc.copy()
     for _ in range(max_iter):
-        for i in range(X.shape[0]):
-            s, R, _ = fit_similarity(Xc[i], mean, scale=scale)
-            aligned[i] = s * Xc[i] @ R.T
+        aligned = _align_onto(Xc, mean, scale=scale)
         new_mean = aligned.mean(axis=0)
         # align the new mean with x0 (rotation only; the size is fixed below)
         _, R, _ = fit_similarity(new_mean, x0, scale=False)
@@ -195,10 +192,36 @@ def align_shapes(
         if change <= tol * ref:
             break
     # final alignment to the converged mean
-    for i in range(X.shape[0]):
-        s, R, _ = fit_similarity(Xc[i], mean, scale=scale)
-        aligned[i] = s * Xc[i] @ R.T
+    aligned = _align_onto(Xc, mean, scale=scale)
     return aligned, aligned.mean(axis=0)
+
+
+def _similarities(shapes: np.ndarray, target: np.ndarray, *, scale: bool) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fit_similarity` of every shape of ``shapes`` (N, P, 2) onto ``target`` (P, 2), at once:
+    the scales (N,) (ones without ``scale``) and rotation angles (N,)."""
+    ac = shapes - shapes.mean(axis=1, keepdims=True)
+    bc = target - target.mean(axis=0)
+    dot = np.einsum("npk,pk->n", ac, bc)
+    cross = ac[:, :, 0] @ bc[:, 1] - ac[:, :, 1] @ bc[:, 0]
+    theta = np.arctan2(cross, dot)  # 0 when both are 0, as fit_similarity
+    s = np.ones(shapes.shape[0])
+    if scale:
+        na = np.einsum("npk,npk->n", ac, ac)
+        s = np.where(na > 0, np.hypot(dot, cross) / np.where(na > 0, na, 1.0), 1.0)
+    return s, theta
+
+
+def _rotate(points: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Points (N, P, 2) each rotated by its own angle (N,) (``p @ rotation_matrix(theta).T``)."""
+    c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    x, y = points[..., 0], points[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
+
+
+def _align_onto(Xc: np.ndarray, target: np.ndarray, *, scale: bool) -> np.ndarray:
+    """Centred shapes (N, P, 2) rotated (and scaled) onto ``target``, as :func:`fit_similarity` per shape."""
+    s, theta = _similarities(Xc, target, scale=scale)
+    return s[:, None, None] * _rotate(Xc, theta)
 
 
 class PointDistributionModel:
@@ -284,13 +307,17 @@ class PointDistributionModel:
         S = np.asarray(shapes, dtype=np.float64)
         if S.ndim != 3:
             raise ValueError(f"shapes must have shape (N, P, 2), got {S.shape}")
-        bs = np.empty((S.shape[0], self.n_components))
-        poses = np.empty((S.shape[0], 4))
-        for i, sh in enumerate(S):
-            b, pose = self.encode(sh)
-            bs[i] = b
-            poses[i] = pose.as_array()
-        return bs, poses
+        if S.shape[1:] != (self.n_points, 2):
+            raise ValueError(f"shapes have {S.shape[1]} points but this model has {self.n_points}")
+        # :meth:`encode` of every shape at once
+        s, theta = _similarities(S, self.mean_shape_, scale=self.scale)
+        if not self.scale:
+            s = np.full(S.shape[0], self.frame_scale)
+        rot = -np.arctan2(np.sin(theta), np.cos(theta))  # the pose's angle, as Pose.theta from the fitted R
+        centre = S.mean(axis=1)
+        model_pts = _rotate(S - centre[:, None, :], -rot) * s[:, None, None]
+        poses = np.column_stack([centre, rot, 1.0 / s])
+        return self.pca_.project(model_pts.reshape(S.shape[0], -1)), poses
 
     def decode(self, b: np.ndarray, pose: Pose | None = None) -> np.ndarray:
         """Shape ``x = x_bar + P b`` (4.3) as (P, 2), mapped by ``pose`` if given."""
