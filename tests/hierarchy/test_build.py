@@ -105,6 +105,50 @@ def test_texture_sampler_matches_warp_sample():
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
+def _chunk_fixture(n_frames=23):
+    rng = np.random.default_rng(6)
+    frames = rng.integers(0, 256, (n_frames, 40, 50, 3), dtype=np.uint8)
+    ref = np.array([[0, 0], [20, 0], [20, 15], [0, 15], [10, 7]], float)
+    w = PiecewiseAffineWarp.from_shape(ref, margin=2)
+    pts = np.array([ref * 1.2 + [4 + 0.1 * i, 3.0] for i in range(n_frames)], dtype=np.float32)
+    st = SimpleNamespace(warp=w, sampler=TextureSampler(w), points=None)
+    used = np.array([i for i in range(n_frames) if i % 5 != 3])  # a few frames unused
+    st.points = pts[used]
+    corpus = SimpleNamespace(iter_frames=lambda a, b: iter(frames[a:b]))
+    return corpus, {"n": st}, used, frames, pts
+
+
+def test_texture_chunks_are_the_sequential_samples_decoded_one_chunk_ahead():
+    from hierface.hierarchy.build import _texture_chunks
+
+    corpus, states, used, frames, pts = _chunk_fixture()
+    got, firsts = [], []
+    for bufs, n_rows, first in _texture_chunks(corpus, used, states, 4, desc="t", progress=False):
+        got.append(bufs["n"][:n_rows].copy())
+        firsts.append(first)
+    got = np.concatenate(got)
+    want = np.array([states["n"].sampler.sample(frame_to_float(frames[i]), pts[i]) for i in used])
+    np.testing.assert_array_equal(got, want)
+    assert firsts == list(range(0, used.size, 4))
+
+
+def test_texture_chunks_stop_their_decoder_when_the_consumer_fails():
+    import threading
+
+    from hierface.hierarchy.build import _texture_chunks
+
+    corpus, states, used, _, _ = _chunk_fixture()
+    before = threading.active_count()
+    with pytest.raises(RuntimeError, match="consumer"):
+        for _bufs, _n, first in _texture_chunks(corpus, used, states, 3, desc="t", progress=False):
+            if first == 3:
+                raise RuntimeError("consumer failed")
+    assert threading.active_count() == before
+    bad = SimpleNamespace(iter_frames=lambda a, b: (_ for _ in ()).throw(OSError("decoder failed")))
+    with pytest.raises(OSError, match="decoder"):
+        list(_texture_chunks(bad, used, states, 3, desc="t", progress=False))
+
+
 def test_select_frames_skips_no_face_and_limits_observations():
     lm = np.zeros((10, 68, 2), np.float32)
     lm[3] = np.nan

@@ -174,3 +174,22 @@ def test_frame_scale_shrinks_the_model_frame_and_round_trips():
         PointDistributionModel.from_arrays(bad, "p.")
     with pytest.raises(ValueError):
         PointDistributionModel(frame_scale=0.0)
+
+
+def test_encode_many_equals_encode_per_shape():
+    rng = np.random.default_rng(5)
+    base = rng.normal(size=(12, 2)) * 10
+    shapes = []
+    for t in rng.normal(scale=0.3, size=60):
+        R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+        shapes.append(base @ R.T * (1 + 0.05 * rng.normal()) + rng.normal(size=2) * 5 + rng.normal(scale=0.3, size=(12, 2)))
+    shapes = np.array(shapes)
+    for scale in (False, True):
+        pdm = PointDistributionModel(scale=scale, energy=0.98, frame_scale=0.7).fit(shapes)
+        b, poses = pdm.encode_many(shapes)
+        for i in (0, 17, 59):
+            bi, pose = pdm.encode(shapes[i])
+            np.testing.assert_allclose(b[i], bi, atol=1e-10)
+            np.testing.assert_allclose(poses[i], pose.as_array(), atol=1e-12)
+    with pytest.raises(ValueError, match="points"):
+        pdm.encode_many(shapes[:, :5])

@@ -36,7 +36,9 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
 import shutil
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -343,25 +345,70 @@ def _iter_used(corpus: Corpus, used_idx: np.ndarray, wanted: np.ndarray | None =
                 return
 
 
-def _texture_chunks(corpus: Corpus, used_idx: np.ndarray, states: dict, bufs: dict, chunk: int, *, desc: str,
+def _texture_chunks(corpus: Corpus, used_idx: np.ndarray, states: dict, chunk: int, *, desc: str,
                     progress: bool):
-    """Decode the used frames once, sampling every node's YIQ texture into ``bufs``.
+    """Decode the used frames once, sampling every node's YIQ texture into chunk buffers.
 
-    Yields ``(n_rows, first_row)`` each time ``chunk`` rows (or the last, shorter
-    run) are in the buffers.
+    Yields ``(bufs, n_rows, first_row)`` each time ``chunk`` rows (or the last, shorter run) are in
+    ``bufs`` (per node a ``(chunk, pixels, 3)`` float32 array). The decoding runs one chunk ahead in
+    a background thread, into the other of two buffer sets, so the caller's work on a chunk (the
+    PCAs, the encoding) overlaps the decoding of the next; ``bufs`` is reused once the caller asks
+    for the next chunk.
     """
-    fill = first = 0
-    for row, _i, frame in _progress(_iter_used(corpus, used_idx), total=len(used_idx), desc=desc, enabled=progress):
-        f = frame_to_float(frame)
-        for name, st in states.items():
-            bufs[name][fill] = st.sampler.sample(f, st.points[row])
-        fill += 1
-        if fill == chunk:
-            yield fill, first
-            first += fill
-            fill = 0
-    if fill:
-        yield fill, first
+    sets = [{name: np.empty((chunk, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+            for _ in range(2)]
+    free: queue.Queue = queue.Queue()
+    full: queue.Queue = queue.Queue()
+    for i in range(len(sets)):
+        free.put(i)
+    stop = threading.Event()
+
+    def take_free() -> int | None:
+        while not stop.is_set():
+            try:
+                return free.get(timeout=0.1)
+            except queue.Empty:
+                continue
+        return None
+
+    def produce() -> None:
+        try:
+            idx = take_free()
+            fill = first = 0
+            for row, _i, frame in _progress(_iter_used(corpus, used_idx), total=len(used_idx), desc=desc,
+                                            enabled=progress):
+                if idx is None or stop.is_set():
+                    return
+                f = frame_to_float(frame)
+                for name, st in states.items():
+                    sets[idx][name][fill] = st.sampler.sample(f, st.points[row])
+                fill += 1
+                if fill == chunk:
+                    full.put((idx, fill, first))
+                    first += fill
+                    fill = 0
+                    idx = take_free()
+            if fill and idx is not None:
+                full.put((idx, fill, first))
+            full.put(None)
+        except BaseException as exc:  # handed to the consumer
+            full.put(exc)
+
+    worker = threading.Thread(target=produce, name=f"hierface-{desc}", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = full.get()
+            if item is None:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            idx, n_rows, first_row = item
+            yield sets[idx], n_rows, first_row
+            free.put(idx)
+    finally:
+        stop.set()
+        worker.join()
 
 
 def _progress(iterable, *, total: int, desc: str, enabled: bool):
@@ -399,10 +446,9 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
         if name in children:
             lo, sc = st.lut_range
             st.lut_writer = LUTValueWriter(out / LUT_DIR / f"{name}.values.npy", n_used, st.warp.n_pixels, lo, sc)
-    bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
     pool = ThreadPoolExecutor(max_workers=max(1, jobs)) if jobs > 1 else None
 
-    def flush(n_rows: int, first_row: int) -> None:
+    def flush(bufs: dict, n_rows: int, first_row: int) -> None:
         # textures are converted to float64 inside each task, so only the running tasks' copies exist at once
         def run(task: tuple[str, str]) -> None:
             name, ch = task
@@ -422,11 +468,11 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
             list(pool.map(run, tasks))
 
     try:
-        for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="textures",
-                                                 progress=progress):
+        for bufs, n_rows, first_row in _texture_chunks(corpus, used_idx, states, cs, desc="textures",
+                                                       progress=progress):
             for name in children:
                 states[name].lut_writer.write_block(first_row, bufs[name][:n_rows, :, 1:])
-            flush(n_rows, first_row)
+            flush(bufs, n_rows, first_row)
         for st in states.values():
             if st.lut_writer is not None:
                 st.lut_writer.close()
@@ -672,14 +718,12 @@ def train_hierarchy(
     try:
         enc = {name: _NodeEncoding(st, models[name], files, n_used, lut=name in children)
                for name, st in states.items()}
-        bufs = {name: np.empty((cs, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
         # nodes encoded in ``jobs`` threads, biggest first (numpy releases the GIL in the products)
         order = sorted(states, key=lambda n: -states[n].warp.n_pixels)
         with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-            for n_rows, first_row in _texture_chunks(corpus, used_idx, states, bufs, cs, desc="encoding",
-                                                     progress=progress):
+            for bufs, n_rows, first_row in _texture_chunks(corpus, used_idx, states, cs, desc="encoding",
+                                                           progress=progress):
                 list(pool.map(lambda name: enc[name].encode_chunk(bufs[name][:n_rows], first_row), order))
-        del bufs
         # appearance models (from the accumulated scatter of [r b_x; b_g]) and c, chunk by chunk
         nodes: dict[str, NodeModel] = {}
         for name, st in states.items():
