@@ -28,8 +28,9 @@ of all frames:
    ``c`` (chunk by chunk from the stored ``b_g``) and the look-up tables' keys.
 
 What stays in memory grows only by a few KB per frame (landmarks, node points,
-``b_x``, pose, ``alpha``/``beta`` and the child nodes' look-up keys); the
-per-frame parameters and the look-up tables are on disk.
+``b_x``, pose, ``alpha``/``beta``, the child nodes' residuals and colour scores); the
+per-frame parameters, the look-up tables and their keys go to disk chunk by chunk (the keys
+are read back from the ``b_l`` files into the keys file block by block).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ from hierface.corpus.store import Corpus
 from hierface.errors import CorpusError, SpecError
 from hierface.hierarchy.lut import ColourLUT, LUTValueWriter, colour_outlier_scores, quantisation_range
 from hierface.hierarchy.node import DEFAULT_MARGIN, PARAM_KINDS, NodeModel, TextureSampler, frame_to_float
-from hierface.io.files import read_npz, write_npz
+from hierface.io.files import RowBlocks, read_npz, write_npz
 from hierface.hierarchy.spec import HierarchySpec, NodeSpec, check_geometry
 from hierface.models.appearance import AppearanceModel, shape_weight
 from hierface.models.pca import NEGLIGIBLE_RTOL, PCAModel, n_components_for_energy
@@ -519,6 +520,7 @@ class _ParamFiles:
     def read(self, key: str, first_row: int, n_rows: int) -> np.ndarray:
         """Rows ``first_row ..`` (of the used frames) read back from the unfinished file."""
         w = self._writers[key]
+        w.flush()
         frames = self.used_idx[first_row:first_row + n_rows]
         a, b = int(frames[0]), int(frames[-1]) + 1
         with open(w.tmp, "rb") as fh:
@@ -546,15 +548,15 @@ class _ParamFiles:
 
 class _NodeEncoding:
     """Pass 4 for one node: per chunk its frames' weights go to the parameter files; what stays in
-    memory is the appearance scatter, and (look-up tables) the keys ``b_l``, residuals and colour scores."""
+    memory is the appearance scatter, and (look-up tables) each frame's residual and colour score; the
+    table keys (``b_l``) are read back from the parameter file when the keys file is written."""
 
     def __init__(self, st: "_NodeState", md: dict, files: _ParamFiles, n_used: int, *, lut: bool) -> None:
         self.st, self.md, self.files, self.lut = st, md, files, lut
         self.r = shape_weight(st.pdm.pca_.eigenvalues_, md["glm"].pca_.eigenvalues_)
         kx, kg = st.pdm.pca_.n_components, md["glm"].n_components
         self.scatter = np.zeros((kx + kg, kx + kg))
-        rows = n_used if lut else 0  # the look-up table keys are the only per-frame arrays kept in memory
-        self.b_l = np.empty((rows, md["lum"].n_components), dtype=np.float32)
+        rows = n_used if lut else 0  # the look-up table keys are read back from the b_l file at the end
         self.res2 = np.empty(rows)
         self.colour_z = np.empty(rows, dtype=np.float32)
         name = st.spec.name
@@ -581,7 +583,6 @@ class _NodeEncoding:
             D = Y - md["lum"].mean_
             self.res2[sl] = np.maximum(np.einsum("ij,ij->i", D, D) - np.einsum("ij,ij->i", bl, bl), 0.0)
             del D
-            self.b_l[sl] = bl
             self.colour_z[sl] = colour_outlier_scores(bh, bs, md["hue"].std_, md["sat"].std_)
         del Y
         for kind, v in (("b_g", bg), ("b_l", bl), ("b_h", bh), ("b_s", bs)):
@@ -593,6 +594,13 @@ class _NodeEncoding:
         return AppearanceModel.from_scatter(self.scatter, self.st.b_x.shape[0], shape_weight_r=self.r,
                                             shape_pca=self.st.pdm.pca_, texture_pca=self.md["glm"].pca_,
                                             energy=energy)
+
+    def lut_keys(self, chunk: int) -> RowBlocks:
+        """The look-up table keys (every used frame's ``b_l``), read back from the parameter file block by block."""
+        name, n = self.st.spec.name, self.st.b_x.shape[0]
+        blocks = lambda: (self.files.read(f"{name}.b_l", first, min(chunk, n - first))  # noqa: E731
+                          for first in range(0, n, chunk))
+        return RowBlocks((n, self.md["lum"].n_components), np.float32, blocks)
 
     def write_c(self, app: AppearanceModel, chunk: int) -> None:
         name = self.st.spec.name
@@ -733,13 +741,12 @@ def train_hierarchy(
             enc[name].write_c(app, cs)
             if name in children:
                 lo, sc = st.lut_range
-                arrays = ColourLUT.key_arrays(enc[name].b_l, enc[name].res2, used_idx, lo, sc,
+                arrays = ColourLUT.key_arrays(enc[name].lut_keys(cs), enc[name].res2, used_idx, lo, sc,
                                               colour_z=enc[name].colour_z)
                 write_npz(out / LUT_DIR / f"{name}.keys.npz", arrays, compress=False)  # read at every render
                 if st.lut_writer is not None and st.lut_writer.clipped:
                     log.info("node %s: %d I/Q values clipped to the look-up table's range", name,
                              st.lut_writer.clipped)
-            enc[name].b_l = None
         files.close()
     except BaseException:
         files.abort()

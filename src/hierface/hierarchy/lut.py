@@ -241,8 +241,13 @@ class ColourLUT:
     @staticmethod
     def key_arrays(keys: np.ndarray, residual2: np.ndarray, frames: np.ndarray, lo: np.ndarray,
                    scale: np.ndarray, colour_z: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """The arrays of the ``NODE.keys.npz`` file (``colour_z``: see :func:`colour_outlier_scores`)."""
-        arrays = {"keys": np.asarray(keys, dtype=np.float32), "residual2": np.asarray(residual2, dtype=np.float32),
+        """The arrays of the ``NODE.keys.npz`` file (``colour_z``: see :func:`colour_outlier_scores`).
+
+        ``keys`` may be a :class:`~hierface.io.files.RowBlocks` (written block by block)."""
+        from hierface.io.files import RowBlocks
+
+        keys = keys if isinstance(keys, RowBlocks) else np.asarray(keys, dtype=np.float32)
+        arrays = {"keys": keys, "residual2": np.asarray(residual2, dtype=np.float32),
                   "frames": np.asarray(frames, dtype=np.int64), "lo": np.asarray(lo, dtype=np.float64),
                   "scale": np.asarray(scale, dtype=np.float64)}
         if colour_z is not None:

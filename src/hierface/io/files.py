@@ -22,8 +22,9 @@ import os
 import tempfile
 import tokenize
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -115,14 +116,60 @@ def read_text(path: str | os.PathLike, *, what: str = "file", error: type[Except
         raise error(f"{path}: cannot read the {what} as text ({exc})") from None
 
 
-def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], *, compress: bool = True) -> None:
-    """Write named arrays to ``path`` (``.npz``) atomically. Object arrays are refused."""
+@dataclass(frozen=True)
+class RowBlocks:
+    """An array that :func:`write_npz` writes block by block, never holding it whole.
+
+    ``blocks()`` yields consecutive row blocks (each ``(n_i,) + shape[1:]``) whose rows add up to
+    ``shape[0]``; they are converted to ``dtype``.
+    """
+
+    shape: tuple[int, ...]
+    dtype: Any
+    blocks: Callable[[], Iterable[np.ndarray]]
+
+
+def write_npz(path: str | os.PathLike, arrays: Mapping[str, "np.ndarray | RowBlocks"], *,
+              compress: bool = True) -> None:
+    """Write named arrays to ``path`` (``.npz``) atomically. Object arrays are refused.
+
+    A :class:`RowBlocks` value (uncompressed files only) is streamed into its member block by
+    block; the file is the same as ``numpy.savez`` writes.
+    """
+    streamed = {k for k, v in arrays.items() if isinstance(v, RowBlocks)}
     for name, arr in arrays.items():
-        if np.asarray(arr).dtype == object:
+        if name not in streamed and np.asarray(arr).dtype == object:
             raise TypeError(f"array {name!r} has dtype object, which would need pickle")
+    if streamed and compress:
+        raise ValueError("arrays written block by block need compress=False")
     with atomic_path(path, suffix=".npz") as tmp:
         with open(tmp, "wb") as fh:
-            (np.savez_compressed if compress else np.savez)(fh, **{k: np.asarray(v) for k, v in arrays.items()})
+            if not streamed:
+                (np.savez_compressed if compress else np.savez)(fh, **{k: np.asarray(v) for k, v in arrays.items()})
+                return
+            with zipfile.ZipFile(fh, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+                for name, arr in arrays.items():
+                    with zf.open(name + ".npy", "w", force_zip64=True) as member:
+                        if name in streamed:
+                            _write_row_blocks(member, arr, name)
+                        else:
+                            np.lib.format.write_array(member, np.asanyarray(arr), allow_pickle=False)
+
+
+def _write_row_blocks(member, arr: RowBlocks, name: str) -> None:
+    dtype = np.dtype(arr.dtype)
+    shape = tuple(int(n) for n in arr.shape)
+    header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": shape}
+    np.lib.format.write_array_header_2_0(member, header)
+    rows = 0
+    for block in arr.blocks():
+        block = np.ascontiguousarray(block, dtype=dtype)
+        if block.shape[1:] != shape[1:]:
+            raise ValueError(f"array {name!r}: a block of shape {block.shape} does not fit {shape}")
+        member.write(block.tobytes())
+        rows += block.shape[0]
+    if rows != shape[0]:
+        raise ValueError(f"array {name!r}: the blocks hold {rows} rows, expected {shape[0]}")
 
 
 def read_npz(path: str | os.PathLike, *, mmap: bool = False,

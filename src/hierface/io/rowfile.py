@@ -86,6 +86,10 @@ class NpyRowWriter:
         for a, b in zip(np.r_[0, breaks], np.r_[breaks, rows.size]):
             self.write_rows(int(rows[a]), block[a:b])
 
+    def flush(self) -> None:
+        """Push buffered rows to the file (so that another handle reads them)."""
+        self._fh.flush()
+
     def detach(self) -> None:
         """Close this handle without finishing the file (another writer will close it)."""
         self._fh.close()
