@@ -55,6 +55,14 @@ def test_reducer_spills_and_releases_everything_below_the_top():
         TreeReducer(lambda a, b: a).result()
 
 
+def test_reducer_can_spill_the_top_too():
+    r = TreeReducer(lambda a, b: a + b, spill=lambda x: x.upper(), spill_top=True)
+    for leaf in "abc":
+        r.add(leaf)
+        assert all(x.isupper() for _, x in r._stack)  # nothing held unspilled between leaves
+    assert r.result() == "ABC"
+
+
 def _spectrum_data(n: int, d: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     basis = np.linalg.qr(rng.standard_normal((d, 40)))[0].T

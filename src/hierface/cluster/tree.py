@@ -65,13 +65,17 @@ class TreeReducer(Generic[T]):
         delete its spill file).
     spill : optional ``spill(item) -> item``, called for every held item below the top of the
         stack (e.g. to write it to disk and hold its path instead).
+    spill_top : bool
+        Also spill the top of the stack after every :meth:`add` (nothing is held in memory between
+        leaves; the next merge reads it back).
     """
 
     def __init__(self, merge: Callable[[T, T], T], *, release: Callable[[T], None] | None = None,
-                 spill: Callable[[T], T] | None = None) -> None:
+                 spill: Callable[[T], T] | None = None, spill_top: bool = False) -> None:
         self._merge = merge
         self._release = release
         self._spill = spill
+        self._spill_top = spill_top
         self._stack: list[tuple[int, T]] = []
         self.n_leaves = 0
 
@@ -95,7 +99,8 @@ class TreeReducer(Generic[T]):
         while len(self._stack) >= 2 and self._stack[-1][0] == self._stack[-2][0]:
             self._merge_top()
         if self._spill is not None:
-            self._stack[:-1] = [(h, self._spill(x)) for h, x in self._stack[:-1]]
+            held = len(self._stack) if self._spill_top else len(self._stack) - 1
+            self._stack[:held] = [(h, self._spill(x)) for h, x in self._stack[:held]]
 
     def result(self) -> T:
         """The root: the remaining items merged from the top of the stack down."""

@@ -196,12 +196,19 @@ def chunk_pca(X: np.ndarray, *, keep_energy: float | None = None, max_components
     ``total_variance_`` is the chunk's full variance either way, so energies
     stay measured against the data's true total.
     """
-    X = np.asarray(X, dtype=np.float64)
+    X = np.asarray(X)
+    converted = X.dtype != np.float64
+    X = X.astype(np.float64) if converted else X
     n, d = X.shape
     mean = X.mean(axis=0)
     if n < 2:
         return PCAModel(mean, np.zeros((0, d)), np.zeros(0), n, total_variance=0.0)
-    G = X - mean
+    if converted:  # our own copy: centred in place (one chunk-sized float64 array, not two)
+        G = X
+        G -= mean
+    else:
+        G = X - mean
+    del X
     total = float(np.einsum("ij,ij->", G, G))
     if d >= n:
         w, V = np.linalg.eigh(G @ G.T)
@@ -257,8 +264,9 @@ class StreamingPCA:
     Parameters
     ----------
     merge_energy, max_components : truncation of every chunk and merged model (``None``: none).
-    spill_dir : optional folder; models waiting for their merge partner are written there
-        instead of being held in memory (at most ``log2(chunks)`` of them).
+    spill_dir : optional folder; models waiting for their merge partner (at most ``log2(chunks) + 1``
+        of them, the latest included) are written there instead of being held in memory, so a node's
+        four streams hold nothing between chunks.
     """
 
     def __init__(self, *, merge_energy: float | None, max_components: int | None,
@@ -270,7 +278,8 @@ class StreamingPCA:
         self._spill_dir = None if spill_dir is None else Path(spill_dir)
         self._spilled = 0
         self._tree: TreeReducer = TreeReducer(self._merge, release=self._release,
-                                              spill=self._spill if spill_dir is not None else None)
+                                              spill=self._spill if spill_dir is not None else None,
+                                              spill_top=spill_dir is not None)
 
     def _load(self, item: "PCAModel | Path") -> PCAModel:
         return load_pca(item) if isinstance(item, Path) else item
@@ -546,6 +555,10 @@ class _ParamFiles:
             w.abort()
 
 
+#: rows of a chunk encoded at once
+_ENCODE_ROWS = 250
+
+
 class _NodeEncoding:
     """Pass 4 for one node: per chunk its frames' weights go to the parameter files; what stays in
     memory is the appearance scatter, and (look-up tables) each frame's residual and colour score; the
@@ -573,6 +586,12 @@ class _NodeEncoding:
         return (D @ self._bases[ch]).astype(np.float64)
 
     def encode_chunk(self, B: np.ndarray, first_row: int) -> None:
+        """Encode a chunk of textures (rows ``first_row ..`` of the used frames), in blocks of rows
+        (bounds the float64 temporaries)."""
+        for start in range(0, B.shape[0], _ENCODE_ROWS):
+            self._encode_rows(B[start:start + _ENCODE_ROWS], first_row + start)
+
+    def _encode_rows(self, B: np.ndarray, first_row: int) -> None:
         st, md, name = self.st, self.md, self.st.spec.name
         sl = slice(first_row, first_row + B.shape[0])
         Y = B[:, :, 0].astype(np.float64)
