@@ -88,6 +88,7 @@ def stage_times(model_dir: Path) -> dict:
             t = json.loads(synth.read_text()).get("settings", {}).get("timings")
     if t:
         out["speech_stage_s"] = round(sum(float(v) for v in t.values()), 1)
+        out["speech_stage_timings_s"] = {k: float(v) for k, v in t.items()}  # speech model, SAM, HMCM, regressor
     return out
 
 
