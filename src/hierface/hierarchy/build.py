@@ -675,19 +675,19 @@ def train_hierarchy(
     n_used = int(used_idx.size)
     if n_used < 3:
         raise CorpusError(f"{corpus.root}: only {n_used} frame(s) with a face; training needs at least 3")
-    lm = corpus.landmarks.astype(np.float64)
-    check_geometry(spec, np.nanmean(lm[used_idx], axis=0))
+    lm = corpus.landmarks[used_idx].astype(np.float64)  # used frames only; dropped after pass 1
+    check_geometry(spec, np.nanmean(lm, axis=0))
     log.info("training %s on %d of %d frames (%s)", spec.name, n_used, corpus.n_frames, corpus.root)
 
     # ---- pass 1: shape models ------------------------------------------------------
     t0 = time.perf_counter()
     states: dict[str, _NodeState] = {}
-    frame_scale = reference_scale(spec, lm[used_idx], max_face_px=settings.max_face_px)
+    frame_scale = reference_scale(spec, lm, max_face_px=settings.max_face_px)
     if frame_scale < 1:
         log.info("face wider than %g px: reference frames at %.3f x the image scale", settings.max_face_px, frame_scale)
     for node in spec.top_down():
         e = node_energy(node, settings)
-        pts = node.points(lm[used_idx])
+        pts = node.points(lm)
         pdm = PointDistributionModel(scale=node.scale_alignment, energy=e, frame_scale=frame_scale).fit(pts)
         b_x, pose = pdm.encode_many(pts)
         warp = PiecewiseAffineWarp.from_shape(pdm.mean_shape_, margin=settings.margin)
@@ -696,6 +696,7 @@ def train_hierarchy(
         log.info("node %-14s shape model: %d points, %d modes; reference frame %dx%d, %d pixels",
                  node.name, node.n_points, pdm.n_components, warp.frame_shape[1], warp.frame_shape[0], warp.n_pixels)
     timings["shape_s"] = time.perf_counter() - t0
+    del lm
 
     # ---- pass 2: normalisation mean and LUT ranges from a seeded subsample ---------
     t0 = time.perf_counter()
