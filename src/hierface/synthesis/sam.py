@@ -43,7 +43,7 @@ import numpy as np
 from hierface.errors import ModelFileError
 
 from hierface.io.model_arrays import check_format, check_model_array, scalar
-from hierface.models.gaussian import EnergyPCA, mahalanobis_assign, mahalanobis_sq
+from hierface.models.gaussian import EnergyPCA, mahalanobis_assign, mahalanobis_sq, weighted_covariances
 from hierface.models.tracks import TrackError, as_track_list, paired_tracks
 
 from .gmm import GMM
@@ -251,16 +251,11 @@ def shrunk_speech_covs(
         global mean.
     """
     N, ds = B.shape
-    mass = weights.sum(axis=0)
-    k = mass.shape[0]
-    safe = np.where(mass > 0, mass, 1.0)
-    means = (weights.T @ B) / safe[:, None]
     gmean = B.mean(axis=0)
+    # all clusters at once, on the centred frames (weighted_covariances: moments as matrix products)
+    mass, means, covs = weighted_covariances(B - gmean, weights)
+    means += gmean
     means[mass <= 0] = gmean
-    covs = np.empty((k, ds, ds))
-    for j in range(k):
-        diff = B - means[j]
-        covs[j] = (diff * weights[:, j : j + 1]).T @ diff / safe[j]
     pooled = np.einsum("j,jab->ab", mass, covs) / max(mass.sum(), 1e-300)
     ridge = float(reg_covar) * max(float(B.var(axis=0).mean()), 1e-300)
     tau = np.maximum(0.0, ds + 1.0 - mass)
