@@ -125,7 +125,14 @@ def _write(name: str, result: dict, path: str | None) -> None:
 
 def _header(args: argparse.Namespace) -> dict:
     return {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "cpu": cpu_model(),
-            "cores": os.cpu_count(), "commit": git_commit(), "corpus": args.corpus}
+            "cores": os.cpu_count(), "host": platform.node(), "load_avg_at_start": os.getloadavg(),
+            "commit": git_commit(), "corpus": args.corpus}
+
+
+def figure(row: dict) -> str:
+    """One line for a summary row: wall and CPU minutes, peak RSS."""
+    return (f"{row['wall_s'] / 60:.1f} min wall, {row['cpu_s'] / 60:.1f} min CPU "
+            f"({row['cpu_s'] / 2 / 60:.1f} min if both cores were free), {row['peak_rss_gib']:.2f} GiB peak")
 
 
 def cmd_threads(args: argparse.Namespace) -> None:
@@ -157,6 +164,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             print(lab, r, flush=True)
     res = {**_header(args), "command": "hierface train CORPUS --hierarchy model1 --out DIR [ARGS]",
            "executables": dict(zip(labels, exes)), "args": dict(zip(labels, args.args or [""] * len(exes))), "runs": runs, "summary": _summarise(runs, labels[0])}
+    res["figure"] = {lab: figure(row) for lab, row in res["summary"].items()}
     _write(args.name or "train_" + Path(args.corpus).name, res, args.json)
 
 
