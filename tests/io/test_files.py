@@ -77,3 +77,21 @@ def test_mapped_read_falls_back_to_reading(tmp_path, monkeypatch):
 
     monkeypatch.setattr(mmap, "mmap", refuse)
     np.testing.assert_array_equal(read_npz(path, mmap=True)["x"], np.arange(6.0))
+
+
+def test_write_npz_streams_row_blocks(tmp_path):
+    from hierface.io.files import RowBlocks
+
+    X = np.arange(42, dtype=np.float32).reshape(14, 3)
+    blocks = RowBlocks((14, 3), np.float32, lambda: (X[i:i + 4] for i in range(0, 14, 4)))
+    write_npz(tmp_path / "a.npz", {"keys": blocks, "frames": np.arange(14)}, compress=False)
+    for mmap in (False, True):
+        got = read_npz(tmp_path / "a.npz", mmap=mmap)
+        np.testing.assert_array_equal(got["keys"], X)
+        np.testing.assert_array_equal(got["frames"], np.arange(14))
+    short = RowBlocks((15, 3), np.float32, lambda: iter([X]))
+    with pytest.raises(ValueError, match="14 rows"):
+        write_npz(tmp_path / "b.npz", {"keys": short}, compress=False)
+    assert not (tmp_path / "b.npz").exists()  # nothing left behind
+    with pytest.raises(ValueError, match="compress=False"):
+        write_npz(tmp_path / "c.npz", {"keys": blocks})
