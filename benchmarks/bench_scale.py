@@ -9,6 +9,9 @@ model1 --out DIR``), under ``/usr/bin/time -v`` in a fresh output directory. Usa
     python benchmarks/bench_scale.py train CORPUS [--hierface EXE ...] [--label L ...] [--repeats 1]
         # one or more hierface executables (e.g. another checkout's .venv/bin/hierface as a baseline),
         # alternating, on the same corpus; ratios against the first
+    python benchmarks/bench_scale.py combine BASE.json NEW.json [--name train_model1] [--note TEXT]
+        # several `train` results (e.g. two checkouts run side by side) in one results file, ratios
+        # against the first
     python benchmarks/bench_scale.py subset CORPUS OUT --observations N
         # a corpus holding the first N observations of CORPUS (landmarks copied, frames still
         # decoded from the source videos), for the 3-minute point
@@ -192,6 +195,20 @@ def cmd_subset(args: argparse.Namespace) -> None:
     print(f"wrote {out}: {c.n_frames} frames ({c.n_frames / c.fps / 60:.1f} min), {len(c.observations)} observations")
 
 
+def cmd_combine(args: argparse.Namespace) -> None:
+    """Several ``train`` results (e.g. a baseline and a change, run side by side) as one results file."""
+    parts = [json.loads(Path(f).read_text()) for f in args.results]
+    runs = {f"{lab}": r for p in parts for lab, r in p["runs"].items()}
+    base = next(iter(parts[0]["runs"]))
+    res = {**{k: parts[-1][k] for k in ("date", "cpu", "cores", "commit", "corpus") if k in parts[-1]},
+           "host": platform.node(), "command": "hierface train CORPUS --hierarchy model1 --out DIR [ARGS]",
+           "parts": [{k: p.get(k) for k in ("date", "commit", "corpus", "executables", "args", "load_avg_at_start")}
+                     for p in parts],
+           "runs": runs, "summary": _summarise(runs, base), "note": args.note or ""}
+    res["figure"] = {lab: figure(row) for lab, row in res["summary"].items()}
+    _write(args.name, res, args.json)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -221,6 +238,12 @@ def main() -> None:
     s.add_argument("out")
     s.add_argument("--observations", type=int, required=True)
     s.set_defaults(func=cmd_subset)
+    c = sub.add_parser("combine")
+    c.add_argument("results", nargs="+", help="results files of `train` runs; ratios against the first one's run")
+    c.add_argument("--name", default="train_model1")
+    c.add_argument("--note")
+    c.add_argument("--json")
+    c.set_defaults(func=cmd_combine)
     args = ap.parse_args()
     args.func(args)
 
