@@ -53,9 +53,9 @@ def bench(work: str) -> list[dict]:
         dict(name="corpus_build", capability="Acquire: corpus build (GRID s1, 180 clips)",
              json="corpus_build.json", row=row_corpus_build,
              cmd=f"{PY} benchmarks/bench_corpus_build.py --jobs 2 --json benchmarks/results/corpus_build.json"),
-        dict(name="train", capability="Learn: `hierface train` model1 as the README runs it (9 min of GRID s1)",
+        dict(name="train", capability="Learn: `hierface train` model1 + SAM + HMCM as the README runs it (9 min of GRID s1)",
              json="train_model1.json", row=row_train,
-             cmd=f"{PY} benchmarks/bench_scale.py train {work}/s1_train --label readme"
+             cmd=f"{PY} benchmarks/bench_scale.py train {work}/s1_train --label readme --args '--synth sam,hmcm'"
                  " --json benchmarks/results/train_model1.json"),
         dict(name="footage", capability="Acquire + learn: your own footage, 1 minute (build + train model1)",
              json="footage.json", row=row_footage,
@@ -192,9 +192,17 @@ def row_corpus_build(d):
 
 
 def row_train(d):
-    s = next(iter(d["summary"].values()))
-    return (f"**{s['wall_s'] / 60:.1f} min** wall, {s['cpu_s'] / 60:.1f} min CPU, {s['peak_rss_gib']:.2f} GiB peak",
-            "9 min of footage")
+    """The newest run of the results file; with several (``bench_scale.py combine``), the first is the baseline."""
+    runs = list(d["summary"].values())
+    s = runs[-1]
+    figure = (f"**{s['cpu_s'] / 60:.1f} min CPU** ({s['wall_s'] / 60:.1f} min wall on the shared host), "
+              f"{s['peak_rss_gib']:.2f} GiB peak")
+    floor = "9 min of footage"
+    if len(runs) > 1:
+        b = runs[0]
+        floor += (f"; the code before, same run: {b['cpu_s'] / 60:.1f} min CPU, {b['peak_rss_gib']:.2f} GiB "
+                  f"(CPU {b['cpu_s'] / s['cpu_s']:.1f}x)")
+    return figure, floor
 
 
 def row_footage(d):
