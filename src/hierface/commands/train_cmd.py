@@ -13,6 +13,7 @@ import logging
 from pathlib import Path
 
 from hierface.cluster.dask_run import add_cluster_options
+from hierface.speech.frontend import DEFAULT_FRONTEND, FRONTENDS
 
 log = logging.getLogger("hierface")
 
@@ -59,6 +60,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speech-deltas", type=int, default=0, metavar="N",
                    help="append N orders of delta (regression) coefficients to the speech vectors (option; "
                         "0 = the thesis's per-frame MFCC; 1 improved held-out accuracy, docs/synthesis.md)")
+    p.add_argument("--speech-frontend", default=DEFAULT_FRONTEND, choices=list(FRONTENDS), metavar="NAME",
+                   help="how each recording's speech features are normalised: "
+                        + "; ".join(f"{k}: {v}" for k, v in FRONTENDS.items())
+                        + f" (default {DEFAULT_FRONTEND}; README: which to pick for which voice)")
+    p.add_argument("--speech-mfcc", type=int, default=13, metavar="N",
+                   help="cepstral coefficients per speech frame (default 13; at most 26)")
     p.add_argument("--force", action="store_true", help="replace an existing, different model at --out")
     add_cluster_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -168,11 +175,15 @@ def _train_speech(model, args: argparse.Namespace) -> None:
         raise HierfaceError(f"--synth: unknown synthesiser(s) {bad}; use {', '.join(METHODS)} or none")
     if not methods or not any(n.animation == "speech" for n in model.spec.nodes):
         return
+    if not 1 <= args.speech_mfcc <= 26:
+        raise HierfaceError(f"--speech-mfcc {args.speech_mfcc}: give 1 to 26 (the 26 mel filters' cepstra)")
     wanted = {"methods": methods, "n_states": args.states, "appearance_energy": args.synth_energy, "seed": args.seed,
-              "speech_deltas": args.speech_deltas}
+              "speech_deltas": args.speech_deltas, "speech_frontend": args.speech_frontend,
+              "speech_n_mfcc": args.speech_mfcc}
+    defaults = {"speech_deltas": 0, "speech_frontend": "cmn", "speech_n_mfcc": 13}  # of a stage saved without them
     done = model.manifest.get("stages", {}).get("speech")
     if done and all((sorted(done.get(k, [])) == sorted(v)) if k == "methods" else
-                    done.get(k, 0 if k == "speech_deltas" else None) == v for k, v in wanted.items()
+                    done.get(k, defaults.get(k)) == v for k, v in wanted.items()
                     if k != "n_states") and \
             done.get("requested_states", done.get("n_states")) == args.states:
         speech_dir = Path(model.root) / SPEECH_DIR
@@ -184,6 +195,7 @@ def _train_speech(model, args: argparse.Namespace) -> None:
     say = None if args.quiet else (lambda m: print(m, flush=True))
     synth = train_speech_stage(model, methods=methods, n_states=args.states, n_clusters=args.states,
                                appearance_energy=args.synth_energy, speech_deltas=args.speech_deltas,
+                               speech_frontend=args.speech_frontend, speech_n_mfcc=args.speech_mfcc,
                                seed=args.seed, progress=say)
     model.manifest["stages"]["speech"]["requested_states"] = args.states
     model.add_stage("speech", model.manifest["stages"]["speech"])

@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Literal
 
 import numpy as np
@@ -66,8 +66,11 @@ __all__ = [
     "frame_starts",
     "frame_signal",
     "power_spectrum",
+    "vtln_warp_hz",
     "mfcc",
+    "mfcc_warped",
     "cepstral_mean_normalize",
+    "cepstral_mean_variance_normalize",
     "n_frames_for_video",
 ]
 
@@ -100,6 +103,7 @@ def mel_filterbank(
     fmin_hz: float = 0.0,
     fmax_hz: float | None = None,
     filter_edges: Literal["exact", "fft_bin"] = "exact",
+    warp: float = 1.0,
 ) -> np.ndarray:
     """Triangular mel filters as a ``(n_mels, n_fft // 2 + 1)`` weight matrix.
 
@@ -124,6 +128,11 @@ def mel_filterbank(
         filter can collapse). ``"fft_bin"`` first snaps every edge to the FFT
         bin ``floor((n_fft + 1) * f / sample_rate)`` and builds the triangles
         on bin numbers, as python_speech_features does.
+    warp : float
+        Vocal-tract-length warp factor ``alpha`` (1: none; ``"exact"`` edges only): each FFT bin's
+        frequency ``f`` is first mapped by :func:`vtln_warp_hz`, so a filter centred at ``F`` pools
+        the input's energy near ``F / alpha``. ``alpha < 1`` moves a higher-formant (shorter vocal
+        tract) voice down onto a lower one.
 
     Returns
     -------
@@ -137,8 +146,12 @@ def mel_filterbank(
         raise ValueError(f"need 0 <= fmin_hz < fmax_hz <= {nyquist} Hz, got {fmin_hz}, {fmax_hz}")
     n_bins = n_fft // 2 + 1
     edges_hz = mel_to_hz(np.linspace(hz_to_mel(fmin_hz), hz_to_mel(fmax_hz), n_mels + 2))
+    if warp != 1.0 and filter_edges != "exact":
+        raise ValueError("a vocal-tract-length warp needs filter_edges='exact'")
     if filter_edges == "exact":
         freqs = np.arange(n_bins) * (sample_rate / n_fft)
+        if warp != 1.0:
+            freqs = vtln_warp_hz(freqs, warp, nyquist_hz=nyquist)
         lo, mid, hi = edges_hz[:-2, None], edges_hz[1:-1, None], edges_hz[2:, None]
         rising = (freqs[None, :] - lo) / (mid - lo)
         falling = (hi - freqs[None, :]) / (hi - mid)
@@ -155,6 +168,32 @@ def mel_filterbank(
             fb[m, down] = (c - k[down]) / (c - b)
         return fb
     raise ValueError(f"filter_edges must be 'exact' or 'fft_bin', got {filter_edges!r}")
+
+
+def vtln_warp_hz(freqs_hz: np.ndarray, alpha: float, *, nyquist_hz: float, cutoff: float = 0.85) -> np.ndarray:
+    """The piecewise-linear vocal-tract-length warp of frequencies (HTK's ``WARPFREQ``, one-sided).
+
+    ``f -> alpha f`` up to the break frequency ``f_b = cutoff * nyquist * min(1, 1 / alpha)``, then a
+    straight line from ``(f_b, alpha f_b)`` to ``(nyquist, nyquist)``, so the band's ends stay put
+    and the map is continuous and increasing.
+
+    Parameters
+    ----------
+    freqs_hz : array
+        Frequencies in Hz, ``0 .. nyquist_hz``.
+    alpha : float
+        Warp factor (> 0; 1 is the identity).
+    nyquist_hz : float
+        Upper band edge in Hz.
+    cutoff : float
+        Break frequency as a fraction of ``nyquist_hz`` (0.85).
+    """
+    if alpha <= 0:
+        raise ValueError(f"the warp factor must be > 0, got {alpha}")
+    f = np.asarray(freqs_hz, dtype=np.float64)
+    fb = cutoff * nyquist_hz * min(1.0, 1.0 / alpha)
+    upper = alpha * fb + (f - fb) * (nyquist_hz - alpha * fb) / (nyquist_hz - fb)
+    return np.where(f <= fb, alpha * f, upper)
 
 
 def _round_half_up(x: float) -> int:
@@ -358,6 +397,46 @@ def mfcc(
     AudioError
         If the signal is empty or gives no frame.
     """
+    return _mfcc_stack(
+        signal, sample_rate=sample_rate, rate=rate, win_length_s=win_length_s, n_mfcc=n_mfcc, n_mels=n_mels,
+        n_fft=n_fft, fmin_hz=fmin_hz, fmax_hz=fmax_hz, preemphasis=preemphasis, window=window, lifter=lifter,
+        c0=c0, floor=floor, filter_edges=filter_edges, framing=framing, n_frames=n_frames, warps=(1.0,),
+    )[0]
+
+
+def mfcc_warped(signal: np.ndarray, *, warps: Sequence[float], **options) -> np.ndarray:
+    """MFCCs of one signal under several vocal-tract-length warps, ``(len(warps), T, n_mfcc)``.
+
+    The frames and their power spectra are computed once; each warp ``alpha`` only changes the
+    filterbank (:func:`mel_filterbank` with ``warp=alpha``). ``options`` are those of :func:`mfcc`;
+    ``warps=[1.0]`` gives exactly ``mfcc(signal, **options)[None]``.
+    """
+    if not len(warps):
+        raise ValueError("give at least one warp factor")
+    return _mfcc_stack(signal, warps=tuple(float(a) for a in warps), **options)
+
+
+def _mfcc_stack(
+    signal: np.ndarray,
+    *,
+    sample_rate: float,
+    rate: float = DEFAULT_RATE,
+    win_length_s: float = DEFAULT_WIN_LENGTH_S,
+    n_mfcc: int = 13,
+    n_mels: int = 26,
+    n_fft: int | None = None,
+    fmin_hz: float = 0.0,
+    fmax_hz: float | None = None,
+    preemphasis: float = 0.97,
+    window: str | Callable[[int], np.ndarray] = "hamming",
+    lifter: float = 0.0,
+    c0: Literal["log_energy", "dct"] = "log_energy",
+    floor: float | Literal["eps"] = 1e-10,
+    filter_edges: Literal["exact", "fft_bin"] = "exact",
+    framing: Literal["aligned", "psf"] = "aligned",
+    n_frames: int | None = None,
+    warps: tuple[float, ...] = (1.0,),
+) -> np.ndarray:
     x = np.asarray(signal, dtype=np.float64)
     if x.ndim != 1:
         raise AudioError(f"mfcc needs a mono 1-D signal, got shape {x.shape}; mix the channels down first")
@@ -387,23 +466,26 @@ def mfcc(
         log.warning("frame length %d exceeds n_fft %d; frames are truncated", frame_len, n_fft)
 
     win = _window(window, frame_len)
-    fb_t = mel_filterbank(
-        n_mels=n_mels, n_fft=n_fft, sample_rate=sample_rate, fmin_hz=fmin_hz, fmax_hz=fmax_hz,
-        filter_edges=filter_edges,
-    ).T
+    fbs_t = [
+        mel_filterbank(
+            n_mels=n_mels, n_fft=n_fft, sample_rate=sample_rate, fmin_hz=fmin_hz, fmax_hz=fmax_hz,
+            filter_edges=filter_edges, warp=alpha,
+        ).T
+        for alpha in warps
+    ]
     dct = _dct_matrix(n_mels, n_mfcc)
     offsets = np.arange(frame_len)
-    out = np.empty((starts.size, n_mfcc))
+    out = np.empty((len(warps), starts.size, n_mfcc))
     for b in range(0, starts.size, _BLOCK_FRAMES):
         s = starts[b : b + _BLOCK_FRAMES]
         frames = x[s[:, None] + offsets[None, :]] * win
         pspec = power_spectrum(frames, n_fft=n_fft)
-        mel = pspec @ fb_t
-        mel = _apply_floor(mel, floor)
-        cep = np.log(mel) @ dct
-        if c0 == "log_energy":
-            cep[:, 0] = np.log(_apply_floor(pspec.sum(axis=1), floor))
-        out[b : b + s.size] = cep
+        energy = np.log(_apply_floor(pspec.sum(axis=1), floor)) if c0 == "log_energy" else None
+        for w, fb_t in enumerate(fbs_t):
+            cep = np.log(_apply_floor(pspec @ fb_t, floor)) @ dct
+            if energy is not None:
+                cep[:, 0] = energy
+            out[w, b : b + s.size] = cep
     if lifter > 0:
         n = np.arange(n_mfcc)
         out *= 1.0 + (lifter / 2.0) * np.sin(np.pi * n / lifter)  # 1 at n = 0: c0 / energy untouched
@@ -435,3 +517,23 @@ def cepstral_mean_normalize(features: np.ndarray) -> np.ndarray:
     if f.ndim != 2 or f.shape[0] == 0:
         raise ValueError(f"features must be a non-empty (T, d) array, got shape {f.shape}")
     return f - f.mean(axis=0, keepdims=True)
+
+
+def cepstral_mean_variance_normalize(features: np.ndarray, *, min_std: float = 1e-8) -> np.ndarray:
+    """Per-coefficient mean *and variance* normalisation over time (CMVN), per recording.
+
+    Beyond the thesis. CMN removes a fixed channel; dividing each coefficient by its standard
+    deviation over the recording also evens out how strongly a voice (or a loudness habit)
+    modulates it, so another speaker's feature ranges meet the training speaker's.
+
+    Parameters
+    ----------
+    features : (T, d) array
+    min_std : standard deviations below this (a constant coefficient) are raised to it.
+
+    Returns
+    -------
+    ndarray, shape (T, d), float64, column means 0 and standard deviations 1 (constant columns 0).
+    """
+    f = cepstral_mean_normalize(features)
+    return f / np.maximum(f.std(axis=0, keepdims=True), min_std)

@@ -1,4 +1,9 @@
-"""The speech model: MFCC -> per-recording CMN -> PCA (thesis Sec. 4.9, eqs 4.24-4.25).
+"""The speech model: MFCC -> per-recording normalisation -> PCA (thesis Sec. 4.9, eqs 4.24-4.25).
+
+The normalisation is the model's speech *front end* (:mod:`hierface.speech.frontend`): the
+thesis's cepstral mean normalisation (``cmn``, the default and what every model saved before
+front ends existed uses), mean and variance normalisation (``cmvn``) or vocal-tract-length
+normalisation followed by CMVN (``vtln``).
 
 A speech frame's normalised MFCC vector ``m`` is modelled as
 ``m = m_bar + M b_m`` and parameterised by ``b_m = M^T (m - m_bar)``; the PCA
@@ -21,7 +26,15 @@ import numpy as np
 from hierface.errors import AudioError, ModelFileError
 from hierface.models.pca import PCAModel
 from hierface.speech.audio import SPEECH_RATE, check_speech, resample
-from hierface.speech.mfcc import DEFAULT_RATE, DEFAULT_WIN_LENGTH_S, cepstral_mean_normalize, mfcc
+from hierface.speech.frontend import DEFAULT_FRONTEND, FRONTENDS, VTLN_WARPS, WarpSelector, check_frontend
+from hierface.speech.mfcc import (
+    DEFAULT_RATE,
+    DEFAULT_WIN_LENGTH_S,
+    cepstral_mean_normalize,
+    cepstral_mean_variance_normalize,
+    mfcc,
+    mfcc_warped,
+)
 
 __all__ = ["SpeechModel", "FORMAT_NAME", "FORMAT_VERSION"]
 
@@ -44,6 +57,7 @@ _PARAM_NAMES = (
     "lifter",
     "c0",
     "cmn",
+    "frontend",
 )
 
 
@@ -73,7 +87,10 @@ class SpeechModel:
     c0 : {"log_energy", "dct"}
         First coefficient: the frame's log energy (default) or the DCT's c0.
     cmn : bool
-        Subtract each recording's mean MFCC vector (thesis: yes).
+        Normalise each recording as ``frontend`` says (thesis: yes); False gives raw MFCCs.
+    frontend : {"cmn", "cmvn", "vtln"}
+        The per-recording normalisation (:mod:`hierface.speech.frontend`; default ``"cmn"``, the
+        thesis's).
 
     Attributes
     ----------
@@ -85,6 +102,10 @@ class SpeechModel:
         Fraction of the variance they hold.
     n_recordings_, n_frames_ : int
         Training recordings and frames.
+    warp_selector_ : WarpSelector
+        (``frontend="vtln"``) the training speaker's feature mixture that chooses each recording's warp.
+    last_warp_ : float
+        (``frontend="vtln"``) the warp factor chosen for the most recent recording.
     """
 
     def __init__(
@@ -103,6 +124,7 @@ class SpeechModel:
         lifter: float = 0.0,
         c0: str = "log_energy",
         cmn: bool = True,
+        frontend: str = DEFAULT_FRONTEND,
     ) -> None:
         self.energy = energy
         self.n_components = n_components
@@ -117,6 +139,7 @@ class SpeechModel:
         self.lifter = lifter
         self.c0 = c0
         self.cmn = cmn
+        self.frontend = frontend
 
     # ------------------------------------------------------------------ settings
 
@@ -126,7 +149,8 @@ class SpeechModel:
 
     def __repr__(self) -> str:
         fitted = f", fitted k={self.n_components_}" if hasattr(self, "pca_") else ""
-        return f"SpeechModel(energy={self.energy}, n_mfcc={self.n_mfcc}, n_mels={self.n_mels}{fitted})"
+        return (f"SpeechModel(energy={self.energy}, n_mfcc={self.n_mfcc}, n_mels={self.n_mels}, "
+                f"frontend={self.frontend!r}{fitted})")
 
     # ------------------------------------------------------------------ features
 
@@ -159,8 +183,7 @@ class SpeechModel:
                     "audio lasts %.3f s but %d frames (%.3f s) were asked for; padding/trimming the tail",
                     x.size / self.sample_rate, n_frames, n_frames / self.rate,
                 )
-        feats = mfcc(
-            x,
+        options = dict(
             sample_rate=self.sample_rate,
             rate=self.rate,
             win_length_s=self.win_length_s,
@@ -173,7 +196,28 @@ class SpeechModel:
             c0=self.c0,
             n_frames=n_frames,
         )
-        return cepstral_mean_normalize(feats) if self.cmn else feats
+        check_frontend(self.frontend)
+        if self.cmn and self.frontend == "vtln":
+            return self._warped_features(x, options)
+        feats = mfcc(x, **options)
+        return self.normalise(feats) if self.cmn else feats
+
+    def normalise(self, feats: np.ndarray) -> np.ndarray:
+        """One recording's raw ``(T, n_mfcc)`` MFCCs normalised as the front end says (CMN or CMVN).
+
+        For ``vtln`` this is the CMVN that follows the warp (the warp itself needs the audio)."""
+        return cepstral_mean_normalize(feats) if self.frontend == "cmn" else cepstral_mean_variance_normalize(feats)
+
+    def _warped_features(self, x: np.ndarray, options: dict) -> np.ndarray:
+        selector = getattr(self, "warp_selector_", None)
+        warps = selector.warps if selector is not None else VTLN_WARPS
+        if selector is None:  # first pass of fit: the training speaker's own scale
+            self.last_warp_ = 1.0
+            return cepstral_mean_variance_normalize(mfcc(x, **options))
+        stack = [cepstral_mean_variance_normalize(f) for f in mfcc_warped(x, warps=warps, **options)]
+        best = selector.choose(stack)
+        self.last_warp_ = float(warps[best])
+        return stack[best]
 
     def _as_features(self, rec: np.ndarray, *, sample_rate: int | None, n_frames: int | None, index: int) -> np.ndarray:
         a = np.asarray(rec)
@@ -190,8 +234,10 @@ class SpeechModel:
                 raise AudioError(f"recording {index}: the MFCC track is empty")
             if not np.all(np.isfinite(a)):
                 raise AudioError(f"recording {index}: the MFCC track contains NaN or infinite values")
+            if self.cmn and self.frontend == "vtln":
+                raise ValueError("the vtln front end warps the filterbank: give audio signals, not MFCC tracks")
             a = a.astype(np.float64)
-            return cepstral_mean_normalize(a) if self.cmn else a
+            return self.normalise(a) if self.cmn else a
         raise ValueError(f"recording {index}: expected a 1-D signal or a (T, n_mfcc) MFCC track, got shape {a.shape}")
 
     # ------------------------------------------------------------------ learning
@@ -223,6 +269,8 @@ class SpeechModel:
         recordings = list(recordings)
         if not recordings:
             raise AudioError("no recordings given; the speech model needs at least one")
+        check_frontend(self.frontend)
+        self.__dict__.pop("warp_selector_", None)
         if n_frames is not None and len(n_frames) != len(recordings):
             raise ValueError(f"n_frames has {len(n_frames)} entries for {len(recordings)} recordings")
         tracks = [
@@ -232,6 +280,18 @@ class SpeechModel:
         X = np.concatenate(tracks, axis=0)
         if X.shape[0] < 2:
             raise AudioError("the recordings give fewer than 2 speech frames; give more speech")
+        if self.cmn and self.frontend == "vtln":
+            # the training speaker's unwarped features define the target; then every training
+            # recording is warped towards it, as a new recording will be
+            self.warp_selector_ = WarpSelector().fit(X)
+            tracks, warps = [], []
+            for i, r in enumerate(recordings):
+                tracks.append(self._as_features(r, sample_rate=sample_rate,
+                                                n_frames=None if n_frames is None else n_frames[i], index=i))
+                warps.append(self.last_warp_)
+            X = np.concatenate(tracks, axis=0)
+            self.training_warps_ = np.asarray(warps)
+            log.info("VTLN: training warps %s", dict(zip(*np.unique(np.round(warps, 2), return_counts=True))))
         self.pca_ = PCAModel.fit(X, energy=self.energy, n_components=self.n_components)
         self.n_components_ = self.pca_.n_components
         self.explained_energy_ = self.pca_.explained_energy
@@ -285,6 +345,8 @@ class SpeechModel:
             "n_frames": self.n_frames_,
         }
         arrays = self.pca_.to_arrays(prefix + "pca.")
+        if hasattr(self, "warp_selector_"):
+            arrays.update(self.warp_selector_.to_arrays(prefix + "vtln."))
         arrays[prefix + "config"] = np.asarray(json.dumps(config, sort_keys=True))
         return arrays
 
@@ -319,8 +381,14 @@ class SpeechModel:
         unknown = set(params) - set(_PARAM_NAMES)
         if unknown:
             raise ModelFileError(f"{src}: unknown speech model settings {sorted(unknown)}; rebuild the model")
+        if params.get("frontend", DEFAULT_FRONTEND) not in FRONTENDS:
+            raise ModelFileError(f"{src}: unknown speech front end {params.get('frontend')!r}; this hierface knows "
+                                 f"{', '.join(FRONTENDS)}")
         model = cls(**params)
         pca = PCAModel.from_arrays(arrays, prefix + "pca.", source=src)
+        if model.frontend == "vtln" and model.cmn:
+            model.warp_selector_ = WarpSelector.from_arrays(arrays, prefix + "vtln.", n_features=model.n_mfcc,
+                                                            source=src)
         if pca.n_features != model.n_mfcc:
             raise ModelFileError(
                 f"{src}: the PCA models {pca.n_features}-dimensional vectors but n_mfcc is {model.n_mfcc}"

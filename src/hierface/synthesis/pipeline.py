@@ -117,11 +117,12 @@ def speech_signal(audio: np.ndarray, audio_rate: int) -> np.ndarray:
 
 def build_training_set(observations: Sequence[Observation], speech_model: SpeechModel | None = None, *,
                        max_missing: float = 0.2, energy: float = 0.98, speech_deltas: int = 0,
-                       delta_window: int = 2) -> tuple[TrainingSet, SpeechModel]:
+                       delta_window: int = 2, speech_options: dict | None = None) -> tuple[TrainingSet, SpeechModel]:
     """Fill gaps, interpolate to 50 Hz, fit the speech model (unless given) and transform the audio.
 
     ``speech_deltas`` > 0 appends that many orders of regression deltas over ``±delta_window``
-    frames to each speech track (:func:`hierface.speech.context.append_deltas`; 0 = the thesis)."""
+    frames to each speech track (:func:`hierface.speech.context.append_deltas`; 0 = the thesis).
+    ``speech_options``: further :class:`SpeechModel` settings (e.g. ``frontend="vtln"``, ``n_mfcc=26``)."""
     kept: list[tuple[str, np.ndarray, np.ndarray, int, np.ndarray]] = []
     skipped: dict[str, str] = {}
     for obs in observations:
@@ -142,7 +143,7 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
     if len(kept) < 2:
         raise ModelFileError("fewer than 2 usable observations for the speech models; is the corpus long enough?")
     if speech_model is None:
-        speech_model = SpeechModel(energy=energy).fit([k[2] for k in kept], sample_rate=SPEECH_RATE,
+        speech_model = SpeechModel(energy=energy, **(speech_options or {})).fit([k[2] for k in kept], sample_rate=SPEECH_RATE,
                                                      n_frames=[k[3] for k in kept])
     speech = [append_deltas(speech_model.transform(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]),
                             order=speech_deltas, window=delta_window) for k in kept]
@@ -177,12 +178,15 @@ class SpeechSynthesiser:
     def fit(cls, observations: Sequence[Observation], *, node: str, methods: Sequence[str] = METHODS,
             n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65,
             speech_energy: float = 0.98, speech_deltas: int = 0, delta_window: int = 2, seed: int = 0,
-            regress_options: dict | None = None, progress=None) -> "SpeechSynthesiser":
+            regress_options: dict | None = None, speech_frontend: str = "cmn", speech_n_mfcc: int = 13,
+            progress=None) -> "SpeechSynthesiser":
         """Fit the speech model and the synthesisers on ``observations``.
 
         ``speech_deltas`` (option, 0 = thesis): append delta (1) or delta and delta-delta (2)
         coefficients over ``±delta_window`` 50 Hz frames to the speech vectors the synthesisers
-        see (stored in ``settings`` and applied again by :meth:`speech_params`)."""
+        see (stored in ``settings`` and applied again by :meth:`speech_params`).
+        ``speech_frontend``, ``speech_n_mfcc``: the speech model's front end
+        (:mod:`hierface.speech.frontend`) and cepstra kept; both synthesisers see its output."""
         from hierface.synthesis.hmcm import HMCM
         from hierface.synthesis.regress import TrajectoryRegressor
         from hierface.synthesis.sam import SAM
@@ -192,7 +196,8 @@ class SpeechSynthesiser:
             raise ValueError(f"unknown synthesis method(s) {unknown}; choose from {', '.join(METHODS)}")
         t0 = time.perf_counter()
         data, speech_model = build_training_set(observations, energy=speech_energy, speech_deltas=speech_deltas,
-                                                delta_window=delta_window)
+                                                delta_window=delta_window,
+                                                speech_options={"frontend": speech_frontend, "n_mfcc": speech_n_mfcc})
         n_frames = sum(len(a) for a in data.appearance)
         # with little data, fewer clusters/states than the thesis's 120: at least ~100
         # 50 Hz frames per state (Baum-Welch leaves starved states NaN below that)
@@ -217,6 +222,7 @@ class SpeechSynthesiser:
         settings = {"n_states": min(n_states, cap), "n_clusters": min(n_clusters, cap),
                     "appearance_energy": appearance_energy, "speech_energy": speech_energy,
                     "speech_deltas": int(speech_deltas), "delta_window": int(delta_window), "seed": seed,
+                    "speech_frontend": speech_frontend, "speech_n_mfcc": int(speech_n_mfcc),
                     "n_observations": len(data.names), "n_frames_50hz": n_frames,
                     "skipped_observations": data.skipped, "speech_components": int(speech_model.n_components_),
                     "timings": timings}

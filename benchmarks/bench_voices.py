@@ -1,0 +1,196 @@
+"""Anyone's voice drives the head: mouth-opening r on other speakers, on the own voice and on espeak-ng.
+
+For a trained model (``hierface train CORPUS --hierarchy model2 --out MODEL``) it measures (issue 19):
+
+* ``other`` -- the five ``grid_other`` GRID speakers (one clip each): each clip's own sentence drives
+  the model; r of the predicted mouth opening (inner-lip height of the decoded mouth shape) against
+  the opening the landmarker reads from that speaker's own video, and against the other four videos
+  (``mismatched``);
+* ``dev`` -- the 20 GRID s1 ``dev`` clips (own voice): the same r, plus ``hierface evaluate``'s
+  held-out figures (shape RMS, r against the encoded mouth);
+* ``tts`` -- espeak-ng (en-us) speech of each ``dev`` transcript, the predicted opening warped onto
+  the s1 recording of the same sentence by the word boundaries (espeak-ng's word events against the
+  GRID alignment) and correlated with s1's real opening over the words.
+
+With ``--frontends`` it also refits the model's speech stage in memory with each named speech front
+end (``hierface.speech.frontend``) and measures each the same way. From a fresh clone after
+``make install``::
+
+    .venv/bin/python benchmarks/bench_voices.py --model MODEL --train-corpus CORPUS
+    .venv/bin/python benchmarks/bench_voices.py --model MODEL --train-corpus CORPUS --frontends cmn,cmvn,vtln
+
+Corpora it needs (grid_other, s1 dev) are built under ``--work`` (default ``bench_work/``, reused).
+Prints a table and writes ``benchmarks/results/voices.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+HIERFACE = [sys.executable, "-m", "hierface.cli"]
+
+
+def build_corpus(videos: list[str], out: Path, log: Path, *, align_dir: Path | None = None) -> Path:
+    """``hierface corpus build`` (a finished corpus is reused)."""
+    args = ["-q", "corpus", "build", *videos, "--out", str(out), "--jobs", "2"]
+    if align_dir is not None:
+        args += ["--align-dir", str(align_dir)]
+    with open(log, "a", encoding="utf-8") as fh:
+        proc = subprocess.run(HIERFACE + args, stdout=fh, stderr=subprocess.STDOUT)
+    if proc.returncode:
+        raise SystemExit(f"hierface corpus build failed (exit {proc.returncode}); see {log}")
+    return out
+
+
+def dev_figures(model, synth, dev_obs, methods: list[str]) -> dict:
+    """``hierface evaluate``'s held-out figures of ``synth`` on the encoded dev observations."""
+    from hierface.evaluation.speech_eval import EvaluationResult, NodeGeometry, corpus_silences, score_observations
+
+    geom = NodeGeometry(model.node_model(synth.node), tuple(model.spec.node(synth.node).landmarks))
+    res = EvaluationResult()
+    score_observations(geom, synth, dev_obs["obs"], methods=methods + ["mean_mouth"], result=res,
+                       silences=dev_obs["silences"])
+    s = res.summary()
+    base = s["mean_mouth"]["rms_shape_px"]["mean"]
+    return {m: {"rms_shape_px": s[m]["rms_shape_px"]["mean"], "shape_ratio": s[m]["rms_shape_px"]["mean"] / base,
+                "rms_luminance": s[m]["rms_luminance"]["mean"], "mouth_open_corr": s[m]["mouth_open_corr"]["mean"]}
+            for m in methods}
+
+
+def measure(model, synth, *, other, dev, dev_obs, methods: list[str]) -> dict:
+    """Every figure of the issue for one speech stage and each method."""
+    from hierface.evaluation.voices import cross_speaker, tts_against_speaker
+
+    sm = synth.speech_model
+    out: dict = {"speech_frontend": f"{sm.frontend}:{sm.n_mfcc}", "methods": {}}
+    held = dev_figures(model, synth, dev_obs, methods)
+    for m in methods:
+        t0 = time.perf_counter()
+        o = cross_speaker(model, synth, other, method=m)
+        d = cross_speaker(model, synth, dev, method=m)
+        t = tts_against_speaker(model, synth, dev, method=m)
+        row = {"other_r": o["own"], "other_mean_r": o["mean_own"], "other_min_r": o["min_own"],
+               "other_mismatched_r": o["mean_mismatched"], "other_margin": o["margin"],
+               "dev_r": d["mean_own"], "dev_mismatched_r": d["mean_mismatched"],
+               "tts_r": t["mean"], "tts_skipped": t["skipped"], **{f"dev_{k}": v for k, v in held[m].items()},
+               "seconds": round(time.perf_counter() - t0, 1)}
+        row["gap_to_dev"] = row["dev_r"] - row["other_mean_r"]
+        out["methods"][m] = row
+    return out
+
+
+def table(rows: dict[str, dict]) -> str:
+    cols = ["other_mean_r", "other_min_r", "other_mismatched_r", "other_margin", "dev_r", "gap_to_dev",
+            "dev_mouth_open_corr", "dev_rms_shape_px", "dev_shape_ratio", "tts_r"]
+    lines = ["| front end / method | " + " | ".join(cols) + " | per speaker |", "|---|" + "---|" * (len(cols) + 1)]
+    for name, row in rows.items():
+        per = " ".join(f"{v:.2f}" for v in row["other_r"].values())
+        lines.append(f"| {name} | " + " | ".join(f"{row[c]:.3f}" for c in cols) + f" | {per} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", required=True, help="a trained model (model2 on GRID s1 train) with a speech stage")
+    ap.add_argument("--train-corpus", help="its training corpus, if it has moved (needed for --frontends)")
+    ap.add_argument("--work", default=str(ROOT / "bench_work"), help="where the corpora go (reused)")
+    ap.add_argument("--methods", default="select,regress", help="synthesis methods to measure")
+    ap.add_argument("--frontends", default="",
+                    help="also refit the speech stage with these front ends (NAME or NAME:N_MFCC), in memory")
+    ap.add_argument("--skip-saved", action="store_true", help="measure only the refitted stages")
+    ap.add_argument("--regress-model", default="mlp", choices=("mlp", "ridge"),
+                    help="regressor of the refitted stages (ridge: quick; mlp: what hierface train fits)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "voices.json"))
+    args = ap.parse_args()
+
+    from hierface.corpus.store import Corpus
+    from hierface.evaluation.speech_eval import corpus_silences, encode_corpus_node
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.synthesis.pipeline import Observation
+    from hierface.synthesis.stage import load_speech_stage
+
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    log = work / "bench_voices.log"
+    other = Corpus(build_corpus(sorted(str(p) for p in (DATA / "grid_other").glob("*.mpg")), work / "grid_other",
+                                log))
+    dev_dir = DATA / "grid_s1" / "dev"
+    dev = Corpus(build_corpus(sorted(str(p) for p in dev_dir.glob("*.mpg")), work / "s1_dev", log,
+                              align_dir=dev_dir))
+    model = HierarchicalModel.load(args.model)
+    saved = load_speech_stage(model)
+    node = saved.node
+    C = encode_corpus_node(model, dev, node)
+    dev_obs = {"obs": [Observation(o.name, C[o.frame_start:o.frame_stop], dev.observation_audio(o.name),
+                                   dev.audio_sample_rate, dev.fps) for o in dev.observations],
+               "silences": corpus_silences(dev)}
+    methods = [m for m in args.methods.split(",") if m]
+    results = {"host": {"cpu": _cpu(), "python": platform.python_version()}, "commit": _commit(),
+               "date": time.strftime("%Y-%m-%d"), "model": str(args.model),
+               "command": "benchmarks/bench_voices.py " + " ".join(sys.argv[1:]), "stages": {}}
+    rows = {}
+    stages = [] if args.skip_saved else [("saved", saved)]
+    for fe in [f for f in args.frontends.split(",") if f]:
+        stages.append((fe, _refit(model, node, fe, args.train_corpus, args.regress_model)))
+    for name, synth in stages:
+        res = measure(model, synth, other=other, dev=dev, dev_obs=dev_obs, methods=methods)
+        results["stages"][name] = res
+        for m, row in res["methods"].items():
+            rows[f"{name} ({res['speech_frontend']}) / {m}"] = row
+        print(table({k: v for k, v in rows.items() if k.startswith(name + " ")}), flush=True)
+    print("\n" + table(rows))
+    dest = Path(args.out)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    dest.write_text(json.dumps(results, indent=2, default=_jsonable) + "\n", encoding="utf-8")
+    print(f"\nwrote {dest}")
+
+
+def _refit(model, node: str, frontend: str, corpus, regress_model: str):
+    """The speech stage refitted with ``frontend`` (``NAME`` or ``NAME:N_MFCC``; regressor only), in memory."""
+    from hierface.synthesis.pipeline import REGRESS_DEFAULTS, SpeechSynthesiser
+    from hierface.synthesis.stage import model_corpus, node_observations
+
+    obs = node_observations(model, model_corpus(model, corpus), node)
+    opts = dict(REGRESS_DEFAULTS) if regress_model == "mlp" else {"model": "ridge"}
+    t0 = time.perf_counter()
+    name, _, n_mfcc = frontend.partition(":")
+    synth = SpeechSynthesiser.fit(obs, node=node, methods=["regress"], speech_frontend=name,
+                                  speech_n_mfcc=int(n_mfcc or 13), regress_options=opts)
+    print(f"refitted the speech stage with front end {frontend} ({regress_model}) in "
+          f"{time.perf_counter() - t0:.0f} s", flush=True)
+    return synth
+
+
+def _jsonable(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    raise TypeError(f"not JSON: {type(x)}")
+
+
+def _cpu() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        name = next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
+        cores = next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("CPU(s)"))
+        return f"{name}, {cores} CPUs"
+    except (OSError, StopIteration):
+        return platform.processor() or "unknown"
+
+
+def _commit() -> str:
+    proc = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return proc.stdout.strip() or "unknown"
+
+
+if __name__ == "__main__":
+    main()
