@@ -30,7 +30,8 @@ class LiveModel:
     ----------
     model, synth : the :class:`~hierface.hierarchy.model.HierarchicalModel` and its speech stage
     node : the speech-driven node
-    prior_mean : mean raw MFCC vector of the training audio (None when the corpus is missing)
+    prior_mean, prior_var : mean and variance of the training audio's raw MFCC vectors (None when the
+        corpus is missing), the start of the causal normalisation
     mode_map, limits, habit : semantic modes, data limits and blinking (None / () when unknown)
     load_seconds : time taken to load
     """
@@ -50,7 +51,7 @@ class LiveModel:
         self.keyframes_path = keyframes
         if keyframes is not None:
             load_keyframes(keyframes)  # check it now: a bad file is an error at start-up, not per session
-        self.prior_mean = self._prior_mean()
+        self.prior_mean, self.prior_var = self._prior_stats()
         self.mode_map, self.limits, self.habit = None, (), None
         self.behaviours: tuple[str, ...] = ()
         if idle:
@@ -69,19 +70,19 @@ class LiveModel:
 
         make_renderer(self.model, fps=25, background=None, lut_smoothing=False).warm_up()
 
-    def _prior_mean(self) -> np.ndarray | None:
+    def _prior_stats(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         from hierface.errors import CorpusError
-        from hierface.live.features import training_mfcc_mean
+        from hierface.live.features import training_mfcc_stats
         from hierface.synthesis.stage import model_corpus
 
         try:
             c = model_corpus(self.model, self.corpus)
             sigs = [c.observation_audio(o.name) for o in c.observations]
-            return training_mfcc_mean(self.synth.speech_model, sigs, sample_rate=c.audio_sample_rate)
+            return training_mfcc_stats(self.synth.speech_model, sigs, sample_rate=c.audio_sample_rate)
         except (CorpusError, OSError) as exc:
             log.warning("no training audio for the live CMN prior (%s); the running mean starts from the first "
                         "frame", exc)
-            return None
+            return None, None
 
     def _idle_resources(self) -> None:
         from hierface.evaluation.subfacial import analyse_blinks

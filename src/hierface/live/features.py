@@ -12,6 +12,15 @@ vector and follows the stream, ``mu_t = mu_{t-1} + (x_t - mu_{t-1}) / n_t`` with
 ``n_t = min(prior_frames + t + 1, horizon_frames)`` (a cumulative mean weighted by
 ``prior_frames`` of the prior, turning into an exponential average over ``horizon_frames``), and
 ``x_t - mu_t`` is the normalised vector.
+
+The other speech front ends (:mod:`hierface.speech.frontend`) stream the same way.
+:class:`CausalCMVN` (front end ``cmvn``) also keeps a running variance with the same weights,
+started from the training recordings' variance, and divides by its square root. For ``vtln`` the
+stream's MFCCs are computed under every candidate warp at once, each normalised by its own
+:class:`CausalCMVN`; :class:`CausalWarp` sums each warp's frame log-likelihood under the model's
+mixture (with the same forgetting) and, from :data:`WARP_MIN_FRAMES` frames on, uses the warp with
+the highest sum (before that, 1.0: the training speaker's own scale). The whole-recording choice of
+the offline path may differ in the first seconds; what streams equals :func:`causal_speech_params`.
 """
 
 from __future__ import annotations
@@ -21,7 +30,7 @@ import logging
 import numpy as np
 
 from hierface.errors import HierfaceError
-from hierface.speech.mfcc import mfcc
+from hierface.speech.mfcc import mfcc, mfcc_warped
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +38,8 @@ log = logging.getLogger(__name__)
 PRIOR_FRAMES = 50
 #: memory of the running mean, frames (30 s at 50 Hz)
 HORIZON_FRAMES = 1500
+#: frames of speech before the live VTLN leaves the warp 1.0 (1 s at 50 Hz)
+WARP_MIN_FRAMES = 50
 
 
 def _mfcc_options(speech_model) -> dict:
@@ -44,6 +55,9 @@ class StreamingMFCC:
     ----------
     speech_model : SpeechModel
         Its MFCC settings are used (its sample rate is the stream's).
+    warps : sequence of float, optional
+        VTLN warp factors: every call then returns ``(len(warps), k, n_mfcc)`` rows, those of
+        :func:`~hierface.speech.mfcc.mfcc_warped`.
 
     Raises
     ------
@@ -51,7 +65,8 @@ class StreamingMFCC:
         When the model's hop or window is not a whole number of samples (no exact streaming form).
     """
 
-    def __init__(self, speech_model) -> None:
+    def __init__(self, speech_model, *, warps=None) -> None:
+        self.warps = None if warps is None else tuple(float(a) for a in warps)
         self.options = _mfcc_options(speech_model)
         self.preemphasis = float(speech_model.preemphasis)
         sr, rate = float(speech_model.sample_rate), float(speech_model.rate)
@@ -71,7 +86,7 @@ class StreamingMFCC:
         """Add mono samples (float, [-1, 1]); return the newly complete MFCC rows ``(k, n_mfcc)``."""
         x = np.asarray(samples, dtype=np.float64).reshape(-1)
         if x.size == 0:
-            return np.zeros((0, self.options["n_mfcc"]))
+            return self._empty()
         self.n_samples += x.size
         if self.preemphasis:
             prev = x[0] if self._last is None else self._last  # y[0] = x[0], as the batch form
@@ -85,11 +100,19 @@ class StreamingMFCC:
         n = 0 if self._buf.size < self.win else (self._buf.size - self.win) // self.hop + 1
         return self._frames(n)
 
+    def _empty(self) -> np.ndarray:
+        shape = (0, self.options["n_mfcc"])
+        return np.zeros(shape if self.warps is None else (len(self.warps), *shape))
+
     def _frames(self, n: int, *, buf: np.ndarray | None = None) -> np.ndarray:
         b = self._buf if buf is None else buf
         if n <= 0:
-            return np.zeros((0, self.options["n_mfcc"]))
-        out = mfcc(b[: (n - 1) * self.hop + self.win], preemphasis=0.0, n_frames=n, **self.options)
+            return self._empty()
+        piece = b[: (n - 1) * self.hop + self.win]
+        if self.warps is None:
+            out = mfcc(piece, preemphasis=0.0, n_frames=n, **self.options)
+        else:
+            out = mfcc_warped(piece, warps=self.warps, preemphasis=0.0, n_frames=n, **self.options)
         self._hist = np.concatenate([self._hist, b[: n * self.hop]])[-2 * self.win:]
         self._buf = b[n * self.hop:]
         self.n_frames += n
@@ -101,7 +124,7 @@ class StreamingMFCC:
         total = int(np.floor(self.n_samples / self.hop + 0.5))
         n = total - self.n_frames
         if n <= 0 or self._buf.size == 0:
-            return np.zeros((0, self.options["n_mfcc"]))
+            return self._empty()
         need = (n - 1) * self.hop + self.win
         buf = self._buf
         if buf.size < need:
@@ -149,6 +172,85 @@ class CausalCMN:
         return out
 
 
+class CausalCMVN(CausalCMN):
+    """Causal mean and variance normalisation: :class:`CausalCMN` plus a running variance.
+
+    ``v_t = v_{t-1} + ((x_t - mu_{t-1}) (x_t - mu_t) - v_{t-1}) / n_t`` with the same ``n_t``,
+    started from ``prior_var`` (weight ``prior_frames``); the output is ``(x_t - mu_t) / sqrt(v_t)``.
+
+    Parameters
+    ----------
+    prior_mean, prior_var : (n_mfcc,) arrays or None
+        Mean and variance of the training recordings' raw MFCCs (:func:`training_mfcc_stats`).
+        Without them the statistics start from the stream itself (the first frames are then
+        normalised by a variance of few frames, floored at ``min_var``).
+    prior_frames, horizon_frames : as :class:`CausalCMN`
+    min_var : floor of the variance
+    """
+
+    def __init__(self, prior_mean: np.ndarray | None, prior_var: np.ndarray | None, *,
+                 prior_frames: int = PRIOR_FRAMES, horizon_frames: int = HORIZON_FRAMES,
+                 min_var: float = 1e-6) -> None:
+        use_prior = prior_mean is not None and prior_var is not None
+        super().__init__(prior_mean if use_prior else None, prior_frames=prior_frames, horizon_frames=horizon_frames)
+        self.var = np.asarray(prior_var, np.float64).copy() if use_prior else None
+        self.min_var = float(min_var)
+
+    def __call__(self, rows: np.ndarray) -> np.ndarray:
+        X = np.asarray(rows, dtype=np.float64)
+        out = np.empty_like(X)
+        for i, x in enumerate(X):
+            if self.mean is None:
+                self.mean, self.var = x.copy(), np.zeros_like(x)
+            else:
+                n = min(self.prior_frames + self.t + 1, self.horizon)
+                prev = self.mean.copy()
+                self.mean += (x - prev) / n
+                self.var += ((x - prev) * (x - self.mean) - self.var) / n
+            self.t += 1
+            out[i] = (x - self.mean) / np.sqrt(np.maximum(self.var, self.min_var))
+        return out
+
+
+class CausalWarp:
+    """Causal choice of the VTLN warp: the candidate with the highest forgetting sum of log-likelihoods.
+
+    Parameters
+    ----------
+    selector : :class:`~hierface.speech.frontend.WarpSelector`
+        The model's mixture and candidate warps.
+    min_frames : frames before leaving the warp nearest 1.0
+    horizon_frames : memory of the sums (frames), as :class:`CausalCMN`
+    """
+
+    def __init__(self, selector, *, min_frames: int = WARP_MIN_FRAMES, horizon_frames: int = HORIZON_FRAMES) -> None:
+        self.selector = selector
+        self.default = int(np.argmin(np.abs(np.asarray(selector.warps) - 1.0)))
+        self.scores = np.zeros(len(selector.warps))
+        self.min_frames = int(min_frames)
+        self.horizon = int(horizon_frames)
+        self.t = 0
+        self.chosen: list[int] = []
+
+    def __call__(self, candidates: np.ndarray) -> np.ndarray:
+        """``(W, k, d)`` normalised rows of every warp -> the ``(k, d)`` rows of the warp chosen per frame."""
+        ll = np.stack([self.selector.frame_log_likelihood(c) for c in candidates], axis=1)  # (k, W)
+        out = np.empty(candidates.shape[1:])
+        for i in range(ll.shape[0]):
+            self.t += 1
+            n = min(self.t, self.horizon)
+            self.scores += (ll[i] - self.scores) / n
+            w = int(np.argmax(self.scores)) if self.t >= self.min_frames else self.default
+            self.chosen.append(w)
+            out[i] = candidates[w, i]
+        return out
+
+    @property
+    def warp(self) -> float:
+        """The warp factor in use now."""
+        return float(self.selector.warps[self.chosen[-1] if self.chosen else self.default])
+
+
 def raw_mfcc_model(speech_model):
     """A copy of ``speech_model``'s settings without CMN (for raw MFCC vectors)."""
     from hierface.speech.model import SpeechModel
@@ -158,35 +260,58 @@ def raw_mfcc_model(speech_model):
 
 def training_mfcc_mean(speech_model, recordings, *, sample_rate: int) -> np.ndarray:
     """Mean raw MFCC vector over every frame of ``recordings`` (mono signals at ``sample_rate``)."""
+    return training_mfcc_stats(speech_model, recordings, sample_rate=sample_rate)[0]
+
+
+def training_mfcc_stats(speech_model, recordings, *, sample_rate: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and variance of the raw MFCC vectors over every frame of ``recordings``."""
     raw = raw_mfcc_model(speech_model)
-    total, n = None, 0
+    total, sq, n = None, None, 0
     for sig in recordings:
         f = raw.features(np.asarray(sig), sample_rate=sample_rate)
         total = f.sum(axis=0) if total is None else total + f.sum(axis=0)
+        sq = (f**2).sum(axis=0) if sq is None else sq + (f**2).sum(axis=0)
         n += len(f)
     if not n:
         raise HierfaceError("no training recordings to take the mean MFCC vector from")
-    return total / n
+    mean = total / n
+    return mean, np.maximum(sq / n - mean**2, 0.0)
 
 
 class StreamingSpeech:
-    """Audio chunks -> speech-parameter rows (causal CMN, then the speech PCA), at 50 Hz.
+    """Audio chunks -> speech-parameter rows (the front end's causal form, then the speech PCA), at 50 Hz.
 
     Parameters
     ----------
     speech_model : SpeechModel (fitted)
     prior_mean : see :class:`CausalCMN`
+    prior_var : see :class:`CausalCMVN` (front ends ``cmvn`` and ``vtln``)
     """
 
-    def __init__(self, speech_model, prior_mean: np.ndarray | None, **cmn_options) -> None:
+    def __init__(self, speech_model, prior_mean: np.ndarray | None, *, prior_var: np.ndarray | None = None,
+                 **cmn_options) -> None:
         self.speech_model = speech_model
-        self.mfcc = StreamingMFCC(speech_model)
-        self.cmn = CausalCMN(prior_mean, **cmn_options)
+        frontend = getattr(speech_model, "frontend", "cmn")
+        self.warp = None
+        if frontend == "vtln":
+            selector = speech_model.warp_selector_
+            self.mfcc = StreamingMFCC(speech_model, warps=selector.warps)
+            self.cmvns = [CausalCMVN(prior_mean, prior_var, **cmn_options) for _ in selector.warps]
+            self.warp = CausalWarp(selector, horizon_frames=cmn_options.get("horizon_frames", HORIZON_FRAMES))
+        else:
+            self.mfcc = StreamingMFCC(speech_model)
+            self.cmn = (CausalCMVN(prior_mean, prior_var, **cmn_options) if frontend == "cmvn"
+                        else CausalCMN(prior_mean, **cmn_options))
+
+    def _normalise(self, rows: np.ndarray) -> np.ndarray:
+        if self.warp is None:
+            return self.cmn(rows)
+        return self.warp(np.stack([c(r) for c, r in zip(self.cmvns, rows)]))
 
     def _params(self, rows: np.ndarray) -> np.ndarray:
-        if not len(rows):
+        if not rows.shape[-2]:
             return np.zeros((0, self.speech_model.n_components_))
-        return self.speech_model.pca_.project(self.cmn(rows))
+        return self.speech_model.pca_.project(self._normalise(rows))
 
     def push(self, samples: np.ndarray) -> np.ndarray:
         """New speech-parameter rows ``(k, n_components)`` for the new samples."""
@@ -197,8 +322,9 @@ class StreamingSpeech:
         return self._params(self.mfcc.flush())
 
 
-def causal_speech_params(speech_model, signal: np.ndarray, prior_mean: np.ndarray | None, **cmn_options) -> np.ndarray:
-    """The speech-parameter track of a whole recording with causal CMN (what the stream gives)."""
-    s = StreamingSpeech(speech_model, prior_mean, **cmn_options)
+def causal_speech_params(speech_model, signal: np.ndarray, prior_mean: np.ndarray | None, *,
+                         prior_var: np.ndarray | None = None, **cmn_options) -> np.ndarray:
+    """The speech-parameter track of a whole recording with the causal front end (what the stream gives)."""
+    s = StreamingSpeech(speech_model, prior_mean, prior_var=prior_var, **cmn_options)
     rows = [s.push(signal), s.flush()]
     return np.concatenate(rows)

@@ -31,7 +31,7 @@ def live_mouth_track(live, audio: np.ndarray, audio_rate: int, *, method: str | 
     if lookahead is None:
         lookahead = live.lookahead_frames(method, None)
     sig = speech_signal(np.asarray(audio, np.float32), int(audio_rate))
-    S = causal_speech_params(live.synth.speech_model, sig, live.prior_mean)
+    S = causal_speech_params(live.synth.speech_model, sig, live.prior_mean, prior_var=live.prior_var)
     return bounded_predict(pred, S, lookahead=lookahead)
 
 

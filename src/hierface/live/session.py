@@ -87,7 +87,7 @@ class LiveSession:
         self.lookahead = live.lookahead_frames(self.method, options.lookahead_ms)
         self.fps = int(options.fps)
         self.rows_per_frame = PARAM_RATE // self.fps
-        self.speech = StreamingSpeech(live.synth.speech_model, live.prior_mean)
+        self.speech = StreamingSpeech(live.synth.speech_model, live.prior_mean, prior_var=live.prior_var)
         self.window = StreamingWindow(self.predictor, lookahead=self.lookahead)
         script = load_keyframes(live.keyframes_path) if live.keyframes_path is not None else None
         self.idle = IdleLife(live.sds, live.mode_map, limits=live.limits, habit=live.habit, fps=self.fps,
