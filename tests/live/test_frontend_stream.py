@@ -83,7 +83,7 @@ def test_causal_warp_starts_at_one_then_follows_the_likelihood():
     assert w.warp == 1.1
 
 
-@pytest.mark.parametrize("frontend", ["cmvn", "vtln"])
+@pytest.mark.parametrize("frontend", ["cmvn", "vtln", "vtln-cmvn"])
 def test_streaming_speech_equals_the_offline_causal_track(frontend):
     rng = np.random.default_rng(7)
     sigs = [vowel_speech(1.0, seed=s) for s in range(4)]
@@ -102,6 +102,6 @@ def test_streaming_speech_equals_the_offline_causal_track(frontend):
     batch = sm.transform(x, sample_rate=SR)
     tail = slice(len(x) // 320 // 2, None)
     assert np.corrcoef(want[tail, 0], batch[tail, 0])[0, 1] > 0.9
-    if frontend == "vtln":
+    if frontend.startswith("vtln"):
         assert stream.warp.warp < 0.95  # the higher-formant voice is warped down, as offline
         assert sm.last_warp_ < 0.95

@@ -109,14 +109,15 @@ def _recordings(scale: float, n: int, seed0: int) -> list[np.ndarray]:
     return [vowel_speech(scale, seed=seed0 + i) for i in range(n)]
 
 
-def test_vtln_model_round_trip_and_choice():
-    model = SpeechModel(frontend="vtln").fit(_recordings(1.0, 6, 0), sample_rate=SR)
+@pytest.mark.parametrize("frontend", ["vtln", "vtln-cmvn"])
+def test_vtln_model_round_trip_and_choice(frontend):
+    model = SpeechModel(frontend=frontend).fit(_recordings(1.0, 6, 0), sample_rate=SR)
     assert np.all(np.abs(model.training_warps_ - 1.0) <= 0.031)
     other = vowel_speech(1.15, seed=50, f0=210.0)
     b = model.transform(other, sample_rate=SR)
     assert model.last_warp_ < 0.95
     again = SpeechModel.from_arrays(model.to_arrays())
-    assert again.frontend == "vtln"
+    assert again.frontend == frontend
     assert_allclose(again.transform(other, sample_rate=SR), b)
     with pytest.raises(ValueError, match="audio"):
         again.transform_features(np.zeros((10, 13)))

@@ -14,10 +14,10 @@ vector and follows the stream, ``mu_t = mu_{t-1} + (x_t - mu_{t-1}) / n_t`` with
 ``x_t - mu_t`` is the normalised vector.
 
 The other speech front ends (:mod:`hierface.speech.frontend`) stream the same way.
-:class:`CausalCMVN` (front end ``cmvn``) also keeps a running variance with the same weights,
-started from the training recordings' variance, and divides by its square root. For ``vtln`` the
-stream's MFCCs are computed under every candidate warp at once, each normalised by its own
-:class:`CausalCMVN`; :class:`CausalWarp` sums each warp's frame log-likelihood under the model's
+:class:`CausalCMVN` (front ends ``cmvn`` and ``vtln-cmvn``) also keeps a running variance with the same weights,
+started from the training recordings' variance, and divides by its square root. For the VTLN front ends
+the stream's MFCCs are computed under every candidate warp at once, each normalised by its own
+causal CMN or CMVN; :class:`CausalWarp` sums each warp's frame log-likelihood under the model's
 mixture (with the same forgetting) and, from :data:`WARP_MIN_FRAMES` frames on, uses the warp with
 the highest sum (before that, 1.0: the training speaker's own scale). The whole-recording choice of
 the offline path may differ in the first seconds; what streams equals :func:`causal_speech_params`.
@@ -30,6 +30,7 @@ import logging
 import numpy as np
 
 from hierface.errors import HierfaceError
+from hierface.speech.frontend import uses_variance, uses_warp
 from hierface.speech.mfcc import mfcc, mfcc_warped
 
 log = logging.getLogger(__name__)
@@ -292,16 +293,20 @@ class StreamingSpeech:
                  **cmn_options) -> None:
         self.speech_model = speech_model
         frontend = getattr(speech_model, "frontend", "cmn")
+
+        def normaliser():
+            return (CausalCMVN(prior_mean, prior_var, **cmn_options) if uses_variance(frontend)
+                    else CausalCMN(prior_mean, **cmn_options))
+
         self.warp = None
-        if frontend == "vtln":
+        if uses_warp(frontend):
             selector = speech_model.warp_selector_
             self.mfcc = StreamingMFCC(speech_model, warps=selector.warps)
-            self.cmvns = [CausalCMVN(prior_mean, prior_var, **cmn_options) for _ in selector.warps]
+            self.cmvns = [normaliser() for _ in selector.warps]
             self.warp = CausalWarp(selector, horizon_frames=cmn_options.get("horizon_frames", HORIZON_FRAMES))
         else:
             self.mfcc = StreamingMFCC(speech_model)
-            self.cmn = (CausalCMVN(prior_mean, prior_var, **cmn_options) if frontend == "cmvn"
-                        else CausalCMN(prior_mean, **cmn_options))
+            self.cmn = normaliser()
 
     def _normalise(self, rows: np.ndarray) -> np.ndarray:
         if self.warp is None:

@@ -10,11 +10,13 @@ stored with the speech model:
 ``cmvn``
     Subtract the mean *and* divide each coefficient by its standard deviation over the recording.
 ``vtln``
-    Vocal-tract-length normalisation, then CMVN: the recording's mel filterbank is warped by the
+    Vocal-tract-length normalisation, then CMN: the recording's mel filterbank is warped by the
     factor ``alpha`` (:func:`hierface.speech.mfcc.vtln_warp_hz`, a grid 0.82-1.18) under which its
-    CMVN features are most likely under a diagonal Gaussian mixture of the training speaker's CMVN
+    CMN features are most likely under a diagonal Gaussian mixture of the training speaker's CMN
     features (:class:`WarpSelector`), the maximum-likelihood warp of Lee & Rose (1996). Training
     recordings are warped the same way, against the mixture fitted to their unwarped features.
+``vtln-cmvn``
+    The same warp, with CMVN in place of CMN (for the mixture and the output).
 
 A model saved before front ends existed has no ``frontend`` setting and reads as ``cmn``.
 """
@@ -27,13 +29,15 @@ import numpy as np
 
 from hierface.errors import HierfaceError, ModelFileError
 
-__all__ = ["FRONTENDS", "DEFAULT_FRONTEND", "VTLN_WARPS", "FrontendError", "check_frontend", "WarpSelector"]
+__all__ = ["FRONTENDS", "DEFAULT_FRONTEND", "VTLN_WARPS", "FrontendError", "check_frontend", "uses_warp",
+           "uses_variance", "WarpSelector"]
 
 #: front-end name -> one line for help texts
 FRONTENDS: dict[str, str] = {
     "cmn": "per-recording cepstral mean normalisation (the thesis)",
     "cmvn": "per-recording cepstral mean and variance normalisation",
-    "vtln": "vocal-tract-length warp chosen per recording by maximum likelihood, then CMVN",
+    "vtln": "vocal-tract-length warp chosen per recording by maximum likelihood, then CMN",
+    "vtln-cmvn": "the vtln warp, then CMVN",
 }
 #: what ``hierface train`` uses unless told otherwise
 DEFAULT_FRONTEND = "cmn"
@@ -51,6 +55,16 @@ def check_frontend(name: str) -> str:
     if name not in FRONTENDS:
         raise FrontendError(f"unknown speech front end {name!r}; choose from {', '.join(FRONTENDS)}")
     return name
+
+
+def uses_warp(name: str) -> bool:
+    """Whether front end ``name`` warps the filterbank per recording (VTLN)."""
+    return check_frontend(name).startswith("vtln")
+
+
+def uses_variance(name: str) -> bool:
+    """Whether front end ``name`` divides by each coefficient's standard deviation (CMVN)."""
+    return check_frontend(name).endswith("cmvn")
 
 
 class WarpSelector:

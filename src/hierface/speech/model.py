@@ -26,7 +26,15 @@ import numpy as np
 from hierface.errors import AudioError, ModelFileError
 from hierface.models.pca import PCAModel
 from hierface.speech.audio import SPEECH_RATE, check_speech, resample
-from hierface.speech.frontend import DEFAULT_FRONTEND, FRONTENDS, VTLN_WARPS, WarpSelector, check_frontend
+from hierface.speech.frontend import (
+    DEFAULT_FRONTEND,
+    FRONTENDS,
+    VTLN_WARPS,
+    WarpSelector,
+    check_frontend,
+    uses_variance,
+    uses_warp,
+)
 from hierface.speech.mfcc import (
     DEFAULT_RATE,
     DEFAULT_WIN_LENGTH_S,
@@ -88,7 +96,7 @@ class SpeechModel:
         First coefficient: the frame's log energy (default) or the DCT's c0.
     cmn : bool
         Normalise each recording as ``frontend`` says (thesis: yes); False gives raw MFCCs.
-    frontend : {"cmn", "cmvn", "vtln"}
+    frontend : {"cmn", "cmvn", "vtln", "vtln-cmvn"}
         The per-recording normalisation (:mod:`hierface.speech.frontend`; default ``"cmn"``, the
         thesis's).
 
@@ -196,8 +204,7 @@ class SpeechModel:
             c0=self.c0,
             n_frames=n_frames,
         )
-        check_frontend(self.frontend)
-        if self.cmn and self.frontend == "vtln":
+        if self.cmn and uses_warp(self.frontend):
             return self._warped_features(x, options)
         feats = mfcc(x, **options)
         return self.normalise(feats) if self.cmn else feats
@@ -205,16 +212,19 @@ class SpeechModel:
     def normalise(self, feats: np.ndarray) -> np.ndarray:
         """One recording's raw ``(T, n_mfcc)`` MFCCs normalised as the front end says (CMN or CMVN).
 
-        For ``vtln`` this is the CMVN that follows the warp (the warp itself needs the audio)."""
-        return cepstral_mean_normalize(feats) if self.frontend == "cmn" else cepstral_mean_variance_normalize(feats)
+        For the VTLN front ends this is the normalisation that follows the warp (the warp itself
+        needs the audio)."""
+        if uses_variance(self.frontend):
+            return cepstral_mean_variance_normalize(feats)
+        return cepstral_mean_normalize(feats)
 
     def _warped_features(self, x: np.ndarray, options: dict) -> np.ndarray:
         selector = getattr(self, "warp_selector_", None)
         warps = selector.warps if selector is not None else VTLN_WARPS
         if selector is None:  # first pass of fit: the training speaker's own scale
             self.last_warp_ = 1.0
-            return cepstral_mean_variance_normalize(mfcc(x, **options))
-        stack = [cepstral_mean_variance_normalize(f) for f in mfcc_warped(x, warps=warps, **options)]
+            return self.normalise(mfcc(x, **options))
+        stack = [self.normalise(f) for f in mfcc_warped(x, warps=warps, **options)]
         best = selector.choose(stack)
         self.last_warp_ = float(warps[best])
         return stack[best]
@@ -234,8 +244,8 @@ class SpeechModel:
                 raise AudioError(f"recording {index}: the MFCC track is empty")
             if not np.all(np.isfinite(a)):
                 raise AudioError(f"recording {index}: the MFCC track contains NaN or infinite values")
-            if self.cmn and self.frontend == "vtln":
-                raise ValueError("the vtln front end warps the filterbank: give audio signals, not MFCC tracks")
+            if self.cmn and uses_warp(self.frontend):
+                raise ValueError(f"the {self.frontend} front end warps the filterbank: give audio signals, not MFCC tracks")
             a = a.astype(np.float64)
             return self.normalise(a) if self.cmn else a
         raise ValueError(f"recording {index}: expected a 1-D signal or a (T, n_mfcc) MFCC track, got shape {a.shape}")
@@ -280,7 +290,7 @@ class SpeechModel:
         X = np.concatenate(tracks, axis=0)
         if X.shape[0] < 2:
             raise AudioError("the recordings give fewer than 2 speech frames; give more speech")
-        if self.cmn and self.frontend == "vtln":
+        if self.cmn and uses_warp(self.frontend):
             # the training speaker's unwarped features define the target; then every training
             # recording is warped towards it, as a new recording will be
             self.warp_selector_ = WarpSelector().fit(X)
@@ -386,7 +396,7 @@ class SpeechModel:
                                  f"{', '.join(FRONTENDS)}")
         model = cls(**params)
         pca = PCAModel.from_arrays(arrays, prefix + "pca.", source=src)
-        if model.frontend == "vtln" and model.cmn:
+        if uses_warp(model.frontend) and model.cmn:
             model.warp_selector_ = WarpSelector.from_arrays(arrays, prefix + "vtln.", n_features=model.n_mfcc,
                                                             source=src)
         if pca.n_features != model.n_mfcc:
