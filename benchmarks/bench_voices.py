@@ -89,6 +89,37 @@ def measure(model, synth, *, other, dev, dev_obs, methods: list[str]) -> dict:
     return out
 
 
+def validate_render(model, model_dir: str, synth, other, work: Path, log: Path, *, method: str = "select") -> dict:
+    """Check the cheap measure once: render each other speaker's sentence, landmark the render.
+
+    Returns, per clip, r of the render's landmarked opening against the speaker's own video
+    (the issue's original measure) and against the decoded-shape opening (the cheap measure)."""
+    from hierface.corpus.store import Corpus
+    from hierface.evaluation.voices import _r, cross_speaker, landmark_openings
+
+    out = work / "renders"
+    out.mkdir(exist_ok=True)
+    videos = []
+    for o in other.observations:
+        mp4 = out / f"{o.name}.mp4"
+        if not mp4.exists():
+            with open(log, "a", encoding="utf-8") as fh:
+                subprocess.run(HIERFACE + ["-q", "animate", model_dir, "--speech", str(DATA / "grid_other" / f"{o.name}.mpg"),
+                                           "--method", method, "--fps", "25", "--out", str(mp4)],
+                               stdout=fh, stderr=subprocess.STDOUT, check=True)
+        videos.append(str(mp4))
+    rendered = landmark_openings(Corpus(build_corpus(videos, work / "renders_corpus", log)))
+    truth = landmark_openings(other)
+    cheap = cross_speaker(model, synth, other, method=method)
+    per = {n: {"render_vs_own_video": _r(rendered[n], truth[n]), "cheap_vs_own_video": cheap["own"][n],
+               "render_vs_cheap": _r(rendered[n], cheap["predicted"][n])} for n in truth}
+    mis = [_r(rendered[n], truth[m]) for n in truth for m in truth if m != n]
+    return {"per_clip": per, "mean_render_vs_own_video": float(np.mean([v["render_vs_own_video"] for v in per.values()])),
+            "mean_cheap_vs_own_video": cheap["mean_own"],
+            "mean_render_vs_cheap": float(np.mean([v["render_vs_cheap"] for v in per.values()])),
+            "mean_render_vs_mismatched_video": float(np.mean(mis))}
+
+
 def table(rows: dict[str, dict]) -> str:
     cols = ["other_mean_r", "other_min_r", "other_mismatched_r", "other_margin", "dev_r", "gap_to_dev",
             "dev_mouth_open_corr", "dev_rms_shape_px", "dev_shape_ratio", "tts_r"]
@@ -108,6 +139,9 @@ def main() -> None:
     ap.add_argument("--frontends", default="",
                     help="also refit the speech stage with these front ends (NAME or NAME:N_MFCC), in memory")
     ap.add_argument("--skip-saved", action="store_true", help="measure only the refitted stages")
+    ap.add_argument("--validate-render", action="store_true",
+                    help="also render the other speakers' sentences with the saved stage and landmark the renders "
+                         "(checks the decoded-shape measure against the rendered one)")
     ap.add_argument("--regress-model", default="mlp", choices=("mlp", "ridge"),
                     help="regressor of the refitted stages (ridge: quick; mlp: what hierface train fits)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "voices.json"))
@@ -139,6 +173,10 @@ def main() -> None:
                "date": time.strftime("%Y-%m-%d"), "model": str(args.model),
                "command": "benchmarks/bench_voices.py " + " ".join(sys.argv[1:]), "stages": {}}
     rows = {}
+    if args.validate_render:
+        v = validate_render(model, args.model, saved, other, work, log)
+        results["render_validation"] = v
+        print(json.dumps({k: x for k, x in v.items() if k != "per_clip"}, indent=1), flush=True)
     stages = [] if args.skip_saved else [("saved", saved)]
     for fe in [f for f in args.frontends.split(",") if f]:
         stages.append((fe, _refit(model, node, fe, args.train_corpus, args.regress_model)))

@@ -150,3 +150,46 @@ def test_unknown_frontend_is_refused():
     assert check_frontend("vtln") == "vtln"
     with pytest.raises(FrontendError, match="choose from"):
         SpeechModel(frontend="nope").fit(_recordings(1.0, 2, 0), sample_rate=SR)
+
+
+def test_phone_class_tracks_hand_made():
+    from hierface.speech.phones import PHONE_CLASSES, phone_class_tracks
+
+    names = list(PHONE_CLASSES)
+    segs = [("SIL", 0, 3), ("B", 4, 5), ("AA", 6, 9), ("NSN", 10, 11)]  # 10 ms frames, inclusive
+    t = phone_class_tracks(segs, 6)
+    assert t.shape == (6, len(PHONE_CLASSES))
+    assert_allclose(t[:2].sum(axis=1), 0.0)  # silence
+    assert t[2, names.index("bilabial")] == 1.0
+    assert t[3, names.index("open")] == 1.0 and t[4, names.index("open")] == 1.0
+    assert_allclose(t[5], 0.0)  # noise counts as silence
+
+
+def test_phone_decoder_on_real_speech(shared_data):
+    pytest.importorskip("pocketsphinx")
+    from hierface.speech.audio import load_speech
+    from hierface.speech.phones import decode_phones
+
+    y, sr = load_speech(shared_data / "grid_other" / "brbk7n.mpg")  # "bin red by k seven now"
+    phones = [p for p, _, _ in decode_phones(y, sample_rate=sr)]
+    assert phones[0] == "SIL" and phones[-1] == "SIL"
+    voiced = [p for p in phones if p != "SIL"]
+    assert 12 <= len(voiced) <= 30
+    assert {"EH", "AY"} <= set(voiced) and ({"B", "P"} & set(voiced))  # red/seven, by; a bilabial
+
+
+def test_phones_front_end_appends_tracks_and_refuses_streaming(shared_data):
+    pytest.importorskip("pocketsphinx")
+    from hierface.errors import HierfaceError
+    from hierface.live.features import StreamingSpeech
+    from hierface.speech.phones import PHONE_CLASSES
+
+    recs = _recordings(1.0, 3, 0)
+    sm = SpeechModel(frontend="phones").fit(recs, sample_rate=SR)
+    f = sm.features(recs[0], sample_rate=SR)
+    assert f.shape[1] == sm.n_features == 13 + len(PHONE_CLASSES)
+    assert set(np.unique(f[:, 13:])) <= {0.0, 1.0, 2.0}  # scaled fractions of 10 ms frames in a class
+    again = SpeechModel.from_arrays(sm.to_arrays())
+    assert_allclose(again.transform(recs[1], sample_rate=SR), sm.transform(recs[1], sample_rate=SR))
+    with pytest.raises(HierfaceError, match="cannot be streamed"):
+        StreamingSpeech(sm, None)

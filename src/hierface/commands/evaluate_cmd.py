@@ -30,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speech-deltas", type=int, default=0, metavar="N",
                    help="cross-validation: append N orders of delta speech features (option; 0 = thesis). "
                         "Held-out evaluation uses the model's own setting")
+    p.add_argument("--other-speakers", metavar="CORPUS3",
+                   help="a corpus of other people speaking (needs --model): each clip's own speech drives the "
+                        "model and its predicted mouth opening is correlated with the opening in that clip's "
+                        "video and in the other clips' videos (metrics.json: other_speakers)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_run)
 
@@ -90,10 +94,35 @@ def _run(args: argparse.Namespace) -> int:
         extra["face_hmcm"] = face.summary()
         extra["face_hmcm_note"] = ("HMCM trained on the face (root) node's parameters; shape metrics on the "
                                    "mouth landmarks 48-67 of the decoded face shape; luminance over the whole face")
+    if args.other_speakers:
+        extra["other_speakers"] = _other_speakers(args, model, driven)
     doc = write_evaluation(result, out, geom=geom, extra=extra)
     print(markdown_table({k: v for k, v in doc.items() if isinstance(v, dict) and "n_observations" in v}))
     print(f"wrote {out / 'metrics.json'}")
     return 0
+
+
+def _other_speakers(args: argparse.Namespace, model, methods: list[str]) -> dict:
+    """Mouth-opening r of each driven method on a corpus of other speakers (see docs/speech.md)."""
+    from hierface.corpus.store import Corpus
+    from hierface.errors import HierfaceError
+    from hierface.evaluation.speech_eval import VARIANTS
+    from hierface.evaluation.voices import cross_speaker
+    from hierface.synthesis.stage import load_speech_stage
+
+    if not args.model:
+        raise HierfaceError("--other-speakers needs --model (a trained model with its speech synthesisers)")
+    synth = load_speech_stage(model)
+    corpus = Corpus(args.other_speakers)
+    out = {"corpus": str(corpus.root), "speech_frontend": synth.speech_model.frontend}
+    for m in methods:
+        if VARIANTS[m][0] not in synth.synths:
+            continue
+        res = cross_speaker(model, synth, corpus, method=m)
+        out[m] = {k: v for k, v in res.items() if k != "predicted"}
+        print(f"other speakers, {m}: mouth-opening r {res['mean_own']:.3f} (lowest {res['min_own']:.3f}), "
+              f"{res['mean_mismatched']:.3f} against mismatched videos")
+    return out
 
 
 def parse_folds(text: str) -> str | int:

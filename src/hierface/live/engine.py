@@ -39,12 +39,14 @@ class LiveModel:
     def __init__(self, model_dir: str | os.PathLike, *, keyframes: str | os.PathLike | None = None,
                  corpus: str | os.PathLike | None = None, idle: bool = True) -> None:
         from hierface.hierarchy.model import HierarchicalModel
+        from hierface.live.features import check_streamable
         from hierface.synthesis.keyframes import load_keyframes
         from hierface.synthesis.stage import load_speech_stage
 
         t0 = time.perf_counter()
         self.model = HierarchicalModel.load(model_dir)
         self.synth = load_speech_stage(self.model)
+        check_streamable(self.synth.speech_model.frontend)
         self.node = self.synth.node
         self.sds = {n: np.asarray(self.model.node_model(n).appearance.std_, np.float64) for n in self.model.node_names}
         self.corpus = corpus

@@ -30,7 +30,7 @@ import logging
 import numpy as np
 
 from hierface.errors import HierfaceError
-from hierface.speech.frontend import uses_variance, uses_warp
+from hierface.speech.frontend import streamable, uses_variance, uses_warp
 from hierface.speech.mfcc import mfcc, mfcc_warped
 
 log = logging.getLogger(__name__)
@@ -279,6 +279,14 @@ def training_mfcc_stats(speech_model, recordings, *, sample_rate: int) -> tuple[
     return mean, np.maximum(sq / n - mean**2, 0.0)
 
 
+def check_streamable(frontend: str) -> None:
+    """A :class:`HierfaceError` when speech front end ``frontend`` has no streaming form."""
+    if not streamable(frontend):
+        raise HierfaceError(f"this model's speech front end {frontend!r} cannot be streamed (its phone decoder "
+                            "needs the whole recording); hierface serve streams cmn, cmvn, vtln and vtln-cmvn: "
+                            "retrain the speech stage with one of them (hierface train ... --speech-frontend vtln)")
+
+
 class StreamingSpeech:
     """Audio chunks -> speech-parameter rows (the front end's causal form, then the speech PCA), at 50 Hz.
 
@@ -293,6 +301,7 @@ class StreamingSpeech:
                  **cmn_options) -> None:
         self.speech_model = speech_model
         frontend = getattr(speech_model, "frontend", "cmn")
+        check_streamable(frontend)
 
         def normaliser():
             return (CausalCMVN(prior_mean, prior_var, **cmn_options) if uses_variance(frontend)

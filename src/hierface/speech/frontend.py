@@ -17,6 +17,11 @@ stored with the speech model:
     recordings are warped the same way, against the mixture fitted to their unwarped features.
 ``vtln-cmvn``
     The same warp, with CMVN in place of CMN (for the mixture and the output).
+``phones``
+    ``vtln-cmvn`` plus phone-class tracks from pocketsphinx's speaker-independent phone decoder
+    (:mod:`hierface.speech.phones`), scaled by :data:`PHONE_SCALE`, before the PCA. Needs the
+    ``pocketsphinx`` package; it has no streaming form (the decoder revises its phones as speech
+    goes on), so ``hierface serve`` refuses it.
 
 A model saved before front ends existed has no ``frontend`` setting and reads as ``cmn``.
 """
@@ -30,7 +35,7 @@ import numpy as np
 from hierface.errors import HierfaceError, ModelFileError
 
 __all__ = ["FRONTENDS", "DEFAULT_FRONTEND", "VTLN_WARPS", "FrontendError", "check_frontend", "uses_warp",
-           "uses_variance", "WarpSelector"]
+           "uses_variance", "uses_phones", "streamable", "PHONE_SCALE", "WarpSelector"]
 
 #: front-end name -> one line for help texts
 FRONTENDS: dict[str, str] = {
@@ -38,7 +43,11 @@ FRONTENDS: dict[str, str] = {
     "cmvn": "per-recording cepstral mean and variance normalisation",
     "vtln": "vocal-tract-length warp chosen per recording by maximum likelihood, then CMN",
     "vtln-cmvn": "the vtln warp, then CMVN",
+    "phones": "vtln-cmvn plus phone-class tracks from pocketsphinx's phone decoder (no live streaming)",
 }
+#: weight of the phone-class tracks beside the unit-variance CMVN coefficients: an indicator that is
+#: on half of the time then has variance 1, as each coefficient has
+PHONE_SCALE = 2.0
 #: what ``hierface train`` uses unless told otherwise
 DEFAULT_FRONTEND = "cmn"
 #: the warp factors VTLN chooses from: 0.82 to 1.18 in steps of 0.03 (1.0, the training speaker's own
@@ -59,12 +68,22 @@ def check_frontend(name: str) -> str:
 
 def uses_warp(name: str) -> bool:
     """Whether front end ``name`` warps the filterbank per recording (VTLN)."""
-    return check_frontend(name).startswith("vtln")
+    return check_frontend(name).startswith("vtln") or name == "phones"
 
 
 def uses_variance(name: str) -> bool:
     """Whether front end ``name`` divides by each coefficient's standard deviation (CMVN)."""
-    return check_frontend(name).endswith("cmvn")
+    return check_frontend(name).endswith("cmvn") or name == "phones"
+
+
+def uses_phones(name: str) -> bool:
+    """Whether front end ``name`` appends phone-class tracks (no streaming form)."""
+    return check_frontend(name) == "phones"
+
+
+def streamable(name: str) -> bool:
+    """Whether ``hierface serve`` can compute front end ``name`` causally, as audio arrives."""
+    return not uses_phones(name)
 
 
 class WarpSelector:

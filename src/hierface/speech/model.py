@@ -31,7 +31,9 @@ from hierface.speech.frontend import (
     FRONTENDS,
     VTLN_WARPS,
     WarpSelector,
+    PHONE_SCALE,
     check_frontend,
+    uses_phones,
     uses_variance,
     uses_warp,
 )
@@ -96,7 +98,7 @@ class SpeechModel:
         First coefficient: the frame's log energy (default) or the DCT's c0.
     cmn : bool
         Normalise each recording as ``frontend`` says (thesis: yes); False gives raw MFCCs.
-    frontend : {"cmn", "cmvn", "vtln", "vtln-cmvn"}
+    frontend : {"cmn", "cmvn", "vtln", "vtln-cmvn", "phones"}
         The per-recording normalisation (:mod:`hierface.speech.frontend`; default ``"cmn"``, the
         thesis's).
 
@@ -162,8 +164,18 @@ class SpeechModel:
 
     # ------------------------------------------------------------------ features
 
-    def features(self, signal: np.ndarray, *, sample_rate: int, n_frames: int | None = None) -> np.ndarray:
-        """Normalised MFCCs of one mono recording, ``(T, n_mfcc)`` float64 at :attr:`rate` Hz.
+    @property
+    def n_features(self) -> int:
+        """Columns of :meth:`features`: ``n_mfcc``, plus the phone classes for the ``phones`` front end."""
+        if self.cmn and uses_phones(self.frontend):
+            from hierface.speech.phones import PHONE_CLASSES
+
+            return self.n_mfcc + len(PHONE_CLASSES)
+        return self.n_mfcc
+
+    def features(self, signal: np.ndarray, *, sample_rate: int, n_frames: int | None = None,
+                 phones: bool = True) -> np.ndarray:
+        """Normalised MFCCs of one mono recording, ``(T, n_features)`` float64 at :attr:`rate` Hz.
 
         Parameters
         ----------
@@ -174,6 +186,8 @@ class SpeechModel:
         n_frames : int, optional
             Exact frame count (``2 N`` for an ``N``-frame 25 fps clip); the
             audio's tail is padded or trimmed to it.
+        phones : bool
+            (``phones`` front end) append the phone-class tracks; False gives the MFCC part only.
 
         Raises
         ------
@@ -205,7 +219,14 @@ class SpeechModel:
             n_frames=n_frames,
         )
         if self.cmn and uses_warp(self.frontend):
-            return self._warped_features(x, options)
+            feats = self._warped_features(x, options)
+            if phones and uses_phones(self.frontend):
+                from hierface.speech.phones import decode_phones, phone_class_tracks
+
+                tracks = phone_class_tracks(decode_phones(x, sample_rate=self.sample_rate), len(feats),
+                                            rate=self.rate)
+                feats = np.hstack([feats, PHONE_SCALE * tracks])
+            return feats
         feats = mfcc(x, **options)
         return self.normalise(feats) if self.cmn else feats
 
@@ -229,12 +250,13 @@ class SpeechModel:
         self.last_warp_ = float(warps[best])
         return stack[best]
 
-    def _as_features(self, rec: np.ndarray, *, sample_rate: int | None, n_frames: int | None, index: int) -> np.ndarray:
+    def _as_features(self, rec: np.ndarray, *, sample_rate: int | None, n_frames: int | None, index: int,
+                     phones: bool = True) -> np.ndarray:
         a = np.asarray(rec)
         if a.ndim == 1:
             if sample_rate is None:
                 raise ValueError("sample_rate= is required when recordings are audio signals")
-            return self.features(a, sample_rate=sample_rate, n_frames=n_frames)
+            return self.features(a, sample_rate=sample_rate, n_frames=n_frames, phones=phones)
         if a.ndim == 2:
             if a.shape[1] != self.n_mfcc:
                 raise ValueError(
@@ -283,14 +305,16 @@ class SpeechModel:
         self.__dict__.pop("warp_selector_", None)
         if n_frames is not None and len(n_frames) != len(recordings):
             raise ValueError(f"n_frames has {len(n_frames)} entries for {len(recordings)} recordings")
+        warp = self.cmn and uses_warp(self.frontend)
         tracks = [
-            self._as_features(r, sample_rate=sample_rate, n_frames=None if n_frames is None else n_frames[i], index=i)
+            self._as_features(r, sample_rate=sample_rate, n_frames=None if n_frames is None else n_frames[i], index=i,
+                              phones=not warp)
             for i, r in enumerate(recordings)
         ]
         X = np.concatenate(tracks, axis=0)
         if X.shape[0] < 2:
             raise AudioError("the recordings give fewer than 2 speech frames; give more speech")
-        if self.cmn and uses_warp(self.frontend):
+        if warp:
             # the training speaker's unwarped features define the target; then every training
             # recording is warped towards it, as a new recording will be
             self.warp_selector_ = WarpSelector().fit(X)
@@ -399,9 +423,10 @@ class SpeechModel:
         if uses_warp(model.frontend) and model.cmn:
             model.warp_selector_ = WarpSelector.from_arrays(arrays, prefix + "vtln.", n_features=model.n_mfcc,
                                                             source=src)
-        if pca.n_features != model.n_mfcc:
+        if pca.n_features != model.n_features:
             raise ModelFileError(
-                f"{src}: the PCA models {pca.n_features}-dimensional vectors but n_mfcc is {model.n_mfcc}"
+                f"{src}: the PCA models {pca.n_features}-dimensional vectors but the front end gives "
+                f"{model.n_features}"
             )
         model.pca_ = pca
         model.n_components_ = pca.n_components
