@@ -105,3 +105,19 @@ def test_streaming_speech_equals_the_offline_causal_track(frontend):
     if frontend.startswith("vtln"):
         assert stream.warp.warp < 0.95  # the higher-formant voice is warped down, as offline
         assert sm.last_warp_ < 0.95
+
+
+def test_streaming_floors_digital_silence_like_the_batch_form_once_speech_has_come():
+    sigs = [vowel_speech(1.0, seed=s) for s in range(3)]
+    sm = SpeechModel(frontend="cmvn").fit(sigs, sample_rate=SR)
+    x = np.concatenate([vowel_speech(1.0, seed=9, seconds=1.0), np.zeros(16000), vowel_speech(1.0, seed=8)])
+    s = StreamingSpeech(sm, None)
+    first = s.push(x[:16000])
+    top_speech = mfcc(x[:16000], sample_rate=SR)[:, 0].max()
+    assert s.top == pytest.approx(top_speech)  # the running maximum so far
+    during = s.push(x[16000:32000])  # digital silence: floored 50 dB below it, not at log(1e-10)
+    s.flush()
+    assert s.top == pytest.approx(mfcc(x, sample_rate=SR)[:, 0].max())
+    floored = s._floor(np.array([[-30.0] + [0.0] * 12]))
+    assert floored[0, 0] == pytest.approx(s.top - np.log(1e5))
+    assert np.all(np.isfinite(during)) and np.abs(during).max() < 10 * max(np.abs(first).max(), 1.0)

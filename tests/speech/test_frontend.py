@@ -193,3 +193,24 @@ def test_phones_front_end_appends_tracks_and_refuses_streaming(shared_data):
     assert_allclose(again.transform(recs[1], sample_rate=SR), sm.transform(recs[1], sample_rate=SR))
     with pytest.raises(HierfaceError, match="cannot be streamed"):
         StreamingSpeech(sm, None)
+
+
+def test_energy_floor_tames_digital_silence():
+    from hierface.speech.frontend import ENERGY_RANGE, floor_energy
+
+    f = np.array([[-23.0, 0.0], [-2.0, 1.0], [-1.0, 2.0]])
+    g = floor_energy(f)
+    assert_allclose(g[:, 0], [-1.0 - ENERGY_RANGE, -2.0, -1.0])
+    assert_allclose(g[:, 1], f[:, 1])
+    assert ENERGY_RANGE == pytest.approx(np.log(1e5))
+    # a recording with digital silence: cmvn floors it, cmn (the thesis, and old models) does not
+    y = vowel_speech(1.0, seed=3)
+    y[:8000] = 0.0
+    cmvn = SpeechModel(frontend="cmvn").fit([y, vowel_speech(1.0, seed=4)], sample_rate=SR)
+    e = cmvn.features(y, sample_rate=SR)[:, 0]
+    raw = mfcc(y, sample_rate=SR)[:, 0]
+    assert raw[:10].max() < raw.max() - 15  # the silence is far below the speech
+    assert_allclose(e[:20], e[:20].min())  # floored: one value through the silence
+    assert e[:20].min() > -3.0  # not a many-sigma outlier after the variance division
+    cmn = SpeechModel().fit([y, vowel_speech(1.0, seed=4)], sample_rate=SR)
+    assert_allclose(cmn.features(y, sample_rate=SR)[:, 0], raw - raw.mean())

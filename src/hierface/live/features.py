@@ -13,7 +13,8 @@ vector and follows the stream, ``mu_t = mu_{t-1} + (x_t - mu_{t-1}) / n_t`` with
 ``prior_frames`` of the prior, turning into an exponential average over ``horizon_frames``), and
 ``x_t - mu_t`` is the normalised vector.
 
-The other speech front ends (:mod:`hierface.speech.frontend`) stream the same way.
+The other speech front ends (:mod:`hierface.speech.frontend`) stream the same way; their floor of
+the log energy is taken below the stream's loudest frame so far.
 :class:`CausalCMVN` (front ends ``cmvn`` and ``vtln-cmvn``) also keeps a running variance with the same weights,
 started from the training recordings' variance, and divides by its square root. For the VTLN front ends
 the stream's MFCCs are computed under every candidate warp at once, each normalised by its own
@@ -30,7 +31,7 @@ import logging
 import numpy as np
 
 from hierface.errors import HierfaceError
-from hierface.speech.frontend import streamable, uses_variance, uses_warp
+from hierface.speech.frontend import ENERGY_RANGE, streamable, uses_variance, uses_warp
 from hierface.speech.mfcc import mfcc, mfcc_warped
 
 log = logging.getLogger(__name__)
@@ -307,6 +308,9 @@ class StreamingSpeech:
             return (CausalCMVN(prior_mean, prior_var, **cmn_options) if uses_variance(frontend)
                     else CausalCMN(prior_mean, **cmn_options))
 
+        # the energy floor of every front end but cmn, below the stream's loudest frame so far
+        self.floor = frontend != "cmn" and speech_model.c0 == "log_energy"
+        self.top = -np.inf
         self.warp = None
         if uses_warp(frontend):
             selector = speech_model.warp_selector_
@@ -317,7 +321,20 @@ class StreamingSpeech:
             self.mfcc = StreamingMFCC(speech_model)
             self.cmn = normaliser()
 
+    def _floor(self, rows: np.ndarray) -> np.ndarray:
+        """Raise column 0 (log energy) to the running maximum minus ENERGY_RANGE, frame by frame."""
+        if not self.floor:
+            return rows
+        out = np.array(rows, dtype=np.float64)
+        e = out[..., 0]
+        flat = e.reshape(-1, e.shape[-1])  # (warps or 1, k): the energy is the same under every warp
+        top = np.maximum.accumulate(np.concatenate([[self.top], flat[0]]))[1:]
+        self.top = float(top[-1])
+        out[..., 0] = np.maximum(e, top - ENERGY_RANGE)
+        return out
+
     def _normalise(self, rows: np.ndarray) -> np.ndarray:
+        rows = self._floor(rows)
         if self.warp is None:
             return self.cmn(rows)
         return self.warp(np.stack([c(r) for c, r in zip(self.cmvns, rows)]))

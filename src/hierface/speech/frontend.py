@@ -23,6 +23,11 @@ stored with the speech model:
     ``pocketsphinx`` package; it has no streaming form (the decoder revises its phones as speech
     goes on), so ``hierface serve`` refuses it.
 
+Every front end but ``cmn`` first floors the log frame energy (the first coefficient, with the
+default ``c0="log_energy"``) at :data:`ENERGY_RANGE` below the recording's loudest frame
+(:func:`floor_energy`, HTK's ``SILFLOOR``): digital silence (synthetic speech, a muted microphone)
+would otherwise give log energies near ``log(1e-10) = -23``, outliers that dominate a variance.
+
 A model saved before front ends existed has no ``frontend`` setting and reads as ``cmn``.
 """
 
@@ -35,7 +40,8 @@ import numpy as np
 from hierface.errors import HierfaceError, ModelFileError
 
 __all__ = ["FRONTENDS", "DEFAULT_FRONTEND", "VTLN_WARPS", "FrontendError", "check_frontend", "uses_warp",
-           "uses_variance", "uses_phones", "streamable", "PHONE_SCALE", "WarpSelector"]
+           "uses_variance", "uses_phones", "streamable", "PHONE_SCALE", "ENERGY_RANGE", "floor_energy",
+           "WarpSelector"]
 
 #: front-end name -> one line for help texts
 FRONTENDS: dict[str, str] = {
@@ -45,6 +51,9 @@ FRONTENDS: dict[str, str] = {
     "vtln-cmvn": "the vtln warp, then CMVN",
     "phones": "vtln-cmvn plus phone-class tracks from pocketsphinx's phone decoder (no live streaming)",
 }
+#: floor of the log frame energy below the recording's loudest frame, nats: 50 dB (HTK's SILFLOOR),
+#: about the range of a quiet studio recording (GRID's clips span 11-13 nats)
+ENERGY_RANGE = float(np.log(1e5))
 #: weight of the phone-class tracks beside the unit-variance CMVN coefficients: an indicator that is
 #: on half of the time then has variance 1, as each coefficient has
 PHONE_SCALE = 2.0
@@ -64,6 +73,18 @@ def check_frontend(name: str) -> str:
     if name not in FRONTENDS:
         raise FrontendError(f"unknown speech front end {name!r}; choose from {', '.join(FRONTENDS)}")
     return name
+
+
+def floor_energy(feats: np.ndarray, *, top: float | None = None) -> np.ndarray:
+    """Raw MFCCs with column 0 (log frame energy) raised to at least ``top - ENERGY_RANGE``.
+
+    ``top`` defaults to the recording's own highest log energy (a causal caller passes its running
+    maximum)."""
+    f = np.array(feats, dtype=np.float64)
+    if len(f):
+        hi = float(f[:, 0].max()) if top is None else float(top)
+        f[:, 0] = np.maximum(f[:, 0], hi - ENERGY_RANGE)
+    return f
 
 
 def uses_warp(name: str) -> bool:

@@ -33,6 +33,7 @@ from hierface.speech.frontend import (
     WarpSelector,
     PHONE_SCALE,
     check_frontend,
+    floor_energy,
     uses_phones,
     uses_variance,
     uses_warp,
@@ -234,7 +235,12 @@ class SpeechModel:
         """One recording's raw ``(T, n_mfcc)`` MFCCs normalised as the front end says (CMN or CMVN).
 
         For the VTLN front ends this is the normalisation that follows the warp (the warp itself
-        needs the audio)."""
+        needs the audio). Every front end but ``cmn`` floors the log energy first
+        (:func:`~hierface.speech.frontend.floor_energy`)."""
+        if check_frontend(self.frontend) == "cmn":
+            return cepstral_mean_normalize(feats)
+        if self.c0 == "log_energy":
+            feats = floor_energy(feats)
         if uses_variance(self.frontend):
             return cepstral_mean_variance_normalize(feats)
         return cepstral_mean_normalize(feats)
