@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_visual_speech import _commit, _cpu  # noqa: E402  (a sibling script: benchmarks/ is on sys.path)
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 HIERFACE = [sys.executable, "-m", "hierface.cli"]
@@ -120,6 +122,67 @@ def validate_render(model, model_dir: str, synth, other, work: Path, log: Path, 
             "mean_render_vs_mismatched_video": float(np.mean(mis))}
 
 
+def _mouth_crop(frame: np.ndarray, mouth: np.ndarray, *, size: int = 96) -> np.ndarray:
+    """A square crop around the lip landmarks (20, 2), scaled to ``size`` px."""
+    import cv2
+
+    cx, cy = mouth.mean(axis=0)
+    half = max(np.ptp(mouth[:, 0]) * 0.9, 20.0)
+    x0, y0 = int(max(cx - half, 0)), int(max(cy - half, 0))
+    crop = frame[y0:int(cy + half), x0:int(cx + half)]
+    return cv2.resize(np.ascontiguousarray(crop), (size, size), interpolation=cv2.INTER_AREA)
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    import cv2
+
+    out = np.vstack([img, np.full((16, img.shape[1], 3), 255, np.uint8)])
+    cv2.putText(out, text, (2, out.shape[0] - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
+    return out
+
+
+def frame_strip(model_dir: str, other, train_corpus, work: Path, log: Path, *, clip: str = "lbbc2a",
+                text: str = "bin blue at f two now", step: int = 2, n: int = 30) -> list[Path]:
+    """PNG strips: the s1 head's mouth driven by ``clip``'s voice under her own mouth, and driven by
+    espeak-ng saying ``text`` with its words under the frames."""
+    import av
+    import cv2
+    import soundfile as sf
+
+    from hierface.synthspeaker.tts import synthesize
+
+    mouth_s1 = np.nanmean(np.asarray(train_corpus.landmarks[:500], np.float64)[:, 48:68], axis=0)
+    utt = synthesize(text)
+    wav = work / "strip_tts.wav"
+    sf.write(wav, utt.audio, utt.rate)
+    outs = []
+    for name, speech in (("other", DATA / "grid_other" / f"{clip}.mpg"), ("tts", wav)):
+        mp4 = work / f"strip_{name}.mp4"
+        with open(log, "a", encoding="utf-8") as fh:
+            subprocess.run(HIERFACE + ["-q", "animate", model_dir, "--speech", str(speech), "--fps", "25",
+                                       "--out", str(mp4)], stdout=fh, stderr=subprocess.STDOUT, check=True)
+        with av.open(str(mp4)) as c:
+            frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+        first = 10 if name == "other" else 0
+        idx = list(range(first, min(len(frames), first + n * step), step))
+        rendered = [_mouth_crop(frames[i], mouth_s1) for i in idx]
+        if name == "other":
+            o = next(ob for ob in other.observations if ob.name == clip)
+            lm = np.asarray(other.landmarks, np.float64)
+            real = [_mouth_crop(other.frame(o.frame_start + i), lm[o.frame_start + i, 48:68]) for i in idx]
+            rows = [np.hstack([_label(r, f"{clip} {i}") for r, i in zip(real, idx)]),
+                    np.hstack([_label(r, f"s1 head {i}") for r, i in zip(rendered, idx)])]
+        else:
+            def word_at(i):
+                t = (i + 0.5) / 25.0
+                return next((w.word for w in utt.words if w.start <= t < w.end), "")
+            rows = [np.hstack([_label(r, f"{i} {word_at(i)}") for r, i in zip(rendered, idx)])]
+        png = work / f"strip_{name}.png"
+        cv2.imwrite(str(png), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
+        outs.append(png)
+    return outs
+
+
 def table(rows: dict[str, dict]) -> str:
     cols = ["other_mean_r", "other_min_r", "other_mismatched_r", "other_margin", "dev_r", "gap_to_dev",
             "dev_mouth_open_corr", "dev_rms_shape_px", "dev_shape_ratio", "tts_r"]
@@ -144,6 +207,9 @@ def main() -> None:
                          "(checks the decoded-shape measure against the rendered one)")
     ap.add_argument("--regress-model", default="mlp", choices=("mlp", "ridge"),
                     help="regressor of the refitted stages (ridge: quick; mlp: what hierface train fits)")
+    ap.add_argument("--strip", action="store_true",
+                    help="also write frame strips (PNG, under --work) of the saved model driven by a female GRID "
+                         "speaker and by espeak-ng")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "voices.json"))
     args = ap.parse_args()
 
@@ -177,6 +243,11 @@ def main() -> None:
         v = validate_render(model, args.model, saved, other, work, log)
         results["render_validation"] = v
         print(json.dumps({k: x for k, x in v.items() if k != "per_clip"}, indent=1), flush=True)
+    if args.strip:
+        from hierface.synthesis.stage import model_corpus
+
+        for png in frame_strip(args.model, other, model_corpus(model, args.train_corpus), work, log):
+            print(f"wrote {png}")
     stages = [] if args.skip_saved else [("saved", saved)]
     for fe in [f for f in args.frontends.split(",") if f]:
         stages.append((fe, _refit(model, node, fe, args.train_corpus, args.regress_model)))
@@ -213,21 +284,6 @@ def _jsonable(x):
     if isinstance(x, (np.floating, np.integer)):
         return x.item()
     raise TypeError(f"not JSON: {type(x)}")
-
-
-def _cpu() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        name = next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
-        cores = next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("CPU(s)"))
-        return f"{name}, {cores} CPUs"
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown"
-
-
-def _commit() -> str:
-    proc = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-    return proc.stdout.strip() or "unknown"
 
 
 if __name__ == "__main__":

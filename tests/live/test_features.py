@@ -21,7 +21,7 @@ def _stream(obj, x, rng, *, max_chunk=700):
         rows.append(obj.push(x[i:i + k]))
         i += k
     rows.append(obj.flush())
-    return np.concatenate(rows)
+    return np.concatenate(rows, axis=-2)  # (k, d) rows, or (warps, k, d) from a warped stream
 
 
 @pytest.mark.parametrize("n", [320, 333, 5000, 16000, 16017, 16170, 16300])

@@ -16,19 +16,10 @@ from hierface.live.features import (
 )
 from hierface.speech.mfcc import mfcc, mfcc_warped
 from hierface.speech.model import SpeechModel
+from tests.live.test_features import _stream
 from tests.speech.test_frontend import vowel_speech
 
 SR = 16000
-
-
-def _stream(obj, x, rng, *, max_chunk=700):
-    rows, i = [], 0
-    while i < len(x):
-        k = int(rng.integers(1, max_chunk))
-        rows.append(obj.push(x[i:i + k]))
-        i += k
-    rows.append(obj.flush())
-    return np.concatenate(rows, axis=-2)
 
 
 def test_causal_cmvn_recurrence_by_hand():
