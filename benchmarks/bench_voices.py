@@ -75,6 +75,9 @@ def measure(model, synth, *, other, dev, dev_obs, methods: list[str]) -> dict:
 
     sm = synth.speech_model
     out: dict = {"speech_frontend": f"{sm.frontend}:{sm.n_mfcc}", "methods": {}}
+    from hierface.synthesis.pipeline import SYNTHESIS_METHODS
+
+    methods = [m for m in methods if SYNTHESIS_METHODS[m][0] in synth.synths]  # a refitted stage: regressor only
     held = dev_figures(model, synth, dev_obs, methods)
     for m in methods:
         t0 = time.perf_counter()
