@@ -397,11 +397,8 @@ def mfcc(
     AudioError
         If the signal is empty or gives no frame.
     """
-    return _mfcc_stack(
-        signal, sample_rate=sample_rate, rate=rate, win_length_s=win_length_s, n_mfcc=n_mfcc, n_mels=n_mels,
-        n_fft=n_fft, fmin_hz=fmin_hz, fmax_hz=fmax_hz, preemphasis=preemphasis, window=window, lifter=lifter,
-        c0=c0, floor=floor, filter_edges=filter_edges, framing=framing, n_frames=n_frames, warps=(1.0,),
-    )[0]
+    options = {k: v for k, v in locals().items() if k != "signal"}  # every keyword argument above
+    return _mfcc_stack(signal, (1.0,), options)[0]
 
 
 def mfcc_warped(signal: np.ndarray, *, warps: Sequence[float], **options) -> np.ndarray:
@@ -413,30 +410,18 @@ def mfcc_warped(signal: np.ndarray, *, warps: Sequence[float], **options) -> np.
     """
     if not len(warps):
         raise ValueError("give at least one warp factor")
-    return _mfcc_stack(signal, warps=tuple(float(a) for a in warps), **options)
+    return _mfcc_stack(signal, tuple(float(a) for a in warps), options)
 
 
-def _mfcc_stack(
-    signal: np.ndarray,
-    *,
-    sample_rate: float,
-    rate: float = DEFAULT_RATE,
-    win_length_s: float = DEFAULT_WIN_LENGTH_S,
-    n_mfcc: int = 13,
-    n_mels: int = 26,
-    n_fft: int | None = None,
-    fmin_hz: float = 0.0,
-    fmax_hz: float | None = None,
-    preemphasis: float = 0.97,
-    window: str | Callable[[int], np.ndarray] = "hamming",
-    lifter: float = 0.0,
-    c0: Literal["log_energy", "dct"] = "log_energy",
-    floor: float | Literal["eps"] = 1e-10,
-    filter_edges: Literal["exact", "fft_bin"] = "exact",
-    framing: Literal["aligned", "psf"] = "aligned",
-    n_frames: int | None = None,
-    warps: tuple[float, ...] = (1.0,),
-) -> np.ndarray:
+def _mfcc_stack(signal: np.ndarray, warps: tuple[float, ...], options: dict) -> np.ndarray:
+    """The MFCCs of :func:`mfcc` (``options`` its keyword arguments) under each warp, ``(W, T, n_mfcc)``."""
+    unknown = set(options) - set(mfcc.__kwdefaults__) - {"sample_rate"}
+    if unknown or "sample_rate" not in options:
+        raise TypeError(f"MFCC options need sample_rate and take those of mfcc(); unknown: {sorted(unknown)}")
+    o = {**mfcc.__kwdefaults__, **options}
+    sample_rate, rate, n_mfcc, n_mels, n_fft = o["sample_rate"], o["rate"], o["n_mfcc"], o["n_mels"], o["n_fft"]
+    c0, floor, framing, n_frames, lifter = o["c0"], o["floor"], o["framing"], o["n_frames"], o["lifter"]
+    preemphasis = o["preemphasis"]
     x = np.asarray(signal, dtype=np.float64)
     if x.ndim != 1:
         raise AudioError(f"mfcc needs a mono 1-D signal, got shape {x.shape}; mix the channels down first")
@@ -453,7 +438,8 @@ def _mfcc_stack(
         x = np.concatenate([x[:1], x[1:] - preemphasis * x[:-1]])
 
     starts, frame_len, need = _framing(
-        x.size, sample_rate=sample_rate, rate=rate, win_length_s=win_length_s, framing=framing, n_frames=n_frames
+        x.size, sample_rate=sample_rate, rate=rate, win_length_s=o["win_length_s"], framing=framing,
+        n_frames=n_frames,
     )
     if starts.size == 0:
         raise AudioError(
@@ -465,11 +451,11 @@ def _mfcc_stack(
     if frame_len > n_fft:
         log.warning("frame length %d exceeds n_fft %d; frames are truncated", frame_len, n_fft)
 
-    win = _window(window, frame_len)
+    win = _window(o["window"], frame_len)
     fbs_t = [
         mel_filterbank(
-            n_mels=n_mels, n_fft=n_fft, sample_rate=sample_rate, fmin_hz=fmin_hz, fmax_hz=fmax_hz,
-            filter_edges=filter_edges, warp=alpha,
+            n_mels=n_mels, n_fft=n_fft, sample_rate=sample_rate, fmin_hz=o["fmin_hz"], fmax_hz=o["fmax_hz"],
+            filter_edges=o["filter_edges"], warp=alpha,
         ).T
         for alpha in warps
     ]
