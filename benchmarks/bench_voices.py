@@ -100,7 +100,7 @@ def validate_render(model, model_dir: str, synth, other, work: Path, log: Path, 
     Returns, per clip, r of the render's landmarked opening against the speaker's own video
     (the issue's original measure) and against the decoded-shape opening (the cheap measure)."""
     from hierface.corpus.store import Corpus
-    from hierface.evaluation.voices import _r, cross_speaker, landmark_openings
+    from hierface.evaluation.voices import correlate_openings, cross_speaker, landmark_openings
 
     out = work / "renders"
     out.mkdir(exist_ok=True)
@@ -109,19 +109,22 @@ def validate_render(model, model_dir: str, synth, other, work: Path, log: Path, 
         mp4 = out / f"{o.name}.mp4"
         if not mp4.exists():
             with open(log, "a", encoding="utf-8") as fh:
-                subprocess.run(HIERFACE + ["-q", "animate", model_dir, "--speech", str(DATA / "grid_other" / f"{o.name}.mpg"),
+                speech = str(DATA / "grid_other" / f"{o.name}.mpg")
+                subprocess.run(HIERFACE + ["-q", "animate", model_dir, "--speech", speech,
                                            "--method", method, "--fps", "25", "--out", str(mp4)],
                                stdout=fh, stderr=subprocess.STDOUT, check=True)
         videos.append(str(mp4))
     rendered = landmark_openings(Corpus(build_corpus(videos, work / "renders_corpus", log)))
     truth = landmark_openings(other)
     cheap = cross_speaker(model, synth, other, method=method)
-    per = {n: {"render_vs_own_video": _r(rendered[n], truth[n]), "cheap_vs_own_video": cheap["own"][n],
-               "render_vs_cheap": _r(rendered[n], cheap["predicted"][n])} for n in truth}
-    mis = [_r(rendered[n], truth[m]) for n in truth for m in truth if m != n]
-    return {"per_clip": per, "mean_render_vs_own_video": float(np.mean([v["render_vs_own_video"] for v in per.values()])),
+    per = {n: {"render_vs_own_video": correlate_openings(rendered[n], truth[n]),
+               "cheap_vs_own_video": cheap["own"][n],
+               "render_vs_cheap": correlate_openings(rendered[n], cheap["predicted"][n])} for n in truth}
+    mis = [correlate_openings(rendered[n], truth[m]) for n in truth for m in truth if m != n]
+    mean = {k: float(np.mean([v[k] for v in per.values()])) for k in ("render_vs_own_video", "render_vs_cheap")}
+    return {"per_clip": per, "mean_render_vs_own_video": mean["render_vs_own_video"],
             "mean_cheap_vs_own_video": cheap["mean_own"],
-            "mean_render_vs_cheap": float(np.mean([v["render_vs_cheap"] for v in per.values()])),
+            "mean_render_vs_cheap": mean["render_vs_cheap"],
             "mean_render_vs_mismatched_video": float(np.mean(mis))}
 
 

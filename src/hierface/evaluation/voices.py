@@ -31,7 +31,8 @@ from hierface.synthesis.pipeline import PARAM_RATE, SpeechSynthesiser
 
 log = logging.getLogger(__name__)
 
-__all__ = ["predicted_opening", "landmark_openings", "cross_speaker", "word_time_map", "tts_against_speaker"]
+__all__ = ["predicted_opening", "landmark_openings", "correlate_openings", "cross_speaker", "word_time_map",
+           "tts_against_speaker"]
 
 
 def predicted_opening(model, synth: SpeechSynthesiser, audio: np.ndarray, audio_rate: int, *, n_frames: int,
@@ -66,7 +67,8 @@ def landmark_openings(corpus) -> dict[str, np.ndarray]:
     return {o.name: M.inner_lip_height(lm[o.frame_start:o.frame_stop]) for o in corpus.observations}
 
 
-def _r(a: np.ndarray, b: np.ndarray) -> float:
+def correlate_openings(a: np.ndarray, b: np.ndarray) -> float:
+    """Pearson r of two opening tracks over their common length and the frames both have (NaN below 5)."""
     n = min(len(a), len(b))
     a, b = np.asarray(a[:n], np.float64), np.asarray(b[:n], np.float64)
     ok = np.isfinite(a) & np.isfinite(b)
@@ -90,9 +92,9 @@ def cross_speaker(model, synth: SpeechSynthesiser, corpus, *, method: str = "sel
         raise ValueError("no observation to drive the model with")
     pred = {o.name: predicted_opening(model, synth, corpus.observation_audio(o.name), corpus.audio_sample_rate,
                                       n_frames=o.n_frames, fps=corpus.fps, method=method) for o in obs}
-    own = {n: _r(p, truth[n]) for n, p in pred.items()}
-    mis = {n: float(np.nanmean([_r(p, truth[m]) for m in pred if m != n])) if len(pred) > 1 else float("nan")
-           for n, p in pred.items()}
+    own = {n: correlate_openings(p, truth[n]) for n, p in pred.items()}
+    mis = {n: (float(np.nanmean([correlate_openings(p, truth[m]) for m in pred if m != n])) if len(pred) > 1
+               else float("nan")) for n, p in pred.items()}
     vals = np.array(list(own.values()))
     mean_mis = float(np.nanmean(list(mis.values()))) if len(pred) > 1 else float("nan")
     return {"own": own, "mismatched": mis, "mean_own": float(np.nanmean(vals)), "min_own": float(np.nanmin(vals)),
@@ -164,6 +166,6 @@ def tts_against_speaker(model, synth: SpeechSynthesiser, corpus, *, method: str 
         t_dst = (np.arange(o.n_frames) + 0.5) / fps
         warped = np.interp(np.interp(t_dst, dst, src), (np.arange(n_src) + 0.5) / fps, p)
         span = (t_dst >= words[0].start_s) & (t_dst < words[-1].end_s)
-        per[o.name] = _r(warped[span], truth[o.name][span])
+        per[o.name] = correlate_openings(warped[span], truth[o.name][span])
     vals = [v for v in per.values() if np.isfinite(v)]
     return {"per_observation": per, "mean": float(np.mean(vals)) if vals else float("nan"), "skipped": skipped}

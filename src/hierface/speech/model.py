@@ -273,7 +273,8 @@ class SpeechModel:
             if not np.all(np.isfinite(a)):
                 raise AudioError(f"recording {index}: the MFCC track contains NaN or infinite values")
             if self.cmn and uses_warp(self.frontend):
-                raise ValueError(f"the {self.frontend} front end warps the filterbank: give audio signals, not MFCC tracks")
+                raise ValueError(f"the {self.frontend} front end warps the filterbank: give audio signals, "
+                                 "not MFCC tracks")
             a = a.astype(np.float64)
             return self.normalise(a) if self.cmn else a
         raise ValueError(f"recording {index}: expected a 1-D signal or a (T, n_mfcc) MFCC track, got shape {a.shape}")
