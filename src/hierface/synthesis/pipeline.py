@@ -143,8 +143,8 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
     if len(kept) < 2:
         raise ModelFileError("fewer than 2 usable observations for the speech models; is the corpus long enough?")
     if speech_model is None:
-        speech_model = SpeechModel(energy=energy, **(speech_options or {})).fit([k[2] for k in kept], sample_rate=SPEECH_RATE,
-                                                     n_frames=[k[3] for k in kept])
+        speech_model = SpeechModel(energy=energy, **(speech_options or {})).fit(
+            [k[2] for k in kept], sample_rate=SPEECH_RATE, n_frames=[k[3] for k in kept])
     speech = [append_deltas(speech_model.transform(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]),
                             order=speech_deltas, window=delta_window) for k in kept]
     fps = float(observations[0].fps) if observations else 25.0
