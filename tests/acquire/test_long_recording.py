@@ -109,18 +109,19 @@ def _group_alive(pgid: int) -> list[int]:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_signal_during_build_stops_workers_and_rerun_completes(sig, grid_clips, tmp_path):
+def test_signal_during_build_stops_workers_and_rerun_completes(sig, grid_clips, grid_train, tmp_path):
+    # six clips on two workers: the signal comes when the first clip is finished, with at least four
+    # still to do, however fast or loaded the machine is
+    clips = list(grid_clips) + [p for p in sorted(grid_train.glob("*.mpg")) if p not in grid_clips][:3]
     out = tmp_path / "c"
-    cmd = [sys.executable, "-m", "hierface.cli", "-q", "corpus", "build", *map(str, grid_clips), "--out", str(out),
+    cmd = [sys.executable, "-m", "hierface.cli", "-q", "corpus", "build", *map(str, clips), "--out", str(out),
            "--jobs", "2"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
-    deadline = time.time() + 60
-    while time.time() < deadline and not (out / "work" / "build_state.json").exists():
-        time.sleep(0.05)
-    while time.time() < deadline and len(_group_alive(proc.pid)) < 3:  # main + 2 workers started
-        time.sleep(0.05)
-    time.sleep(1.0)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not any((out / "work").glob("lm_*.npz")):
+        time.sleep(0.02)
+    assert proc.poll() is None, "the build finished before it could be interrupted"
     os.killpg(proc.pid, sig) if sig == signal.SIGINT else proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode != 0
@@ -130,7 +131,7 @@ def test_signal_during_build_stops_workers_and_rerun_completes(sig, grid_clips, 
     assert not (out / "manifest.json").exists()
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert done.returncode == 0, done.stderr
-    reference = build_corpus(grid_clips, tmp_path / "ref", jobs=1, progress=False).corpus
+    reference = build_corpus(clips, tmp_path / "ref", jobs=1, progress=False).corpus
     from hierface.corpus.store import Corpus
 
     c = Corpus(out)
