@@ -117,7 +117,10 @@ def test_signal_during_build_stops_workers_and_rerun_completes(sig, grid_clips, 
     cmd = [sys.executable, "-m", "hierface.cli", "-q", "corpus", "build", *map(str, clips), "--out", str(out),
            "--jobs", "2"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    # a test run started in the background (``make test &``, nohup) ignores SIGINT, and so would the build it
+    # starts: give the build the default SIGINT of a terminal, as a user's Ctrl-C finds it
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None and not any((out / "work").glob("lm_*.npz")):
         time.sleep(0.02)
