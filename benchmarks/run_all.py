@@ -106,9 +106,10 @@ KEPT = {
 
 # Rows that no script in this file re-measures at all (kept verbatim, after the measured ones).
 STATIC = [
-    ("Learn: speech stage of model2 (9 min)", "speech model 20 s, SAM 237 s, HMCM 513 s, regressor 386 s",
-     "9 min of footage", "AMD EPYC, 2 CPUs, load ~15", "2026-12-17 (kept)", "e00ccc8",
-     "part of `visual_speech` (log in `bench_work/bench_visual_speech.log`)"),
+    ("Learn: speech stage of model2 (9 min)", "SAM **6.8 s**, HMCM **9.3 s** of CPU (one BLAS thread); trajectory "
+     "regressor 386 s wall (load ~15, commit e00ccc8)", "the fits before, same data: SAM 23.3 s, HMCM 96.9 s of CPU "
+     "(3.4x, 10.4x)", "AMD EPYC, 2 CPUs", "2026-12-17", "fc77f8b",
+     "`.venv/bin/python benchmarks/bench_speech_fit.py fit bench_work/m2 --out new.npz` (`benchmarks/results/speech_fit_m2r.json`)"),
     ("Evaluate: McGurk experiment (simulated 20 participants)", "planted effect recovered: type F(1, 19) = 47.5, "
      "size F(2, 38) = 13.0 (responses **simulated**, not human)", "planted P(McGurk) real 0.45-0.75, synthetic "
      "0.35-0.42", "2-core VM, Chromium 156", "2026-12-12 (kept)", "-",
@@ -119,9 +120,9 @@ STATIC = [
     ("Test suite, fresh clone (CI=true)", "**768 passed**, 1 skipped in **963 s** of pytest (16 min; `make demo` ran "
      "beside it for the first 7 min)", "2-core VM, 2026-12-12: 565 passed in 400 s", "AMD EPYC, 2 CPUs",
      "2026-12-17", "0ce2d31", "`CI=true bash .ci/run`"),
-    ("Demo (`make demo`, fresh clone)", "**6 min 54 s** (a test run in parallel), exit 0; default `select` mouth vs "
-     "the generator's true opening r = 0.786", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765)",
-     "AMD EPYC, 2 CPUs, load ~4", "2026-12-17", "0ce2d31", "`make demo`"),
+    ("Demo (`make demo`, fresh clone)", "**6 min 28 s** (a test run in parallel), exit 0; default `select` mouth vs "
+     "the generator's true opening r = 0.794", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765)",
+     "AMD EPYC, 2 CPUs, load ~2", "2026-12-17", "7f921be", "`make demo`"),
 ]
 
 
