@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import statistics
 import subprocess
@@ -37,6 +36,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_visual_speech import _cpu  # noqa: E402
 
 CHILD = r"""
 import json, sys, time, logging
@@ -58,16 +60,6 @@ frame = next(iter(render_frames(model, tracks, rate=50, fps=50, renderer=rendere
 t2 = time.perf_counter()
 print(json.dumps({"load_s": t1 - t0, "first_frame_s": t2 - t0}))
 """
-
-
-def _cpu() -> str:
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-            if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _child(model: Path, src: str | None) -> dict:
