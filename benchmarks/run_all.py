@@ -78,7 +78,7 @@ def bench(work: str) -> list[dict]:
                  " --json benchmarks/results/animate_model2_librivox_long.json"),
         dict(name="model_load", capability="Model loading: `animate` start-up to first frame (model2)",
              json="model_load_m2.json", row=row_model_load,
-             cmd=f"{ONE_THREAD} {PY} benchmarks/bench_model_load.py --model {m2} --repeats 9"
+             cmd=f"{PY} benchmarks/bench_model_load.py --model {m2} --repeats 9"
                  " --json benchmarks/results/model_load_m2.json"),
         dict(name="live", capability="Live serving: `hierface serve`, 1 stream of 150 s (model2)",
              json="live_model2_1session.json", row=row_live,
