@@ -80,10 +80,10 @@ def bench(work: str) -> list[dict]:
              json="model_load_m2.json", row=row_model_load,
              cmd=f"{PY} benchmarks/bench_model_load.py --model {m2} --repeats 9"
                  " --json benchmarks/results/model_load_m2.json"),
-        dict(name="live", capability="Live serving: `hierface serve`, 1 stream of 150 s (model2)",
-             json="live_model2_1session.json", row=row_live,
-             cmd=f"{PY} benchmarks/bench_live.py --model {m2} --seconds 150 --max-lag 600 --animate-repeats 3"
-                 " --json benchmarks/results/live_model2_1session.json"),
+        dict(name="live", capability="Live serving: `hierface serve`, 1 stream of 10 minutes (model2)",
+             json="live_model2_600s.json", row=row_live,
+             cmd=f"{PY} benchmarks/bench_live.py --model {m2} --seconds 600 --max-lag 600 --animate-repeats 5"
+                 " --json benchmarks/results/live_model2_600s.json"),
     ]
 
 
@@ -134,7 +134,6 @@ PRIOR = {
     "animate_long": {"match": "2026-12-12 23:00", "host": "2-core x86_64 VM (CPU model not recorded), load 1.0-1.6"},
     "model_load": {"match": "2026-12-17 12:19", "host": "AMD EPYC, 2 CPUs, load ~15",
                    "commit": "dc18e09 (baseline b1180bf)"},
-    "live": {"match": "2026-12-17", "host": "AMD EPYC, 2 CPUs, load 18.6"},
     "visual_speech": {"match": "2026-12-17", "host": "AMD EPYC, 2 CPUs, load 6-17"},
     "footage": {"match": "2026-12-17", "host": "AMD EPYC, 2 CPUs, heavily shared"},
 }
@@ -253,12 +252,20 @@ def row_model_load(d):
 
 def row_live(d):
     s = d["per_session"][0]
-    fig = (f"server CPU **{d['server_cpu']['ms_per_frame']:.1f} ms/frame** ({d['server_cpu']['cores_used']:.2f} "
-           f"core); {s['fps']:.1f} fps held, {s['dropped']} dropped, latency median "
-           f"{s['latency_ms'].get('median', float('nan')) / 1000:.1f} s")
+    lat = s["latency_ms"]
+    fig = (f"latency median **{lat['median']:.0f} ms**, p95 {lat['p95']:.0f} ms (lookahead {s['lookahead_ms']:.0f} ms "
+           f"excluded); {s['fps']:.1f} fps (lowest 10 s: {s['fps_min_10s']:.1f}), {s['dropped']} dropped, drift "
+           f"{s['drift_ms']:.0f} ms over {d['seconds'] / 60:.0f} min; server CPU {d['server_cpu']['ms_per_frame']:.1f} "
+           f"ms/frame")
+    rss = d.get("rss_mb")
+    if rss:
+        fig += f"; RSS +{rss['growth_after_10s']:.0f} MB after the first 10 s (+{rss['growth']:.0f} MB with the session's set-up)"
     floor = f"real time: {s['fps_out']} fps = {1000 / s['fps_out']:.0f} ms/frame"
     if d.get("animate"):
-        floor += f"; POST /animate **{d['animate']['x_real_time']:.2f}x** real time"
+        a = d["animate"]
+        floor += f"; POST /animate of {a['audio_s']:.0f} s **{a['x_real_time']:.2f}x** real time"
+        if "median_server_cpu_s" in a:
+            floor += f" ({a['median_server_cpu_s']:.2f} s of server CPU)"
     return fig, floor
 
 
