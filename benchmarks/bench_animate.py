@@ -21,7 +21,7 @@ Measured in the same run, medians over ``--repeats``:
 * ``render_video_s`` and ``ratio`` — :func:`render_video` with the prepared renderer
   (render + encode, as ``animate`` runs it) over encoding alone (issue 4's goal: <= 1.5);
 * with ``--speech``: ``animate_s`` — the whole ``hierface animate`` command as the README runs it
-  (a child process with the keyframes, the default method and background: start-up, model load,
+  (a child process with the keyframes, the default method (or ``--method``) and background: start-up, model load,
   speech features, synthesis, rendering, encoding), ``x_real_time`` = speech duration /
   ``animate_s`` (issue 7's goal: >= 5 at 50 fps) and ``animate_ratio`` = ``animate_s`` over
   encoding alone (issue 16's goal: <= 1.5 on 60 s of speech, model1, 50 fps);
@@ -58,14 +58,14 @@ def _children_cpu() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def _tracks(model, keyframes: str, speech: str | None):
+def _tracks(model, keyframes: str, speech: str | None, method: str | None = None):
     from hierface.synthesis.animate import animation_tracks
 
     if keyframes == "none":
         keyframes = None
     if speech is not None and "speech" in model.manifest.get("stages", {}):
-        anim = animation_tracks(model, speech=speech, keyframes=keyframes)
-        return anim.tracks, "speech stage (default method)"
+        anim = animation_tracks(model, speech=speech, keyframes=keyframes, method=method)
+        return anim.tracks, f"speech stage ({method or 'default'} method)"
     anim = animation_tracks(model, keyframes=keyframes, seconds=None if keyframes else 8.0)
     tracks = dict(anim.tracks)
     n = anim.n_frames
@@ -89,6 +89,7 @@ def main(argv=None) -> int:
                     help="play the animation this many times over (a longer run with the same per-frame work; "
                          "without --speech)")
     ap.add_argument("--fps", type=int, default=50)
+    ap.add_argument("--method", help="speech -> mouth method of `hierface animate --method` (default: the model's default)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
@@ -116,7 +117,8 @@ def main(argv=None) -> int:
         args.speech = joined
     elif args.speech is not None:
         args.speech = args.speech[0]
-    tracks, mouth_source = _tracks(model, args.keyframes, None if args.speech is None else str(args.speech))
+    tracks, mouth_source = _tracks(model, args.keyframes, None if args.speech is None else str(args.speech),
+                                  args.method)
     if args.loops > 1:
         if args.speech is not None:
             ap.error("--loops is for animations without --speech (give a longer recording instead)")
@@ -163,6 +165,8 @@ def main(argv=None) -> int:
                        str(args.speech), "--fps", str(args.fps), "--out", str(out)]
                 if args.keyframes != "none":
                     cmd[-2:-2] = ["--keyframes", args.keyframes]
+                if args.method:
+                    cmd[-2:-2] = ["--method", args.method]
                 t0, c0 = time.perf_counter(), _children_cpu()
                 subprocess.run(cmd, check=True)
                 run["animate_s"] = time.perf_counter() - t0
@@ -175,7 +179,7 @@ def main(argv=None) -> int:
     result = {"machine": _cpu(),
               "date": time.strftime("%Y-%m-%d %H:%M"), "threads": os.environ.get("OMP_NUM_THREADS"),
               "model": str(args.model), "hierarchy": model.spec.name, "n_frames": int(n * args.fps / 50),
-              "fps": args.fps, "mouth": mouth_source, "keyframes": args.keyframes, "median": med, "runs": runs,
+              "fps": args.fps, "method": args.method, "mouth": mouth_source, "keyframes": args.keyframes, "median": med, "runs": runs,
               "load_avg": os.getloadavg(), "commit": _commit(), "command": " ".join(sys.argv)}
     print(f"{model.spec.name}: {result['n_frames']} frames at {args.fps} fps ({mouth_source}); startup "
           f"{med['startup_s']:.2f} s; render {med['render_fps']:.1f} frames/s; encode alone {med['encode_fps']:.1f} "
