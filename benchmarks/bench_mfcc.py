@@ -25,6 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from hierface.speech.audio import SPEECH_RATE, load_speech
+
+import sys  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_visual_speech import _commit, _cpu  # noqa: E402
 from hierface.speech.mfcc import mfcc
 
 TARGET_S = 9 * 60.0
@@ -98,6 +102,7 @@ def main() -> None:
     result = {
         "benchmark": "bench_mfcc",
         "date": dt.datetime.now().isoformat(timespec="seconds"),
+        "cpu": _cpu(), "commit": _commit(),
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                     "cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
                     "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},

@@ -18,12 +18,17 @@ import argparse
 import json
 import platform
 import time
+from pathlib import Path
 import tracemalloc
 from datetime import datetime, timezone
 
 import numpy as np
 
 from hierface.models.pca import PCAModel
+
+import sys  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_visual_speech import _commit, _cpu  # noqa: E402
 
 
 def make_chunk(i: int, rows: int, d: int, n_modes: int, seed: int) -> np.ndarray:
@@ -88,6 +93,7 @@ def main() -> None:
     result = {
         "benchmark": "pca_merge",
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "cpu": _cpu(), "commit": _commit(),
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "python": platform.python_version()},
         "params": vars(args),
         "batch": {"seconds": tb, "peak_bytes": pb, "n_components": mb.n_components},

@@ -38,7 +38,6 @@ DOC = ROOT / "BENCHMARKS.md"
 SIDECAR = RESULTS / "run_all.json"
 START, END = "<!-- headline:start -->", "<!-- headline:end -->"
 PY = ".venv/bin/python"
-ONE_THREAD = "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1"
 LIBRIVOX = "../shared/data/speech/librivox"
 SENTENCE = f"{LIBRIVOX}/sense_and_sensibility_01_austen_64kb-0870.wav"
 
@@ -62,18 +61,18 @@ def bench(work: str) -> list[dict]:
              cmd=f"{PY} benchmarks/bench_footage.py --sizes 360,720,1080 --json benchmarks/results/footage.json"),
         dict(name="pca_merge", capability="Learn: PCA by chunks (eigenspace merge)",
              json="pca_merge.json", row=row_pca_merge,
-             cmd=f"OMP_NUM_THREADS=1 {PY} benchmarks/bench_pca_merge.py --n 2000 --d 4000 --chunk 500"
+             cmd=f"{PY} benchmarks/bench_pca_merge.py --n 2000 --d 4000 --chunk 500"
                  " --out benchmarks/results/pca_merge.json"),
         dict(name="mfcc", capability="Acquire: speech features (MFCC, 9 min of audio)",
              json="mfcc.json", row=row_mfcc,
-             cmd=f"OMP_NUM_THREADS=1 {PY} benchmarks/bench_mfcc.py --json benchmarks/results/mfcc.json"),
+             cmd=f"{PY} benchmarks/bench_mfcc.py --json benchmarks/results/mfcc.json"),
         dict(name="animate", capability="Reconstruct/animate: render speed, `hierface animate` (model2, 7.1 s sentence)",
              json="animate_model2_librivox.json", row=row_animate,
-             cmd=f"{ONE_THREAD} {PY} benchmarks/bench_animate.py --model {m2} --speech {SENTENCE}"
+             cmd=f"{PY} benchmarks/bench_animate.py --model {m2} --speech {SENTENCE}"
                  " --keyframes none --repeats 3 --json benchmarks/results/animate_model2_librivox.json"),
         dict(name="animate_long", capability="Reconstruct/animate: render speed (model2, 49.5 s of speech)",
              json="animate_model2_librivox_long.json", row=row_animate,
-             cmd=f"{ONE_THREAD} {PY} benchmarks/bench_animate.py --model {m2} --speech"
+             cmd=f"{PY} benchmarks/bench_animate.py --model {m2} --speech"
                  f" {LIBRIVOX}/*.wav {LIBRIVOX}/*.wav --keyframes none --repeats 3"
                  " --json benchmarks/results/animate_model2_librivox_long.json"),
         dict(name="model_load", capability="Model loading: `animate` start-up to first frame (model2)",
@@ -95,13 +94,6 @@ KEPT = {
                       "AMD EPYC, 2 CPUs, load 6-17", "2026-12-17", "e00ccc8"),
     "corpus_build": ("**242 frames/s**, 55.7 s, 364 MB peak (`--jobs 2`)", "dlib detect-every-frame ~100 frames/s "
                      "per core", "2-core x86_64 VM (CPU model not recorded), load ~2.8", "2026-12-12 (kept)", "-"),
-    "train": ("**25 min, 3.0 GiB** peak (hierarchy + speech stage; before the cheap merges and float32 "
-              "parameter files: not re-measured since)", "9 min of footage", "AMD EPYC, 2 CPUs, heavily shared",
-              "2026-12-17 (kept)", "-"),
-    "pca_merge": ("chunked exact merge **7.1 s**, 269 MB", "batch PCA 9.2 s, 459 MB (same run)",
-                  "2-core x86_64 VM (CPU model not recorded)", "2026-12-12 (kept)", "-"),
-    "mfcc": ("540 s of audio in **0.19 s**", "real time: **~2,800x**", "2-core x86_64 VM, one core",
-             "2026-12-12 (kept)", "-"),
 }
 
 # Rows that no script in this file re-measures at all (kept verbatim, after the measured ones).
