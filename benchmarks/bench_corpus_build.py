@@ -30,6 +30,9 @@ from hierface.corpus.build import build_corpus  # noqa: E402
 from hierface.io import media  # noqa: E402
 from hierface.landmarks.dlib68 import DlibLandmarker  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_visual_speech import _commit, _cpu  # noqa: E402
+
 GRID = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid_s1" / "train"
 
 
@@ -70,7 +73,8 @@ def main() -> int:
         shutil.rmtree(tmp, ignore_errors=True)
     result = {
         "machine": f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-        "date": time.strftime("%Y-%m-%d"),
+        "cpu": _cpu(), "commit": _commit(), "load_average": [round(x, 2) for x in os.getloadavg()],
+        "date": time.strftime("%Y-%m-%d %H:%M"),
         "landmarker_frames": len(frames),
         "dlib_detect_every_frame_fps_median": statistics.median(det),
         "dlib_detect_and_track_fps_median": statistics.median(trk),
