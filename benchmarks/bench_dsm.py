@@ -31,7 +31,7 @@ import numpy as np
 from hierface.landmarks.dsm import DSMTracker
 from hierface.landmarks.regions import default_regions
 
-DATA = Path("/work/shared/data/grid_s1/dev")
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid_s1" / "dev"
 
 
 def predictor_path() -> str:

@@ -2,9 +2,9 @@
 
 Usage::
 
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_render.py \
-        --model model1=/tmp/hbench/m1_o60 --model model2=/tmp/rec/m2_o60 \
-        --observations 5 --speed-frames 150 --repeats 3 --figures /tmp/rec/figs \
+    .venv/bin/python benchmarks/bench_render.py \
+        --model model1=bench_work/m1 --model model2=bench_work/m2 \
+        --observations 5 --speed-frames 150 --repeats 3 --figures bench_work/render_figs \
         --json benchmarks/results/render.json
 
 Measures, per model: PSNR (dB) and luminance RMS (0-255) of the face region
