@@ -187,13 +187,13 @@ def row_train(d):
     """The newest run of the results file; with several (``bench_scale.py combine``), the first is the baseline."""
     runs = list(d["summary"].values())
     s = runs[-1]
-    figure = (f"**{s['cpu_s'] / 60:.1f} min CPU** ({s['wall_s'] / 60:.1f} min wall on the shared host), "
-              f"{s['peak_rss_gib']:.2f} GiB peak")
+    figure = (f"**{s['wall_s'] / 60:.1f} min** wall, {s['cpu_s'] / 60:.1f} min CPU, "
+              f"**{s['peak_rss_gib']:.2f} GiB** peak")
     floor = "9 min of footage"
     if len(runs) > 1:
         b = runs[0]
-        floor += (f"; the code before, same run: {b['cpu_s'] / 60:.1f} min CPU, {b['peak_rss_gib']:.2f} GiB "
-                  f"(CPU {b['cpu_s'] / s['cpu_s']:.1f}x)")
+        floor += (f"; the code before, same run: {b['wall_s'] / 60:.1f} min wall, {b['cpu_s'] / 60:.1f} min CPU, "
+                  f"{b['peak_rss_gib']:.2f} GiB (wall {b['wall_s'] / s['wall_s']:.2f}x, CPU {b['cpu_s'] / s['cpu_s']:.2f}x)")
     return figure, floor
 
 
