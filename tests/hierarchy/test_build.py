@@ -105,6 +105,18 @@ def test_texture_sampler_matches_warp_sample():
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
+def test_texture_sampler_on_uint8_frames_equals_the_float_frame_exactly():
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    ref = np.array([[0, 0], [20, 0], [20, 15], [0, 15], [10, 7]], float)
+    s = TextureSampler(PiecewiseAffineWarp.from_shape(ref, margin=2))
+    for shape in (ref * 1.3 + [5.2, 3.7], ref * 2.5 + [-3.0, 1.0]):  # the second runs off the frame (clamped)
+        want = s.sample(frame_to_float(img), shape)
+        np.testing.assert_array_equal(s.sample(img, shape), want)
+        np.testing.assert_array_equal(s.sample(img[:, :, ::-1][:, :, ::-1], shape), want)  # a strided view
+    assert s.sample(img, ref).dtype == np.float32
+
+
 def _chunk_fixture(n_frames=23):
     rng = np.random.default_rng(6)
     frames = rng.integers(0, 256, (n_frames, 40, 50, 3), dtype=np.uint8)
@@ -130,6 +142,19 @@ def test_texture_chunks_are_the_sequential_samples_decoded_one_chunk_ahead():
     want = np.array([states["n"].sampler.sample(frame_to_float(frames[i]), pts[i]) for i in used])
     np.testing.assert_array_equal(got, want)
     assert firsts == list(range(0, used.size, 4))
+
+
+def test_frame_blocks_are_the_used_frames_decoded_one_block_ahead():
+    from hierface.hierarchy.build import _frame_blocks
+
+    corpus, _states, used, frames, _ = _chunk_fixture()
+    got, firsts = [], []
+    for block, n_rows, first in _frame_blocks(corpus, used, 5, desc="t", progress=False):
+        assert block.shape == (5, 40, 50, 3) and block.dtype == np.uint8
+        got.append(block[:n_rows].copy())
+        firsts.append(first)
+    np.testing.assert_array_equal(np.concatenate(got), frames[used])
+    assert firsts == list(range(0, used.size, 5))
 
 
 def test_texture_chunks_stop_their_decoder_when_the_consumer_fails():

@@ -89,14 +89,13 @@ def texture_chunk_task(plan_path: str, j: int) -> dict:
     """Chunk ``j`` of the texture pass on a worker (see the module docstring). Returns small results only."""
     from hierface.hierarchy.build import CHANNELS, _iter_used, channel_data, chunk_pca, save_pca
     from hierface.hierarchy.lut import LUTValueWriter
-    from hierface.hierarchy.node import frame_to_float
 
     plan, corpus, used_idx, nodes = _load_plan(str(plan_path))
     cs = plan["chunk"]
     rows = np.arange(j * cs, min((j + 1) * cs, used_idx.size))
     bufs = {name: np.empty((rows.size, nd["warp"].n_pixels, 3), dtype=np.float32) for name, nd in nodes.items()}
     for k, (row, _i, frame) in enumerate(_iter_used(corpus, used_idx, rows)):
-        f = frame_to_float(frame)
+        f = np.ascontiguousarray(frame)  # uint8 sampled as is (the same values as frame_to_float's)
         for name, nd in nodes.items():
             bufs[name][k] = nd["sampler"].sample(f, nd["points"][row])
     work = Path(plan["work"])

@@ -51,7 +51,7 @@ from hierface.cluster.tree import TreeReducer
 from hierface.corpus.store import Corpus
 from hierface.errors import CorpusError, SpecError
 from hierface.hierarchy.lut import ColourLUT, LUTValueWriter, colour_outlier_scores, quantisation_range
-from hierface.hierarchy.node import DEFAULT_MARGIN, PARAM_KINDS, NodeModel, TextureSampler, frame_to_float
+from hierface.hierarchy.node import DEFAULT_MARGIN, PARAM_KINDS, NodeModel, TextureSampler
 from hierface.io.files import RowBlocks, read_npz, write_npz
 from hierface.hierarchy.spec import HierarchySpec, NodeSpec, check_geometry
 from hierface.models.appearance import AppearanceModel, shape_weight
@@ -360,13 +360,52 @@ def _texture_chunks(corpus: Corpus, used_idx: np.ndarray, states: dict, chunk: i
     """Decode the used frames once, sampling every node's YIQ texture into chunk buffers.
 
     Yields ``(bufs, n_rows, first_row)`` each time ``chunk`` rows (or the last, shorter run) are in
-    ``bufs`` (per node a ``(chunk, pixels, 3)`` float32 array). The decoding runs one chunk ahead in
-    a background thread, into the other of two buffer sets, so the caller's work on a chunk (the
-    PCAs, the encoding) overlaps the decoding of the next; ``bufs`` is reused once the caller asks
-    for the next chunk.
+    ``bufs`` (per node a ``(chunk, pixels, 3)`` float32 array), decoded one chunk ahead in a background
+    thread (:func:`_decoded_chunks`); ``bufs`` is reused once the caller asks for the next chunk.
     """
-    sets = [{name: np.empty((chunk, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
-            for _ in range(2)]
+    def new_buffers() -> dict:
+        return {name: np.empty((chunk, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+
+    def fill(bufs: dict, k: int, row: int, frame: np.ndarray) -> None:
+        f = np.ascontiguousarray(frame)  # uint8 sampled as is (the same values as frame_to_float's)
+        for name, st in states.items():
+            bufs[name][k] = st.sampler.sample(f, st.points[row])
+
+    return _decoded_chunks(corpus, used_idx, chunk, new_buffers=new_buffers, fill=fill, desc=desc, progress=progress)
+
+
+def _frame_blocks(corpus: Corpus, used_idx: np.ndarray, block: int, *, desc: str, progress: bool):
+    """Decode the used frames once into blocks of ``block`` raw frames.
+
+    Yields ``(frames, n_rows, first_row)``, ``frames`` a ``(block, H, W, 3)`` array (the frames' own
+    dtype) whose first ``n_rows`` rows are used frames ``first_row ..``, decoded one block ahead in a
+    background thread (:func:`_decoded_chunks`), so the caller can sample and encode a block in several
+    threads while the next one is decoded.
+    """
+    def new_buffers() -> dict:
+        return {}  # allocated at the first frame (size and dtype from the video)
+
+    def fill(bufs: dict, k: int, row: int, frame: np.ndarray) -> None:
+        if "frames" not in bufs:
+            bufs["frames"] = np.empty((block,) + frame.shape, dtype=frame.dtype)
+        bufs["frames"][k] = frame
+
+    for bufs, n_rows, first_row in _decoded_chunks(corpus, used_idx, block, new_buffers=new_buffers, fill=fill,
+                                                   desc=desc, progress=progress):
+        yield bufs["frames"], n_rows, first_row
+
+
+def _decoded_chunks(corpus: Corpus, used_idx: np.ndarray, chunk: int, *, new_buffers, fill, desc: str,
+                    progress: bool):
+    """Decode the used frames sequentially in a background thread, one chunk ahead of the caller.
+
+    ``new_buffers()`` makes one buffer set; ``fill(bufs, k, row, frame)`` puts used frame ``row`` into
+    slot ``k`` of a set. Yields ``(bufs, n_rows, first_row)`` each time ``chunk`` rows (or the last,
+    shorter run) are filled. Two buffer sets alternate, so the caller's work on one chunk overlaps the
+    decoding of the next; ``bufs`` is reused once the caller asks for the next chunk. An error in the
+    decoder is raised in the caller; a caller that stops (or fails) stops the decoder.
+    """
+    sets = [new_buffers() for _ in range(2)]
     free: queue.Queue = queue.Queue()
     full: queue.Queue = queue.Queue()
     for i in range(len(sets)):
@@ -384,22 +423,20 @@ def _texture_chunks(corpus: Corpus, used_idx: np.ndarray, states: dict, chunk: i
     def produce() -> None:
         try:
             idx = take_free()
-            fill = first = 0
+            k = first = 0
             for row, _i, frame in _progress(_iter_used(corpus, used_idx), total=len(used_idx), desc=desc,
                                             enabled=progress):
                 if idx is None or stop.is_set():
                     return
-                f = frame_to_float(frame)
-                for name, st in states.items():
-                    sets[idx][name][fill] = st.sampler.sample(f, st.points[row])
-                fill += 1
-                if fill == chunk:
-                    full.put((idx, fill, first))
-                    first += fill
-                    fill = 0
+                fill(sets[idx], k, row, frame)
+                k += 1
+                if k == chunk:
+                    full.put((idx, k, first))
+                    first += k
+                    k = 0
                     idx = take_free()
-            if fill and idx is not None:
-                full.put((idx, fill, first))
+            if k and idx is not None:
+                full.put((idx, k, first))
             full.put(None)
         except BaseException as exc:  # handed to the consumer
             full.put(exc)
@@ -457,6 +494,8 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
             lo, sc = st.lut_range
             st.lut_writer = LUTValueWriter(out / LUT_DIR / f"{name}.values.npy", n_used, st.warp.n_pixels, lo, sc)
     pool = ThreadPoolExecutor(max_workers=max(1, jobs)) if jobs > 1 else None
+    # the (node, channel) streams, biggest first so the threads finish together
+    tasks = sorted(((name, ch) for name in states for ch in CHANNELS), key=lambda t: -states[t[0]].warp.n_pixels)
 
     def flush(bufs: dict, n_rows: int, first_row: int) -> None:
         # textures are converted to float64 inside each task, so only the running tasks' copies exist at once
@@ -469,8 +508,6 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
                 st.beta[first_row:first_row + n_rows] = b
             st.streams[ch].add(X)
 
-        # biggest first so two threads finish together
-        tasks = sorted(((name, ch) for name in states for ch in CHANNELS), key=lambda t: -states[t[0]].warp.n_pixels)
         if pool is None:
             for task in tasks:
                 run(task)
@@ -486,6 +523,11 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
         for st in states.values():
             if st.lut_writer is not None:
                 st.lut_writer.close()
+        # the trees' last merges (up to log2(chunks) per stream), the streams in the pool
+        done = (pool.map if pool is not None else map)(lambda t: states[t[0]].streams[t[1]].result(1.0), tasks)
+        finals: dict[str, dict] = {name: {} for name in states}
+        for (name, ch), model in zip(tasks, done):
+            finals[name][ch] = model
     except BaseException:
         for st in states.values():
             if st.lut_writer is not None:
@@ -494,7 +536,6 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
     finally:
         if pool is not None:
             pool.shutdown()
-    finals = {name: {ch: st.streams[ch].result(1.0) for ch in CHANNELS} for name, st in states.items()}
     peaks = {name: {ch: st.streams[ch].peak_components for ch in CHANNELS} for name, st in states.items()}
     for st in states.values():
         st.streams = {}
@@ -555,7 +596,8 @@ class _ParamFiles:
             w.abort()
 
 
-#: rows of a chunk encoded at once
+#: frames decoded, sampled and encoded at once in the encoding pass (bounds the raw-frame buffers and the
+#: float64 temporaries)
 _ENCODE_ROWS = 250
 
 
@@ -578,6 +620,7 @@ class _NodeEncoding:
         # the weights are stored as float32: the projections run in float32 (half the time of float64)
         self._bases = {ch: np.ascontiguousarray((md[ch].pca_ if ch == "glm" else md[ch]).components_.T,
                                                 dtype=np.float32) for ch in CHANNELS}
+        self._buf: np.ndarray | None = None
 
     def _project(self, ch: str, X: np.ndarray) -> np.ndarray:
         """``(x - mean) P`` of channel ``ch`` (float32 product, float64 result)."""
@@ -585,11 +628,16 @@ class _NodeEncoding:
         D = (np.asarray(X, dtype=np.float64) - pca.mean_).astype(np.float32)
         return (D @ self._bases[ch]).astype(np.float64)
 
-    def encode_chunk(self, B: np.ndarray, first_row: int) -> None:
-        """Encode a chunk of textures (rows ``first_row ..`` of the used frames), in blocks of rows
-        (bounds the float64 temporaries)."""
-        for start in range(0, B.shape[0], _ENCODE_ROWS):
-            self._encode_rows(B[start:start + _ENCODE_ROWS], first_row + start)
+    def encode_frames(self, frames: np.ndarray, first_row: int) -> None:
+        """Sample this node's textures of a block of raw frames (used frames ``first_row ..``) and encode
+        them (the nodes of one block run in different threads, each into its own texture buffer)."""
+        n = frames.shape[0]
+        if self._buf is None or self._buf.shape[0] < n:
+            self._buf = np.empty((n, self.st.warp.n_pixels, 3), dtype=np.float32)
+        B, pts, sampler = self._buf[:n], self.st.points[first_row:first_row + n], self.st.sampler
+        for k in range(n):
+            B[k] = sampler.sample(frames[k], pts[k])
+        self._encode_rows(B, first_row)
 
     def _encode_rows(self, B: np.ndarray, first_row: int) -> None:
         st, md, name = self.st, self.md, self.st.spec.name
@@ -627,6 +675,25 @@ class _NodeEncoding:
             bx = self.st.b_x[first:first + chunk]
             bg = self.files.read(f"{name}.b_g", first, bx.shape[0]).astype(np.float64)
             self.files.write(f"{name}.c", first, app.encode(bx, bg))
+
+
+class _PhaseClock:
+    """Wall and CPU seconds (all threads of the process) of each training phase, into ``timings``:
+    ``PHASE_s`` and ``PHASE_cpu_s`` (their ratio is the number of cores the phase kept busy)."""
+
+    def __init__(self, timings: dict[str, float]) -> None:
+        self.timings = timings
+        self._start = self._lap = (time.perf_counter(), time.process_time())
+
+    def lap(self, phase: str) -> None:
+        now = (time.perf_counter(), time.process_time())
+        self.timings[f"{phase}_s"] = now[0] - self._lap[0]
+        self.timings[f"{phase}_cpu_s"] = now[1] - self._lap[1]
+        self._lap = now
+
+    def total(self) -> None:
+        self.timings["total_s"] = time.perf_counter() - self._start[0]
+        self.timings["total_cpu_s"] = time.process_time() - self._start[1]
 
 
 def train_hierarchy(
@@ -668,7 +735,7 @@ def train_hierarchy(
         corpus = Corpus(corpus)
     out = Path(out)
     timings: dict[str, float] = {}
-    t_all = time.perf_counter()
+    clock = _PhaseClock(timings)
 
     used = select_frames(corpus, observations=settings.observations)
     used_idx = np.flatnonzero(used)
@@ -680,7 +747,6 @@ def train_hierarchy(
     log.info("training %s on %d of %d frames (%s)", spec.name, n_used, corpus.n_frames, corpus.root)
 
     # ---- pass 1: shape models ------------------------------------------------------
-    t0 = time.perf_counter()
     states: dict[str, _NodeState] = {}
     frame_scale = reference_scale(spec, lm, max_face_px=settings.max_face_px)
     if frame_scale < 1:
@@ -695,28 +761,26 @@ def train_hierarchy(
                                        sampler=TextureSampler(warp))
         log.info("node %-14s shape model: %d points, %d modes; reference frame %dx%d, %d pixels",
                  node.name, node.n_points, pdm.n_components, warp.frame_shape[1], warp.frame_shape[0], warp.n_pixels)
-    timings["shape_s"] = time.perf_counter() - t0
+    clock.lap("shape")
     del lm
 
     # ---- pass 2: normalisation mean and LUT ranges from a seeded subsample ---------
-    t0 = time.perf_counter()
     rng = np.random.default_rng(settings.seed)
     m = min(settings.subsample, n_used)
     sub_rows = np.sort(rng.choice(n_used, size=m, replace=False))
     sub_tex = {name: np.empty((m, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
     for j, (row, _i, frame) in enumerate(_progress(_iter_used(corpus, used_idx, sub_rows), total=m,
                                                    desc="subsample", enabled=progress)):
-        f = frame_to_float(frame)
+        f = np.ascontiguousarray(frame)  # uint8 sampled as is (the same values as frame_to_float's)
         for name, st in states.items():
             sub_tex[name][j] = st.sampler.sample(f, st.points[row])
     for name, st in states.items():
         _, st.norm_mean, _, _ = normalise_textures(sub_tex[name][:, :, 0].astype(np.float64))
         st.lut_range = quantisation_range(sub_tex[name][:, :, 1:])
     del sub_tex
-    timings["subsample_s"] = time.perf_counter() - t0
+    clock.lap("subsample")
 
     # ---- pass 3: streamed texture PCAs ----------------------------------------------
-    t0 = time.perf_counter()
     children = [n.name for n in spec.nodes if n.parent is not None] if settings.luts else []
     cs = min(settings.chunk_size, n_used)
     if client is None:
@@ -727,7 +791,7 @@ def train_hierarchy(
 
         finals, peaks = texture_pass_on_cluster(client, corpus, spec, states, used_idx, settings, out, children, cs,
                                                 progress=progress)
-    timings["texture_s"] = time.perf_counter() - t0
+    clock.lap("texture")
 
     models: dict[str, dict] = {}
     for name, st in states.items():
@@ -738,26 +802,22 @@ def train_hierarchy(
                         "peak": peaks[name]}
     del finals
     shutil.rmtree(out / SPILL_DIR, ignore_errors=True)
+    clock.lap("truncate")
 
     # ---- pass 4: encode every used frame, parameters written chunk by chunk -------------
-    t0 = time.perf_counter()
     F = corpus.n_frames
     files = _ParamFiles(out, F, used_idx)
     try:
         enc = {name: _NodeEncoding(st, models[name], files, n_used, lut=name in children)
                for name, st in states.items()}
-        # nodes encoded in ``jobs`` threads, biggest first (numpy releases the GIL in the products)
+        # per block of raw frames, the nodes sampled and encoded in ``jobs`` threads, biggest first (numpy
+        # releases the GIL); the decoding runs one block ahead
         order = sorted(states, key=lambda n: -states[n].warp.n_pixels)
-        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-            for bufs, n_rows, first_row in _texture_chunks(corpus, used_idx, states, cs, desc="encoding",
-                                                           progress=progress):
-                list(pool.map(lambda name: enc[name].encode_chunk(bufs[name][:n_rows], first_row), order))
-        # appearance models (from the accumulated scatter of [r b_x; b_g]) and c, chunk by chunk
-        nodes: dict[str, NodeModel] = {}
-        for name, st in states.items():
+
+        def finish(name: str) -> NodeModel:
+            """The node's appearance model (from its scatter of [r b_x; b_g]), its ``c`` and its table keys."""
+            st = states[name]
             app = enc[name].appearance_model(st.energy)
-            nodes[name] = NodeModel(st.spec, st.pdm, st.warp, models[name]["glm"], app, models[name]["lum"],
-                                    models[name]["hue"], models[name]["sat"])
             enc[name].write_c(app, cs)
             if name in children:
                 lo, sc = st.lut_range
@@ -767,12 +827,21 @@ def train_hierarchy(
                 if st.lut_writer is not None and st.lut_writer.clipped:
                     log.info("node %s: %d I/Q values clipped to the look-up table's range", name,
                              st.lut_writer.clipped)
+            return NodeModel(st.spec, st.pdm, st.warp, models[name]["glm"], app, models[name]["lum"],
+                             models[name]["hue"], models[name]["sat"])
+
+        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+            for frames, n_rows, first_row in _frame_blocks(corpus, used_idx, _ENCODE_ROWS, desc="encoding",
+                                                           progress=progress):
+                list(pool.map(lambda name: enc[name].encode_frames(frames[:n_rows], first_row), order))
+            built = dict(zip(order, pool.map(finish, order)))
+        nodes: dict[str, NodeModel] = {name: built[name] for name in states}  # spec order
         files.close()
     except BaseException:
         files.abort()
         raise
-    timings["encode_s"] = time.perf_counter() - t0
-    timings["total_s"] = time.perf_counter() - t_all
+    clock.lap("encode")
+    clock.total()
 
     node_info = {}
     for name, node in nodes.items():

@@ -50,13 +50,17 @@ PARAM_KINDS = ("c", "b_x", "b_g", "b_l", "b_h", "b_s", "pose", "alpha", "beta")
 DEFAULT_MARGIN = 3
 
 
+#: uint8 -> [0, 1] float32 scale of :func:`frame_to_float` (and of :meth:`TextureSampler.sample` on uint8 frames)
+_U8_SCALE = np.float32(1.0 / 255.0)
+
+
 def frame_to_float(frame: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 RGB -> float32 RGB in [0, 1] (float input is returned as float32)."""
     f = np.asarray(frame)
     if f.ndim != 3 or f.shape[2] != 3:
         raise ValueError(f"a frame must be (H, W, 3) RGB, got shape {f.shape}")
     if f.dtype == np.uint8:
-        return f.astype(np.float32) * np.float32(1.0 / 255.0)
+        return f.astype(np.float32) * _U8_SCALE
     return f.astype(np.float32, copy=False)
 
 
@@ -64,14 +68,18 @@ class TextureSampler:
     """Fast shape-free YIQ sampling for one warp.
 
     Same result as ``warp.sample(rgb_to_yiq(frame), shape)`` (bilinear,
-    border-clamped), but the bilinear gather runs in float32 on the RGB frame and only the sampled pixels are converted to YIQ (the conversion is
-    linear, so the order does not matter).
+    border-clamped), but the bilinear gather runs in float32 on the RGB frame and only the sampled
+    pixels are converted to YIQ (the conversion is linear, so the order does not matter). Every
+    gather is a :func:`numpy.take` (source coordinates from each pixel's three vertices, the
+    four neighbours' rows of the frame), faster than fancy indexing. A uint8 frame is sampled
+    without converting it whole: only the gathered values are scaled as :func:`frame_to_float`
+    scales them, so ``sample(frame, s) == sample(frame_to_float(frame), s)`` exactly.
     """
 
     def __init__(self, warp: PiecewiseAffineWarp) -> None:
         self.warp = warp
         self._bary = warp.pixel_bary.astype(np.float64)
-        self._verts = warp.triangles[warp.pixel_triangle]
+        self._verts = np.ascontiguousarray(warp.triangles[warp.pixel_triangle], dtype=np.intp)
         self._yiq = RGB_TO_YIQ.T.astype(np.float32)
 
     def source_points(self, shape: np.ndarray) -> np.ndarray:
@@ -79,22 +87,28 @@ class TextureSampler:
         pts = np.asarray(shape, dtype=np.float64)
         if pts.shape != (self.warp.n_points, 2):
             raise ValueError(f"shape must be ({self.warp.n_points}, 2), got {pts.shape}")
-        return np.einsum("nk,nkd->nd", self._bary, pts[self._verts])
+        return np.stack([np.einsum("nk,nk->n", self._bary, np.take(pts[:, j], self._verts)) for j in (0, 1)],
+                        axis=1)
 
-    def sample(self, frame_float: np.ndarray, shape: np.ndarray) -> np.ndarray:
-        """(n_pixels, 3) float32 YIQ texture of a float32 RGB frame under ``shape``."""
+    def sample(self, frame: np.ndarray, shape: np.ndarray) -> np.ndarray:
+        """(n_pixels, 3) float32 YIQ texture of an RGB frame (uint8, or float32 in [0, 1]) under ``shape``."""
         src = self.source_points(shape)
-        h, w = frame_float.shape[:2]
+        h, w = frame.shape[:2]
         x = np.clip(src[:, 0], 0.0, w - 1.0)
         y = np.clip(src[:, 1], 0.0, h - 1.0)
         x0 = np.minimum(x.astype(np.intp), max(w - 2, 0))
         y0 = np.minimum(y.astype(np.intp), max(h - 2, 0))
         fx = (x - x0).astype(np.float32)[:, None]
         fy = (y - y0).astype(np.float32)[:, None]
-        flat = frame_float.reshape(-1, 3)
+        flat = frame.reshape(-1, 3)
+        if flat.dtype == np.uint8:
+            gather = lambda i: np.take(flat, i, axis=0).astype(np.float32) * _U8_SCALE  # noqa: E731
+        else:
+            flat = flat.astype(np.float32, copy=False)
+            gather = lambda i: np.take(flat, i, axis=0)  # noqa: E731
         i00 = y0 * w + x0
-        top = flat[i00] * (1 - fx) + flat[i00 + 1] * fx
-        bot = flat[i00 + w] * (1 - fx) + flat[i00 + w + 1] * fx
+        top = gather(i00) * (1 - fx) + gather(i00 + 1) * fx
+        bot = gather(i00 + w) * (1 - fx) + gather(i00 + w + 1) * fx
         rgb = top * (1 - fy) + bot * fy
         return rgb @ self._yiq
 
