@@ -115,6 +115,26 @@ def test_merge_low_rank_data():
         _assert_same_model(batch, merged, rtol=1e-9)
 
 
+@pytest.mark.parametrize("energy", [None, 0.97])
+def test_merge_in_the_scatter_space_equals_the_gram_merge(monkeypatch, energy):
+    # D = 40 pixels, two 30-component models: m = 61 > D, so the merge decomposes the 40 x 40 scatter
+    import hierface.models.pca as pca
+
+    rng = np.random.default_rng(11)
+    X = rng.normal(size=(140, 40)) * np.geomspace(5, 0.05, 40) + 3.0
+    a, b = PCAModel.fit(X[:60]).truncate(n_components=30), PCAModel.fit(X[60:]).truncate(n_components=30)
+    calls = []
+    eigh = np.linalg.eigh
+    monkeypatch.setattr(pca.np.linalg, "eigh", lambda M: calls.append(M.shape[0]) or eigh(M))
+    in_scatter = a.merge(b, energy=energy)
+    monkeypatch.setattr(pca, "_SCATTER_BELOW", 0.0)
+    in_gram = a.merge(b, energy=energy)
+    assert calls == [40, 61]
+    assert in_scatter.n_components == in_gram.n_components
+    _assert_same_model(in_gram, in_scatter, rtol=1e-9)
+    assert_allclose(in_scatter.components_ @ in_scatter.components_.T, np.eye(in_scatter.n_components), atol=1e-12)
+
+
 def test_fit_chunks_streaming_generator_and_truncation():
     rng = np.random.default_rng(6)
     X = rng.normal(size=(250, 12)) * np.arange(12, 0, -1)

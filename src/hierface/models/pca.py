@@ -148,6 +148,11 @@ def _keep_nonnegligible(scatter: np.ndarray, floor: float = 0.0) -> int:
     return int(np.count_nonzero((scatter > NEGLIGIBLE_RTOL * scatter[0]) & (scatter > floor)))
 
 
+#: a merge solves the ``D x D`` scatter instead of the ``(k_x + k_y + 1)``-square Gram matrix when ``D`` is below
+#: this fraction of the Gram's size (forming the scatter costs ``(k_x + k_y) D^2``, so only a clearly smaller
+#: eigenproblem pays)
+_SCATTER_BELOW = 0.8
+
 #: absolute floor: scatter below ``ABS_RTOL * sum(x**2)`` of the raw data is round-off
 #: (a singular value below 1e-12 of the data's Frobenius norm).
 ABS_RTOL = 1e-24
@@ -420,7 +425,9 @@ class PCAModel:
         ``U_x U_y^T``, ``U_x d``, ``U_y d`` (the bases are orthonormal), and its
         eigenvectors are ``W^(-1/2) V^T A`` - the merge works in the
         low-dimensional span of the two bases and never orthogonalises a
-        ``D``-dimensional basis (cost ``O(k_x k_y D + k m D + m^3)``).
+        ``D``-dimensional basis (cost ``O(k_x k_y D + k m D + m^3)``). When ``D`` is well below ``m``
+        (small textures, e.g. the mouth's 748 pixels against two 700-component models) the ``D x D``
+        scatter ``A^T A`` itself is decomposed instead (cost ``O(m D^2 + D^3)``; the same eigenvalues).
 
         Exact if neither model was truncated; otherwise the truncated variance
         of each model is missing from the result, as Hall et al. note.
@@ -446,28 +453,42 @@ class PCAModel:
         Ux, Uy = self.components_, other.components_
         kx, ky = Ux.shape[0], Uy.shape[0]
         dz = d * np.sqrt(c)
-        K = np.empty((kx + ky + 1, kx + ky + 1))
-        K[:kx, :kx] = np.diag(rx**2)
-        K[kx:-1, kx:-1] = np.diag(ry**2)
-        K[:kx, kx:-1] = (Ux @ Uy.T) * rx[:, None] * ry[None, :]
-        K[kx:-1, :kx] = K[:kx, kx:-1].T
-        K[:kx, -1] = rx * (Ux @ dz)
-        K[kx:-1, -1] = ry * (Uy @ dz)
-        K[-1, :-1] = K[:-1, -1]
-        K[-1, -1] = float(dz @ dz)
-        w, V = np.linalg.eigh(K)
-        w, V = w[::-1], V[:, ::-1]
         floor = ABS_RTOL * (total_scatter + nz * float(mu_z @ mu_z))
-        k = _keep_nonnegligible(w, floor)
-        if energy is not None and k:
-            k = min(k, n_components_for_energy(w[:k], energy, total_scatter))
-        if n_components is not None:
-            k = min(k, max(0, int(n_components)))
-        w, V = w[:k], V[:, :k] / np.sqrt(w[:k])
-        # rows of W^(-1/2) V^T A, formed only for the kept eigenvalues
-        comps = (V[:kx].T * rx) @ Ux
-        comps += (V[kx:-1].T * ry) @ Uy
-        comps += np.outer(V[-1], dz)
+
+        def keep(w: np.ndarray) -> int:
+            k = _keep_nonnegligible(w, floor)
+            if energy is not None and k:
+                k = min(k, n_components_for_energy(w[:k], energy, total_scatter))
+            if n_components is not None:
+                k = min(k, max(0, int(n_components)))
+            return k
+
+        if Ux.shape[1] < _SCATTER_BELOW * (kx + ky + 1):
+            # fewer dimensions than rows of A: the D x D scatter A^T A is the smaller eigenproblem
+            A = np.concatenate([Ux * rx[:, None], Uy * ry[:, None], dz[None, :]])
+            w, E = np.linalg.eigh(A.T @ A)
+            del A
+            w, E = w[::-1], E[:, ::-1]
+            k = keep(w)
+            w, comps = w[:k], np.ascontiguousarray(E[:, :k].T)
+        else:
+            K = np.empty((kx + ky + 1, kx + ky + 1))
+            K[:kx, :kx] = np.diag(rx**2)
+            K[kx:-1, kx:-1] = np.diag(ry**2)
+            K[:kx, kx:-1] = (Ux @ Uy.T) * rx[:, None] * ry[None, :]
+            K[kx:-1, :kx] = K[:kx, kx:-1].T
+            K[:kx, -1] = rx * (Ux @ dz)
+            K[kx:-1, -1] = ry * (Uy @ dz)
+            K[-1, :-1] = K[:-1, -1]
+            K[-1, -1] = float(dz @ dz)
+            w, V = np.linalg.eigh(K)
+            w, V = w[::-1], V[:, ::-1]
+            k = keep(w)
+            w, V = w[:k], V[:, :k] / np.sqrt(w[:k])
+            # rows of W^(-1/2) V^T A, formed only for the kept eigenvalues
+            comps = (V[:kx].T * rx) @ Ux
+            comps += (V[kx:-1].T * ry) @ Uy
+            comps += np.outer(V[-1], dz)
         comps = _fix_signs(comps)
         return PCAModel(mu_z, comps, w / (nz - 1), nz, total_variance=total_scatter / (nz - 1))
 
