@@ -275,6 +275,8 @@ class StreamingPCA:
         self.max_components = max_components
         self.n_chunks = 0
         self.peak_components = 0
+        #: CPU seconds (of the threads that ran them) of the chunk PCAs and of the merges
+        self.chunk_cpu_s = self.merge_cpu_s = 0.0
         self._spill_dir = None if spill_dir is None else Path(spill_dir)
         self._spilled = 0
         self._tree: TreeReducer = TreeReducer(self._merge, release=self._release,
@@ -285,8 +287,10 @@ class StreamingPCA:
         return load_pca(item) if isinstance(item, Path) else item
 
     def _merge(self, a: "PCAModel | Path", b: "PCAModel | Path") -> PCAModel:
+        t0 = time.thread_time()
         m = self._load(a).merge(self._load(b), energy=self.merge_energy, n_components=self.max_components)
         self.peak_components = max(self.peak_components, m.n_components)
+        self.merge_cpu_s += time.thread_time() - t0
         return m
 
     def _spill(self, item: "PCAModel | Path") -> Path:
@@ -302,7 +306,9 @@ class StreamingPCA:
 
     def add(self, X: np.ndarray) -> None:
         """Model one chunk of rows and fold it into the tree."""
+        t0 = time.thread_time()
         part = chunk_pca(X, keep_energy=self.merge_energy, max_components=self.max_components)
+        self.chunk_cpu_s += time.thread_time() - t0
         self.peak_components = max(self.peak_components, part.n_components)
         self._tree.add(part)
         self.n_chunks += 1
@@ -338,6 +344,7 @@ class _NodeState:
     alpha: np.ndarray | None = None
     beta: np.ndarray | None = None
     sampler: object = None
+    stream_cpu_s: dict | None = None  # per channel, CPU seconds of the chunk PCAs and merges (single process)
 
 
 def _iter_used(corpus: Corpus, used_idx: np.ndarray, wanted: np.ndarray | None = None):
@@ -538,6 +545,8 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
             pool.shutdown()
     peaks = {name: {ch: st.streams[ch].peak_components for ch in CHANNELS} for name, st in states.items()}
     for st in states.values():
+        st.stream_cpu_s = {ch: {"chunks": round(st.streams[ch].chunk_cpu_s, 2),
+                                "merges": round(st.streams[ch].merge_cpu_s, 2)} for ch in CHANNELS}
         st.streams = {}
     return finals, peaks
 
@@ -854,6 +863,8 @@ def train_hierarchy(
             "appearance": float(node.appearance.eigenvalues_.sum() / node.appearance.total_variance_),
         }
         info["streaming_peak_components"] = models[name]["peak"]
+        if states[name].stream_cpu_s is not None:
+            info["streaming_cpu_s"] = states[name].stream_cpu_s
         info["lut"] = name in children
         node_info[name] = info
         log.info("node %-14s modes: shape %d, grey-level %d, appearance %d, luminance %d, hue %d, saturation %d",
