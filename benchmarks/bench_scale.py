@@ -12,6 +12,10 @@ model1 --out DIR``), under ``/usr/bin/time -v`` in a fresh output directory. Usa
     python benchmarks/bench_scale.py combine BASE.json NEW.json [--name train_model1] [--note TEXT]
         # several `train` results (e.g. two checkouts run side by side) in one results file, ratios
         # against the first
+    python benchmarks/bench_scale.py compare MODEL_A MODEL_B [--name train_model1_equality]
+        # how far model B (e.g. this checkout's) is from model A (a baseline's, same corpus): per node and
+        # texture model the component counts, eigenvalues and principal angles, and the leading
+        # per-frame parameters
     python benchmarks/bench_scale.py subset CORPUS OUT --observations N
         # a corpus holding the first N observations of CORPUS (landmarks copied, frames still
         # decoded from the source videos), for the 3-minute point
@@ -102,6 +106,7 @@ def train_once(exe: str, corpus: str, *, env: dict | None, work: Path, tag: str,
     row = timed([exe, "train", corpus, "--hierarchy", "model1", "--out", str(out), *extra], env=env,
                 log=work / f"{tag}.log")
     row.update(stage_times(out))
+    row["load_avg_at_end"] = [round(x, 2) for x in os.getloadavg()]  # 1, 5, 15 minutes: was the host quiet?
     return row
 
 
@@ -209,6 +214,62 @@ def cmd_combine(args: argparse.Namespace) -> None:
     _write(args.name, res, args.json)
 
 
+def _pca_diff(a, b) -> dict:
+    """How far PCA model ``b`` is from ``a``: component counts, eigenvalues, subspaces (degrees)."""
+    from scipy.linalg import subspace_angles
+
+    k = min(a.n_components, b.n_components)
+    out = {"k": [int(a.n_components), int(b.n_components)]}
+    if k:
+        rel = np.abs(b.eigenvalues_[:k] - a.eigenvalues_[:k]) / a.eigenvalues_[:k]
+        out["eig_rel_top10"] = float(rel[:10].max())
+        out["eig_rel_all"] = float(rel.max())
+        for top in (10, k):
+            ang = subspace_angles(a.components_[:top].T, b.components_[:top].T)
+            out[f"angle_deg_top{'10' if top == 10 else 'k'}"] = float(np.degrees(ang.max()))
+    return out
+
+
+def compare_models(dir_a: str, dir_b: str) -> dict:
+    """Per node: the texture and appearance models' differences and the per-frame parameters' largest
+    difference (relative to the parameter's largest magnitude) of model ``dir_b`` against ``dir_a``."""
+    from hierface.hierarchy.model import HierarchicalModel
+
+    ma, mb = HierarchicalModel.load(dir_a), HierarchicalModel.load(dir_b)
+    out = {}
+    for node in ma.spec.nodes:
+        na, nb = ma.node_model(node.name), mb.node_model(node.name)
+        row = {ch: _pca_diff(pa, pb) for ch, pa, pb in (("grey_level", na.glm.pca_, nb.glm.pca_),
+                                                         ("luminance", na.luminance, nb.luminance),
+                                                         ("hue", na.hue, nb.hue), ("saturation", na.saturation,
+                                                                                   nb.saturation))}
+        row["appearance_k"] = [int(na.appearance.eigenvalues_.size), int(nb.appearance.eigenvalues_.size)]
+        pa, pb = ma.params(node.name), mb.params(node.name)
+        used = np.all(np.isfinite(np.asarray(pa["pose"])), axis=1)
+        for kind in ("c", "b_g", "b_l", "b_h", "b_s"):
+            x, y = np.asarray(pa[kind])[used], np.asarray(pb[kind])[used]
+            k = min(x.shape[1], y.shape[1], 10)  # the leading parameters (the rest are noise modes)
+            scale = float(np.abs(x[:, :k]).max())
+            row[f"{kind}_rel_top10"] = float(np.abs(x[:, :k] - y[:, :k]).max() / scale) if scale else 0.0
+        out[node.name] = row
+    return out
+
+
+def cmd_compare(args: argparse.Namespace) -> None:
+    res = {**_header(args), "model_a": args.model_a, "model_b": args.model_b,
+           "nodes": compare_models(args.model_a, args.model_b)}
+    worst = {key: max(float(v[ch][key]) for v in res["nodes"].values() for ch in ("grey_level", "luminance", "hue",
+                                                                                  "saturation") if key in v[ch])
+             for key in ("eig_rel_top10", "eig_rel_all", "angle_deg_top10", "angle_deg_topk")}
+    worst.update({key: max(v[key] for v in res["nodes"].values())
+                  for key in ("c_rel_top10", "b_g_rel_top10", "b_l_rel_top10", "b_h_rel_top10", "b_s_rel_top10")})
+    res["summary"] = {"worst": worst, "component_counts_equal": all(
+        v[ch]["k"][0] == v[ch]["k"][1] for v in res["nodes"].values() for ch in ("grey_level", "luminance", "hue",
+                                                                                 "saturation"))
+        and all(v["appearance_k"][0] == v["appearance_k"][1] for v in res["nodes"].values())}
+    _write(args.name or "train_model1_equality", res, args.json)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -238,6 +299,12 @@ def main() -> None:
     s.add_argument("out")
     s.add_argument("--observations", type=int, required=True)
     s.set_defaults(func=cmd_subset)
+    q = sub.add_parser("compare", help="how far model B is from model A (the same corpus, two checkouts)")
+    q.add_argument("model_a")
+    q.add_argument("model_b")
+    q.add_argument("--name")
+    q.add_argument("--json")
+    q.set_defaults(func=cmd_compare, corpus=None)
     c = sub.add_parser("combine")
     c.add_argument("results", nargs="+", help="results files of `train` runs; ratios against the first one's run")
     c.add_argument("--name", default="train_model1")

@@ -61,6 +61,27 @@ def test_reducer_can_spill_the_top_too():
         r.add(leaf)
         assert all(x.isupper() for _, x in r._stack)  # nothing held unspilled between leaves
     assert r.result() == "ABC"
+    assert r.pending == 0  # the root is handed over, not kept
+
+
+def test_streaming_pca_keeps_no_model_after_its_result(tmp_path):
+    import gc
+    import weakref
+
+    rng = np.random.default_rng(3)
+    s = StreamingPCA(merge_energy=None, max_components=None, spill_dir=tmp_path)
+    for _ in range(3):
+        s.add(rng.normal(size=(20, 8)))
+    gc.disable()  # the stream's own reference cycles must not be what keeps a model alive
+    try:
+        root = s._tree._stack  # the models still held: after result() none
+        model = s.result(1.0)
+        assert root == [] and s._tree.pending == 0
+        ref = weakref.ref(model)
+        del model
+        assert ref() is None
+    finally:
+        gc.enable()
 
 
 def _spectrum_data(n: int, d: int, seed: int) -> np.ndarray:

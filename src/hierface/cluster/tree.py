@@ -103,9 +103,13 @@ class TreeReducer(Generic[T]):
             self._stack[:held] = [(h, self._spill(x)) for h, x in self._stack[:held]]
 
     def result(self) -> T:
-        """The root: the remaining items merged from the top of the stack down."""
+        """The root: the remaining items merged from the top of the stack down.
+
+        The root is handed over: the reducer holds nothing afterwards (a large root is freed as soon
+        as the caller drops it).
+        """
         if not self._stack:
             raise ValueError("no leaves were added")
         while len(self._stack) > 1:
             self._merge_top()
-        return self._stack[0][1]
+        return self._stack.pop()[1]
