@@ -215,18 +215,20 @@ def cmd_combine(args: argparse.Namespace) -> None:
 
 
 def _pca_diff(a, b) -> dict:
-    """How far PCA model ``b`` is from ``a``: component counts, eigenvalues, subspaces (degrees)."""
-    from scipy.linalg import subspace_angles
-
+    """How far PCA model ``b`` is from ``a``: component counts, eigenvalues, and the largest principal angle
+    (degrees) between their leading 10 and 50 components (orthonormal rows: the largest singular value of
+    ``B - B A^T A`` is its sine)."""
     k = min(a.n_components, b.n_components)
     out = {"k": [int(a.n_components), int(b.n_components)]}
     if k:
         rel = np.abs(b.eigenvalues_[:k] - a.eigenvalues_[:k]) / a.eigenvalues_[:k]
         out["eig_rel_top10"] = float(rel[:10].max())
         out["eig_rel_all"] = float(rel.max())
-        for top in (10, k):
-            ang = subspace_angles(a.components_[:top].T, b.components_[:top].T)
-            out[f"angle_deg_top{'10' if top == 10 else 'k'}"] = float(np.degrees(ang.max()))
+        for top in (10, 50):
+            t = min(top, k)
+            A, B = a.components_[:t], b.components_[:t]
+            sin = np.linalg.norm(B - (B @ A.T) @ A, ord=2)  # largest sine: accurate for tiny angles too
+            out[f"angle_deg_top{top}"] = float(np.degrees(np.arcsin(min(sin, 1.0))))
     return out
 
 
@@ -260,7 +262,7 @@ def cmd_compare(args: argparse.Namespace) -> None:
            "nodes": compare_models(args.model_a, args.model_b)}
     worst = {key: max(float(v[ch][key]) for v in res["nodes"].values() for ch in ("grey_level", "luminance", "hue",
                                                                                   "saturation") if key in v[ch])
-             for key in ("eig_rel_top10", "eig_rel_all", "angle_deg_top10", "angle_deg_topk")}
+             for key in ("eig_rel_top10", "eig_rel_all", "angle_deg_top10", "angle_deg_top50")}
     worst.update({key: max(v[key] for v in res["nodes"].values())
                   for key in ("c_rel_top10", "b_g_rel_top10", "b_l_rel_top10", "b_h_rel_top10", "b_s_rel_top10")})
     res["summary"] = {"worst": worst, "component_counts_equal": all(

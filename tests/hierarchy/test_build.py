@@ -157,6 +157,17 @@ def test_frame_blocks_are_the_used_frames_decoded_one_block_ahead():
     assert firsts == list(range(0, used.size, 5))
 
 
+def test_subsample_decoded_in_parts_is_the_sequential_sample():
+    from hierface.hierarchy.build import _sample_subset
+
+    corpus, states, used, frames, pts = _chunk_fixture()
+    rows = np.array([0, 2, 3, 7, 11, 12, 16])
+    want = np.array([states["n"].sampler.sample(frame_to_float(frames[used[r]]), pts[used[r]]) for r in rows])
+    for parts in (1, 3, 20):
+        got = _sample_subset(corpus, states, used, rows, parts=parts, progress=False)
+        np.testing.assert_array_equal(got["n"], want)
+
+
 def test_texture_chunks_stop_their_decoder_when_the_consumer_fails():
     import threading
 

@@ -465,6 +465,36 @@ def _decoded_chunks(corpus: Corpus, used_idx: np.ndarray, chunk: int, *, new_buf
         worker.join()
 
 
+def _sample_subset(corpus: Corpus, states: dict, used_idx: np.ndarray, rows: np.ndarray, *, parts: int,
+                   progress: bool) -> dict[str, np.ndarray]:
+    """Every node's (len(rows), pixels, 3) textures of the used frames ``rows`` (sorted), decoded in
+    ``parts`` threads, each decoding its own consecutive run of ``rows`` (the same values as one pass)."""
+    out = {name: np.empty((rows.size, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+    bar = _progress(range(rows.size), total=rows.size, desc="subsample", enabled=progress)
+    lock = threading.Lock()
+
+    def run(span: np.ndarray) -> None:
+        if span.size == 0:
+            return
+        for j, (row, _i, frame) in zip(span, _iter_used(corpus, used_idx, rows[span])):
+            f = np.ascontiguousarray(frame)  # uint8 sampled as is (the same values as frame_to_float's)
+            for name, st in states.items():
+                out[name][j] = st.sampler.sample(f, st.points[row])
+            if progress:
+                with lock:
+                    bar.update(1)
+
+    spans = np.array_split(np.arange(rows.size), min(parts, rows.size))
+    if len(spans) == 1:
+        run(spans[0])
+    else:
+        with ThreadPoolExecutor(max_workers=len(spans)) as pool:
+            list(pool.map(run, spans))
+    if progress:
+        bar.close()
+    return out
+
+
 def _progress(iterable, *, total: int, desc: str, enabled: bool):
     if not enabled:
         return iterable
@@ -777,12 +807,7 @@ def train_hierarchy(
     rng = np.random.default_rng(settings.seed)
     m = min(settings.subsample, n_used)
     sub_rows = np.sort(rng.choice(n_used, size=m, replace=False))
-    sub_tex = {name: np.empty((m, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
-    for j, (row, _i, frame) in enumerate(_progress(_iter_used(corpus, used_idx, sub_rows), total=m,
-                                                   desc="subsample", enabled=progress)):
-        f = np.ascontiguousarray(frame)  # uint8 sampled as is (the same values as frame_to_float's)
-        for name, st in states.items():
-            sub_tex[name][j] = st.sampler.sample(f, st.points[row])
+    sub_tex = _sample_subset(corpus, states, used_idx, sub_rows, parts=max(1, jobs), progress=progress)
     for name, st in states.items():
         _, st.norm_mean, _, _ = normalise_textures(sub_tex[name][:, :, 0].astype(np.float64))
         st.lut_range = quantisation_range(sub_tex[name][:, :, 1:])
