@@ -16,6 +16,9 @@ model1 --out DIR``), under ``/usr/bin/time -v`` in a fresh output directory. Usa
         # how far model B (e.g. this checkout's) is from model A (a baseline's, same corpus): per node and
         # texture model the component counts, eigenvalues and principal angles, and the leading
         # per-frame parameters
+    python benchmarks/bench_scale.py concat CORPUS1 CORPUS2 --out OUT
+        # one corpus of several (landmarks, audio, observations concatenated; frames still decoded from
+        # the source videos), for the 21-minute point (GRID s1 train + extra)
     python benchmarks/bench_scale.py subset CORPUS OUT --observations N
         # a corpus holding the first N observations of CORPUS (landmarks copied, frames still
         # decoded from the source videos), for the 3-minute point
@@ -200,6 +203,55 @@ def cmd_subset(args: argparse.Namespace) -> None:
     print(f"wrote {out}: {c.n_frames} frames ({c.n_frames / c.fps / 60:.1f} min), {len(c.observations)} observations")
 
 
+def cmd_concat(args: argparse.Namespace) -> None:
+    """One corpus holding the frames, landmarks, audio and observations of several (same fps, frame size
+    and audio rate), e.g. GRID s1's ``train`` and ``extra`` corpora for the 21-minute point."""
+    from hierface.corpus.build import _write_audio
+    from hierface.corpus.store import Corpus
+    from hierface.io.files import read_npz, write_json, write_npz
+
+    parts, out = [Corpus(c) for c in args.corpora], Path(args.out)
+    first = parts[0]
+    for c in parts[1:]:
+        if (c.fps, c.frame_size, c.audio_sample_rate) != (first.fps, first.frame_size, first.audio_sample_rate):
+            raise SystemExit(f"{c.root}: fps, frame size or audio rate differ from {first.root}")
+    arrays, sources, observations, audio = {}, [], [], []
+    frames = samples = 0
+    for c in parts:
+        lm = read_npz(c.root / "landmarks.npz")
+        lm["unusable"] = np.asarray(c.unusable, dtype=np.int8)  # derived from no_face in older corpora
+        for k, v in lm.items():
+            arrays.setdefault(k, []).append(np.asarray(v))
+        n_src = len(sources)
+        sources += [{**src, "frame_offset": src["frame_offset"] + frames, "sample_offset": src["sample_offset"] + samples}
+                    for src in c.manifest["sources"]]
+        for o in c.observations:
+            d = o.to_dict()
+            d.update(source=d["source"] + n_src, frame_start=d["frame_start"] + frames,
+                     frame_stop=d["frame_stop"] + frames, sample_start=d["sample_start"] + samples,
+                     sample_stop=d["sample_stop"] + samples)
+            observations.append(d)
+        audio.append(c.audio)
+        frames += c.n_frames
+        samples += int(c.audio.size)
+    missing = [k for k, v in arrays.items() if len(v) != len(parts)]
+    if missing:
+        raise SystemExit(f"the corpora do not all have the landmark arrays {missing}")
+    out.mkdir(parents=True, exist_ok=True)
+    write_npz(out / "landmarks.npz", {k: np.concatenate(v) for k, v in arrays.items()})
+    write_json(out / "observations.json", {"observations": observations})
+    _write_audio(out / "audio.flac", np.concatenate(audio), first.audio_sample_rate)
+    man = dict(first.manifest)
+    man["identity"] = {**man["identity"], "sources": [s["sha1"] for s in sources],
+                       "concatenation_of": [str(c.root) for c in parts]}
+    man.update(sources=sources, n_frames=frames, n_audio_samples=samples, n_observations=len(observations),
+               n_frames_without_face=int(np.concatenate(arrays["no_face"]).sum()))
+    man.pop("unusable_frames", None)
+    write_json(out / "manifest.json", man)
+    c = Corpus(out)
+    print(f"wrote {out}: {c.n_frames} frames ({c.n_frames / c.fps / 60:.1f} min), {len(c.observations)} observations")
+
+
 def cmd_combine(args: argparse.Namespace) -> None:
     """Several ``train`` results (e.g. a baseline and a change, run side by side) as one results file."""
     parts = [json.loads(Path(f).read_text()) for f in args.results]
@@ -301,6 +353,10 @@ def main() -> None:
     s.add_argument("out")
     s.add_argument("--observations", type=int, required=True)
     s.set_defaults(func=cmd_subset)
+    j = sub.add_parser("concat", help="one corpus of several (e.g. GRID s1 train + extra, 21 minutes)")
+    j.add_argument("corpora", nargs="+")
+    j.add_argument("--out", required=True)
+    j.set_defaults(func=cmd_concat)
     q = sub.add_parser("compare", help="how far model B is from model A (the same corpus, two checkouts)")
     q.add_argument("model_a")
     q.add_argument("model_b")
