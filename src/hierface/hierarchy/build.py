@@ -6,7 +6,7 @@ of all frames:
 1. **landmarks** (no decoding): per node, the PDM (Procrustes + PCA) on the
    node's points of every used frame; its mean shape placed in a pixel frame
    gives the node's reference frame (:class:`~hierface.models.warp.PiecewiseAffineWarp`).
-2. **subsample** (decoding, sampling only ``subsample`` seeded frames): the
+2. **subsample** (decoding, sampling only ``subsample`` seeded frames, in ``jobs`` threads): the
    photometric normalisation mean of each node's luminance by the thesis's
    iteration (:func:`~hierface.models.texture.normalise_textures`), and the
    value range of hue/saturation for the look-up tables' uint8 codes.
@@ -21,8 +21,9 @@ of all frames:
    (and at most ``max_components``) before its components are formed, which
    bounds memory and time. The look-up tables' I/Q rows are written to disk chunk
    by chunk. Finally every PCA is truncated to the node's energy (98 %).
-4. **encoding** (decoding again): per chunk, every used frame's ``b_g, b_l, b_h,
-   b_s`` go to the parameter files (``params/NODE.KIND.npy``, float32) and the
+4. **encoding** (decoding again, blocks of raw frames): per block, each node (in ``jobs``
+   threads) samples its textures and writes every used frame's ``b_g, b_l, b_h, b_s``
+   to the parameter files (``params/NODE.KIND.npy``, float32), and the
    scatter of ``[r b_x; b_g]`` is accumulated; then the combined appearance model
    (:meth:`~hierface.models.appearance.AppearanceModel.from_scatter`), each frame's
    ``c`` (chunk by chunk from the stored ``b_g``) and the look-up tables' keys.
