@@ -12,6 +12,13 @@ model1 --out DIR``), under ``/usr/bin/time -v`` in a fresh output directory. Usa
     python benchmarks/bench_scale.py combine BASE.json NEW.json [--name train_model1] [--note TEXT]
         # several `train` results (e.g. two checkouts run side by side) in one results file, ratios
         # against the first
+    python benchmarks/bench_scale.py compare MODEL_A MODEL_B [--name train_model1_equality]
+        # how far model B (e.g. this checkout's) is from model A (a baseline's, same corpus): per node and
+        # texture model the component counts, eigenvalues and principal angles, and the leading
+        # per-frame parameters
+    python benchmarks/bench_scale.py concat CORPUS1 CORPUS2 --out OUT
+        # one corpus of several (landmarks, audio, observations concatenated; frames still decoded from
+        # the source videos), for the 21-minute point (GRID s1 train + extra)
     python benchmarks/bench_scale.py subset CORPUS OUT --observations N
         # a corpus holding the first N observations of CORPUS (landmarks copied, frames still
         # decoded from the source videos), for the 3-minute point
@@ -102,6 +109,7 @@ def train_once(exe: str, corpus: str, *, env: dict | None, work: Path, tag: str,
     row = timed([exe, "train", corpus, "--hierarchy", "model1", "--out", str(out), *extra], env=env,
                 log=work / f"{tag}.log")
     row.update(stage_times(out))
+    row["load_avg_at_end"] = [round(x, 2) for x in os.getloadavg()]  # 1, 5, 15 minutes: was the host quiet?
     return row
 
 
@@ -195,6 +203,55 @@ def cmd_subset(args: argparse.Namespace) -> None:
     print(f"wrote {out}: {c.n_frames} frames ({c.n_frames / c.fps / 60:.1f} min), {len(c.observations)} observations")
 
 
+def cmd_concat(args: argparse.Namespace) -> None:
+    """One corpus holding the frames, landmarks, audio and observations of several (same fps, frame size
+    and audio rate), e.g. GRID s1's ``train`` and ``extra`` corpora for the 21-minute point."""
+    from hierface.corpus.build import _write_audio
+    from hierface.corpus.store import Corpus
+    from hierface.io.files import read_npz, write_json, write_npz
+
+    parts, out = [Corpus(c) for c in args.corpora], Path(args.out)
+    first = parts[0]
+    for c in parts[1:]:
+        if (c.fps, c.frame_size, c.audio_sample_rate) != (first.fps, first.frame_size, first.audio_sample_rate):
+            raise SystemExit(f"{c.root}: fps, frame size or audio rate differ from {first.root}")
+    arrays, sources, observations, audio = {}, [], [], []
+    frames = samples = 0
+    for c in parts:
+        lm = read_npz(c.root / "landmarks.npz")
+        lm["unusable"] = np.asarray(c.unusable, dtype=np.int8)  # derived from no_face in older corpora
+        for k, v in lm.items():
+            arrays.setdefault(k, []).append(np.asarray(v))
+        n_src = len(sources)
+        sources += [{**src, "frame_offset": src["frame_offset"] + frames, "sample_offset": src["sample_offset"] + samples}
+                    for src in c.manifest["sources"]]
+        for o in c.observations:
+            d = o.to_dict()
+            d.update(source=d["source"] + n_src, frame_start=d["frame_start"] + frames,
+                     frame_stop=d["frame_stop"] + frames, sample_start=d["sample_start"] + samples,
+                     sample_stop=d["sample_stop"] + samples)
+            observations.append(d)
+        audio.append(c.audio)
+        frames += c.n_frames
+        samples += int(c.audio.size)
+    missing = [k for k, v in arrays.items() if len(v) != len(parts)]
+    if missing:
+        raise SystemExit(f"the corpora do not all have the landmark arrays {missing}")
+    out.mkdir(parents=True, exist_ok=True)
+    write_npz(out / "landmarks.npz", {k: np.concatenate(v) for k, v in arrays.items()})
+    write_json(out / "observations.json", {"observations": observations})
+    _write_audio(out / "audio.flac", np.concatenate(audio), first.audio_sample_rate)
+    man = dict(first.manifest)
+    man["identity"] = {**man["identity"], "sources": [s["sha1"] for s in sources],
+                       "concatenation_of": [str(c.root) for c in parts]}
+    man.update(sources=sources, n_frames=frames, n_audio_samples=samples, n_observations=len(observations),
+               n_frames_without_face=int(np.concatenate(arrays["no_face"]).sum()))
+    man.pop("unusable_frames", None)
+    write_json(out / "manifest.json", man)
+    c = Corpus(out)
+    print(f"wrote {out}: {c.n_frames} frames ({c.n_frames / c.fps / 60:.1f} min), {len(c.observations)} observations")
+
+
 def cmd_combine(args: argparse.Namespace) -> None:
     """Several ``train`` results (e.g. a baseline and a change, run side by side) as one results file."""
     parts = [json.loads(Path(f).read_text()) for f in args.results]
@@ -207,6 +264,64 @@ def cmd_combine(args: argparse.Namespace) -> None:
            "runs": runs, "summary": _summarise(runs, base), "note": args.note or ""}
     res["figure"] = {lab: figure(row) for lab, row in res["summary"].items()}
     _write(args.name, res, args.json)
+
+
+def _pca_diff(a, b) -> dict:
+    """How far PCA model ``b`` is from ``a``: component counts, eigenvalues, and the largest principal angle
+    (degrees) between their leading 10 and 50 components (orthonormal rows: the largest singular value of
+    ``B - B A^T A`` is its sine)."""
+    k = min(a.n_components, b.n_components)
+    out = {"k": [int(a.n_components), int(b.n_components)]}
+    if k:
+        rel = np.abs(b.eigenvalues_[:k] - a.eigenvalues_[:k]) / a.eigenvalues_[:k]
+        out["eig_rel_top10"] = float(rel[:10].max())
+        out["eig_rel_all"] = float(rel.max())
+        for top in (10, 50):
+            t = min(top, k)
+            A, B = a.components_[:t], b.components_[:t]
+            sin = np.linalg.norm(B - (B @ A.T) @ A, ord=2)  # largest sine: accurate for tiny angles too
+            out[f"angle_deg_top{top}"] = float(np.degrees(np.arcsin(min(sin, 1.0))))
+    return out
+
+
+def compare_models(dir_a: str, dir_b: str) -> dict:
+    """Per node: the texture and appearance models' differences and the per-frame parameters' largest
+    difference (relative to the parameter's largest magnitude) of model ``dir_b`` against ``dir_a``."""
+    from hierface.hierarchy.model import HierarchicalModel
+
+    ma, mb = HierarchicalModel.load(dir_a), HierarchicalModel.load(dir_b)
+    out = {}
+    for node in ma.spec.nodes:
+        na, nb = ma.node_model(node.name), mb.node_model(node.name)
+        row = {ch: _pca_diff(pa, pb) for ch, pa, pb in (("grey_level", na.glm.pca_, nb.glm.pca_),
+                                                         ("luminance", na.luminance, nb.luminance),
+                                                         ("hue", na.hue, nb.hue), ("saturation", na.saturation,
+                                                                                   nb.saturation))}
+        row["appearance_k"] = [int(na.appearance.eigenvalues_.size), int(nb.appearance.eigenvalues_.size)]
+        pa, pb = ma.params(node.name), mb.params(node.name)
+        used = np.all(np.isfinite(np.asarray(pa["pose"])), axis=1)
+        for kind in ("c", "b_g", "b_l", "b_h", "b_s"):
+            x, y = np.asarray(pa[kind])[used], np.asarray(pb[kind])[used]
+            k = min(x.shape[1], y.shape[1], 10)  # the leading parameters (the rest are noise modes)
+            scale = float(np.abs(x[:, :k]).max())
+            row[f"{kind}_rel_top10"] = float(np.abs(x[:, :k] - y[:, :k]).max() / scale) if scale else 0.0
+        out[node.name] = row
+    return out
+
+
+def cmd_compare(args: argparse.Namespace) -> None:
+    res = {**_header(args), "model_a": args.model_a, "model_b": args.model_b,
+           "nodes": compare_models(args.model_a, args.model_b)}
+    worst = {key: max(float(v[ch][key]) for v in res["nodes"].values() for ch in ("grey_level", "luminance", "hue",
+                                                                                  "saturation") if key in v[ch])
+             for key in ("eig_rel_top10", "eig_rel_all", "angle_deg_top10", "angle_deg_top50")}
+    worst.update({key: max(v[key] for v in res["nodes"].values())
+                  for key in ("c_rel_top10", "b_g_rel_top10", "b_l_rel_top10", "b_h_rel_top10", "b_s_rel_top10")})
+    res["summary"] = {"worst": worst, "component_counts_equal": all(
+        v[ch]["k"][0] == v[ch]["k"][1] for v in res["nodes"].values() for ch in ("grey_level", "luminance", "hue",
+                                                                                 "saturation"))
+        and all(v["appearance_k"][0] == v["appearance_k"][1] for v in res["nodes"].values())}
+    _write(args.name or "train_model1_equality", res, args.json)
 
 
 def main() -> None:
@@ -238,6 +353,16 @@ def main() -> None:
     s.add_argument("out")
     s.add_argument("--observations", type=int, required=True)
     s.set_defaults(func=cmd_subset)
+    j = sub.add_parser("concat", help="one corpus of several (e.g. GRID s1 train + extra, 21 minutes)")
+    j.add_argument("corpora", nargs="+")
+    j.add_argument("--out", required=True)
+    j.set_defaults(func=cmd_concat)
+    q = sub.add_parser("compare", help="how far model B is from model A (the same corpus, two checkouts)")
+    q.add_argument("model_a")
+    q.add_argument("model_b")
+    q.add_argument("--name")
+    q.add_argument("--json")
+    q.set_defaults(func=cmd_compare, corpus=None)
     c = sub.add_parser("combine")
     c.add_argument("results", nargs="+", help="results files of `train` runs; ratios against the first one's run")
     c.add_argument("--name", default="train_model1")
