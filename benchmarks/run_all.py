@@ -185,6 +185,7 @@ def row_corpus_build(d):
 
 def row_train(d):
     """The newest run of the results file; with several (``bench_scale.py combine``), the first is the baseline."""
+    labels = list(d["summary"])
     runs = list(d["summary"].values())
     s = runs[-1]
     figure = (f"**{s['wall_s'] / 60:.1f} min** wall, {s['cpu_s'] / 60:.1f} min CPU, "
@@ -192,7 +193,7 @@ def row_train(d):
     floor = "9 min of footage"
     if len(runs) > 1:
         b = runs[0]
-        floor += (f"; the code before, same run: {b['wall_s'] / 60:.1f} min wall, {b['cpu_s'] / 60:.1f} min CPU, "
+        floor += (f"; the code before ({labels[0]}): {b['wall_s'] / 60:.1f} min wall, {b['cpu_s'] / 60:.1f} min CPU, "
                   f"{b['peak_rss_gib']:.2f} GiB (wall {b['wall_s'] / s['wall_s']:.2f}x, CPU {b['cpu_s'] / s['cpu_s']:.2f}x)")
     return figure, floor
 
