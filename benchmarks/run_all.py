@@ -109,9 +109,9 @@ STATIC = [
     ("Evaluate: synthetic speaker vs known truth", "opening r mean **0.802-0.807**, median 0.823-0.832",
      "other clip's speech r 0.26", "2-core x86_64 VM", "2026-12-12 (kept)", "-",
      "`.venv/bin/python -m pytest tests/synthesis/test_truth_opening.py`"),
-    ("Test suite, fresh clone (CI=true)", "**849 passed**, 1 skipped in **904 s** of pytest (15.1 min; another "
+    ("Test suite, fresh clone (CI=true)", "**855 passed**, 1 skipped in **903 s** of pytest (15.1 min; another "
      "engineer's training ran beside it at lower priority)", "2-core VM, 2026-12-12: 565 passed in 400 s",
-     "AMD EPYC, 2 CPUs", "2026-12-17", "cc8f45a", "`CI=true bash .ci/run`"),
+     "AMD EPYC, 2 CPUs", "2026-12-17", "6833f93", "`CI=true bash .ci/run`"),
     ("Demo (`make demo`, fresh clone)", "**3 min 39 s**, exit 0; default `select` mouth vs the generator's true "
      "opening r = 0.794", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765)", "AMD EPYC, 2 CPUs, load ~1-2",
      "2026-12-17", "cc8f45a", "`make demo`"),
