@@ -98,7 +98,7 @@ KEPT = {
 
 # Rows that no script in this file re-measures at all (kept verbatim, after the measured ones).
 STATIC = [
-    ("Learn: speech stage of model2 (9 min)", "SAM **6.8 s**, HMCM **9.3 s** of CPU (one BLAS thread); trajectory "
+    ("Learn: speech stage of model2 (9 min)", "SAM **6.8 s**, HMCM **9.3 s** of CPU (one BLAS thread, the budget `hierface train` itself sets with its default `--jobs 2`); trajectory "
      "regressor 386 s wall (load ~15, commit e00ccc8)", "the fits before, same data: SAM 23.3 s, HMCM 96.9 s of CPU "
      "(3.4x, 10.4x)", "AMD EPYC, 2 CPUs", "2026-12-17", "fc77f8b",
      "`.venv/bin/python benchmarks/bench_speech_fit.py fit bench_work/m2 --out new.npz` (`benchmarks/results/speech_fit_m2r.json`)"),
