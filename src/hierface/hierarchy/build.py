@@ -375,11 +375,17 @@ def _texture_chunks(corpus: Corpus, used_idx: np.ndarray, states: dict, chunk: i
         return {name: np.empty((chunk, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
 
     def fill(bufs: dict, k: int, row: int, frame: np.ndarray) -> None:
-        f = np.ascontiguousarray(frame)  # uint8 sampled as is (the same values as frame_to_float's)
-        for name, st in states.items():
-            bufs[name][k] = st.sampler.sample(f, st.points[row])
+        _sample_nodes(states, frame, row, bufs, k)
 
     return _decoded_chunks(corpus, used_idx, chunk, new_buffers=new_buffers, fill=fill, desc=desc, progress=progress)
+
+
+def _sample_nodes(states: dict, frame: np.ndarray, row: int, into: dict, k: int) -> None:
+    """Every node's YIQ texture of used frame ``row`` into slot ``k`` of ``into[node]`` (a uint8 frame is
+    sampled as it is: the same values as :func:`~hierface.hierarchy.node.frame_to_float`'s)."""
+    f = np.ascontiguousarray(frame)
+    for name, st in states.items():
+        into[name][k] = st.sampler.sample(f, st.points[row])
 
 
 def _frame_blocks(corpus: Corpus, used_idx: np.ndarray, block: int, *, desc: str, progress: bool):
@@ -478,9 +484,7 @@ def _sample_subset(corpus: Corpus, states: dict, used_idx: np.ndarray, rows: np.
         if span.size == 0:
             return
         for j, (row, _i, frame) in zip(span, _iter_used(corpus, used_idx, rows[span])):
-            f = np.ascontiguousarray(frame)  # uint8 sampled as is (the same values as frame_to_float's)
-            for name, st in states.items():
-                out[name][j] = st.sampler.sample(f, st.points[row])
+            _sample_nodes(states, frame, row, out, j)
             if progress:
                 with lock:
                     bar.update(1)
