@@ -24,14 +24,11 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-
 from hierface.corpus.build import build_corpus  # noqa: E402
 from hierface.io import media  # noqa: E402
 from hierface.landmarks.dlib68 import DlibLandmarker  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_visual_speech import _commit, _cpu  # noqa: E402
+from bench_visual_speech import _commit, _cpu  # noqa: E402  (a sibling script: benchmarks/ is on sys.path)
 
 GRID = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid_s1" / "train"
 

@@ -9,7 +9,7 @@ looping the LibriVox sentences), then times
 
 Usage::
 
-    OMP_NUM_THREADS=1 PYTHONPATH=src python benchmarks/bench_mfcc.py [--data ../shared/data] [--json out.json]
+    .venv/bin/python benchmarks/bench_mfcc.py [--data ../shared/data] [--json out.json]
 """
 
 from __future__ import annotations
@@ -26,9 +26,7 @@ import numpy as np
 
 from hierface.speech.audio import SPEECH_RATE, load_speech
 
-import sys  # noqa: E402
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_visual_speech import _commit, _cpu  # noqa: E402
+from bench_visual_speech import _commit, _cpu  # noqa: E402  (a sibling script: benchmarks/ is on sys.path)
 from hierface.speech.mfcc import mfcc
 
 TARGET_S = 9 * 60.0

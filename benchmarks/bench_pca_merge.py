@@ -5,7 +5,7 @@ texture-like vectors (a decaying spectrum of latent modes plus noise),
 generated chunk by chunk from fixed seeds so both methods see identical data
 and the chunked run never holds the whole matrix.
 
-    OMP_NUM_THREADS=1 PYTHONPATH=src python benchmarks/bench_pca_merge.py \
+    .venv/bin/python benchmarks/bench_pca_merge.py \
         --n 5000 --d 20000 --chunk 1000 --out bench_pca_merge.json
 
 The full 5000 x 20000 problem needs ~0.8 GB for the batch data matrix alone
@@ -26,9 +26,7 @@ import numpy as np
 
 from hierface.models.pca import PCAModel
 
-import sys  # noqa: E402
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_visual_speech import _commit, _cpu  # noqa: E402
+from bench_visual_speech import _commit, _cpu  # noqa: E402  (a sibling script: benchmarks/ is on sys.path)
 
 
 def make_chunk(i: int, rows: int, d: int, n_modes: int, seed: int) -> np.ndarray:
