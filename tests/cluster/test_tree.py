@@ -142,3 +142,21 @@ def test_spilled_model_round_trip(tmp_path):
     back = load_pca(save_pca(tmp_path / "m.npz", m))
     assert_allclose(back.components_, m.components_)
     assert back.n_samples_ == 50 and back.total_variance_ == m.total_variance_
+
+
+def test_exact_stream_is_the_batch_pca_and_spills_scatter_sums(tmp_path):
+    X = _spectrum_data(530, 120, 4)
+    s = StreamingPCA(merge_energy=0.99, max_components=30, spill_dir=tmp_path, exact=True)
+    seen = []
+    for i in range(0, X.shape[0], 50):
+        s.add(X[i:i + 50])
+        seen += [p.name for p in tmp_path.iterdir()]
+    assert seen  # partial sums were held on disk between chunks
+    a = s.result(1.0)
+    b = PCAModel.fit(X, method="svd").truncate(energy=0.99, n_components=30)  # a merged model's truncation
+    assert a.n_components == b.n_components
+    assert_allclose(a.eigenvalues_, b.eigenvalues_, rtol=1e-8)
+    assert np.max(subspace_angles(a.components_.T, b.components_.T)) < 1e-6
+    assert a.total_variance_ == pytest.approx(b.total_variance_, rel=1e-10)
+    assert s.peak_components == a.n_components
+    assert list(tmp_path.iterdir()) == []

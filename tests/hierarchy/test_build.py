@@ -19,6 +19,7 @@ from hierface.hierarchy.spec import load_spec
 from hierface.io.files import read_npz, write_npz
 from hierface.models.colour import rgb_to_yiq
 from hierface.models.pca import PCAModel
+from hierface.models.scatter import EXACT_MAX_DIM
 from hierface.models.warp import PiecewiseAffineWarp
 
 SMALL = TrainSettings(chunk_size=100, subsample=80, merge_energy=0.999)
@@ -391,8 +392,13 @@ def test_chunked_merged_texture_pca_matches_batch_on_real_data(corpus_dir, model
     np.testing.assert_allclose(stream.eigenvalues_[:k], batch.eigenvalues_[:k], rtol=0.02)
     assert _principal_angles(stream.components_[:k], batch.components_[:k]).max() < 5.0
     assert stream.explained_energy > 0.99
-    # the model's own luminance PCA is this streamed model truncated at 98 %
-    np.testing.assert_allclose(node.luminance.eigenvalues_[:k], batch.eigenvalues_[:k], rtol=0.02)
+    # the model's own luminance PCA: the mouth (748 pixels) is reduced exactly by scatter sums, so it is
+    # the batch PCA truncated at 98 %
+    assert node.luminance.n_features <= EXACT_MAX_DIM
+    # (to 1e-4: training samples float32 textures from the uint8 frames, this test float64 ones)
+    np.testing.assert_allclose(node.luminance.eigenvalues_, batch.truncate(energy=0.98).eigenvalues_, rtol=1e-4)
+    assert _principal_angles(node.luminance.components_[:k], batch.components_[:k]).max() < 1e-3
+    assert m.node_info("mouth")["streaming_peak_components"]["lum"] >= node.luminance.n_components
 
 
 # ------------------------------------------------------------------ command line
@@ -408,6 +414,39 @@ def _run(argv: list[str]) -> int:
     modes_cmd.register(sub)
     args = parser.parse_args(argv)
     return int(args.func(args) or 0)  # HierfaceError propagates to the test
+
+
+def test_two_threads_without_a_barrier_between_chunks_give_the_same_model(model1_dir, corpus_dir, tmp_path):
+    out = tmp_path / "m1_jobs2"
+    train_hierarchy(corpus_dir, load_spec("model1"), out, settings=SMALL, jobs=2)
+    a, b = HierarchicalModel.load(model1_dir), HierarchicalModel.load(out)
+    for name in a.node_names:
+        na, nb = a.node_model(name), b.node_model(name)
+        for pa, pb in ((na.luminance, nb.luminance), (na.hue, nb.hue), (na.saturation, nb.saturation),
+                       (na.glm.pca_, nb.glm.pca_)):
+            assert pa.n_components == pb.n_components
+            np.testing.assert_allclose(pa.eigenvalues_, pb.eigenvalues_, rtol=1e-9)
+        np.testing.assert_allclose(a.params(name)["alpha"], b.params(name)["alpha"], equal_nan=True)
+        assert a.node_info(name)["streaming_peak_components"] == b.node_info(name)["streaming_peak_components"]
+    assert not (out / ".stream").exists()
+
+
+def test_a_failing_chunk_model_stops_the_threaded_pass(corpus_dir, tmp_path, monkeypatch):
+    import hierface.hierarchy.build as build
+
+    calls = {"n": 0}
+    real = build.leaf_model
+
+    def flaky(X, **kw):
+        calls["n"] += 1
+        if calls["n"] == 30:  # in the second chunk
+            raise MemoryError("planted")
+        return real(X, **kw)
+
+    monkeypatch.setattr(build, "leaf_model", flaky)
+    with pytest.raises(MemoryError, match="planted"):
+        train_hierarchy(corpus_dir, load_spec("model1"), tmp_path / "m", settings=SMALL, jobs=2)
+    assert calls["n"] < 3 * 7 * 4  # it stopped instead of modelling every chunk
 
 
 def test_cli_train_summary_up_to_date_and_refusals(corpus_dir, tmp_path, capsys):

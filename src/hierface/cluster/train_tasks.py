@@ -6,8 +6,11 @@ Tasks are functions of paths and small results:
   every node's texture, writes the look-up tables' rows of those frames into the (shared) table
   files, models the four channels of every node (:func:`~hierface.hierarchy.build.chunk_pca`) and
   writes each chunk model to ``MODEL/.stream/``; returns the file names, the chunk's photometric
-  ``alpha, beta`` (a few KB) and counts.
-* :func:`merge_task` ``(a, b, out)``: two model files -> their eigenspace addition in ``out``.
+  ``alpha, beta`` (a few KB) and counts. Nodes of at most
+  :data:`~hierface.models.scatter.EXACT_MAX_DIM` pixels give scatter sums instead of chunk PCAs
+  (:func:`~hierface.hierarchy.build.exact_channel`), as in a single process.
+* :func:`merge_task` ``(a, b, out)``: two partial-model files -> their eigenspace addition (or the sum
+  of two scatter sums) in ``out``.
 
 The client submits one chunk task per chunk and, per (node, channel), the merges of
 :func:`~hierface.cluster.tree.merge_plan` - the tree :class:`~hierface.hierarchy.build.StreamingPCA`
@@ -87,7 +90,8 @@ def _load_plan_cached(plan_path: str, _mtime_ns: int):
 
 def texture_chunk_task(plan_path: str, j: int) -> dict:
     """Chunk ``j`` of the texture pass on a worker (see the module docstring). Returns small results only."""
-    from hierface.hierarchy.build import CHANNELS, _iter_used, channel_data, chunk_pca, save_pca
+    from hierface.hierarchy.build import (CHANNELS, _iter_used, channel_data, exact_channel, leaf_model,
+                                          partial_components, save_partial)
     from hierface.hierarchy.lut import LUTValueWriter
 
     plan, corpus, used_idx, nodes = _load_plan(str(plan_path))
@@ -113,10 +117,11 @@ def texture_chunk_task(plan_path: str, j: int) -> dict:
             X, a, b = channel_data(B, ch, nd["norm_mean"])
             if a is not None:
                 result["alpha"][name], result["beta"][name] = a, b
-            part = chunk_pca(X, keep_energy=plan["merge_energy"], max_components=plan["max_components"])
+            part = leaf_model(X, exact=exact_channel(nd["warp"].n_pixels), merge_energy=plan["merge_energy"],
+                              max_components=plan["max_components"])
             key = f"{name}.{ch}"
-            result["leaves"][key] = str(save_pca(work / f"{key}.leaf{j}.npz", part))
-            result["peak"][key] = part.n_components
+            result["leaves"][key] = str(save_partial(work / f"{key}.leaf{j}.npz", part))
+            result["peak"][key] = partial_components(part)
     return result
 
 
@@ -127,17 +132,17 @@ def merge_task(a: "tuple[str, int] | dict", b: "tuple[str, int] | dict", key: st
     ``a`` and ``b`` are earlier results: a chunk task's (the leaf file under ``leaves[key]``) or a
     merge task's ``(file, components)``.
 
-    Returns ``(out, components)``; the two input files are deleted.
+    Returns ``(out, components)`` (0 components for a scatter sum); the two input files are deleted.
     """
-    from hierface.hierarchy.build import load_pca, save_pca
+    from hierface.hierarchy.build import load_partial, merge_partials, partial_components, save_partial
 
     pa = a["leaves"][key] if isinstance(a, dict) else a[0]
     pb = b["leaves"][key] if isinstance(b, dict) else b[0]
-    m = load_pca(pa).merge(load_pca(pb), energy=merge_energy, n_components=max_components)
-    save_pca(out, m)
+    m = merge_partials(load_partial(pa), load_partial(pb), merge_energy=merge_energy, max_components=max_components)
+    save_partial(out, m)
     for p in (pa, pb):
         Path(p).unlink(missing_ok=True)
-    return out, m.n_components
+    return out, partial_components(m)
 
 
 def texture_pass_on_cluster(client, corpus, spec, states: dict, used_idx: np.ndarray, settings, out: Path,
@@ -146,7 +151,7 @@ def texture_pass_on_cluster(client, corpus, spec, states: dict, used_idx: np.nda
     from dask import delayed
 
     from hierface.cluster.dask_run import compute
-    from hierface.hierarchy.build import CHANNELS, SPILL_DIR, load_pca
+    from hierface.hierarchy.build import CHANNELS, SPILL_DIR, finish_partial, load_partial
     from hierface.hierarchy.lut import LUTValueWriter
     from hierface.hierarchy.model import LUT_DIR
 
@@ -200,6 +205,8 @@ def texture_pass_on_cluster(client, corpus, spec, states: dict, used_idx: np.nda
         for ch in CHANNELS:
             key = f"{name}.{ch}"
             done = merged.get(key, [])
-            finals[name][ch] = load_pca(done[-1][0] if done else results[0]["leaves"][key])
-            peaks[name][ch] = max([r["peak"][key] for r in results] + [k for _, k in done])
+            final = finish_partial(load_partial(done[-1][0] if done else results[0]["leaves"][key]),
+                                   merge_energy=settings.merge_energy, max_components=settings.max_components)
+            finals[name][ch] = final
+            peaks[name][ch] = max([r["peak"][key] for r in results] + [k for _, k in done] + [final.n_components])
     return finals, peaks

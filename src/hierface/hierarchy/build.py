@@ -20,7 +20,11 @@ of all frames:
    Every chunk and merged model is truncated to ``merge_energy`` of its variance
    (and at most ``max_components``) before its components are formed, which
    bounds memory and time. The look-up tables' I/Q rows are written to disk chunk
-   by chunk. Finally every PCA is truncated to the node's energy (98 %).
+   by chunk. Nodes of at most 2048 pixels (model1's eyes, mouth and eyebrows) are reduced
+   exactly instead: each chunk gives its scatter matrix and the sums are added along the same
+   tree (:mod:`hierface.models.scatter`; one ``D x D`` eigendecomposition at the end, the batch
+   PCA of all frames, for less CPU than the merges). Finally every PCA is truncated to the
+   node's energy (98 %).
 4. **encoding** (decoding again, blocks of raw frames): per block, each node (in ``jobs``
    threads) samples its textures and writes every used frame's ``b_g, b_l, b_h, b_s``
    to the parameter files (``params/NODE.KIND.npy``, float32), and the
@@ -42,7 +46,7 @@ import queue
 import shutil
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -58,11 +62,12 @@ from hierface.hierarchy.spec import HierarchySpec, NodeSpec, check_geometry
 from hierface.models.appearance import AppearanceModel, shape_weight
 from hierface.models.pca import NEGLIGIBLE_RTOL, PCAModel, n_components_for_energy
 from hierface.models.pdm import PointDistributionModel
+from hierface.models.scatter import EXACT_MAX_DIM, ScatterSum
 from hierface.models.texture import GreyLevelModel, normalise_texture, normalise_textures
 from hierface.models.warp import PiecewiseAffineWarp
 
 __all__ = ["TrainSettings", "train_hierarchy", "select_frames", "chunk_pca", "StreamingPCA", "node_energy",
-           "channel_data", "save_pca", "load_pca"]
+           "channel_data", "save_pca", "load_pca", "save_partial", "load_partial", "exact_channel"]
 
 log = logging.getLogger(__name__)
 
@@ -253,6 +258,56 @@ def load_pca(path: str | os.PathLike) -> PCAModel:
     return PCAModel.from_arrays(read_npz(path), source=str(path))
 
 
+def save_partial(path: str | os.PathLike, part: "PCAModel | ScatterSum") -> Path:
+    """Write a partial model of a stream (a chunk or merged PCA, or an exact scatter sum) to ``.npz``."""
+    write_npz(path, part.to_arrays(), compress=False)
+    return Path(path)
+
+
+def load_partial(path: str | os.PathLike) -> "PCAModel | ScatterSum":
+    """Read a file written by :func:`save_partial` (a scatter sum has a ``scatter`` array)."""
+    arrays = read_npz(path)
+    if "scatter" in arrays:
+        return ScatterSum.from_arrays(arrays, source=str(path))
+    return PCAModel.from_arrays(arrays, source=str(path))
+
+
+def exact_channel(n_pixels: int) -> bool:
+    """Whether a node's channels are reduced exactly by scatter sums (:mod:`hierface.models.scatter`)
+    rather than by eigenspace addition: textures of at most :data:`~hierface.models.scatter.EXACT_MAX_DIM`
+    pixels."""
+    return int(n_pixels) <= EXACT_MAX_DIM
+
+
+def leaf_model(X: np.ndarray, *, exact: bool, merge_energy: float | None,
+               max_components: int | None) -> "PCAModel | ScatterSum":
+    """One chunk's partial model: its scatter sum (``exact``) or its truncated chunk PCA."""
+    if exact:
+        return ScatterSum.from_rows(X)
+    return chunk_pca(X, keep_energy=merge_energy, max_components=max_components)
+
+
+def merge_partials(a: "PCAModel | ScatterSum", b: "PCAModel | ScatterSum", *, merge_energy: float | None,
+                   max_components: int | None) -> "PCAModel | ScatterSum":
+    """Two partial models of the same stream merged: exactly (scatter sums) or by eigenspace addition."""
+    if isinstance(a, ScatterSum):
+        return a.merge(b)
+    return a.merge(b, energy=merge_energy, n_components=max_components)
+
+
+def finish_partial(part: "PCAModel | ScatterSum", *, merge_energy: float | None,
+                   max_components: int | None) -> PCAModel:
+    """A stream's root as a PCA, truncated like every merged model (a scatter sum is decomposed here)."""
+    if isinstance(part, ScatterSum):
+        return part.to_pca(energy=merge_energy, n_components=max_components)
+    return part
+
+
+def partial_components(part: "PCAModel | ScatterSum") -> int:
+    """Components a partial model holds (a scatter sum holds none until it is decomposed)."""
+    return part.n_components if isinstance(part, PCAModel) else 0
+
+
 class StreamingPCA:
     """A running PCA fed chunk by chunk (App. A.1.3), merged along a fixed binary tree.
 
@@ -262,21 +317,30 @@ class StreamingPCA:
     truncated the same way before its components are formed. The tree is the same one a
     cluster uses (:mod:`hierface.cluster.dask_run`), so both give the same model.
 
+    With ``exact=True`` (low-dimensional channels, :func:`exact_channel`) every chunk becomes its
+    scatter sum instead and the sums are added along the same tree; the root's one eigendecomposition
+    is the batch PCA of all rows (:mod:`hierface.models.scatter`), truncated like a merged model.
+
     Parameters
     ----------
     merge_energy, max_components : truncation of every chunk and merged model (``None``: none).
     spill_dir : optional folder; models waiting for their merge partner (at most ``log2(chunks) + 1``
         of them, the latest included) are written there instead of being held in memory, so a node's
         four streams hold nothing between chunks.
+    exact : bool
+        Sum scatter matrices (``O(D^2)`` memory per held item) instead of merging eigenspaces.
     """
 
     def __init__(self, *, merge_energy: float | None, max_components: int | None,
-                 spill_dir: str | os.PathLike | None = None) -> None:
+                 spill_dir: str | os.PathLike | None = None, exact: bool = False) -> None:
         self.merge_energy = merge_energy
         self.max_components = max_components
+        self.exact = bool(exact)
         self.n_chunks = 0
+        #: the most components any chunk, merged or final model held
         self.peak_components = 0
-        #: CPU seconds (of the threads that ran them) of the chunk PCAs and of the merges
+        #: CPU seconds (of the threads that ran them) of the chunk models, of the merges (an exact
+        #: stream's final eigendecomposition included)
         self.chunk_cpu_s = self.merge_cpu_s = 0.0
         self._spill_dir = None if spill_dir is None else Path(spill_dir)
         self._spilled = 0
@@ -284,43 +348,56 @@ class StreamingPCA:
                                               spill=self._spill if spill_dir is not None else None,
                                               spill_top=spill_dir is not None)
 
-    def _load(self, item: "PCAModel | Path") -> PCAModel:
-        return load_pca(item) if isinstance(item, Path) else item
+    def _load(self, item: "PCAModel | ScatterSum | Path") -> "PCAModel | ScatterSum":
+        return load_partial(item) if isinstance(item, Path) else item
 
-    def _merge(self, a: "PCAModel | Path", b: "PCAModel | Path") -> PCAModel:
+    def _merge(self, a, b) -> "PCAModel | ScatterSum":
         t0 = time.thread_time()
-        m = self._load(a).merge(self._load(b), energy=self.merge_energy, n_components=self.max_components)
-        self.peak_components = max(self.peak_components, m.n_components)
+        m = merge_partials(self._load(a), self._load(b), merge_energy=self.merge_energy,
+                           max_components=self.max_components)
+        self.peak_components = max(self.peak_components, partial_components(m))
         self.merge_cpu_s += time.thread_time() - t0
         return m
 
-    def _spill(self, item: "PCAModel | Path") -> Path:
+    def _spill(self, item):
         if isinstance(item, Path):
             return item
         self._spilled += 1
-        return save_pca(self._spill_dir / f"part{self._spilled}.npz", item)
+        return save_partial(self._spill_dir / f"part{self._spilled}.npz", item)
 
     @staticmethod
-    def _release(item: "PCAModel | Path") -> None:
+    def _release(item) -> None:
         if isinstance(item, Path):
             item.unlink(missing_ok=True)
 
-    def add(self, X: np.ndarray) -> None:
-        """Model one chunk of rows and fold it into the tree."""
+    def leaf(self, X: np.ndarray) -> tuple["PCAModel | ScatterSum", float]:
+        """One chunk's partial model and the CPU seconds it took; reads ``X`` only and changes nothing,
+        so the leaves of later chunks may be made (in other threads) while earlier ones are added."""
         t0 = time.thread_time()
-        part = chunk_pca(X, keep_energy=self.merge_energy, max_components=self.max_components)
-        self.chunk_cpu_s += time.thread_time() - t0
-        self.peak_components = max(self.peak_components, part.n_components)
+        part = leaf_model(X, exact=self.exact, merge_energy=self.merge_energy, max_components=self.max_components)
+        return part, time.thread_time() - t0
+
+    def add_leaf(self, part: "PCAModel | ScatterSum", cpu_s: float = 0.0) -> None:
+        """Fold the next chunk's partial model (from :meth:`leaf`) into the tree; calls must come in chunk order."""
+        self.chunk_cpu_s += cpu_s
+        self.peak_components = max(self.peak_components, partial_components(part))
         self._tree.add(part)
         self.n_chunks += 1
+
+    def add(self, X: np.ndarray) -> None:
+        """Model one chunk of rows and fold it into the tree."""
+        self.add_leaf(*self.leaf(X))
 
     def result(self, energy: float) -> PCAModel:
         """The merged model truncated to ``energy`` of the total variance."""
         if self.n_chunks == 0:
             raise ValueError("no data was added")
         root = self._tree.result()
-        model = self._load(root)
+        t0 = time.thread_time()
+        model = finish_partial(self._load(root), merge_energy=self.merge_energy, max_components=self.max_components)
+        self.merge_cpu_s += time.thread_time() - t0
         self._release(root)
+        self.peak_components = max(self.peak_components, model.n_components)
         return model.truncate(energy=energy)
 
 
@@ -519,17 +596,37 @@ def channel_data(B: np.ndarray, ch: str, norm_mean: np.ndarray) -> tuple[np.ndar
     return B[:, :, {"lum": 0, "hue": 1, "sat": 2}[ch]], None, None
 
 
+class _CountDown:
+    """A latch: :meth:`wait` returns once :meth:`count_down` has been called ``n`` times."""
+
+    def __init__(self, n: int) -> None:
+        self._left = int(n)
+        self._cond = threading.Condition()
+
+    def count_down(self) -> None:
+        with self._cond:
+            self._left -= 1
+            if self._left <= 0:
+                self._cond.notify_all()
+
+    def wait(self) -> None:
+        with self._cond:
+            self._cond.wait_for(lambda: self._left <= 0)
+
+
 def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, settings: TrainSettings, out: Path,
                         children: list[str], cs: int, *, jobs: int, progress: bool):
-    """Pass 3 in this process: one sequential decode; per chunk the (node, channel) chunk PCAs in ``jobs``
-    threads, each folded into its fixed merge tree. Returns per node the final models and peak sizes."""
+    """Pass 3 in this process: one sequential decode; per chunk the (node, channel) chunk models in ``jobs``
+    threads, each folded into its fixed merge tree, the merges overlapping the next chunk's models.
+    Returns per node the final models and peak sizes."""
     from hierface.hierarchy.model import LUT_DIR
 
     n_used = used_idx.size
     spill = out / SPILL_DIR
     for name, st in states.items():
         st.streams = {ch: StreamingPCA(merge_energy=settings.merge_energy, max_components=settings.max_components,
-                                       spill_dir=spill / f"{name}.{ch}") for ch in CHANNELS}
+                                       spill_dir=spill / f"{name}.{ch}", exact=exact_channel(st.warp.n_pixels))
+                      for ch in CHANNELS}
         st.alpha = np.empty(n_used)
         st.beta = np.empty(n_used)
         if name in children:
@@ -538,23 +635,47 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
     pool = ThreadPoolExecutor(max_workers=max(1, jobs)) if jobs > 1 else None
     # the (node, channel) streams, biggest first so the threads finish together
     tasks = sorted(((name, ch) for name in states for ch in CHANNELS), key=lambda t: -states[t[0]].warp.n_pixels)
+    #: per stream, the job that adds its latest chunk (the next chunk's job adds after it)
+    previous: dict[tuple[str, str], Future] = {}
+
+    def rows(task: tuple[str, str], bufs: dict, n_rows: int, first_row: int) -> np.ndarray:
+        """The chunk's rows of one (node, channel) stream (the normalised Y's ``alpha, beta`` stored)."""
+        name, ch = task
+        st = states[name]
+        X, a, b = channel_data(bufs[name][:n_rows], ch, st.norm_mean)
+        if a is not None:
+            st.alpha[first_row:first_row + n_rows] = a
+            st.beta[first_row:first_row + n_rows] = b
+        return X
+
+    def job(task: tuple[str, str], bufs: dict, n_rows: int, first_row: int, read: "_CountDown",
+            before: "Future | None") -> None:
+        stream = states[task[0]].streams[task[1]]
+        try:
+            part, cpu_s = stream.leaf(rows(task, bufs, n_rows, first_row))  # the buffers are not read after this
+        finally:
+            read.count_down()
+        if before is not None:
+            before.result()  # the stream's previous chunk is in its tree (or its error is raised here too)
+        stream.add_leaf(part, cpu_s)
 
     def flush(bufs: dict, n_rows: int, first_row: int) -> None:
-        # textures are converted to float64 inside each task, so only the running tasks' copies exist at once
-        def run(task: tuple[str, str]) -> None:
-            name, ch = task
-            st = states[name]
-            X, a, b = channel_data(bufs[name][:n_rows], ch, st.norm_mean)
-            if a is not None:
-                st.alpha[first_row:first_row + n_rows] = a
-                st.beta[first_row:first_row + n_rows] = b
-            st.streams[ch].add(X)
+        """Start the chunk's (node, channel) jobs and return once they have all read the chunk's buffers.
 
+        A job's slow part, the merges its chunk completes, then runs on while the next chunk's jobs
+        start: no barrier between chunks (the per-stream order is kept by waiting on the stream's previous
+        job; jobs start in submission order, so that job is already running or done)."""
         if pool is None:
             for task in tasks:
-                run(task)
-        else:
-            list(pool.map(run, tasks))
+                states[task[0]].streams[task[1]].add(rows(task, bufs, n_rows, first_row))
+            return
+        read = _CountDown(len(tasks))
+        for task in tasks:
+            previous[task] = pool.submit(job, task, bufs, n_rows, first_row, read, previous.get(task))
+        read.wait()
+        failed = [f for f in previous.values() if f.done() and f.exception() is not None]
+        if failed:
+            raise failed[0].exception()
 
     try:
         for bufs, n_rows, first_row in _texture_chunks(corpus, used_idx, states, cs, desc="textures",
@@ -562,6 +683,8 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
             for name in children:
                 states[name].lut_writer.write_block(first_row, bufs[name][:n_rows, :, 1:])
             flush(bufs, n_rows, first_row)
+        for f in previous.values():
+            f.result()
         for st in states.values():
             if st.lut_writer is not None:
                 st.lut_writer.close()
@@ -571,6 +694,10 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
         for (name, ch), model in zip(tasks, done):
             finals[name][ch] = model
     except BaseException:
+        for f in previous.values():
+            f.cancel()
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
         for st in states.values():
             if st.lut_writer is not None:
                 st.lut_writer.abort()
