@@ -76,6 +76,10 @@ def test_synchronous_scheduler_builds_and_trains_the_same(two_clips, local_corpu
 def test_local_cluster_of_two_worker_processes_gives_the_same(two_clips, local_corpus, local_model, tmp_path):
     with open_client(workers=2, say=lambda m: None) as client:
         assert len(client.scheduler_info()["workers"]) == 2
+        envs = client.run(lambda: {k: __import__("os").environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_",
+                                                                                 "OPENBLAS_NUM_THREADS")})
+        # glibc's adaptive mmap threshold stays on (no trim variable); BLAS stays single-threaded
+        assert all(e == {"MALLOC_TRIM_THRESHOLD_": None, "OPENBLAS_NUM_THREADS": "1"} for e in envs.values())
         build_corpus(two_clips, tmp_path / "corpus", progress=False, client=client)
         train_hierarchy(tmp_path / "corpus", load_spec("model2"), tmp_path / "model", settings=SETTINGS,
                         client=client)

@@ -16,7 +16,7 @@ from collections.abc import Iterator, Sequence
 from hierface.errors import HierfaceError
 
 __all__ = ["ClusterError", "SYNC", "scheduler_address", "open_client", "compute", "as_completed_results",
-           "add_cluster_options"]
+           "add_cluster_options", "worker_environ"]
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +60,7 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None, say
     if not address and not workers:
         yield None
         return
+    import dask
     from distributed import Client, LocalCluster
 
     cluster = None
@@ -71,8 +72,9 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None, say
                 raise ClusterError(f"cannot reach the Dask scheduler at {address} ({exc}); start one with "
                                    "`dask scheduler` or check the address") from None
         else:
-            cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                                   dashboard_address=":0")
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_environ()}):
+                cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
+                                       dashboard_address=":0")
             client = Client(cluster)
         with client:
             link = getattr(client, "dashboard_link", None)
@@ -82,6 +84,22 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None, say
     finally:
         if cluster is not None:
             cluster.close()
+
+
+def worker_environ() -> dict:
+    """The environment Dask's nannies give local worker processes, without ``MALLOC_TRIM_THRESHOLD_``.
+
+    Dask sets ``MALLOC_TRIM_THRESHOLD_=65536`` so that workers hand freed memory back to the OS. Setting
+    it switches off glibc's adaptive mmap threshold, so every large numpy temporary of the training tasks
+    is a fresh mapping that must be faulted in again: a chunk PCA and its merges (face-sized, one core)
+    took 7.2-7.4 s of wall time with it against 5.9-6.1 s without. The single-threaded BLAS settings are
+    kept.
+    """
+    import dask
+
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    return env
 
 
 #: pass this instead of a client to run the same task graph on Dask's synchronous scheduler
