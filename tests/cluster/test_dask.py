@@ -15,8 +15,8 @@ from hierface.cluster.dask_run import SYNC, ClusterError, open_client
 from hierface.corpus.build import build_corpus
 from hierface.corpus.store import Corpus
 from hierface.hierarchy.build import TrainSettings, train_hierarchy
-from hierface.hierarchy.model import HierarchicalModel
 from hierface.hierarchy.spec import load_spec
+from tests.model_checks import assert_same_model
 
 SETTINGS = TrainSettings(chunk_size=50, subsample=40, merge_energy=0.99, max_components=60)
 
@@ -48,28 +48,11 @@ def _assert_same_corpus(a: Path, b: Path) -> None:
     assert [o.name for o in ca.observations] == [o.name for o in cb.observations]
 
 
-def _assert_same_model(a: Path, b: Path) -> None:
-    ma, mb = HierarchicalModel.load(a), HierarchicalModel.load(b)
-    assert ma.manifest["nodes"].keys() == mb.manifest["nodes"].keys()
-    for name in ma.node_names:
-        na, nb = ma.node_model(name), mb.node_model(name)
-        for pa, pb in ((na.luminance, nb.luminance), (na.hue, nb.hue), (na.saturation, nb.saturation),
-                       (na.glm.pca_, nb.glm.pca_)):
-            assert pa.n_components == pb.n_components
-            np.testing.assert_allclose(pa.eigenvalues_, pb.eigenvalues_, rtol=1e-6)
-            np.testing.assert_allclose(np.abs(np.sum(pa.components_[:5] * pb.components_[:5], axis=1)), 1, atol=1e-6)
-        pa, pb = ma.params(name), mb.params(name)
-        for kind in ("b_l", "alpha", "pose"):
-            np.testing.assert_allclose(np.abs(pa[kind]), np.abs(pb[kind]), rtol=1e-4, atol=1e-5, equal_nan=True)
-        if ma.node_info(name)["lut"]:
-            np.testing.assert_array_equal(np.asarray(ma.lut(name).values), np.asarray(mb.lut(name).values))
-
-
 def test_synchronous_scheduler_builds_and_trains_the_same(two_clips, local_corpus, local_model, tmp_path):
     build_corpus(two_clips, tmp_path / "corpus", progress=False, client=SYNC)
     _assert_same_corpus(local_corpus, tmp_path / "corpus")
     train_hierarchy(tmp_path / "corpus", load_spec("model2"), tmp_path / "model", settings=SETTINGS, client=SYNC)
-    _assert_same_model(local_model, tmp_path / "model")
+    assert_same_model(local_model, tmp_path / "model")
     assert not (tmp_path / "model" / ".stream").exists()
 
 
@@ -84,7 +67,7 @@ def test_local_cluster_of_two_worker_processes_gives_the_same(two_clips, local_c
         train_hierarchy(tmp_path / "corpus", load_spec("model2"), tmp_path / "model", settings=SETTINGS,
                         client=client)
     _assert_same_corpus(local_corpus, tmp_path / "corpus")
-    _assert_same_model(local_model, tmp_path / "model")
+    assert_same_model(local_model, tmp_path / "model")
 
 
 def test_cluster_options_are_checked(monkeypatch):

@@ -21,6 +21,7 @@ from hierface.models.colour import rgb_to_yiq
 from hierface.models.pca import PCAModel
 from hierface.models.scatter import EXACT_MAX_DIM
 from hierface.models.warp import PiecewiseAffineWarp
+from tests.model_checks import assert_same_model
 
 SMALL = TrainSettings(chunk_size=100, subsample=80, merge_energy=0.999)
 _CACHE: dict[str, Path] = {}
@@ -419,15 +420,7 @@ def _run(argv: list[str]) -> int:
 def test_two_threads_without_a_barrier_between_chunks_give_the_same_model(model1_dir, corpus_dir, tmp_path):
     out = tmp_path / "m1_jobs2"
     train_hierarchy(corpus_dir, load_spec("model1"), out, settings=SMALL, jobs=2)
-    a, b = HierarchicalModel.load(model1_dir), HierarchicalModel.load(out)
-    for name in a.node_names:
-        na, nb = a.node_model(name), b.node_model(name)
-        for pa, pb in ((na.luminance, nb.luminance), (na.hue, nb.hue), (na.saturation, nb.saturation),
-                       (na.glm.pca_, nb.glm.pca_)):
-            assert pa.n_components == pb.n_components
-            np.testing.assert_allclose(pa.eigenvalues_, pb.eigenvalues_, rtol=1e-9)
-        np.testing.assert_allclose(a.params(name)["alpha"], b.params(name)["alpha"], equal_nan=True)
-        assert a.node_info(name)["streaming_peak_components"] == b.node_info(name)["streaming_peak_components"]
+    assert_same_model(model1_dir, out, rtol=1e-9)
     assert not (out / ".stream").exists()
 
 

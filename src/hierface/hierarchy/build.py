@@ -56,7 +56,7 @@ from hierface.cluster.tree import TreeReducer
 from hierface.corpus.store import Corpus
 from hierface.errors import CorpusError, SpecError
 from hierface.hierarchy.lut import ColourLUT, LUTValueWriter, colour_outlier_scores, quantisation_range
-from hierface.hierarchy.node import DEFAULT_MARGIN, PARAM_KINDS, NodeModel, TextureSampler
+from hierface.hierarchy.node import DEFAULT_MARGIN, NodeModel, TextureSampler
 from hierface.io.files import RowBlocks, read_npz, write_npz
 from hierface.hierarchy.spec import HierarchySpec, NodeSpec, check_geometry
 from hierface.models.appearance import AppearanceModel, shape_weight
