@@ -149,7 +149,7 @@ def test_real_model_blinks_and_plots(model1_dir, tmp_path):  # noqa: F811
     assert set(res.tracks) == {"left", "right"} and res.fps == 25.0
     for eye in ("left", "right"):
         info = res.modes[eye]
-        c = m.params(info["node"])["c"][:, info["mode"]]
+        c = np.asarray(m.params(info["node"])["c"][:, info["mode"]], dtype=np.float64)  # stored as float32
         np.testing.assert_allclose(res.tracks[eye], info["sign"] * c / info["sd"], equal_nan=True)
         assert np.isnan(res.tracks[eye][~m.used]).all()
         for bl in res.blinks[eye]:
