@@ -91,10 +91,11 @@ def _run(args: argparse.Namespace) -> int:
 
 def _prepared_renderer(model, args: argparse.Namespace):
     """The renderer of ``args``' frame rate and background, warmed up (:meth:`Renderer.warm_up`)."""
-    from hierface.render.renderer import make_renderer
+    from hierface.render.renderer import VIDEO_CHROMA_STEP, make_renderer
 
+    # (the video is yuv420p: the hue and saturation are reconstructed at the resolution it keeps)
     renderer = make_renderer(model, fps=args.fps, background=args.background,
                              background_observation=args.background_observation,
-                             background_mode=args.background_mode)
+                             background_mode=args.background_mode, chroma_step=VIDEO_CHROMA_STEP)
     renderer.warm_up()
     return renderer

@@ -14,7 +14,10 @@ dozen numpy temporaries:
 * :func:`merge_textures` — the top-down merge of the children's shape-free
   textures into the root frame through their fixed sparse bilinear warps
   (:class:`~hierface.render.reconstruct.MergeOperator`), written straight into
-  a float32 batch.
+  a float32 batch;
+* :func:`interpolate_elements` — hue and saturation reconstructed on a coarse
+  grid of texture elements spread bilinearly to every element
+  (:class:`~hierface.render.reconstruct.ChromaGrid`).
 
 All release the GIL (``nogil``) and are cached on disk after their first
 compilation. They read their arrays without bounds checks: the callers pass
@@ -28,7 +31,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["inverse_sd_windows", "merge_textures", "nearest_keys", "repeats_previous"]
+__all__ = ["interpolate_elements", "inverse_sd_windows", "merge_textures", "nearest_keys", "repeats_previous"]
 
 
 @njit(cache=True, nogil=True)
@@ -168,3 +171,23 @@ def merge_textures(indptr, indices, weights, rows, lum, hs, merged):
             merged[b, o, 0] = v0
             merged[b, o, 1] = v1
             merged[b, o, 2] = v2
+
+
+@njit(cache=True, nogil=True)
+def interpolate_elements(sub, taps, weights, out):
+    """``out[b, e] = sum_j weights[e, j] sub[b, taps[e, j]]``: a batch of values on a coarse set of
+    texture elements spread to every element (:class:`~hierface.render.reconstruct.ChromaGrid`).
+
+    Parameters
+    ----------
+    sub : (B, m) float32 values on the coarse elements.
+    taps : (n, 4) int32 coarse element of each tap (< m); weights : (n, 4) float32.
+    out : (B, n) float32, written (it may be a strided view of a larger array: rows are contiguous).
+    """
+    n = taps.shape[0]
+    for b in range(sub.shape[0]):
+        s = sub[b]
+        o = out[b]
+        for e in range(n):
+            o[e] = (weights[e, 0] * s[taps[e, 0]] + weights[e, 1] * s[taps[e, 1]]
+                    + weights[e, 2] * s[taps[e, 2]] + weights[e, 3] * s[taps[e, 3]])

@@ -51,13 +51,15 @@ from hierface.hierarchy.lut import colour_outlier_scores
 from hierface.hierarchy.spec import HierarchySpec
 from hierface.models.colour import YIQ_TO_RGB
 from hierface.models.warp import PiecewiseAffineWarp
-from hierface.render.batch_kernels import inverse_sd_windows, merge_textures, nearest_keys, repeats_previous
+from hierface.render.batch_kernels import (interpolate_elements, inverse_sd_windows, merge_textures, nearest_keys,
+                                           repeats_previous)
 
 __all__ = [
     "Reconstructor",
     "Reconstruction",
     "NodeOutput",
     "MergeOperator",
+    "ChromaGrid",
     "StreamingInverseSD",
     "combine_shapes",
     "owned_landmarks",
@@ -202,6 +204,74 @@ class MergeOperator:
     def apply(self, merged: np.ndarray, child_texture: np.ndarray) -> None:
         """Paint ``child_texture`` ((n_child,) or (n_child, C)) over ``merged`` in place."""
         merged[self.rows] = self.matrix @ np.asarray(child_texture, dtype=np.float64)
+
+
+# ----------------------------------------------------------------------------- coarse chroma
+
+
+class ChromaGrid:
+    """The root's texture elements on a grid every ``step`` reference pixels, and the bilinear weights
+    that spread values on them back to every element.
+
+    The parent approximation's hue and saturation (eq. 9.4 through the root's hundreds of modes)
+    can be reconstructed on these few elements alone and interpolated: the video is encoded as
+    yuv420p (and JPEG as 4:2:0), which keeps the chroma at half resolution in each direction anyway.
+    Element ``e`` at reference pixel (x, y) takes the grid pixels ``(x - x mod step, y - y mod
+    step)``, one step right and one down, with the bilinear weights; a grid pixel outside the mask
+    stands for its nearest texture element (as :meth:`PiecewiseAffineWarp.paint` extends a
+    texture past its hull), and one past the frame edge gets no weight. Elements on the grid keep
+    their own value.
+
+    Parameters
+    ----------
+    warp : the root's reference-frame warp.
+    step : grid spacing in reference pixels (>= 2).
+
+    Attributes
+    ----------
+    elements : (m,) the texture elements values are needed on (m ~ n / step^2, plus a few at the
+        mask's edge).
+    taps : (n, 4) int32 index into ``elements`` of each element's four grid neighbours.
+    weights : (n, 4) float32 their bilinear weights (summing to 1).
+    """
+
+    def __init__(self, warp: PiecewiseAffineWarp, step: int) -> None:
+        step = int(step)
+        if step < 2:
+            raise HierfaceError(f"the chroma grid step must be >= 2, got {step}")
+        self.step = step
+        h, w = warp.frame_shape
+        pix = np.asarray(warp.pixel_index, dtype=np.intp)
+        x, y = pix % w, pix // w
+        gx, gy = x - x % step, y - y % step
+        fx, fy = (x - gx) / step, (y - gy) / step
+        gx1, gy1 = gx + step, gy + step
+        fx = np.where(gx1 < w, fx, 0.0)  # (past the frame edge: the tap gets no weight)
+        fy = np.where(gy1 < h, fy, 0.0)
+        gx1, gy1 = np.minimum(gx1, w - 1), np.minimum(gy1, h - 1)
+        nearest = warp.nearest_element
+        corners = [(gy, gx, (1 - fx) * (1 - fy)), (gy, gx1, fx * (1 - fy)), (gy1, gx, (1 - fx) * fy),
+                   (gy1, gx1, fx * fy)]
+        tap_elements = np.stack([nearest[yy * w + xx] for yy, xx, _ in corners], axis=1)  # (n, 4)
+        weights = np.stack([ww for _, _, ww in corners], axis=1)
+        # a tap without weight reads the first corner (whose weight is never 0), so it adds no element
+        tap_elements = np.where(weights > 0, tap_elements, tap_elements[:, :1])
+        self.elements, inverse = np.unique(tap_elements, return_inverse=True)
+        self.taps = np.ascontiguousarray(inverse.reshape(tap_elements.shape), dtype=np.int32)
+        self.weights = np.ascontiguousarray(weights, dtype=np.float32)
+
+    @property
+    def n_elements(self) -> int:
+        return int(self.elements.size)
+
+    def spread(self, sub: np.ndarray, out: np.ndarray) -> None:
+        """Values ``sub`` (B, m) float32 on :attr:`elements` spread to every element, into ``out`` (B, n) float32."""
+        sub = np.ascontiguousarray(sub, dtype=np.float32)
+        if sub.ndim != 2 or sub.shape[1] != self.n_elements or out.shape != (sub.shape[0], len(self.taps)) \
+                or out.dtype != np.float32 or out.strides[1] != 4:  # (the kernel reads without bounds checks)
+            raise ValueError(f"spread takes (B, {self.n_elements}) values into a (B, {len(self.taps)}) float32 "
+                             f"array with contiguous rows, got {sub.shape} and {out.shape}")
+        interpolate_elements(sub, self.taps, self.weights, out)
 
 
 # ----------------------------------------------------------------------------- parent approximation
@@ -663,6 +733,13 @@ class Reconstructor:
         matched (default 6; ``None`` keeps every row). A few GRID frames carry a
         colour cast (mouth rows with mean hue 0.26 against 0.16, ~7 s.d. out);
         a nearest-luminance match on one tints a single frame orange.
+    chroma_step : int, keyword-only
+        With the parent approximation, reconstruct the hue and saturation (eq. 9.4) on the root's
+        texture elements every ``chroma_step`` reference pixels only and interpolate them bilinearly
+        to the others (:class:`ChromaGrid`; 2 costs about a quarter of the full product). For video
+        that is encoded with half-resolution chroma (yuv420p, 4:2:0 JPEG) the difference is below
+        what the encoder keeps (docs/render.md). Default 1: every element. The luminance, the
+        projections and ``approx_params`` are unchanged.
 
     Examples
     --------
@@ -673,7 +750,7 @@ class Reconstructor:
 
     def __init__(self, model, *, parent_approximation: bool = True, clamp_sd: float = 2.0,
                  unsharp: bool | None = None, unsharp_alpha: float | None = None,
-                 lut_smoothing: bool = True, lut_outlier_sd: float | None = 6.0) -> None:
+                 lut_smoothing: bool = True, lut_outlier_sd: float | None = 6.0, chroma_step: int = 1) -> None:
         if clamp_sd <= 0:
             raise HierfaceError(f"clamp_sd must be positive (the thesis uses 2), got {clamp_sd}")
         self.model = model
@@ -709,6 +786,15 @@ class Reconstructor:
         self._pa = [(p.mean_.astype(np.float32), np.ascontiguousarray(p.components_, dtype=np.float32),
                      (self.clamp_sd * p.std_).astype(np.float32)) for p in self.root_pcas]
         self._region_owner, self._regions = self._painter_regions()
+        if int(chroma_step) < 1:
+            raise HierfaceError(f"chroma_step must be >= 1 (1: every texture element), got {chroma_step}")
+        self.chroma_step = int(chroma_step)
+        self.chroma_grid = ChromaGrid(self.root.warp, self.chroma_step) \
+            if self.chroma_step > 1 and self.parent_approximation else None
+        # the hue and saturation means and bases on the grid's elements (the reconstruction's products)
+        self._pa_grid = {} if self.chroma_grid is None else {
+            ch: (self._pa[ch][0][self.chroma_grid.elements],
+                 np.ascontiguousarray(self._pa[ch][1][:, self.chroma_grid.elements])) for ch in (1, 2)}
         self._owned = owned_landmarks(self.spec)
         self._lum_stack: list | None = None  # the regions' luminance folds (built on first use)
         # parent-approximation state carried from one batch to the next (see _approximate)
@@ -977,7 +1063,23 @@ class Reconstructor:
             last = self._last_weights.get(ch)
             src = _reuse_index(bc, None if last is None else last[0])
             fresh = np.flatnonzero(src == np.arange(B))
-            if fresh.size == B:
+            grid = self.chroma_grid if ch > 0 else None
+            if grid is not None:  # hue and saturation on the coarse grid, spread to every element
+                mean_g, comps_g = self._pa_grid[ch]
+
+                def reconstruct(rows, comps=comps_g, mean=mean_g, bc=bc, grid=grid):
+                    sub = bc[rows] @ comps if rows.size < B else bc @ comps
+                    sub += mean
+                    full = np.empty((len(rows), grid.taps.shape[0]), dtype=np.float32)
+                    grid.spread(sub, full)
+                    return full
+                if fresh.size == B:
+                    sub = bc @ comps_g
+                    sub += mean_g
+                    grid.spread(sub, out[ch])
+                else:
+                    out[ch] = _gather_rows(fresh, src, None if last is None else last[1], reconstruct)
+            elif fresh.size == B:
                 np.matmul(bc, comps, out=out[ch])
                 out[ch] += mean
             else:

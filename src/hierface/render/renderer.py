@@ -70,11 +70,16 @@ from hierface.render.postprocess import unsharp_mask
 from hierface.render.reconstruct import Reconstruction, Reconstructor
 
 __all__ = ["TriangleRemap", "Renderer", "RenderedFrame", "render_frames", "render_stream", "render_video",
-           "make_renderer", "corpus_background", "prepare_tracks"]
+           "make_renderer", "corpus_background", "prepare_tracks", "VIDEO_CHROMA_STEP"]
 
 log = logging.getLogger(__name__)
 
 _ENCODE_QUEUE = 16  # frames rendered ahead of the encoder thread (~0.3 MB each at 360x288)
+
+#: The ``chroma_step`` (:class:`~hierface.render.reconstruct.Reconstructor`) of renderers made for
+#: video: yuv420p keeps the chroma at half resolution, so the hue and saturation are reconstructed
+#: on every second texture element in each direction (docs/render.md gives the difference).
+VIDEO_CHROMA_STEP = 2
 
 
 class TriangleRemap:
@@ -956,6 +961,8 @@ def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.Path
     ``encoder_threads`` is x264's thread count (None: x264's default, ~1.5 per core). The default 1
     suits rendering: the renderer's own threads keep the other core busy, one x264 thread needs
     about a quarter less CPU per frame than several, and its output is the same on every run.
+    A renderer it makes itself reconstructs the chroma at the video's resolution
+    (``chroma_step=VIDEO_CHROMA_STEP`` unless ``options`` say otherwise).
     While it runs, BLAS and OpenCV keep to one thread each (process-wide; restored after): its own
     three threads already use the cores.
 
@@ -965,6 +972,7 @@ def render_video(model, tracks: Mapping[str, np.ndarray], out_mp4: str | os.Path
     """
     tr, n = prepare_tracks(model, tracks, rate=rate, fps=fps)
     if renderer is None:
+        options.setdefault("chroma_step", VIDEO_CHROMA_STEP)
         renderer = make_renderer(model, fps=fps, background=background, background_observation=background_observation,
                                  background_mode=background_mode, **options)
     # the renderer's threads (reconstruction, compositing, encoding) share the cores: one BLAS and one
