@@ -15,6 +15,9 @@ Measured in the same run, medians over ``--repeats``:
 
 * ``startup_s`` — preparing the renderer (model arrays, merge operators, look-up tables);
 * ``render_fps`` — :func:`render_frames` alone (reconstruct + composite, no encoding);
+* ``reconstruct_ms``, ``composite_ms`` — CPU milliseconds per frame of the reconstruction and of the
+  compositing, one after the other in one thread (BLAS and OpenCV at one thread, as render_video runs
+  them), and ``encode_ms`` — x264's CPU per frame with one thread (from ``encode_1thread_cpu_s``);
 * ``encode_fps`` — encoding the same frames alone (``VideoWriter``, x264 ``veryfast``, crf 18,
   the renderer's settings), the faster of one x264 thread (render_video's default) and x264's
   own thread count (both are recorded);
@@ -26,7 +29,7 @@ Measured in the same run, medians over ``--repeats``:
   ``animate_s`` (issue 7's goal: >= 5 at 50 fps) and ``animate_ratio`` = ``animate_s`` over
   encoding alone (issue 16's goal: <= 1.5 on 60 s of speech, model1, 50 fps);
   ``animate_cpu_s`` and ``encode_1thread_cpu_s`` are their CPU seconds (all threads), which a busy
-  machine does not inflate as it does the wall-clock times.
+  machine does not inflate as it does the wall-clock times, and ``animate_cpu_ratio`` their ratio.
 
 ``--seconds S`` loops the speech (the files given, one after another) to S seconds. The
 commands set their own thread budget, so no thread variables are needed.
@@ -75,6 +78,34 @@ def _tracks(model, keyframes: str, speech: str | None, method: str | None = None
     return tracks, "training mouth parameters"
 
 
+def _video_options() -> dict:
+    """The renderer options ``render_video`` and ``hierface animate`` use (the chroma grid; none before it existed)."""
+    import hierface.render.renderer as renderer
+
+    step = getattr(renderer, "VIDEO_CHROMA_STEP", None)
+    return {} if step is None else {"chroma_step": step}
+
+
+def _split_cpu(model, renderer, tracks, fps: int) -> tuple[float, float, int]:
+    """CPU seconds of the reconstruction and of the compositing of every frame, in this thread alone."""
+    from hierface.render.renderer import prepare_tracks
+
+    tr, n = prepare_tracks(model, tracks, rate=50, fps=fps)
+    recs = iter(renderer.rec.stream(({k: tr[k][i] for k in tr} for i in range(n)), batch=64, first_batch=8))
+    rec_s = comp_s = 0.0
+    count = 0
+    while True:
+        c0 = time.thread_time()
+        rec = next(recs, None)
+        c1 = time.thread_time()
+        rec_s += c1 - c0
+        if rec is None:
+            return rec_s, comp_s, count
+        renderer._output_frame(count, rec)  # (what Renderer.frames does with each reconstruction)
+        comp_s += time.thread_time() - c1
+        count += 1
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", required=True, type=Path)
@@ -93,6 +124,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
+
+    import cv2
 
     from hierface.hierarchy.model import HierarchicalModel
     from hierface.io.encode import VideoWriter
@@ -127,14 +160,23 @@ def main(argv=None) -> int:
     n = next(iter(tracks.values())).shape[0]
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
+        video = _video_options()
         for rep in range(args.repeats):
             t0 = time.perf_counter()
-            renderer = make_renderer(model, fps=args.fps)
+            renderer = make_renderer(model, fps=args.fps, **video)
             startup = time.perf_counter() - t0
             t0 = time.perf_counter()
             with threadpool_limits(limits=1, user_api="blas"):  # render_video's own budget
                 frames = list(render_frames(model, tracks, rate=50, fps=args.fps, renderer=renderer))
             render_s = time.perf_counter() - t0
+            cv_threads = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+            try:
+                with threadpool_limits(limits=1, user_api="blas"):
+                    rec_cpu, comp_cpu, n_split = _split_cpu(model, make_renderer(model, fps=args.fps, **video),
+                                                            tracks, args.fps)
+            finally:
+                cv2.setNumThreads(cv_threads)
             n_out = len(frames)
             size = (frames[0].shape[1], frames[0].shape[0])
             # encoding alone, with render_video's settings: one x264 thread (its default) and x264's own
@@ -150,14 +192,15 @@ def main(argv=None) -> int:
                 enc_cpu[threads] = time.process_time() - c0
             encode_s = min(enc.values())
             del frames
-            renderer = make_renderer(model, fps=args.fps)
+            renderer = make_renderer(model, fps=args.fps, **video)
             t0 = time.perf_counter()
             render_video(model, tracks, Path(tmp) / "video.mp4", rate=50, fps=args.fps, progress=False,
                          renderer=renderer)
             video_s = time.perf_counter() - t0
             run = {"startup_s": startup, "render_fps": n_out / render_s, "encode_fps": n_out / encode_s,
                    "encode_s": encode_s, "encode_1thread_s": enc[1], "encode_auto_threads_s": enc[None],
-                   "encode_1thread_cpu_s": enc_cpu[1],
+                   "encode_1thread_cpu_s": enc_cpu[1], "reconstruct_ms": 1000 * rec_cpu / n_split,
+                   "composite_ms": 1000 * comp_cpu / n_split, "encode_ms": 1000 * enc_cpu[1] / n_out,
                    "render_video_s": video_s, "render_video_fps": n_out / video_s, "ratio": video_s / encode_s}
             if args.speech is not None and "speech" in model.manifest.get("stages", {}):
                 out = Path(tmp) / "animate.mp4"
@@ -173,6 +216,7 @@ def main(argv=None) -> int:
                 run["animate_cpu_s"] = _children_cpu() - c0
                 run["x_real_time"] = (n / 50) / run["animate_s"]
                 run["animate_ratio"] = run["animate_s"] / encode_s
+                run["animate_cpu_ratio"] = run["animate_cpu_s"] / enc_cpu[1]
             runs.append(run)
             print(f"run {rep + 1}: " + ", ".join(f"{k} {v:.2f}" for k, v in run.items()), flush=True)
     med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
@@ -183,7 +227,8 @@ def main(argv=None) -> int:
               "load_avg": os.getloadavg(), "commit": _commit(), "command": " ".join(sys.argv)}
     print(f"{model.spec.name}: {result['n_frames']} frames at {args.fps} fps ({mouth_source}); startup "
           f"{med['startup_s']:.2f} s; render {med['render_fps']:.1f} frames/s; encode alone {med['encode_fps']:.1f} "
-          f"frames/s; render_video / encode alone = {med['ratio']:.2f}"
+          f"frames/s; render_video / encode alone = {med['ratio']:.2f}; CPU per frame: reconstruction "
+          f"{med['reconstruct_ms']:.2f} ms, compositing {med['composite_ms']:.2f} ms, x264 {med['encode_ms']:.2f} ms"
           + (f"; animate {med['animate_s']:.2f} s = {med['x_real_time']:.2f}x real time = {med['animate_ratio']:.2f}x "
              "encoding alone" if "animate_s" in med else ""))
     if args.json:

@@ -7,9 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hierface.errors import HierfaceError
 from hierface.hierarchy.spec import load_spec, parse_spec
 from hierface.models.pca import PCAModel
 from hierface.render.reconstruct import (
+    ChromaGrid,
     NodeOutput,
     Reconstructor,
     StreamingInverseSD,
@@ -403,3 +405,78 @@ def test_bad_parameters_get_a_clear_error(model1):
         np.testing.assert_allclose(out[i].texture, mean.texture, atol=1e-5)
     assert np.abs(out[0].texture - mean.texture).max() > 1e-3
     np.testing.assert_array_equal(out[0].texture, out[4].texture)
+
+
+# ------------------------------------------------------------------ chroma on a coarse grid
+
+
+def _square_warp(size: float = 10.0, frame: int = 14):
+    from hierface.models.warp import PiecewiseAffineWarp
+
+    pts = np.array([[1, 1], [1 + size, 1], [1, 1 + size], [1 + size, 1 + size]], dtype=float)
+    return PiecewiseAffineWarp(pts, frame_shape=(frame, frame))
+
+
+@pytest.mark.parametrize("step", [2, 3])
+def test_chroma_grid_reproduces_affine_values_and_keeps_grid_elements(step):
+    """Bilinear spreading is exact for a texture affine in (x, y) where every tap lies in the mask,
+    and an element on the grid keeps its own value; the weights sum to 1."""
+    warp = _square_warp()
+    grid = ChromaGrid(warp, step)
+    xy = warp.pixel_xy
+    values = 0.3 + 0.02 * xy[:, 0] - 0.05 * xy[:, 1]
+    np.testing.assert_allclose(grid.weights.sum(axis=1), 1.0, atol=1e-6)
+    assert grid.n_elements < warp.n_pixels
+    out = np.empty((2, warp.n_pixels), dtype=np.float32)
+    sub = np.stack([values[grid.elements], 2 * values[grid.elements]]).astype(np.float32)
+    grid.spread(sub, out)
+    x, y = xy[:, 0], xy[:, 1]
+    # the element's four grid pixels inside the square: the bilinear interpolation of an affine function
+    inside = (x - x % step + step <= 11) & (y - y % step + step <= 11) & (x - x % step >= 1) & (y - y % step >= 1)
+    assert inside.sum() > 20
+    np.testing.assert_allclose(out[0, inside], values[inside], atol=1e-5)
+    np.testing.assert_allclose(out[1, inside], 2 * values[inside], atol=1e-5)
+    on_grid = (x % step == 0) & (y % step == 0)
+    np.testing.assert_array_equal(out[0, on_grid], values[on_grid].astype(np.float32))
+    # away from the square's inside, values come from the nearest mask element (never past the edge)
+    assert np.all(out[0] >= values.min() - 1e-5) and np.all(out[0] <= values.max() + 1e-5)
+
+
+def test_chroma_grid_rejects_bad_steps_and_arrays():
+    warp = _square_warp()
+    with pytest.raises(Exception, match="step"):
+        ChromaGrid(warp, 1)
+    grid = ChromaGrid(warp, 2)
+    with pytest.raises(ValueError, match="spread"):
+        grid.spread(np.zeros((1, grid.n_elements + 1), np.float32), np.empty((1, warp.n_pixels), np.float32))
+
+
+def test_coarse_chroma_changes_only_hue_and_saturation(model1):
+    """chroma_step=2 on a real model: the luminance and the clamped weights are the full
+    reconstruction's, the hue and saturation are its values on the grid spread to the other
+    elements, and close to the full ones (I/Q within 0.1 at the sharpest chroma edges, 0.002 on average)."""
+    k = {n: model1.node_model(n).appearance.n_components for n in ("mouth", "left_eye")}
+    rng = np.random.default_rng(5)
+    frames = [{"mouth": rng.normal(size=k["mouth"]), "left_eye": rng.normal(size=k["left_eye"]) * (t > 6)}
+              for t in range(24)]
+    frames += [frames[-1]] * 4  # repeated frames take the reuse path
+    with pytest.raises(HierfaceError, match="chroma_step"):
+        Reconstructor(model1, chroma_step=0)
+    full = list(Reconstructor(model1).stream(iter(frames), batch=8))
+    coarse_rec = Reconstructor(model1, chroma_step=2)
+    coarse = list(coarse_rec.stream(iter(frames), batch=8))
+    grid = coarse_rec.chroma_grid
+    assert grid is not None and grid.n_elements < 0.35 * model1.node_model(coarse_rec.root_name).n_pixels
+    worst, mean = 0.0, []
+    for t, (a, b) in enumerate(zip(full, coarse)):
+        np.testing.assert_array_equal(a.texture[:, 0], b.texture[:, 0], err_msg=f"frame {t}")
+        for pa, pb in zip(a.approx_params, b.approx_params):
+            np.testing.assert_array_equal(pa, pb)
+        for ch in (1, 2):
+            want = np.empty((1, grid.taps.shape[0]), np.float32)
+            grid.spread(a.texture[grid.elements, ch][None], want)
+            np.testing.assert_allclose(b.texture[:, ch], want[0], atol=2e-6, err_msg=f"frame {t}")
+            d = np.abs(b.texture[:, ch] - a.texture[:, ch])
+            worst = max(worst, float(d.max()))
+            mean.append(float(d.mean()))
+    assert worst < 0.1 and np.mean(mean) < 0.002, (worst, np.mean(mean))

@@ -416,3 +416,37 @@ def test_warm_up_and_reuse_leave_the_frames_unchanged(model1):
     np.testing.assert_array_equal(render(warmed), fresh)
     np.testing.assert_array_equal(render(warmed), fresh)  # and a second video on the same renderer
     assert np.abs(np.diff(fresh.astype(int), axis=0)).mean() > 0.1  # the frames move
+
+
+def _decoded(path, fmt="rgb24"):
+    with av.open(str(path)) as c:
+        return np.stack([f.to_ndarray(format=fmt) for f in c.decode(video=0)])
+
+
+def _psnr(a, b):
+    return 10 * np.log10(255.0 ** 2 / np.mean((a.astype(np.float64) - b) ** 2))
+
+
+def test_video_chroma_grid_costs_nothing_the_encoder_keeps(model1, tmp_path):
+    """render_video reconstructs hue and saturation on the 2-px grid (VIDEO_CHROMA_STEP) by default.
+    Tolerance: decoded against the full-chroma rendered frames, the video is within 0.15 dB PSNR of
+    the full-chroma video (x264 veryfast crf 18, yuv420p: ~38 dB both), and the two videos' decoded
+    chroma planes agree to >= 45 dB."""
+    from hierface.render.renderer import VIDEO_CHROMA_STEP, make_renderer
+
+    assert VIDEO_CHROMA_STEP == 2
+    tracks = _tracks(model1, 30, start=40)
+    ref = np.stack(list(render_frames(model1, tracks, rate=25, fps=50,
+                                      renderer=make_renderer(model1, fps=50, chroma_step=1))))
+    paths = {}
+    for name, opts in (("full", {"chroma_step": 1}), ("default", {}), ("grid", {"chroma_step": 2})):
+        paths[name] = tmp_path / f"{name}.mp4"
+        render_video(model1, tracks, paths[name], rate=25, fps=50, progress=False, **opts)
+    full, grid, default = (_decoded(paths[k]) for k in ("full", "grid", "default"))
+    np.testing.assert_array_equal(default, grid)  # the default is the grid
+    assert not np.array_equal(grid, full)
+    p_full, p_grid = _psnr(full, ref), _psnr(grid, ref)
+    assert p_full > 30 and p_grid >= p_full - 0.15, (p_full, p_grid)
+    h = ref.shape[1]
+    uv_full, uv_grid = (_decoded(paths[k], "yuv420p")[:, h:] for k in ("full", "grid"))
+    assert _psnr(uv_grid, uv_full) >= 45

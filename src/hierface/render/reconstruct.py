@@ -753,6 +753,8 @@ class Reconstructor:
                  lut_smoothing: bool = True, lut_outlier_sd: float | None = 6.0, chroma_step: int = 1) -> None:
         if clamp_sd <= 0:
             raise HierfaceError(f"clamp_sd must be positive (the thesis uses 2), got {clamp_sd}")
+        if int(chroma_step) < 1:
+            raise HierfaceError(f"chroma_step must be >= 1 (1: every texture element), got {chroma_step}")
         self.model = model
         self.spec: HierarchySpec = model.spec
         self.parent_approximation = bool(parent_approximation)
@@ -786,8 +788,6 @@ class Reconstructor:
         self._pa = [(p.mean_.astype(np.float32), np.ascontiguousarray(p.components_, dtype=np.float32),
                      (self.clamp_sd * p.std_).astype(np.float32)) for p in self.root_pcas]
         self._region_owner, self._regions = self._painter_regions()
-        if int(chroma_step) < 1:
-            raise HierfaceError(f"chroma_step must be >= 1 (1: every texture element), got {chroma_step}")
         self.chroma_step = int(chroma_step)
         self.chroma_grid = ChromaGrid(self.root.warp, self.chroma_step) \
             if self.chroma_step > 1 and self.parent_approximation else None
