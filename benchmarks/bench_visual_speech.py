@@ -6,13 +6,14 @@ a fresh clone after ``make install``; everything it builds goes under ``--work``
 
     .venv/bin/python benchmarks/bench_visual_speech.py                 # 10-fold CV on train + the 20 dev clips
     .venv/bin/python benchmarks/bench_visual_speech.py --max-folds 3   # quicker: the first 3 folds
+    .venv/bin/python benchmarks/bench_visual_speech.py --skip-cv       # quickest: the 20 dev clips only
 
 It prints, per protocol, every method's errors as ratios to the same run's ``mean_mouth`` and the
 checks of the visual-speech goals (shape RMS <= 0.80x and luminance RMS <= 0.85x the mean mouth,
 mouth-opening r >= 0.85 and >= 0.35 above ``mismatched_audio``, |A/V offset| <= 0.5 frame; the
 real-mouth method's opening amplitude within 0.8-1.2 while it beats ``mean_mouth`` and
 ``nearest_frame`` on shape RMS; the default method's silence error at most half of the HMCM's),
-and writes them to ``benchmarks/results/visual_speech.json``.
+and writes them to ``benchmarks/results/visual_speech.json`` (``--json`` to choose).
 """
 
 from __future__ import annotations
@@ -104,6 +105,8 @@ def main() -> None:
     ap.add_argument("--max-folds", type=int, help="run only the first N folds")
     ap.add_argument("--methods", default=METHODS)
     ap.add_argument("--skip-cv", action="store_true", help="held-out dev clips only")
+    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "visual_speech.json"),
+                    help="results file (default benchmarks/results/visual_speech.json)")
     args = ap.parse_args()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -132,7 +135,8 @@ def main() -> None:
         print(f"\n## {name} ({rows['mean_mouth']['n']} observations, {secs:.0f} s)\n")
         print(table(rows))
         print("\n" + "\n".join(f"- {k}: {v}" for k, v in results["protocols"][name]["checks"].items()))
-    dest = ROOT / "benchmarks" / "results" / "visual_speech.json"
+    dest = Path(args.json)
+    dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     print(f"\nwrote {dest}")
 
