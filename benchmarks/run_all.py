@@ -108,7 +108,7 @@ STATIC = [
      "see [McGurk](#evaluate-mcgurk-experiment)"),
     ("Evaluate: synthetic speaker vs known truth", "opening r mean **0.802-0.807**, median 0.823-0.832",
      "other clip's speech r 0.26", "2-core x86_64 VM", "2026-12-12 (kept)", "-",
-     "`.venv/bin/python -m pytest tests/synthesis/test_truth_opening.py`"),
+     "`.venv/bin/python -m pytest -s tests/synthesis/test_truth_opening.py`"),
     ("Test suite, fresh clone (CI=true)", "**855 passed**, 1 skipped in **903 s** of pytest (15.1 min; another "
      "engineer's training ran beside it at lower priority)", "2-core VM, 2026-12-12: 565 passed in 400 s",
      "AMD EPYC, 2 CPUs", "2026-12-17", "6833f93", "`CI=true bash .ci/run`"),
