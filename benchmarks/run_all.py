@@ -102,10 +102,10 @@ STATIC = [
      "regressor 386 s wall (load ~15, commit e00ccc8)", "the fits before, same data: SAM 23.3 s, HMCM 96.9 s of CPU "
      "(3.4x, 10.4x)", "AMD EPYC, 2 CPUs", "2026-12-17", "fc77f8b",
      "`.venv/bin/python benchmarks/bench_speech_fit.py fit bench_work/m2 --out new.npz` (`benchmarks/results/speech_fit_m2r.json`)"),
-    ("Evaluate: McGurk experiment (simulated 20 participants)", "planted effect recovered: type F(1, 19) = 47.5, "
-     "size F(2, 38) = 13.0 (responses **simulated**, not human)", "planted P(McGurk) real 0.45-0.75, synthetic "
-     "0.35-0.42", "2-core VM, Chromium 156", "2026-12-12 (kept)", "-",
-     "see [McGurk](#evaluate-mcgurk-experiment)"),
+    ("Evaluate: McGurk experiment (simulated 20 participants)", "planted effect recovered: type F(1, 19) = 68.9, "
+     "size F(2, 38) = 12.1 (responses **simulated**, not human)", "planted P(McGurk) real 0.45-0.75, synthetic "
+     "0.35-0.42", "AMD EPYC, 2 CPUs, Chromium 156, load 12-15", "2026-12-17 22:11", "dd4b72a",
+     "see [McGurk](#evaluate-mcgurk-experiment) (`benchmarks/results/mcgurk.md`)"),
     ("Evaluate: synthetic speaker vs known truth", "opening r mean **0.802-0.807**, median 0.823-0.832",
      "other clip's speech r 0.26", "2-core x86_64 VM", "2026-12-12 (kept)", "-",
      "`.venv/bin/python -m pytest -s tests/synthesis/test_truth_opening.py`"),
