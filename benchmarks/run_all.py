@@ -112,9 +112,10 @@ STATIC = [
     ("Test suite, fresh clone (CI=true)", "**855 passed**, 1 skipped in **903 s** of pytest (15.1 min; another "
      "engineer's training ran beside it at lower priority)", "2-core VM, 2026-12-12: 565 passed in 400 s",
      "AMD EPYC, 2 CPUs", "2026-12-17", "6833f93", "`CI=true bash .ci/run`"),
-    ("Demo (`make demo`, fresh clone, including its install)", "**4 min 20 s**, exit 0; default `select` mouth vs "
-     "the generator's true opening r = 0.794", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765)",
-     "AMD EPYC, 2 CPUs, load ~1", "2026-12-17", "03e0c14", "`make demo`"),
+    ("Demo (`make demo`, fresh clone, including its install)", "**5 min 17 s**, exit 0; default `select` mouth vs "
+     "the generator's true opening r = 0.802", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765); AMD EPYC, "
+     "2026-12-17, 03e0c14, load ~1: 4 min 20 s (r 0.794)",
+     "AMD EPYC, 2 CPUs, the test suite running beside it", "2026-12-17", "02da9e5", "`make demo`"),
 ]
 
 

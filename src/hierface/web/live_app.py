@@ -153,13 +153,14 @@ class LiveService:
 
         Call it holding ``batch_lock``: a renderer renders one video at a time.
         """
-        from hierface.render.renderer import make_renderer
+        from hierface.render.renderer import VIDEO_CHROMA_STEP, make_renderer
 
         key = (int(fps), str(background))
         renderer = self._renderers.get(key)
         if renderer is None:
             shared = next(iter(self._renderers.values()), None)
-            options = {} if shared is None else {"reconstructor": shared.rec}
+            # an MP4 keeps chroma at half resolution: the same chroma grid as render_video's renderers
+            options = {"chroma_step": VIDEO_CHROMA_STEP} if shared is None else {"reconstructor": shared.rec}
             renderer = make_renderer(self.live.model, fps=fps, background=background, background_mode="pingpong",
                                      **options)
             self._renderers[key] = renderer
