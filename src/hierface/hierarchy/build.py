@@ -694,9 +694,7 @@ def _texture_pass_local(corpus: Corpus, states: dict, used_idx: np.ndarray, sett
         for (name, ch), model in zip(tasks, done):
             finals[name][ch] = model
     except BaseException:
-        for f in previous.values():
-            f.cancel()
-        if pool is not None:
+        if pool is not None:  # queued jobs cancelled, running ones finished before the tables are aborted
             pool.shutdown(wait=True, cancel_futures=True)
         for st in states.values():
             if st.lut_writer is not None:
