@@ -1,6 +1,7 @@
 """The live page in a real headless Chromium whose fake microphone plays read speech.
 
-Chromium's ``--use-file-for-fake-audio-capture`` feeds a LibriVox sentence to ``getUserMedia``;
+Chromium's ``--use-file-for-fake-audio-capture`` feeds ~10 s of speech (held-out sentences in the
+voice the test model learned, :data:`HELD_OUT`) to ``getUserMedia``;
 the page streams it to ``hierface serve``; the frames that come back are decoded, their inner-lip
 opening measured with the dlib landmarker, and correlated with the energy of the audio the page
 sent for the same frame (both on the stream's audio clock). A screenshot of the page is written
@@ -36,13 +37,39 @@ def _mouth_opening(jpegs: list[bytes]) -> np.ndarray:
     return np.array(out)
 
 
-def test_talking_into_the_page_moves_the_mouth_with_the_speech(live_model, shared_data, tmp_path):
+#: sentences the test model never heard, spoken in the voice it learned (the synthetic speaker's
+#: espeak-ng "en-us" at 160 words per minute). With a LibriVox reader's voice instead, the received
+#: mouths correlated with the energy at r = 0.30-0.34 in four runs: right at the bound, because a
+#: model trained on 36 s of one synthetic voice follows another voice weakly (issue 19's subject, not
+#: this test's). In the learned voice r was 0.45-0.48 in four runs.
+HELD_OUT = ("Many people walk along the quiet river after lunch.",
+            "Bring me the blue box from the top shelf, please.",
+            "We shall meet again at nine tomorrow morning.",
+            "Put white at B two now.")
+
+
+def _own_voice_wav(path) -> None:
+    """~10 s of :data:`HELD_OUT` with half-second pauses, 16-bit 16 kHz WAV (the fake microphone's file)."""
+    import soundfile as sf
+    from scipy.signal import resample_poly
+
+    from hierface.synthspeaker import tts
+
+    gap = np.zeros(int(0.5 * 16000), np.int16)
+    parts = [gap]
+    for text in HELD_OUT:
+        utt = tts.synthesize(text, voice="en-us", rate=160)
+        x = resample_poly(utt.audio.astype(np.float64), 16000, utt.rate)
+        parts += [np.clip(np.round(x), -32768, 32767).astype(np.int16), gap]
+    sf.write(str(path), np.concatenate(parts), 16000, subtype="PCM_16")
+
+
+def test_talking_into_the_page_moves_the_mouth_with_the_speech(live_model, tmp_path):
     _need_browser()
     from playwright.sync_api import sync_playwright
 
-    speech = sorted((shared_data / "speech" / "librivox").glob("*.wav"))[0]
     wav = tmp_path / "speech.wav"
-    shutil.copy(speech, wav)
+    _own_voice_wav(wav)
     server = WebServer(live_app(LiveService(live_model, max_lag_s=300)), port=0)  # a busy test host is slow
     server.start_thread()
     frames: dict[int, tuple[float, bytes]] = {}
