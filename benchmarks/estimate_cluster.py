@@ -5,7 +5,7 @@ texture-pass task timed (CPU seconds, `time.process_time`) and every partial-mod
 then predicts, for a corpus of ``--hours`` of 25 fps video and W workers, the wall time of the
 texture pass (critical path of the fixed merge tree vs total work / W), the serial parts that
 run in the command's own process (shape models, subsample, the encoding pass, measured per
-frame here), and the bytes moved through the shared file system. Usage::
+frame here), and the bytes of partial models moved between workers. Usage::
 
     python benchmarks/estimate_cluster.py CORPUS [--hours 10] [--workers 16 64]
 
@@ -18,6 +18,7 @@ import argparse
 import json
 import math
 import shutil
+import sys
 import tempfile
 import time
 from datetime import datetime, timezone
@@ -40,15 +41,15 @@ def measure(corpus: str, work: Path) -> dict:
     def timed_chunk(plan, j):
         t = time.process_time()
         r = chunk_task(plan, j)
-        size = sum(Path(p).stat().st_size for p in r["leaves"].values())
+        size = sum(sys.getsizeof(m) for m in r["leaves"].values())
         log["chunk"].append({"rows": len(next(iter(r["alpha"].values()))), "cpu_s": time.process_time() - t,
                              "leaf_bytes": size})
         return r
 
-    def timed_merge(a, b, key, out, *rest):
+    def timed_merge(a, b, key, *rest):
         t = time.process_time()
-        r = merge_task(a, b, key, out, *rest)
-        log["merge"].append({"key": key, "cpu_s": time.process_time() - t, "out_bytes": Path(out).stat().st_size})
+        r = merge_task(a, b, key, *rest)
+        log["merge"].append({"key": key, "cpu_s": time.process_time() - t, "out_bytes": sys.getsizeof(r[0])})
         return r
 
     tt.texture_chunk_task, tt.merge_task = timed_chunk, timed_merge
@@ -81,8 +82,9 @@ def estimate(meas: dict, *, hours: float, workers: list[int], fps: float = 25.0,
     serial = serial_per_frame * frames
     leaf = sum(c["leaf_bytes"] for c in full) / len(full)
     merged = sum(m["out_bytes"] for m in meas["merge"]) / max(1, len(meas["merge"]) // max(1, len(keys)))
-    # every leaf written once and read once; every merge reads two files and writes one
-    transfer = n_chunks * leaf * 2 + (n_chunks - 1) * merged * 3
+    # partial models stay on the worker that made them; Dask runs a merge where one of its inputs is,
+    # so at most the other one moves: one partial model per merge
+    transfer = (n_chunks - 1) * merged
     t1 = work + serial
     rows = {}
     for w in workers:

@@ -83,3 +83,31 @@ def test_cluster_options_are_checked(monkeypatch):
     with pytest.raises(ClusterError, match="cannot reach the Dask scheduler at tcp://127.0.0.1:9"):
         with open_client(timeout=1.0):
             pass
+
+
+def test_partial_models_travel_as_dask_data_and_only_summaries_and_finals_return(local_corpus, local_model,
+                                                                                tmp_path, monkeypatch):
+    import hierface.cluster.dask_run as dask_run
+    import hierface.hierarchy.build as build
+    from hierface.models.pca import PCAModel
+
+    def no_files(*_a, **_k):
+        raise AssertionError("a partial model was written to the shared file system")
+
+    monkeypatch.setattr(build, "save_partial", no_files)
+    returned: list = []
+    real_compute = dask_run.compute
+
+    def spy(client, tasks, **kw):
+        out = real_compute(client, tasks, **kw)
+        returned.extend(out)
+        return out
+
+    monkeypatch.setattr(dask_run, "compute", spy)
+    train_hierarchy(local_corpus, load_spec("model2"), tmp_path / "model", settings=SETTINGS, client=SYNC)
+    summaries = [r for r in returned if isinstance(r, dict)]
+    finals = [r for r in returned if isinstance(r, tuple)]
+    assert len(summaries) == 3 and all("leaves" not in s and "alpha" in s for s in summaries)  # 3 chunks of 50
+    assert len(finals) == 2 * 4  # model2: face and mouth, four channels each
+    assert all(isinstance(m, PCAModel) and peak >= m.n_components for m, peak in finals)
+    assert_same_model(local_model, tmp_path / "model")

@@ -1,21 +1,27 @@
 """The texture pass of training (pass 3) as Dask tasks: chunk PCAs on workers, merged along the fixed tree.
 
-Tasks are functions of paths and small results:
-
 * :func:`texture_chunk_task` ``(plan, j)``: decodes the frames of chunk ``j`` itself, samples
   every node's texture, writes the look-up tables' rows of those frames into the (shared) table
-  files, models the four channels of every node (:func:`~hierface.hierarchy.build.chunk_pca`) and
-  writes each chunk model to ``MODEL/.stream/``; returns the file names, the chunk's photometric
-  ``alpha, beta`` (a few KB) and counts. Nodes of at most
-  :data:`~hierface.models.scatter.EXACT_MAX_DIM` pixels give scatter sums instead of chunk PCAs
-  (:func:`~hierface.hierarchy.build.exact_channel`), as in a single process.
-* :func:`merge_task` ``(a, b, out)``: two partial-model files -> their eigenspace addition (or the sum
-  of two scatter sums) in ``out``.
+  files and models the four channels of every node (:func:`~hierface.hierarchy.build.chunk_pca`).
+  Nodes of at most :data:`~hierface.models.scatter.EXACT_MAX_DIM` pixels give scatter sums instead
+  of chunk PCAs (:func:`~hierface.hierarchy.build.exact_channel`), as in a single process. It
+  returns the chunk models (``leaves``), the chunk's photometric ``alpha, beta`` and counts.
+* :func:`chunk_leaf` ``(chunk, key)``: one (node, channel)'s chunk model with its component count,
+  so a merge depends on that model alone and only it travels between workers;
+  :func:`chunk_summary` the small rest of the chunk's result, for the client.
+* :func:`merge_task` ``(a, b)``: two partial models -> their eigenspace addition (or the sum of two
+  scatter sums), with the largest component count seen so far below it.
+* :func:`finish_task`: a stream's root as its final PCA.
 
-The client submits one chunk task per chunk and, per (node, channel), the merges of
+The partial models stay in the workers' memory and go from worker to worker as Dask data
+(Dask places a merge where one of its inputs is, and spills to the worker's local disk when its
+memory fills). Writing each to the shared file system and reading it back cost about a fifth of the
+workers' CPU on 9 minutes of GRID s1 (a face-sized partial model is 65 MB). The client submits one
+chunk task per chunk and, per (node, channel), the merges of
 :func:`~hierface.cluster.tree.merge_plan` - the tree :class:`~hierface.hierarchy.build.StreamingPCA`
-uses in a single process, so both give the same model whatever order tasks finish in. The model
-directory must be on a file system every worker sees.
+uses in a single process, so both give the same model whatever order tasks finish in. Only the
+chunk summaries and the final models come back to the client. The corpus, its source videos and
+the model directory (the plan and the look-up tables) must be on a file system every worker sees.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import numpy as np
 from hierface.cluster.tree import merge_plan
 from hierface.io.files import read_json, read_npz, write_json, write_npz
 
-__all__ = ["texture_pass_on_cluster", "texture_chunk_task", "merge_task"]
+__all__ = ["texture_pass_on_cluster", "texture_chunk_task", "chunk_leaf", "chunk_summary", "merge_task", "finish_task"]
 
 log = logging.getLogger(__name__)
 
@@ -90,8 +96,7 @@ def _load_plan_cached(plan_path: str, _mtime_ns: int):
 
 def texture_chunk_task(plan_path: str, j: int) -> dict:
     """Chunk ``j`` of the texture pass on a worker (see the module docstring). Returns small results only."""
-    from hierface.hierarchy.build import (CHANNELS, _iter_used, channel_data, exact_channel, leaf_model,
-                                          partial_components, save_partial)
+    from hierface.hierarchy.build import CHANNELS, _iter_used, channel_data, exact_channel, leaf_model, partial_components
     from hierface.hierarchy.lut import LUTValueWriter
 
     plan, corpus, used_idx, nodes = _load_plan(str(plan_path))
@@ -102,7 +107,6 @@ def texture_chunk_task(plan_path: str, j: int) -> dict:
         f = np.ascontiguousarray(frame)  # uint8 sampled as is (the same values as frame_to_float's)
         for name, nd in nodes.items():
             bufs[name][k] = nd["sampler"].sample(f, nd["points"][row])
-    work = Path(plan["work"])
     result: dict = {"j": int(j), "first_row": int(rows[0]), "leaves": {}, "alpha": {}, "beta": {}, "clipped": {},
                     "peak": {}}
     for name, nd in nodes.items():
@@ -120,29 +124,40 @@ def texture_chunk_task(plan_path: str, j: int) -> dict:
             part = leaf_model(X, exact=exact_channel(nd["warp"].n_pixels), merge_energy=plan["merge_energy"],
                               max_components=plan["max_components"])
             key = f"{name}.{ch}"
-            result["leaves"][key] = str(save_partial(work / f"{key}.leaf{j}.npz", part))
+            result["leaves"][key] = part
             result["peak"][key] = partial_components(part)
     return result
 
 
-def merge_task(a: "tuple[str, int] | dict", b: "tuple[str, int] | dict", key: str, out: str,
-               merge_energy: float | None, max_components: int | None) -> tuple[str, int]:
-    """Merge two partial models into the file ``out``.
+def chunk_leaf(chunk: dict, key: str) -> tuple:
+    """``(model, components)``: the chunk model of stream ``key`` (``"node.channel"``) from a chunk task's result."""
+    return chunk["leaves"][key], chunk["peak"][key]
 
-    ``a`` and ``b`` are earlier results: a chunk task's (the leaf file under ``leaves[key]``) or a
-    merge task's ``(file, components)``.
 
-    Returns ``(out, components)`` (0 components for a scatter sum); the two input files are deleted.
+def chunk_summary(chunk: dict) -> dict:
+    """A chunk task's result without its models (a few KB: rows, ``alpha``/``beta``, clipped counts, sizes)."""
+    return {k: v for k, v in chunk.items() if k != "leaves"}
+
+
+def merge_task(a: tuple, b: tuple, key: str, merge_energy: float | None, max_components: int | None) -> tuple:
+    """Merge two partial models of stream ``key`` (``"node.channel"``, for the dashboard and for timing).
+
+    ``a`` and ``b`` are ``(model, peak)`` pairs (from :func:`chunk_leaf` or an earlier merge), ``peak``
+    the most components a model below held. Returns ``(merged, peak)`` (a scatter sum counts 0
+    components until it is decomposed).
     """
-    from hierface.hierarchy.build import load_partial, merge_partials, partial_components, save_partial
+    from hierface.hierarchy.build import merge_partials, partial_components
 
-    pa = a["leaves"][key] if isinstance(a, dict) else a[0]
-    pb = b["leaves"][key] if isinstance(b, dict) else b[0]
-    m = merge_partials(load_partial(pa), load_partial(pb), merge_energy=merge_energy, max_components=max_components)
-    save_partial(out, m)
-    for p in (pa, pb):
-        Path(p).unlink(missing_ok=True)
-    return out, partial_components(m)
+    m = merge_partials(a[0], b[0], merge_energy=merge_energy, max_components=max_components)
+    return m, max(a[1], b[1], partial_components(m))
+
+
+def finish_task(root: tuple, merge_energy: float | None, max_components: int | None) -> tuple:
+    """``(final PCA, peak components)`` of a stream from its root ``(model, peak)``."""
+    from hierface.hierarchy.build import finish_partial
+
+    final = finish_partial(root[0], merge_energy=merge_energy, max_components=max_components)
+    return final, max(root[1], final.n_components)
 
 
 def texture_pass_on_cluster(client, corpus, spec, states: dict, used_idx: np.ndarray, settings, out: Path,
@@ -151,7 +166,7 @@ def texture_pass_on_cluster(client, corpus, spec, states: dict, used_idx: np.nda
     from dask import delayed
 
     from hierface.cluster.dask_run import compute
-    from hierface.hierarchy.build import CHANNELS, SPILL_DIR, finish_partial, load_partial
+    from hierface.hierarchy.build import CHANNELS, SPILL_DIR
     from hierface.hierarchy.lut import LUTValueWriter
     from hierface.hierarchy.model import LUT_DIR
 
@@ -169,22 +184,22 @@ def texture_pass_on_cluster(client, corpus, spec, states: dict, used_idx: np.nda
                               used_idx=used_idx, settings=settings, children=children, chunk=cs))
         chunks = [delayed(texture_chunk_task, pure=False)(plan, j, dask_key_name=f"hierface-textures-{j}")
                   for j in range(n_chunks)]
-        merges: dict[str, list] = {}
-        for name in states:
-            for ch in CHANNELS:
-                key = f"{name}.{ch}"
-                items: dict = dict(enumerate(chunks))
-                for m in merge_plan(n_chunks):
-                    items[m.out] = delayed(merge_task, pure=False)(
-                        items.pop(m.left), items.pop(m.right), key, str(work / f"{key}.node{m.out}.npz"),
-                        settings.merge_energy, settings.max_components, dask_key_name=f"hierface-merge-{key}-{m.out}")
-                    merges.setdefault(key, []).append(items[m.out])
-        keys = list(merges)
-        done = compute(client, chunks + [t for k in keys for t in merges[k]], progress=progress)
-        results, rest = done[:n_chunks], done[n_chunks:]
-        merged = {}
-        for k in keys:  # {key: [(file, components), ...]}, the root last
-            merged[k], rest = rest[:len(merges[k])], rest[len(merges[k]):]
+        summaries = [delayed(chunk_summary)(c, dask_key_name=f"hierface-summary-{j}")
+                     for j, c in enumerate(chunks)]
+        keys = [f"{name}.{ch}" for name in states for ch in CHANNELS]
+        roots = []
+        for key in keys:
+            items: dict = {j: delayed(chunk_leaf)(c, key, dask_key_name=f"hierface-leaf-{key}-{j}")
+                           for j, c in enumerate(chunks)}
+            for m in merge_plan(n_chunks):
+                items[m.out] = delayed(merge_task)(
+                    items.pop(m.left), items.pop(m.right), key, settings.merge_energy, settings.max_components,
+                    dask_key_name=f"hierface-merge-{key}-{m.out}")
+            (root,) = items.values()
+            roots.append(delayed(finish_task)(root, settings.merge_energy, settings.max_components,
+                                                         dask_key_name=f"hierface-final-{key}"))
+        done = compute(client, summaries + roots, progress=progress)
+        results, finished = done[:n_chunks], dict(zip(keys, done[n_chunks:]))
     except BaseException:
         for w in lut_writers.values():
             w.abort()
@@ -201,12 +216,6 @@ def texture_pass_on_cluster(client, corpus, spec, states: dict, used_idx: np.nda
             st.alpha[sl], st.beta[sl] = r["alpha"][name], r["beta"][name]
     finals, peaks = {}, {}
     for name in states:
-        finals[name], peaks[name] = {}, {}
-        for ch in CHANNELS:
-            key = f"{name}.{ch}"
-            done = merged.get(key, [])
-            final = finish_partial(load_partial(done[-1][0] if done else results[0]["leaves"][key]),
-                                   merge_energy=settings.merge_energy, max_components=settings.max_components)
-            finals[name][ch] = final
-            peaks[name][ch] = max([r["peak"][key] for r in results] + [k for _, k in done] + [final.n_components])
+        finals[name] = {ch: finished[f"{name}.{ch}"][0] for ch in CHANNELS}
+        peaks[name] = {ch: finished[f"{name}.{ch}"][1] for ch in CHANNELS}
     return finals, peaks

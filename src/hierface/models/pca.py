@@ -207,6 +207,10 @@ class PCAModel:
         self.n_samples_ = int(n_samples)
         self.total_variance_ = float(eigenvalues.sum() if total_variance is None else total_variance)
 
+    def __sizeof__(self) -> int:
+        """Bytes held, arrays included (what ``sys.getsizeof`` and Dask's memory accounting see)."""
+        return object.__sizeof__(self) + self.mean_.nbytes + self.components_.nbytes + self.eigenvalues_.nbytes
+
     # ------------------------------------------------------------------ construction
 
     @classmethod

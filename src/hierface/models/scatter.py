@@ -53,6 +53,10 @@ class ScatterSum:
         if self.scatter.shape != (d, d):
             raise ValueError(f"scatter has shape {self.scatter.shape}, expected ({d}, {d})")
 
+    def __sizeof__(self) -> int:
+        """Bytes held, arrays included (what ``sys.getsizeof`` and Dask's memory accounting see)."""
+        return object.__sizeof__(self) + self.mean.nbytes + self.scatter.nbytes
+
     @classmethod
     def from_rows(cls, X: np.ndarray) -> "ScatterSum":
         """The partial sum of one chunk of rows ``(n, D)`` (converted to float64)."""
