@@ -15,6 +15,7 @@ from hierface.cluster.dask_run import SYNC, ClusterError, open_client
 from hierface.corpus.build import build_corpus
 from hierface.corpus.store import Corpus
 from hierface.hierarchy.build import TrainSettings, train_hierarchy
+from hierface.hierarchy.model import HierarchicalModel
 from hierface.hierarchy.spec import load_spec
 from tests.model_checks import assert_same_model
 
@@ -95,19 +96,42 @@ def test_partial_models_travel_as_dask_data_and_only_summaries_and_finals_return
         raise AssertionError("a partial model was written to the shared file system")
 
     monkeypatch.setattr(build, "save_partial", no_files)
-    returned: list = []
+    calls: list[list] = []
     real_compute = dask_run.compute
 
     def spy(client, tasks, **kw):
         out = real_compute(client, tasks, **kw)
-        returned.extend(out)
+        calls.append(list(out))
         return out
 
     monkeypatch.setattr(dask_run, "compute", spy)
     train_hierarchy(local_corpus, load_spec("model2"), tmp_path / "model", settings=SETTINGS, client=SYNC)
-    summaries = [r for r in returned if isinstance(r, dict)]
-    finals = [r for r in returned if isinstance(r, tuple)]
+    assert len(calls) == 2  # the texture pass, then the encoding pass
+    textures, encoding = calls
+    summaries = [r for r in textures if isinstance(r, dict)]
+    finals = [r for r in textures if isinstance(r, tuple)]
     assert len(summaries) == 3 and all("leaves" not in s and "alpha" in s for s in summaries)  # 3 chunks of 50
     assert len(finals) == 2 * 4  # model2: face and mouth, four channels each
     assert all(isinstance(m, PCAModel) and peak >= m.n_components for m, peak in finals)
+    # the encoding pass: one block of 250 rows (the 150 used frames), then the summed scatters per node
+    (block, scatters) = encoding
+    assert "scatter" not in block and block["first_row"] == 0 and set(block["res2"]) == {"mouth"}
+    assert set(scatters) == {"face", "mouth"} and all(np.allclose(S, S.T) for S in scatters.values())
     assert_same_model(local_model, tmp_path / "model")
+
+
+def test_encoding_blocks_sum_to_the_single_process_scatter(local_corpus, tmp_path, monkeypatch):
+    """Runs of 50 rows and chunks of 100: two encoding tasks of 100 and 50 rows, their scatters summed."""
+    import hierface.hierarchy.build as build
+
+    monkeypatch.setattr(build, "_ENCODE_ROWS", 50)
+    settings = TrainSettings(chunk_size=100, subsample=40, merge_energy=0.99, max_components=60)
+    train_hierarchy(local_corpus, load_spec("model2"), tmp_path / "one", settings=settings, jobs=1)
+    train_hierarchy(local_corpus, load_spec("model2"), tmp_path / "sync", settings=settings, client=SYNC)
+    assert_same_model(tmp_path / "one", tmp_path / "sync")
+    one, sync = HierarchicalModel.load(tmp_path / "one"), HierarchicalModel.load(tmp_path / "sync")
+    for name in one.node_names:
+        for kind in ("b_g", "b_l", "b_h", "b_s"):  # the same runs of rows: the same float32 products
+            np.testing.assert_array_equal(one.params(name)[kind], sync.params(name)[kind])
+        np.testing.assert_allclose(one.node_model(name).appearance.eigenvalues_,
+                                   sync.node_model(name).appearance.eigenvalues_, rtol=1e-10)

@@ -35,7 +35,8 @@ import numpy as np
 from hierface.cluster.tree import merge_plan
 from hierface.io.files import read_json, read_npz, write_json, write_npz
 
-__all__ = ["texture_pass_on_cluster", "texture_chunk_task", "chunk_leaf", "chunk_summary", "merge_task", "finish_task"]
+__all__ = ["texture_pass_on_cluster", "texture_chunk_task", "chunk_leaf", "chunk_summary", "merge_task", "finish_task",
+           "encode_pass_on_cluster", "encode_block_task", "block_scatters", "block_summary", "add_scatters"]
 
 log = logging.getLogger(__name__)
 
@@ -219,3 +220,124 @@ def texture_pass_on_cluster(client, corpus, spec, states: dict, used_idx: np.nda
         finals[name] = {ch: finished[f"{name}.{ch}"][0] for ch in CHANNELS}
         peaks[name] = {ch: finished[f"{name}.{ch}"][1] for ch in CHANNELS}
     return finals, peaks
+
+
+# ---------------------------------------------------------------------------------------------------
+# pass 4, the encoding pass: per block of used frames a task samples, encodes and writes its rows
+
+
+def encode_block_task(plan_path: str, coders: dict, j: int, block: int) -> dict:
+    """Block ``j`` (``block`` used frames) of the encoding pass on a worker.
+
+    Decodes the block's frames itself, samples every node's texture, encodes it with the node's
+    :class:`~hierface.hierarchy.build.TextureCoder` in runs of the single-process pass's
+    ``_ENCODE_ROWS`` rows (the same runs, so the same float32 products), writes the weights into the
+    model's (shared) parameter files and returns the block's appearance scatter per node and, for nodes
+    with a look-up table, each frame's residual and colour score.
+    """
+    from hierface.hierarchy.build import _ENCODE_ROWS, ENCODED_KINDS, _iter_used
+    from hierface.io.rowfile import NpyRowWriter
+
+    plan, corpus, used_idx, nodes = _load_plan(str(plan_path))
+    enc_plan = plan["encode"]
+    rows = np.arange(j * block, min((j + 1) * block, used_idx.size))
+    bufs = {name: np.empty((rows.size, nd["warp"].n_pixels, 3), dtype=np.float32) for name, nd in nodes.items()}
+    for k, (row, _i, frame) in enumerate(_iter_used(corpus, used_idx, rows)):
+        f = np.ascontiguousarray(frame)
+        for name, nd in nodes.items():
+            bufs[name][k] = nd["sampler"].sample(f, nd["points"][row])
+    out: dict = {"j": int(j), "first_row": int(rows[0]), "n_rows": int(rows.size), "scatter": {}, "res2": {},
+                 "colour_z": {}}
+    for name, coder in coders.items():
+        b_x = np.load(enc_plan["b_x"][name], mmap_mode="r")
+        writers = {kind: NpyRowWriter(path, tuple(shape), enc_plan["dtype"], create=False)
+                   for kind, (path, shape) in enc_plan["weights"][name].items()}
+        try:
+            S, res2, colour_z = None, [], []
+            for a in range(0, rows.size, _ENCODE_ROWS):
+                sub = rows[a:a + _ENCODE_ROWS]
+                weights, scatter, r2, cz = coder.encode(bufs[name][a:a + sub.size], np.asarray(b_x[sub]))
+                for kind in ENCODED_KINDS:
+                    writers[kind].write_row_indices(used_idx[sub], weights[kind])
+                S = scatter if S is None else S + scatter
+                if r2 is not None:
+                    res2.append(r2)
+                    colour_z.append(cz)
+        finally:
+            for w in writers.values():
+                w.detach()
+        out["scatter"][name] = S
+        if res2:
+            out["res2"][name], out["colour_z"][name] = np.concatenate(res2), np.concatenate(colour_z)
+    return out
+
+
+def block_scatters(block: dict) -> dict:
+    """``{node: scatter}`` of an encoding task's result."""
+    return block["scatter"]
+
+
+def block_summary(block: dict) -> dict:
+    """An encoding task's result without its scatters (rows, residuals, colour scores)."""
+    return {k: v for k, v in block.items() if k != "scatter"}
+
+
+def add_scatters(a: dict, b: dict) -> dict:
+    """Per node, the sum of two blocks' appearance scatters."""
+    return {name: a[name] + b[name] for name in a}
+
+
+def encode_pass_on_cluster(client, corpus, spec, states: dict, enc: dict, used_idx: np.ndarray, settings,
+                           out: Path, cs: int, *, progress: bool) -> None:
+    """Pass 4 on a Dask cluster: every used frame's texture weights written to ``enc``'s parameter files,
+    and each node's appearance scatter (summed along the fixed tree of
+    :func:`~hierface.cluster.tree.merge_plan`), residuals and colour scores folded into ``enc[node]``.
+
+    ``enc`` maps node names to the single-process pass's ``_NodeEncoding`` objects; what they then do
+    (the appearance model, ``c``, the look-up table keys) runs in this process as without a cluster.
+    """
+    import shutil
+
+    from dask import delayed
+
+    from hierface.cluster.dask_run import SYNC, compute
+    from hierface.hierarchy.build import _ENCODE_ROWS, SPILL_DIR
+    from hierface.hierarchy.model import PARAMS_DTYPE
+
+    n_used = used_idx.size
+    block = _ENCODE_ROWS * max(1, cs // _ENCODE_ROWS)
+    n_blocks = -(-n_used // block)
+    work = out / SPILL_DIR
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        b_x_files = {}
+        for name, st in states.items():
+            b_x_files[name] = str(work / f"{name}.b_x.npy")
+            np.save(b_x_files[name], np.ascontiguousarray(st.b_x, dtype=np.float64))
+        plan = write_plan(work, corpus_root=str(Path(corpus.root).resolve()), spec=spec, states=states,
+                          used_idx=used_idx, settings=settings, children=[], chunk=block)
+        extra = read_json(plan)
+        extra["encode"] = {"b_x": b_x_files, "dtype": np.dtype(PARAMS_DTYPE).str,
+                           "weights": {name: e.open_weight_files() for name, e in enc.items()}}
+        write_json(plan, extra)
+        coders = {name: e.coder for name, e in enc.items()}
+        if client != SYNC:
+            coders = client.scatter([coders], broadcast=True)[0]
+        blocks = [delayed(encode_block_task, pure=False)(str(plan), coders, j, block,
+                                                         dask_key_name=f"hierface-encode-{j}")
+                  for j in range(n_blocks)]
+        summaries = [delayed(block_summary)(b, dask_key_name=f"hierface-encoded-{j}") for j, b in enumerate(blocks)]
+        items: dict = {j: delayed(block_scatters)(b, dask_key_name=f"hierface-scatter-{j}")
+                       for j, b in enumerate(blocks)}
+        for m in merge_plan(n_blocks):
+            items[m.out] = delayed(add_scatters)(items.pop(m.left), items.pop(m.right),
+                                                 dask_key_name=f"hierface-scatter-{m.out}")
+        (root,) = items.values()
+        done = compute(client, summaries + [root], progress=progress)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    for name, e in enc.items():
+        e.add(done[-1][name], 0, None, None)
+    for summary in done[:-1]:
+        for name, res2 in summary["res2"].items():
+            enc[name].add(0.0, summary["first_row"], res2, summary["colour_z"][name])

@@ -770,6 +770,54 @@ class _ParamFiles:
 _ENCODE_ROWS = 250
 
 
+class TextureCoder:
+    """Pass 4's arithmetic for one node's textures, without files or state: what a cluster worker needs.
+
+    Holds the node's texture models' means, their bases as float32 (the projections run in float32,
+    half the time of float64; the weights are stored as float32) and the shape weight ``r``.
+    :meth:`encode` turns a block of sampled YIQ textures and the same frames' shape parameters into
+    the four texture weights, the block's share of the appearance scatter of ``[r b_x; b_g]`` and,
+    for a node with a look-up table, each frame's residual and colour score.
+    """
+
+    def __init__(self, md: dict, r: float, *, lut: bool) -> None:
+        glm = md["glm"]
+        self.r, self.lut = float(r), bool(lut)
+        self.norm_mean = np.asarray(glm.mean_texture_, dtype=np.float64)
+        pcas = {ch: (md[ch].pca_ if ch == "glm" else md[ch]) for ch in CHANNELS}
+        self.means = {ch: pcas[ch].mean_ for ch in CHANNELS}
+        self.bases = {ch: np.ascontiguousarray(pcas[ch].components_.T, dtype=np.float32) for ch in CHANNELS}
+        self.hue_sd, self.sat_sd = md["hue"].std_, md["sat"].std_
+
+    def _project(self, ch: str, X: np.ndarray) -> np.ndarray:
+        """``(x - mean) P`` of channel ``ch`` (float32 product, float64 result)."""
+        D = (np.asarray(X, dtype=np.float64) - self.means[ch]).astype(np.float32)
+        return (D @ self.bases[ch]).astype(np.float64)
+
+    def encode(self, B: np.ndarray, b_x: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray | None,
+                                                              np.ndarray | None]:
+        """``(weights, scatter, res2, colour_z)`` of textures ``B`` (n, pixels, 3) with shape parameters ``b_x``
+        (n, k_x): ``weights`` maps ``b_g, b_l, b_h, b_s`` to (n, k) arrays; ``res2``/``colour_z`` are ``None``
+        without a look-up table."""
+        Y = B[:, :, 0].astype(np.float64)
+        bg = self._project("glm", normalise_texture(Y, self.norm_mean)[0])
+        bl = self._project("lum", Y)
+        bh, bs = self._project("hue", B[:, :, 1]), self._project("sat", B[:, :, 2])
+        res2 = colour_z = None
+        if self.lut:
+            D = Y - self.means["lum"]
+            res2 = np.maximum(np.einsum("ij,ij->i", D, D) - np.einsum("ij,ij->i", bl, bl), 0.0)
+            del D
+            colour_z = colour_outlier_scores(bh, bs, self.hue_sd, self.sat_sd)
+        del Y
+        rows = np.hstack([self.r * b_x, bg])
+        return {"b_g": bg, "b_l": bl, "b_h": bh, "b_s": bs}, rows.T @ rows, res2, colour_z
+
+
+#: the weights pass 4 writes per frame for every node (the encoding tasks of a cluster write them too)
+ENCODED_KINDS = ("b_g", "b_l", "b_h", "b_s")
+
+
 class _NodeEncoding:
     """Pass 4 for one node: per chunk its frames' weights go to the parameter files; what stays in
     memory is the appearance scatter, and (look-up tables) each frame's residual and colour score; the
@@ -786,16 +834,19 @@ class _NodeEncoding:
         name = st.spec.name
         for kind, values in (("b_x", st.b_x), ("pose", st.pose), ("alpha", st.alpha), ("beta", st.beta)):
             files.write(f"{name}.{kind}", 0, values)
-        # the weights are stored as float32: the projections run in float32 (half the time of float64)
-        self._bases = {ch: np.ascontiguousarray((md[ch].pca_ if ch == "glm" else md[ch]).components_.T,
-                                                dtype=np.float32) for ch in CHANNELS}
+        self.coder = TextureCoder(md, self.r, lut=lut)
         self._buf: np.ndarray | None = None
 
-    def _project(self, ch: str, X: np.ndarray) -> np.ndarray:
-        """``(x - mean) P`` of channel ``ch`` (float32 product, float64 result)."""
-        pca = self.md[ch].pca_ if ch == "glm" else self.md[ch]
-        D = (np.asarray(X, dtype=np.float64) - pca.mean_).astype(np.float32)
-        return (D @ self._bases[ch]).astype(np.float64)
+    def open_weight_files(self) -> dict[str, tuple[str, tuple[int, ...]]]:
+        """Create this node's weight files now (for tasks elsewhere to write rows into): ``{kind: (path, shape)}``."""
+        widths = {"b_g": self.md["glm"].n_components, "b_l": self.md["lum"].n_components,
+                  "b_h": self.md["hue"].n_components, "b_s": self.md["sat"].n_components}
+        out = {}
+        for kind in ENCODED_KINDS:
+            w = self.files.writer(f"{self.st.spec.name}.{kind}", widths[kind])
+            w.flush()
+            out[kind] = (str(w.path), w.shape)
+        return out
 
     def encode_frames(self, frames: np.ndarray, first_row: int) -> None:
         """Sample this node's textures of a block of raw frames (used frames ``first_row ..``) and encode
@@ -809,22 +860,19 @@ class _NodeEncoding:
         self._encode_rows(B, first_row)
 
     def _encode_rows(self, B: np.ndarray, first_row: int) -> None:
-        st, md, name = self.st, self.md, self.st.spec.name
+        name = self.st.spec.name
         sl = slice(first_row, first_row + B.shape[0])
-        Y = B[:, :, 0].astype(np.float64)
-        bg = self._project("glm", md["glm"].normalise_texture(Y)[0])
-        bl = self._project("lum", Y)
-        bh, bs = self._project("hue", B[:, :, 1]), self._project("sat", B[:, :, 2])
-        if self.lut:
-            D = Y - md["lum"].mean_
-            self.res2[sl] = np.maximum(np.einsum("ij,ij->i", D, D) - np.einsum("ij,ij->i", bl, bl), 0.0)
-            del D
-            self.colour_z[sl] = colour_outlier_scores(bh, bs, md["hue"].std_, md["sat"].std_)
-        del Y
-        for kind, v in (("b_g", bg), ("b_l", bl), ("b_h", bh), ("b_s", bs)):
-            self.files.write(f"{name}.{kind}", first_row, v)
-        rows = np.hstack([self.r * st.b_x[sl], bg])
-        self.scatter += rows.T @ rows
+        weights, scatter, res2, colour_z = self.coder.encode(B, self.st.b_x[sl])
+        for kind in ENCODED_KINDS:
+            self.files.write(f"{name}.{kind}", first_row, weights[kind])
+        self.add(scatter, first_row, res2, colour_z)
+
+    def add(self, scatter: np.ndarray, first_row: int, res2: np.ndarray | None, colour_z: np.ndarray | None) -> None:
+        """Fold in a block's appearance scatter (and residuals, colour scores) encoded here or by a task elsewhere."""
+        self.scatter += scatter
+        if self.lut and res2 is not None:
+            sl = slice(first_row, first_row + res2.shape[0])
+            self.res2[sl], self.colour_z[sl] = res2, colour_z
 
     def appearance_model(self, energy: float) -> AppearanceModel:
         return AppearanceModel.from_scatter(self.scatter, self.st.b_x.shape[0], shape_weight_r=self.r,
@@ -994,10 +1042,16 @@ def train_hierarchy(
             return NodeModel(st.spec, st.pdm, st.warp, models[name]["glm"], app, models[name]["lum"],
                              models[name]["hue"], models[name]["sat"])
 
+        if client is not None:
+            from hierface.cluster.train_tasks import encode_pass_on_cluster
+
+            encode_pass_on_cluster(client, corpus, spec, states, enc, used_idx, settings, out, cs,
+                                   progress=progress)
         with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-            for frames, n_rows, first_row in _frame_blocks(corpus, used_idx, _ENCODE_ROWS, desc="encoding",
-                                                           progress=progress):
-                list(pool.map(lambda name: enc[name].encode_frames(frames[:n_rows], first_row), order))
+            if client is None:
+                for frames, n_rows, first_row in _frame_blocks(corpus, used_idx, _ENCODE_ROWS, desc="encoding",
+                                                               progress=progress):
+                    list(pool.map(lambda name: enc[name].encode_frames(frames[:n_rows], first_row), order))
             built = dict(zip(order, pool.map(finish, order)))
         nodes: dict[str, NodeModel] = {name: built[name] for name in states}  # spec order
         files.close()
