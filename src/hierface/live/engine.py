@@ -68,9 +68,9 @@ class LiveModel:
     def _warm_up(self) -> None:
         """Render two frames once (:meth:`Renderer.warm_up`), so the compiled kernels are ready before a
         stream's first frame (they load on first use)."""
-        from hierface.render.renderer import make_renderer
+        from hierface.render.renderer import VIDEO_CHROMA_STEP, make_renderer
 
-        make_renderer(self.model, fps=25, background=None, lut_smoothing=False).warm_up()
+        make_renderer(self.model, fps=25, background=None, lut_smoothing=False, chroma_step=VIDEO_CHROMA_STEP).warm_up()
 
     def _prior_stats(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         from hierface.errors import CorpusError

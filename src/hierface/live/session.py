@@ -73,7 +73,7 @@ class LiveSession:
     """
 
     def __init__(self, live, options: SessionOptions, *, on_frame, on_done=None) -> None:
-        from hierface.render.renderer import make_renderer
+        from hierface.render.renderer import VIDEO_CHROMA_STEP, make_renderer
         from hierface.synthesis.keyframes import load_keyframes
 
         if options.fps not in (25, 50):
@@ -93,8 +93,9 @@ class LiveSession:
         self.idle = IdleLife(live.sds, live.mode_map, limits=live.limits, habit=live.habit, fps=self.fps,
                              seed=options.seed, keyframes=script, exclude=(live.node,)) \
             if live.mode_map is not None else None
+        # the chroma at the frame's resolution only (JPEG keeps it at half resolution, 4:2:0, like the videos)
         self.renderer = make_renderer(live.model, fps=self.fps, background=options.background,
-                                      background_mode="pingpong", lut_smoothing=False)
+                                      background_mode="pingpong", lut_smoothing=False, chroma_step=VIDEO_CHROMA_STEP)
         self.on_frame = on_frame
         self.on_done = on_done
         self.inbox: queue.Queue = queue.Queue()
