@@ -10,8 +10,10 @@ the non-training frames.
 
 Usage::
 
-    OMP_NUM_THREADS=1 PYTHONPATH=src .venv/bin/python benchmarks/bench_dsm.py \
-        --clips 2 --frames 40 --patch-step 2 --json bench_dsm.json
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_dsm.py --clips 6 --frames 40 --patch-step 2 \
+        --json benchmarks/results/dsm_dev6.json
+
+The JSON names the CPU (``lscpu``), the commit and the load average, beside the figures.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ import numpy as np
 
 from hierface.landmarks.dsm import DSMTracker
 from hierface.landmarks.regions import default_regions
+
+from bench_visual_speech import _commit, _cpu  # noqa: E402  (a sibling script: benchmarks/ is on sys.path)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid_s1" / "dev"
 
@@ -117,7 +121,10 @@ def main() -> None:
     report = {
         "machine": platform.platform(),
         "processor": platform.processor() or platform.machine(),
-        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "cpu": _cpu(),
+        "commit": _commit(),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "clips": [p.name for p in clips],
         "settings": {
             "train_frames": len(train_idx),
