@@ -2,8 +2,12 @@
 
 Usage::
 
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_model_load.py \\
+    .venv/bin/python benchmarks/bench_model_load.py \\
         --model MODEL [--baseline-src OTHER_CHECKOUT/src] [--repeats 7] --json benchmarks/results/model_load.json
+
+(no thread variables: ``hierface animate`` is measured as the README runs it). The baseline checkout
+must be able to read MODEL: a checkout from before model format version 2 refuses a model trained
+by a newer one, and the run then stops with that error.
 
 Each measurement is a fresh interpreter (as ``hierface animate`` is) that times,
 after its imports, ``HierarchicalModel.load``, the speech stage's loading (when
@@ -63,11 +67,19 @@ print(json.dumps({"load_s": t1 - t0, "first_frame_s": t2 - t0}))
 
 
 def _child(model: Path, src: str | None) -> dict:
+    """One fresh interpreter loading ``model`` (with ``src`` first on the path); its timings.
+
+    A child that fails ends the benchmark with its last error line (e.g. an older checkout's
+    ``--baseline-src`` refusing a model format it cannot read) instead of a traceback of this script.
+    """
     env = dict(os.environ)
     if src:
         env["PYTHONPATH"] = src
-    out = subprocess.run([sys.executable, "-c", CHILD, str(model)], capture_output=True, text=True, env=env,
-                         check=True)
+    out = subprocess.run([sys.executable, "-c", CHILD, str(model)], capture_output=True, text=True, env=env)
+    if out.returncode:
+        lines = [line for line in out.stderr.splitlines() if line.strip()]
+        who = f"the checkout at {src}" if src else "this checkout"
+        raise SystemExit(f"loading {model} with {who} failed: {lines[-1] if lines else f'exit {out.returncode}'}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
