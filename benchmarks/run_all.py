@@ -109,9 +109,9 @@ STATIC = [
     ("Evaluate: synthetic speaker vs known truth", "opening r mean **0.802-0.807**, median 0.823-0.832",
      "other clip's speech r 0.26", "2-core x86_64 VM", "2026-12-12 (kept)", "-",
      "`.venv/bin/python -m pytest -s tests/synthesis/test_truth_opening.py`"),
-    ("Test suite, fresh clone (CI=true)", "**871 passed**, 1 skipped in **641 s** of pytest (10.7 min)",
-     "2-core VM, 2026-12-12: 565 passed in 400 s; AMD EPYC, 6833f93: 855 passed in 903 s",
-     "AMD EPYC, 2 CPUs", "2026-12-17 23:08", "5dc11a6", "`CI=true bash .ci/run`"),
+    ("Test suite, fresh clone (CI=true)", "**875 passed**, 1 skipped in **995 s** of pytest (16.6 min; load 12-15 "
+     "at its start, `make demo` beside it)", "quiet host, 5dc11a6: 871 passed in 641 s; 2-core VM, 2026-12-12: 565 "
+     "passed in 400 s", "AMD EPYC, 2 CPUs", "2026-12-18 02:10", "2734c1c", "`CI=true bash .ci/run`"),
     ("Demo (`make demo`, fresh clone, including its install)", "**5 min 17 s**, exit 0; default `select` mouth vs "
      "the generator's true opening r = 0.802", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765); AMD EPYC, "
      "2026-12-17, 03e0c14, load ~1: 4 min 20 s (r 0.794)",
