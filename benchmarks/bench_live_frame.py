@@ -10,7 +10,8 @@ what sessions use since 2c787cb) a renderer is made as a session makes it (corpu
 back and forth, no look-up table smoothing) and warmed up. Then, alternating between them, each renders
 ``--frames`` frames of random appearance parameters (0.7 s.d. per mode, the same for every renderer) one
 at a time, composites them over the background and JPEG-encodes them (quality 80). The figure is the
-process CPU per frame (``time.process_time``, BLAS on one thread), medians over ``--repeats``, and
+process CPU per frame (``time.process_time``; BLAS and OpenCV threads left as ``hierface serve`` leaves
+them, no thread variables needed), medians over ``--repeats``, and
 its ratio to the first step's; the JPEG frames of one parameter set are compared too. The CPU model
 and commit are recorded: wall times on a shared host mean little, CPU per frame transfers.
 """
@@ -47,7 +48,6 @@ def _frame_jpeg(renderer, rec, i: int) -> bytes:
 
 def measure(model_dir: str, *, steps: list[int], frames: int, repeats: int, seed: int = 0) -> dict:
     import cv2
-    from threadpoolctl import threadpool_limits
 
     from hierface.hierarchy.model import HierarchicalModel
     from hierface.render.renderer import make_renderer
@@ -62,15 +62,14 @@ def measure(model_dir: str, *, steps: list[int], frames: int, repeats: int, seed
         r.warm_up()
     ms: dict[int, list[float]] = {s: [] for s in steps}
     first: dict[int, np.ndarray] = {}
-    with threadpool_limits(1):
-        for _ in range(repeats):
-            for s, r in renderers.items():
-                t = time.process_time()
-                for i, rec in enumerate(r.rec.stream(iter(params), batch=1)):
-                    jpeg = _frame_jpeg(r, rec, i)
-                    if i == 0 and s not in first:
-                        first[s] = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).astype(np.int16)
-                ms[s].append((time.process_time() - t) / frames * 1000)
+    for _ in range(repeats):
+        for s, r in renderers.items():
+            t = time.process_time()
+            for i, rec in enumerate(r.rec.stream(iter(params), batch=1)):
+                jpeg = _frame_jpeg(r, rec, i)
+                if i == 0 and s not in first:
+                    first[s] = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).astype(np.int16)
+            ms[s].append((time.process_time() - t) / frames * 1000)
     base = statistics.median(ms[steps[0]])
     rows = {str(s): {"cpu_ms_per_frame": [round(x, 3) for x in v], "median_ms": round(statistics.median(v), 3),
                      "ratio": round(statistics.median(v) / base, 3),
