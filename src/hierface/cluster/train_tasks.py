@@ -45,7 +45,7 @@ PLAN_ARRAYS = "plan.npz"
 
 
 def write_plan(work: Path, *, corpus_root: str, spec, states: dict, used_idx: np.ndarray, settings, children,
-               chunk: int) -> Path:
+               chunk: int, extra: dict | None = None) -> Path:
     """Everything a chunk task needs, as a JSON file and an array file in ``work``."""
     from hierface.hierarchy.model import LUT_DIR
 
@@ -62,6 +62,7 @@ def write_plan(work: Path, *, corpus_root: str, spec, states: dict, used_idx: np
         "merge_energy": settings.merge_energy, "max_components": settings.max_components,
         "children": list(children), "work": str(work),
         "lut_files": {name: str(out / LUT_DIR / f"{name}.values.npy") for name in children},
+        **(extra or {}),
     })
     return work / PLAN_FILE
 
@@ -95,19 +96,27 @@ def _load_plan_cached(plan_path: str, _mtime_ns: int):
     return plan, corpus, used_idx, nodes
 
 
-def texture_chunk_task(plan_path: str, j: int) -> dict:
-    """Chunk ``j`` of the texture pass on a worker (see the module docstring). Returns small results only."""
-    from hierface.hierarchy.build import CHANNELS, _iter_used, channel_data, exact_channel, leaf_model, partial_components
-    from hierface.hierarchy.lut import LUTValueWriter
+def _sampled_textures(corpus, used_idx: np.ndarray, nodes: dict, rows: np.ndarray) -> dict[str, np.ndarray]:
+    """Every node's YIQ textures (``(rows, pixels, 3)`` float32) of used frames ``rows``, decoded here."""
+    from hierface.hierarchy.build import _iter_used
 
-    plan, corpus, used_idx, nodes = _load_plan(str(plan_path))
-    cs = plan["chunk"]
-    rows = np.arange(j * cs, min((j + 1) * cs, used_idx.size))
     bufs = {name: np.empty((rows.size, nd["warp"].n_pixels, 3), dtype=np.float32) for name, nd in nodes.items()}
     for k, (row, _i, frame) in enumerate(_iter_used(corpus, used_idx, rows)):
         f = np.ascontiguousarray(frame)  # uint8 sampled as is (the same values as frame_to_float's)
         for name, nd in nodes.items():
             bufs[name][k] = nd["sampler"].sample(f, nd["points"][row])
+    return bufs
+
+
+def texture_chunk_task(plan_path: str, j: int) -> dict:
+    """Chunk ``j`` of the texture pass on a worker (see the module docstring). Returns small results only."""
+    from hierface.hierarchy.build import CHANNELS, channel_data, exact_channel, leaf_model, partial_components
+    from hierface.hierarchy.lut import LUTValueWriter
+
+    plan, corpus, used_idx, nodes = _load_plan(str(plan_path))
+    cs = plan["chunk"]
+    rows = np.arange(j * cs, min((j + 1) * cs, used_idx.size))
+    bufs = _sampled_textures(corpus, used_idx, nodes, rows)
     result: dict = {"j": int(j), "first_row": int(rows[0]), "leaves": {}, "alpha": {}, "beta": {}, "clipped": {},
                     "peak": {}}
     for name, nd in nodes.items():
@@ -235,17 +244,13 @@ def encode_block_task(plan_path: str, coders: dict, j: int, block: int) -> dict:
     model's (shared) parameter files and returns the block's appearance scatter per node and, for nodes
     with a look-up table, each frame's residual and colour score.
     """
-    from hierface.hierarchy.build import _ENCODE_ROWS, ENCODED_KINDS, _iter_used
+    from hierface.hierarchy.build import _ENCODE_ROWS, ENCODED_KINDS
     from hierface.io.rowfile import NpyRowWriter
 
     plan, corpus, used_idx, nodes = _load_plan(str(plan_path))
     enc_plan = plan["encode"]
     rows = np.arange(j * block, min((j + 1) * block, used_idx.size))
-    bufs = {name: np.empty((rows.size, nd["warp"].n_pixels, 3), dtype=np.float32) for name, nd in nodes.items()}
-    for k, (row, _i, frame) in enumerate(_iter_used(corpus, used_idx, rows)):
-        f = np.ascontiguousarray(frame)
-        for name, nd in nodes.items():
-            bufs[name][k] = nd["sampler"].sample(f, nd["points"][row])
+    bufs = _sampled_textures(corpus, used_idx, nodes, rows)
     out: dict = {"j": int(j), "first_row": int(rows[0]), "n_rows": int(rows.size), "scatter": {}, "res2": {},
                  "colour_z": {}}
     for name, coder in coders.items():
@@ -314,12 +319,10 @@ def encode_pass_on_cluster(client, corpus, spec, states: dict, enc: dict, used_i
         for name, st in states.items():
             b_x_files[name] = str(work / f"{name}.b_x.npy")
             np.save(b_x_files[name], np.ascontiguousarray(st.b_x, dtype=np.float64))
+        encode = {"b_x": b_x_files, "dtype": np.dtype(PARAMS_DTYPE).str,
+                  "weights": {name: e.open_weight_files() for name, e in enc.items()}}
         plan = write_plan(work, corpus_root=str(Path(corpus.root).resolve()), spec=spec, states=states,
-                          used_idx=used_idx, settings=settings, children=[], chunk=block)
-        extra = read_json(plan)
-        extra["encode"] = {"b_x": b_x_files, "dtype": np.dtype(PARAMS_DTYPE).str,
-                           "weights": {name: e.open_weight_files() for name, e in enc.items()}}
-        write_json(plan, extra)
+                          used_idx=used_idx, settings=settings, children=[], chunk=block, extra={"encode": encode})
         coders = {name: e.coder for name, e in enc.items()}
         if client != SYNC:
             coders = client.scatter([coders], broadcast=True)[0]
@@ -337,7 +340,7 @@ def encode_pass_on_cluster(client, corpus, spec, states: dict, enc: dict, used_i
     finally:
         shutil.rmtree(work, ignore_errors=True)
     for name, e in enc.items():
-        e.add(done[-1][name], 0, None, None)
+        e.add_scatter(done[-1][name])
     for summary in done[:-1]:
         for name, res2 in summary["res2"].items():
-            enc[name].add(0.0, summary["first_row"], res2, summary["colour_z"][name])
+            enc[name].put_rows(summary["first_row"], res2, summary["colour_z"][name])

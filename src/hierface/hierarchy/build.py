@@ -865,14 +865,18 @@ class _NodeEncoding:
         weights, scatter, res2, colour_z = self.coder.encode(B, self.st.b_x[sl])
         for kind in ENCODED_KINDS:
             self.files.write(f"{name}.{kind}", first_row, weights[kind])
-        self.add(scatter, first_row, res2, colour_z)
+        self.add_scatter(scatter)
+        if self.lut:
+            self.put_rows(first_row, res2, colour_z)
 
-    def add(self, scatter: np.ndarray, first_row: int, res2: np.ndarray | None, colour_z: np.ndarray | None) -> None:
-        """Fold in a block's appearance scatter (and residuals, colour scores) encoded here or by a task elsewhere."""
+    def add_scatter(self, scatter: np.ndarray) -> None:
+        """Fold in a block's share of the appearance scatter (encoded here or by a task elsewhere)."""
         self.scatter += scatter
-        if self.lut and res2 is not None:
-            sl = slice(first_row, first_row + res2.shape[0])
-            self.res2[sl], self.colour_z[sl] = res2, colour_z
+
+    def put_rows(self, first_row: int, res2: np.ndarray, colour_z: np.ndarray) -> None:
+        """The residuals and colour scores of used frames ``first_row ..`` (a node with a look-up table)."""
+        sl = slice(first_row, first_row + res2.shape[0])
+        self.res2[sl], self.colour_z[sl] = res2, colour_z
 
     def appearance_model(self, energy: float) -> AppearanceModel:
         return AppearanceModel.from_scatter(self.scatter, self.st.b_x.shape[0], shape_weight_r=self.r,
