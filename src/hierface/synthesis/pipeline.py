@@ -36,6 +36,7 @@ from hierface.io.files import read_json, read_npz, write_json, write_npz
 from hierface.speech.activity import energy_silence
 from hierface.speech.audio import check_speech, resample, SPEECH_RATE
 from hierface.speech.context import append_deltas
+from hierface.speech.frontend import uses_warp
 from hierface.speech.model import SpeechModel
 from hierface.models.interpolate import resample_track
 
@@ -53,8 +54,9 @@ SYNTHESIS_METHODS: dict[str, tuple[str, dict]] = {
     "sam": ("sam", {}),
 }
 #: The trajectory regressor ``hierface train`` fits: the window and penalty chosen by ridge
-#: cross-validation, then an average of perceptrons on that window (docs/synthesis.md has the figures).
-REGRESS_DEFAULTS: dict = {"model": "mlp", "hidden": 256, "n_ensemble": 3}
+#: cross-validation, then an average of perceptrons on that window, on the front end's 26
+#: normalised cepstra rather than the speech PCA (docs/synthesis.md has the figures).
+REGRESS_DEFAULTS: dict = {"model": "mlp", "hidden": 256, "n_ensemble": 3, "input_mfcc": 26}
 #: The method ``animate`` and ``mcgurk build`` use unless told otherwise (the best on held-out data,
 #: docs/synthesis.md); ``THESIS_METHOD`` is the thesis's own.
 DEFAULT_METHOD = "select"
@@ -87,6 +89,7 @@ class TrainingSet:
     frames: list[np.ndarray] = field(default_factory=list)  # (N, d) at the video rate, gaps filled
     fps: float = 25.0
     silent: list[np.ndarray] = field(default_factory=list)  # (T,) bool at 50 Hz: silence labels
+    features: list[np.ndarray] = field(default_factory=list)  # (T, n) at 50 Hz: regressor_features, if asked
 
 
 def fill_gaps(track: np.ndarray) -> tuple[np.ndarray, float]:
@@ -115,14 +118,32 @@ def speech_signal(audio: np.ndarray, audio_rate: int) -> np.ndarray:
     return resample(audio, orig_rate=audio_rate, target_rate=SPEECH_RATE)
 
 
+def feature_model(speech_model: SpeechModel, n_mfcc: int) -> SpeechModel | None:
+    """The speech model's front end keeping ``n_mfcc`` cepstra and no PCA (the trajectory regressor's input).
+
+    Its :meth:`~SpeechModel.features` are ``speech_model``'s MFCC settings and normalisation with
+    ``n_mfcc`` coefficients (at most its ``n_mels``). None for the front ends that warp the
+    filterbank per recording (``vtln``, ``vtln-cmvn``, ``phones``): their warp is chosen by the
+    fitted model, so the regressor takes the speech parameters there."""
+    if uses_warp(speech_model.frontend):
+        return None
+    n = int(n_mfcc)
+    if not 1 <= n <= speech_model.n_mels:
+        raise ValueError(f"the regressor's input_mfcc must be 1..{speech_model.n_mels} (n_mels), got {n_mfcc}")
+    return SpeechModel(**{**speech_model.get_params(), "n_mfcc": n})
+
+
 def build_training_set(observations: Sequence[Observation], speech_model: SpeechModel | None = None, *,
                        max_missing: float = 0.2, energy: float = 0.98, speech_deltas: int = 0,
-                       delta_window: int = 2, speech_options: dict | None = None) -> tuple[TrainingSet, SpeechModel]:
+                       delta_window: int = 2, speech_options: dict | None = None,
+                       feature_mfcc: int = 0) -> tuple[TrainingSet, SpeechModel]:
     """Fill gaps, interpolate to 50 Hz, fit the speech model (unless given) and transform the audio.
 
     ``speech_deltas`` > 0 appends that many orders of regression deltas over ``±delta_window``
     frames to each speech track (:func:`hierface.speech.context.append_deltas`; 0 = the thesis).
-    ``speech_options``: further :class:`SpeechModel` settings (e.g. ``frontend="vtln"``, ``n_mfcc=26``)."""
+    ``speech_options``: further :class:`SpeechModel` settings (e.g. ``frontend="vtln"``, ``n_mfcc=26``).
+    ``feature_mfcc`` > 0 also gives each observation's :func:`feature_model` features with that many
+    cepstra (``TrainingSet.features``; empty when the front end has none)."""
     kept: list[tuple[str, np.ndarray, np.ndarray, int, np.ndarray]] = []
     skipped: dict[str, str] = {}
     for obs in observations:
@@ -147,9 +168,12 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
             [k[2] for k in kept], sample_rate=SPEECH_RATE, n_frames=[k[3] for k in kept])
     speech = [append_deltas(speech_model.transform(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]),
                             order=speech_deltas, window=delta_window) for k in kept]
+    fm = feature_model(speech_model, feature_mfcc) if feature_mfcc else None
+    features = ([fm.features(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]) for k in kept] if fm is not None
+                else [])
     fps = float(observations[0].fps) if observations else 25.0
     return (TrainingSet([k[0] for k in kept], [k[1] for k in kept], speech, skipped, [k[4] for k in kept], fps,
-                        [k[5] for k in kept]), speech_model)
+                        [k[5] for k in kept], features), speech_model)
 
 
 def silence_labels(obs: Observation, signal: np.ndarray, n_frames: int) -> np.ndarray:
@@ -195,9 +219,12 @@ class SpeechSynthesiser:
         if unknown:
             raise ValueError(f"unknown synthesis method(s) {unknown}; choose from {', '.join(METHODS)}")
         t0 = time.perf_counter()
+        regress_opts = {**REGRESS_DEFAULTS, **(regress_options or {})}
         data, speech_model = build_training_set(observations, energy=speech_energy, speech_deltas=speech_deltas,
                                                 delta_window=delta_window,
-                                                speech_options={"frontend": speech_frontend, "n_mfcc": speech_n_mfcc})
+                                                speech_options={"frontend": speech_frontend, "n_mfcc": speech_n_mfcc},
+                                                feature_mfcc=int(regress_opts["input_mfcc"]) if "regress" in methods
+                                                else 0)
         n_frames = sum(len(a) for a in data.appearance)
         # with little data, fewer clusters/states than the thesis's 120: at least ~100
         # 50 Hz frames per state (Baum-Welch leaves starved states NaN below that)
@@ -209,9 +236,12 @@ class SpeechSynthesiser:
             if progress:
                 progress(f"fitting {m.upper()} on {len(data.names)} observations ({n_frames} frames at 50 Hz)")
             if m == "regress":
-                opts = {**REGRESS_DEFAULTS, "deltas": 0 if speech_deltas else 1, **(regress_options or {})}
+                if regress_opts["input_mfcc"] and data.features:  # the front end's cepstra, deltas of its own
+                    opts, S = {"deltas": 1, **regress_opts}, data.features
+                else:  # the speech parameters (a warping front end, or input_mfcc=0)
+                    opts, S = {"deltas": 0 if speech_deltas else 1, **regress_opts, "input_mfcc": 0}, data.speech
                 synths[m] = TrajectoryRegressor(random_state=seed, **opts).fit(
-                    data.appearance, data.speech, frames=data.frames, fps=data.fps, silent=data.silent)
+                    data.appearance, S, frames=data.frames, fps=data.fps, silent=data.silent)
             elif m == "sam":
                 synths[m] = SAM(n_clusters=min(n_clusters, cap), appearance_energy=appearance_energy,
                                 random_state=seed).fit(data.appearance, data.speech)
@@ -234,6 +264,19 @@ class SpeechSynthesiser:
         check_speech(sig, sample_rate=SPEECH_RATE, source="speech")
         b = self.speech_model.transform(sig, sample_rate=SPEECH_RATE, n_frames=n_frames)
         return append_deltas(b, order=self.speech_deltas, window=self.delta_window)
+
+    def regressor_input(self, audio: np.ndarray, audio_rate: int, *, n_frames: int | None = None) -> np.ndarray:
+        """The speech rows the trajectory regressor reads: its front-end cepstra, or the speech parameters."""
+        n = int(getattr(self.synths["regress"], "input_mfcc", 0))
+        if not n:
+            return self.speech_params(audio, audio_rate, n_frames=n_frames)
+        fm = feature_model(self.speech_model, n)
+        if fm is None:
+            raise ModelFileError(f"this model's regressor reads {n} cepstra, which its {self.speech_model.frontend} "
+                                 "front end cannot give; retrain the speech stage")
+        sig = speech_signal(audio, audio_rate)
+        check_speech(sig, sample_rate=SPEECH_RATE, source="speech")
+        return fm.features(sig, sample_rate=SPEECH_RATE, n_frames=n_frames)
 
     @property
     def speech_deltas(self) -> int:
@@ -266,7 +309,10 @@ class SpeechSynthesiser:
         if method not in self.synths:
             raise ModelFileError(f"this model has no {method.upper()} (it has {', '.join(self.methods) or 'none'}); "
                                  f"train with --synth {method}")
-        S = self.speech_params(audio, audio_rate, n_frames=n_frames)
+        if method == "regress":
+            S = self.regressor_input(audio, audio_rate, n_frames=n_frames)
+        else:
+            S = self.speech_params(audio, audio_rate, n_frames=n_frames)
         synth = self.synths[method]
         saved = {k: getattr(synth, k) for k in options}
         try:

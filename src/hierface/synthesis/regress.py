@@ -200,6 +200,11 @@ class TrajectoryRegressor:
     rest_modes, rest_quantile : int, float
         Appearance modes that measure the distance from rest, and the fraction of the training
         silences' real mouths that the range holds.
+    input_mfcc : int
+        What the speech rows ``S`` are, for the caller that computes them
+        (:class:`hierface.synthesis.pipeline.SpeechSynthesiser`): 0 = the speech model's parameters
+        (its PCA, what SAM and HMCM see); ``N`` > 0 = the speech front end's ``N`` normalised
+        cepstra before any PCA (:func:`hierface.synthesis.pipeline.regressor_features`).
     random_state : int
         Seed of the fold split and the perceptron.
 
@@ -222,7 +227,7 @@ class TrajectoryRegressor:
                  model: Literal["ridge", "mlp"] = "ridge", hidden: int = 256, mlp_alpha: float = 1e-2,
                  n_ensemble: int = 1, deltas: int = 0, delta_window: int = 2, cv_folds: int = 5, output: Literal["regress", "select"] = "regress", select_k: int = 10,
                  join_weight: float = 1.0, rest_gate: bool = True, rest_modes: int = 3, rest_quantile: float = 0.9,
-                 random_state: int = 0) -> None:
+                 input_mfcc: int = 0, random_state: int = 0) -> None:
         self.windows = tuple((int(p), int(f)) for p, f in windows)
         self.alphas = tuple(float(a) for a in alphas)
         self.stride = int(stride)
@@ -239,6 +244,9 @@ class TrajectoryRegressor:
         self.rest_gate = bool(rest_gate)
         self.rest_modes = int(rest_modes)
         self.rest_quantile = float(rest_quantile)
+        if int(input_mfcc) < 0:
+            raise ValueError(f"input_mfcc must be >= 0, got {input_mfcc}")
+        self.input_mfcc = int(input_mfcc)
         self.random_state = int(random_state)
 
     # ------------------------------------------------------------------ fitting
@@ -507,6 +515,7 @@ class TrajectoryRegressor:
             "hp_rest_gate": np.asarray(self.rest_gate),
             "hp_rest_modes": np.asarray(self.rest_modes),
             "hp_rest_quantile": np.asarray(self.rest_quantile),
+            "hp_input_mfcc": np.asarray(self.input_mfcc),
             "hp_random_state": np.asarray(self.random_state),
             "past": np.asarray(self.past_), "future": np.asarray(self.future_), "alpha": np.asarray(self.alpha_),
             "cv_table": self.cv_table_, "s_mean": self.s_mean_, "s_std": self.s_std_, "x_mean": self.x_mean_,
@@ -564,6 +573,9 @@ class TrajectoryRegressor:
         if "hp_rest_gate" in arrays:
             obj.rest_gate = bool(s("hp_rest_gate"))
             obj.rest_modes, obj.rest_quantile = int(s("hp_rest_modes")), float(s("hp_rest_quantile"))
+        obj.input_mfcc = int(s("hp_input_mfcc")) if "hp_input_mfcc" in arrays else 0  # older files: speech parameters
+        if obj.input_mfcc < 0:
+            raise ModelFileError(f"{source}: input_mfcc {obj.input_mfcc} is invalid")
         obj._no_rest_gate()
         if "rest_coef" in arrays and np.asarray(arrays["rest_coef"]).size:  # older files have no gate
             obj.rest_coef_ = check_model_array(arrays, "rest_coef", (n_in,), source=source).astype(np.float64)
