@@ -87,3 +87,27 @@ def test_streaming_speech_equals_the_offline_causal_track():
     # the prior is the raw (un-normalised) mean MFCC vector of the recordings
     raw = np.concatenate([mfcc(s, sample_rate=16000) for s in sigs])
     assert_allclose(prior, raw.mean(axis=0), rtol=1e-6)  # features() reads the audio as float32
+
+
+def test_streaming_cepstra_for_the_regressor():
+    """``n_mfcc=26``: the front end's 26 normalised cepstra, no PCA; any chunking gives the offline track,
+    the first 13 columns are the speech model's own normalised features (and a 26-long prior is cut
+    to 13 for the speech parameters, which stay as they were)."""
+    from hierface.synthesis.pipeline import feature_model
+
+    rng = np.random.default_rng(5)
+    sigs = [0.1 * rng.standard_normal(16000) * np.sin(np.linspace(0, 20, 16000)) for _ in range(3)]
+    sm = SpeechModel().fit(sigs, sample_rate=16000)
+    wide = feature_model(sm, 26)
+    prior26 = training_mfcc_mean(wide, sigs, sample_rate=16000)
+    prior13 = training_mfcc_mean(sm, sigs, sample_rate=16000)
+    assert_allclose(prior26[:13], prior13, rtol=1e-12)
+    x = 0.1 * rng.standard_normal(12345)
+    want = causal_speech_params(sm, x, prior26, n_mfcc=26)
+    assert want.shape == (round(12345 / 320), 26)
+    assert_allclose(_stream(StreamingSpeech(sm, prior26, n_mfcc=26), x, rng), want, rtol=0, atol=1e-12)
+    thirteen = causal_speech_params(sm, x, prior13, n_mfcc=13)
+    assert_allclose(want[:, :13], thirteen, rtol=0, atol=1e-9)
+    assert_allclose(causal_speech_params(sm, x, prior26), sm.pca_.project(thirteen), rtol=0, atol=1e-9)
+    # the stream's cepstra are not the speech parameters
+    assert not np.allclose(want[:, :sm.n_components_], causal_speech_params(sm, x, prior26))

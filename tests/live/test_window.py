@@ -14,6 +14,7 @@ from hierface.live.window import (
     bounded_predict,
     check_lookahead,
     predict_rows,
+    stream_mfcc,
 )
 from hierface.speech.context import append_deltas
 
@@ -199,8 +200,11 @@ def test_real_speech_through_a_trained_regressor(live_model, shared_data):
     from hierface.synthesis.pipeline import speech_signal
 
     audio, rate = load_speech(sorted((shared_data / "speech" / "librivox").glob("*.wav"))[0])
-    S = causal_speech_params(live_model.synth.speech_model, speech_signal(audio, rate), live_model.prior_mean)
     pred = live_model.predictor("regress")
+    assert stream_mfcc(pred) == 26  # the regressor reads the front end's 26 cepstra, not the speech PCA
+    S = causal_speech_params(live_model.synth.speech_model, speech_signal(audio, rate), live_model.prior_mean,
+                             n_mfcc=stream_mfcc(pred))
+    assert S.shape[1] == 26
     L = live_model.lookahead_frames("regress", None)
     got = bounded_predict(pred, S, lookahead=L)
     want = _per_window(pred, S, L)

@@ -41,3 +41,50 @@ def test_frontend_feeds_hmcm_sam_and_regressor(frontend, tmp_path):
         cmn = SpeechSynthesiser.fit(obs, node="mouth", methods=["sam"], n_states=4, n_clusters=4,
                                     regress_options={"model": "ridge"})
         assert not np.allclose(cmn.speech_params(probe, 16000, n_frames=150)[:, 0], S[:, 0])
+
+
+@pytest.mark.parametrize("frontend", ["cmn", "cmvn", "vtln-cmvn"])
+def test_regressor_reads_the_front_ends_cepstra(frontend, tmp_path):
+    """The regressor reads the front end's 26 normalised cepstra (the speech PCA stays for SAM and HMCM);
+    a warping front end has none without its fitted model, so there it reads the speech parameters; a
+    regressor file from before ``input_mfcc`` reads the speech parameters as it was trained to."""
+    from hierface.io.files import read_npz, write_npz
+    from hierface.synthesis.pipeline import feature_model
+    from hierface.synthesis.regress import TrajectoryRegressor
+
+    obs = _observations()
+    synth = SpeechSynthesiser.fit(obs, node="mouth", methods=["sam", "regress"], n_states=4, n_clusters=4,
+                                  speech_frontend=frontend, regress_options={"model": "ridge"})
+    reg = synth.synths["regress"]
+    probe = vowel_speech(1.15, seed=99, f0=210.0).astype(np.float32)
+    if frontend.startswith("vtln"):
+        assert reg.input_mfcc == 0 and reg.n_features_in_ == synth.speech_model.n_components_
+        assert_allclose(synth.regressor_input(probe, 16000, n_frames=150), synth.speech_params(probe, 16000, n_frames=150))
+        return
+    assert reg.input_mfcc == 26 and reg.n_features_in_ == 26
+    assert synth.speech_model.n_mfcc == 13  # SAM's speech PCA is unchanged
+    F = feature_model(synth.speech_model, 26).features(probe, sample_rate=16000, n_frames=150)
+    assert_allclose(F[:, :13], synth.speech_model.features(probe, sample_rate=16000, n_frames=150), atol=1e-9)
+    assert_allclose(synth.regressor_input(probe, 16000, n_frames=150), F)
+    assert_allclose(synth.predict(probe, 16000, method="regress", n_frames=150), reg.predict(F))
+    synth.save(tmp_path / "speech")
+    again = SpeechSynthesiser.load(tmp_path / "speech")
+    assert again.synths["regress"].input_mfcc == 26
+    # an older regressor, fitted on the speech parameters, and its file without input_mfcc
+    old = TrajectoryRegressor(model="ridge", deltas=1).fit([to50(o) for o in obs], [
+        synth.speech_params(o.audio, 16000, n_frames=2 * len(o.appearance)) for o in obs])
+    arrays = {k: v for k, v in old.to_arrays().items() if k != "hp_input_mfcc"}
+    write_npz(tmp_path / "speech" / "regress.npz", arrays, compress=False)
+    older = SpeechSynthesiser.load(tmp_path / "speech")
+    assert older.synths["regress"].input_mfcc == 0
+    S = synth.speech_params(probe, 16000, n_frames=150)
+    assert_allclose(older.predict(probe, 16000, method="regress", n_frames=150), old.predict(S))
+    with pytest.raises(ValueError, match="input_mfcc"):
+        feature_model(synth.speech_model, 27)
+    assert read_npz(tmp_path / "speech" / "regress.npz")["hp_deltas"] == 1
+
+
+def to50(o):
+    from hierface.synthesis.pipeline import to_param_rate
+
+    return to_param_rate(o.appearance, fps=o.fps)

@@ -76,9 +76,16 @@ def test_output_depends_only_on_the_window():
 def test_round_trip_and_tampered_arrays():
     A, S = _fir_data(n_obs=6, noise=0.05)
     frames = [a[::2] for a in A]
-    r = TrajectoryRegressor(windows=[(2, 4), (4, 6)], alphas=[0.1, 10.0], deltas=1).fit(A, S, frames=frames, fps=25.0)
+    r = TrajectoryRegressor(windows=[(2, 4), (4, 6)], alphas=[0.1, 10.0], deltas=1, input_mfcc=5).fit(
+        A, S, frames=frames, fps=25.0)
     arrays = r.to_arrays()
     back = TrajectoryRegressor.from_arrays(arrays, source="test")
+    assert back.input_mfcc == 5  # what its speech rows are, for the caller that computes them
+    assert TrajectoryRegressor.from_arrays({k: v for k, v in arrays.items() if k != "hp_input_mfcc"}).input_mfcc == 0
+    with pytest.raises(ModelFileError, match="input_mfcc"):
+        TrajectoryRegressor.from_arrays({**arrays, "hp_input_mfcc": np.asarray(-1)}, source="test")
+    with pytest.raises(ValueError, match="input_mfcc"):
+        TrajectoryRegressor(input_mfcc=-2)
     np.testing.assert_allclose(back.predict(S[1]), r.predict(S[1]))
     np.testing.assert_allclose(back.predict(S[1], output="select"), r.predict(S[1], output="select"))
     bad = dict(arrays)

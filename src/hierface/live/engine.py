@@ -31,7 +31,8 @@ class LiveModel:
     model, synth : the :class:`~hierface.hierarchy.model.HierarchicalModel` and its speech stage
     node : the speech-driven node
     prior_mean, prior_var : mean and variance of the training audio's raw MFCC vectors (None when the
-        corpus is missing), the start of the causal normalisation
+        corpus is missing), the start of the causal normalisation; as many cepstra as the widest
+        stream needs (the trajectory regressor's ``input_mfcc`` when it reads cepstra)
     mode_map, limits, habit : semantic modes, data limits and blinking (None / () when unknown)
     load_seconds : time taken to load
     """
@@ -80,11 +81,20 @@ class LiveModel:
         try:
             c = model_corpus(self.model, self.corpus)
             sigs = [c.observation_audio(o.name) for o in c.observations]
-            return training_mfcc_stats(self.synth.speech_model, sigs, sample_rate=c.audio_sample_rate)
+            return training_mfcc_stats(self._widest_stream_model(), sigs, sample_rate=c.audio_sample_rate)
         except (CorpusError, OSError) as exc:
             log.warning("no training audio for the live CMN prior (%s); the running mean starts from the first "
                         "frame", exc)
             return None, None
+
+    def _widest_stream_model(self):
+        """The speech model, or its front end with the regressor's cepstra when it reads more of them."""
+        from hierface.synthesis.pipeline import feature_model
+
+        sm = self.synth.speech_model
+        n = int(getattr(self.synth.synths["regress"], "input_mfcc", 0)) if "regress" in self.synth.methods else 0
+        wide = feature_model(sm, n) if n > sm.n_mfcc else None
+        return sm if wide is None else wide
 
     def _idle_resources(self) -> None:
         from hierface.evaluation.subfacial import analyse_blinks

@@ -294,15 +294,31 @@ class StreamingSpeech:
     Parameters
     ----------
     speech_model : SpeechModel (fitted)
-    prior_mean : see :class:`CausalCMN`
+    prior_mean : see :class:`CausalCMN` (a longer vector is cut to the cepstra the stream keeps: the
+        first ``k`` cepstra of a filterbank do not depend on how many more are computed)
     prior_var : see :class:`CausalCMVN` (front ends ``cmvn`` and ``vtln``)
+    n_mfcc : int, optional
+        Give the front end's first ``n_mfcc`` normalised cepstra instead of speech parameters (no PCA:
+        the trajectory regressor's input, :func:`hierface.synthesis.pipeline.feature_model`).
     """
 
     def __init__(self, speech_model, prior_mean: np.ndarray | None, *, prior_var: np.ndarray | None = None,
-                 **cmn_options) -> None:
+                 n_mfcc: int | None = None, **cmn_options) -> None:
         self.speech_model = speech_model
         frontend = getattr(speech_model, "frontend", "cmn")
         check_streamable(frontend)
+        self.project = not n_mfcc
+        if n_mfcc:
+            from hierface.synthesis.pipeline import feature_model
+
+            wide = feature_model(speech_model, n_mfcc)
+            if wide is None:
+                raise HierfaceError(f"the {frontend} front end gives no cepstra without the speech PCA; "
+                                    "stream the speech parameters")
+            speech_model = wide
+        n = speech_model.n_mfcc
+        prior_mean = None if prior_mean is None else np.asarray(prior_mean)[:n]
+        prior_var = None if prior_var is None else np.asarray(prior_var)[:n]
 
         def normaliser():
             return (CausalCMVN(prior_mean, prior_var, **cmn_options) if uses_variance(frontend)
@@ -340,6 +356,8 @@ class StreamingSpeech:
         return self.warp(np.stack([c(r) for c, r in zip(self.cmvns, rows)]))
 
     def _params(self, rows: np.ndarray) -> np.ndarray:
+        if not self.project:
+            return self._normalise(rows) if rows.shape[-2] else np.zeros((0, rows.shape[-1]))
         if not rows.shape[-2]:
             return np.zeros((0, self.speech_model.n_components_))
         return self.speech_model.pca_.project(self._normalise(rows))
@@ -354,8 +372,10 @@ class StreamingSpeech:
 
 
 def causal_speech_params(speech_model, signal: np.ndarray, prior_mean: np.ndarray | None, *,
-                         prior_var: np.ndarray | None = None, **cmn_options) -> np.ndarray:
-    """The speech-parameter track of a whole recording with the causal front end (what the stream gives)."""
-    s = StreamingSpeech(speech_model, prior_mean, prior_var=prior_var, **cmn_options)
+                         prior_var: np.ndarray | None = None, n_mfcc: int | None = None,
+                         **cmn_options) -> np.ndarray:
+    """The speech-parameter track of a whole recording with the causal front end (what the stream gives;
+    ``n_mfcc``: its normalised cepstra instead, see :class:`StreamingSpeech`)."""
+    s = StreamingSpeech(speech_model, prior_mean, prior_var=prior_var, n_mfcc=n_mfcc, **cmn_options)
     rows = [s.push(signal), s.flush()]
     return np.concatenate(rows)

@@ -12,7 +12,7 @@ import os
 import numpy as np
 
 from hierface.live.features import causal_speech_params
-from hierface.live.window import bounded_predict
+from hierface.live.window import bounded_predict, stream_mfcc
 from hierface.synthesis.pipeline import speech_signal
 
 
@@ -31,7 +31,8 @@ def live_mouth_track(live, audio: np.ndarray, audio_rate: int, *, method: str | 
     if lookahead is None:
         lookahead = live.lookahead_frames(method, None)
     sig = speech_signal(np.asarray(audio, np.float32), int(audio_rate))
-    S = causal_speech_params(live.synth.speech_model, sig, live.prior_mean, prior_var=live.prior_var)
+    S = causal_speech_params(live.synth.speech_model, sig, live.prior_mean, prior_var=live.prior_var,
+                             n_mfcc=stream_mfcc(pred))
     return bounded_predict(pred, S, lookahead=lookahead)
 
 

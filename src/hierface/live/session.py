@@ -29,7 +29,7 @@ import numpy as np
 from hierface.errors import HierfaceError
 from hierface.live.features import StreamingSpeech
 from hierface.live.idle import IdleLife
-from hierface.live.window import StreamingWindow
+from hierface.live.window import StreamingWindow, stream_mfcc
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +87,8 @@ class LiveSession:
         self.lookahead = live.lookahead_frames(self.method, options.lookahead_ms)
         self.fps = int(options.fps)
         self.rows_per_frame = PARAM_RATE // self.fps
-        self.speech = StreamingSpeech(live.synth.speech_model, live.prior_mean, prior_var=live.prior_var)
+        self.speech = StreamingSpeech(live.synth.speech_model, live.prior_mean, prior_var=live.prior_var,
+                                      n_mfcc=stream_mfcc(self.predictor))
         self.window = StreamingWindow(self.predictor, lookahead=self.lookahead)
         script = load_keyframes(live.keyframes_path) if live.keyframes_path is not None else None
         self.idle = IdleLife(live.sds, live.mode_map, limits=live.limits, habit=live.habit, fps=self.fps,

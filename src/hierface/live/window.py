@@ -55,6 +55,8 @@ class RegressWindow:
     def __init__(self, regressor) -> None:
         self.regressor = regressor
         self.past, self.future = (int(v) for v in regressor.context_)
+        #: the front-end cepstra its windows hold (0: speech parameters), see :func:`stream_mfcc`
+        self.input_mfcc = int(getattr(regressor, "input_mfcc", 0))
 
     def predict(self, S: np.ndarray) -> np.ndarray:
         return self.regressor.regress(S)
@@ -120,9 +122,14 @@ def window_predictor(synth, method: str) -> WindowPredictor:
         raise HierfaceError(f"this model has no {method.upper()} (it has {', '.join(synth.methods) or 'none'}); "
                             f"train it with --synth {method}")
     inner = RegressWindow(synth.synths[method]) if method == "regress" else SAMWindow(synth.synths[method])
-    if synth.speech_deltas:
+    if synth.speech_deltas and not stream_mfcc(inner):  # the speech stage's deltas are of speech parameters
         return DeltaWindow(inner, order=synth.speech_deltas, window=synth.delta_window)
     return inner
+
+
+def stream_mfcc(predictor: WindowPredictor) -> int | None:
+    """The normalised cepstra ``predictor`` reads (``StreamingSpeech(n_mfcc=...)``), None for speech parameters."""
+    return int(getattr(predictor, "input_mfcc", 0)) or None
 
 
 def default_method(synth) -> str:
