@@ -8,6 +8,11 @@ a fresh clone after ``make install``; everything it builds goes under ``--work``
     .venv/bin/python benchmarks/bench_visual_speech.py --max-folds 3   # quicker: the first 3 folds
     .venv/bin/python benchmarks/bench_visual_speech.py --skip-cv       # quickest: the 20 dev clips only
 
+``--train-corpus``/``--dev-corpus`` use corpora built before (``hierface corpus build``), ``--model`` a
+model folder trained before (``hierface train`` then only refits a speech stage that is not up to
+date), and ``--reuse-evaluations`` reads an ``eval_dev``/``eval_cv`` folder under ``--work`` that a
+run of the same ``hierface evaluate`` command already wrote instead of evaluating again.
+
 It prints, per protocol, every method's errors as ratios to the same run's ``mean_mouth`` and the
 checks of the visual-speech goals (shape RMS <= 0.80x and luminance RMS <= 0.85x the mean mouth,
 mouth-opening r >= 0.85 and >= 0.35 above ``mismatched_audio``, |A/V offset| <= 0.5 frame; the
@@ -104,33 +109,42 @@ def main() -> None:
     ap.add_argument("--folds", type=int, default=10)
     ap.add_argument("--max-folds", type=int, help="run only the first N folds")
     ap.add_argument("--methods", default=METHODS)
+    ap.add_argument("--cv-methods", help="methods of the cross-validation (default: --methods)")
     ap.add_argument("--skip-cv", action="store_true", help="held-out dev clips only")
+    ap.add_argument("--train-corpus", help="an existing corpus of grid_s1/train (default: build it under --work)")
+    ap.add_argument("--dev-corpus", help="an existing corpus of grid_s1/dev (default: build it under --work)")
+    ap.add_argument("--model", help="an existing model folder to train into (default: --work/m2)")
+    ap.add_argument("--reuse-evaluations", action="store_true",
+                    help="read --work/eval_dev and eval_cv where their metrics.json exists")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "visual_speech.json"),
                     help="results file (default benchmarks/results/visual_speech.json)")
     args = ap.parse_args()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     log = work / "bench_visual_speech.log"
-    train = ensure_corpus(work, "train", log)
-    dev = ensure_corpus(work, "dev", log)
-    model = work / "m2"
+    train = Path(args.train_corpus) if args.train_corpus else ensure_corpus(work, "train", log)
+    dev = Path(args.dev_corpus) if args.dev_corpus else ensure_corpus(work, "dev", log)
+    model = Path(args.model) if args.model else work / "m2"
     t_train = run(["-q", "train", str(train), "--hierarchy", "model2", "--out", str(model)], log)
     results = {"host": {"cpu": _cpu(), "python": platform.python_version()}, "commit": _commit(),
                "date": time.strftime("%Y-%m-%d"), "train_s": round(t_train, 1), "protocols": {}}
-    protocols = [("dev", ["--model", str(model), "--test-corpus", str(dev)])]
+    protocols = [("dev", ["--model", str(model), "--test-corpus", str(dev), "--method", args.methods])]
     if not args.skip_cv:
-        cv = [str(train), "--model", str(model), "--folds", str(args.folds)]
+        cv = [str(train), "--model", str(model), "--folds", str(args.folds), "--method",
+              args.cv_methods or args.methods]
         if args.max_folds:
             cv += ["--max-folds", str(args.max_folds)]
         protocols.append(("cv", cv))
     for name, extra in protocols:
         out = work / f"eval_{name}"
-        secs = run(["-q", "evaluate", *extra, "--method", args.methods, "--out", str(out)], log)
+        reuse = args.reuse_evaluations and (out / "metrics.json").exists()
+        secs = 0.0 if reuse else run(["-q", "evaluate", *extra, "--out", str(out)], log)
         metrics = json.loads((out / "metrics.json").read_text())
         rows = ratios(metrics)
         driven = [m for m in rows if m not in ("mean_mouth", "nearest_frame", "mismatched_audio")]
         best = min(driven, key=lambda m: rows[m]["shape_ratio"] + rows[m]["luminance_ratio"])
-        results["protocols"][name] = {"seconds": round(secs, 1), "methods": rows, "checks": checks(rows, best=best),
+        results["protocols"][name] = {"seconds": round(secs, 1) if not reuse else None, "methods": rows,
+                                      "checks": checks(rows, best=best),
                                       "command": "hierface evaluate " + " ".join(extra)}
         print(f"\n## {name} ({rows['mean_mouth']['n']} observations, {secs:.0f} s)\n")
         print(table(rows))

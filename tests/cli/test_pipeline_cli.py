@@ -140,3 +140,30 @@ def test_train_retrains_a_missing_synthesiser_of_a_model_without_checksums(train
     out = capsys.readouterr().out
     assert "speech synthesisers up to date" not in out and "retraining them" in out
     assert (model_dir / "speech" / "regress.npz").exists()
+
+
+def test_train_retrains_a_regressor_fitted_on_the_speech_parameters(trained, synthetic_corpus, tmp_path, capsys):
+    """A speech stage from before the regressor read the front end's cepstra (no ``regress_input_mfcc``
+    in its manifest) is not up to date: ``hierface train`` refits it, and the new one reads 26 cepstra."""
+    import shutil
+
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.synthesis.stage import load_speech_stage
+
+    model_dir = tmp_path / "m2"
+    shutil.copytree(trained, model_dir)
+    assert HierarchicalModel.load(model_dir).manifest["stages"]["speech"]["regress_input_mfcc"] == 26
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    manifest["stages"]["speech"].pop("regress_input_mfcc")
+    (model_dir / "manifest.json").write_text(json.dumps(manifest))
+    argv = ["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(model_dir),
+            "--states", "20", "--max-components", "150"]
+    capsys.readouterr()
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "hierarchy up to date" in out and "speech synthesisers up to date" not in out and "REGRESS" in out
+    model = HierarchicalModel.load(model_dir)
+    assert model.manifest["stages"]["speech"]["regress_input_mfcc"] == 26
+    assert load_speech_stage(model).synths["regress"].input_mfcc == 26
+    assert main(argv) == 0
+    assert "speech synthesisers up to date" in capsys.readouterr().out

@@ -133,6 +133,13 @@ def feature_model(speech_model: SpeechModel, n_mfcc: int) -> SpeechModel | None:
     return SpeechModel(**{**speech_model.get_params(), "n_mfcc": n})
 
 
+def regressor_input_mfcc(frontend: str, regress_options: dict | None = None) -> int:
+    """The cepstra a regressor fitted with ``regress_options`` on front end ``frontend`` reads (0: speech
+    parameters; see :func:`feature_model`)."""
+    n = int({**REGRESS_DEFAULTS, **(regress_options or {})}["input_mfcc"])
+    return 0 if uses_warp(frontend) else n
+
+
 def build_training_set(observations: Sequence[Observation], speech_model: SpeechModel | None = None, *,
                        max_missing: float = 0.2, energy: float = 0.98, speech_deltas: int = 0,
                        delta_window: int = 2, speech_options: dict | None = None,
@@ -253,6 +260,7 @@ class SpeechSynthesiser:
                     "appearance_energy": appearance_energy, "speech_energy": speech_energy,
                     "speech_deltas": int(speech_deltas), "delta_window": int(delta_window), "seed": seed,
                     "speech_frontend": speech_frontend, "speech_n_mfcc": int(speech_n_mfcc),
+                    "regress_input_mfcc": int(synths["regress"].input_mfcc) if "regress" in synths else 0,
                     "n_observations": len(data.names), "n_frames_50hz": n_frames,
                     "skipped_observations": data.skipped, "speech_components": int(speech_model.n_components_),
                     "timings": timings}
