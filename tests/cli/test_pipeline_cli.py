@@ -167,3 +167,14 @@ def test_train_retrains_a_regressor_fitted_on_the_speech_parameters(trained, syn
     assert load_speech_stage(model).synths["regress"].input_mfcc == 26
     assert main(argv) == 0
     assert "speech synthesisers up to date" in capsys.readouterr().out
+    # --regress-input 0: the regressor on the speech PCA, as before (a change of it refits the stage)
+    assert main(argv + ["--regress-input", "0"]) == 0
+    assert "speech synthesisers up to date" not in capsys.readouterr().out
+    model = HierarchicalModel.load(model_dir)
+    synth = load_speech_stage(model)
+    assert synth.synths["regress"].input_mfcc == 0
+    assert synth.synths["regress"].n_features_in_ == synth.speech_model.n_components_
+    assert main(argv + ["--regress-input", "0"]) == 0
+    assert "speech synthesisers up to date" in capsys.readouterr().out
+    assert main(argv + ["--regress-input", "27"]) == 1
+    assert "--regress-input 27" in capsys.readouterr().err

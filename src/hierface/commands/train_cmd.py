@@ -66,6 +66,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         + f" (default {DEFAULT_FRONTEND}; README: which to pick for which voice)")
     p.add_argument("--speech-mfcc", type=int, default=13, metavar="N",
                    help="cepstral coefficients per speech frame (default 13; at most 26)")
+    p.add_argument("--regress-input", type=int, default=None, metavar="N",
+                   help="what the trajectory regressor reads: N of the front end's normalised cepstra, or 0 for "
+                        "the speech PCA that SAM and HMCM read (default 26: best for the training speaker's own "
+                        "voice; 0 follows other voices better, docs/synthesis.md)")
     p.add_argument("--force", action="store_true", help="replace an existing, different model at --out")
     add_cluster_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -177,13 +181,17 @@ def _train_speech(model, args: argparse.Namespace) -> None:
         return
     if not 1 <= args.speech_mfcc <= 26:
         raise HierfaceError(f"--speech-mfcc {args.speech_mfcc}: give 1 to 26 (the 26 mel filters' cepstra)")
+    regress_input = getattr(args, "regress_input", None)
+    if regress_input is not None and not 0 <= regress_input <= 26:
+        raise HierfaceError(f"--regress-input {regress_input}: give 0 (the speech PCA) or 1 to 26 cepstra")
+    regress_options = None if regress_input is None else {"input_mfcc": int(regress_input)}
     wanted = {"methods": methods, "n_states": args.states, "appearance_energy": args.synth_energy, "seed": args.seed,
               "speech_deltas": args.speech_deltas, "speech_frontend": args.speech_frontend,
               "speech_n_mfcc": args.speech_mfcc}
     if "regress" in methods:  # a regressor on other input than today's default is retrained
         from hierface.synthesis.pipeline import regressor_input_mfcc
 
-        wanted["regress_input_mfcc"] = regressor_input_mfcc(args.speech_frontend)
+        wanted["regress_input_mfcc"] = regressor_input_mfcc(args.speech_frontend, regress_options)
     # of a stage saved without them
     defaults = {"speech_deltas": 0, "speech_frontend": "cmn", "speech_n_mfcc": 13, "regress_input_mfcc": 0}
     done = model.manifest.get("stages", {}).get("speech")
@@ -201,7 +209,7 @@ def _train_speech(model, args: argparse.Namespace) -> None:
     synth = train_speech_stage(model, methods=methods, n_states=args.states, n_clusters=args.states,
                                appearance_energy=args.synth_energy, speech_deltas=args.speech_deltas,
                                speech_frontend=args.speech_frontend, speech_n_mfcc=args.speech_mfcc,
-                               seed=args.seed, progress=say)
+                               regress_options=regress_options, seed=args.seed, progress=say)
     model.manifest["stages"]["speech"]["requested_states"] = args.states
     model.add_stage("speech", model.manifest["stages"]["speech"])
     print(f"trained {', '.join(m.upper() for m in methods)} on {synth.settings['n_observations']} observations "

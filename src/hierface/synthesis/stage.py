@@ -65,10 +65,11 @@ def node_observations(model, corpus: Corpus, node: str, *, names: Sequence[str] 
 def train_speech_stage(model, *, corpus: str | os.PathLike | None = None, methods: Sequence[str] = ("sam", "hmcm", "regress"),
                        n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65,
                        speech_energy: float = 0.98, speech_deltas: int = 0, delta_window: int = 2, seed: int = 0,
-                       speech_frontend: str = "cmn", speech_n_mfcc: int = 13, progress=None) -> SpeechSynthesiser:
+                       speech_frontend: str = "cmn", speech_n_mfcc: int = 13, regress_options: dict | None = None,
+                       progress=None) -> SpeechSynthesiser:
     """Fit and save the speech synthesisers of ``model`` (a saved HierarchicalModel).
 
-    ``speech_deltas``/``delta_window``, ``speech_frontend``/``speech_n_mfcc``: see
+    ``speech_deltas``/``delta_window``, ``speech_frontend``/``speech_n_mfcc``, ``regress_options``: see
     :meth:`SpeechSynthesiser.fit` (0, ``"cmn"``, 13 = thesis)."""
     t0 = time.perf_counter()
     c = model_corpus(model, corpus)
@@ -77,7 +78,8 @@ def train_speech_stage(model, *, corpus: str | os.PathLike | None = None, method
     synth = SpeechSynthesiser.fit(obs, node=node, methods=methods, n_states=n_states, n_clusters=n_clusters,
                                   appearance_energy=appearance_energy, speech_energy=speech_energy,
                                   speech_deltas=speech_deltas, delta_window=delta_window, seed=seed,
-                                  speech_frontend=speech_frontend, speech_n_mfcc=speech_n_mfcc, progress=progress)
+                                  speech_frontend=speech_frontend, speech_n_mfcc=speech_n_mfcc,
+                                  regress_options=regress_options, progress=progress)
     synth.save(Path(model.root) / SPEECH_DIR)
     info = {"node": node, "methods": list(methods), "seconds": round(time.perf_counter() - t0, 1),
             **{k: v for k, v in synth.settings.items() if k != "skipped_observations"},
