@@ -176,5 +176,5 @@ def test_train_retrains_a_regressor_fitted_on_the_speech_parameters(trained, syn
     assert synth.synths["regress"].n_features_in_ == synth.speech_model.n_components_
     assert main(argv + ["--regress-input", "0"]) == 0
     assert "speech synthesisers up to date" in capsys.readouterr().out
-    assert main(argv + ["--regress-input", "27"]) == 1
+    assert main(argv + ["--regress-input", "27"]) == 2  # a HierfaceError: one line, no traceback
     assert "--regress-input 27" in capsys.readouterr().err
