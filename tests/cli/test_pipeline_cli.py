@@ -142,9 +142,35 @@ def test_train_retrains_a_missing_synthesiser_of_a_model_without_checksums(train
     assert (model_dir / "speech" / "regress.npz").exists()
 
 
-def test_train_retrains_a_regressor_fitted_on_the_speech_parameters(trained, synthetic_corpus, tmp_path, capsys):
-    """A speech stage from before the regressor read the front end's cepstra (no ``regress_input_mfcc``
-    in its manifest) is not up to date: ``hierface train`` refits it, and the new one reads 26 cepstra."""
+def test_evaluate_cross_validates_the_cepstra_regressor(trained, synthetic_corpus, tmp_path, monkeypatch, capsys):
+    """``evaluate --regress-input 26``: each fold's regressor reads 26 cepstra (the default, the speech PCA)."""
+    from hierface.synthesis.pipeline import SpeechSynthesiser
+
+    fitted = []
+    fit = SpeechSynthesiser.fit
+
+    def recording_fit(*args, **kw):
+        synth = fit(*args, **kw)
+        fitted.append(synth.synths["regress"].input_mfcc)
+        return synth
+
+    monkeypatch.setattr(SpeechSynthesiser, "fit", staticmethod(recording_fit))
+    argv = ["-q", "evaluate", str(synthetic_corpus.root), "--model", str(trained), "--folds", "4",
+            "--max-folds", "1", "--method", "regress,mean_mouth"]
+    assert main(argv + ["--regress-input", "26", "--out", str(tmp_path / "e26")]) == 0
+    assert main(argv + ["--out", str(tmp_path / "e0")]) == 0
+    assert fitted == [26, 0]
+    m = json.loads((tmp_path / "e26" / "metrics.json").read_text())
+    assert m["regress"]["rms_shape_px"]["mean"] > 0 and m["regress"]["n_observations"] >= 2
+    capsys.readouterr()
+    assert main(argv + ["--regress-input", "27", "--out", str(tmp_path / "e27")]) == 2
+    assert "--regress-input 27" in capsys.readouterr().err
+
+
+def test_train_regress_input_refits_only_the_speech_stage(trained, synthetic_corpus, tmp_path, capsys):
+    """The default regressor reads the speech PCA, so a stage saved before ``regress_input_mfcc`` was
+    recorded is up to date; ``--regress-input 26`` refits the speech stage alone (the hierarchy is kept)
+    on the front end's 26 cepstra, and going back to the default refits it again."""
     import shutil
 
     from hierface.hierarchy.model import HierarchicalModel
@@ -152,7 +178,7 @@ def test_train_retrains_a_regressor_fitted_on_the_speech_parameters(trained, syn
 
     model_dir = tmp_path / "m2"
     shutil.copytree(trained, model_dir)
-    assert HierarchicalModel.load(model_dir).manifest["stages"]["speech"]["regress_input_mfcc"] == 26
+    assert HierarchicalModel.load(model_dir).manifest["stages"]["speech"]["regress_input_mfcc"] == 0
     manifest = json.loads((model_dir / "manifest.json").read_text())
     manifest["stages"]["speech"].pop("regress_input_mfcc")
     (model_dir / "manifest.json").write_text(json.dumps(manifest))
@@ -160,21 +186,20 @@ def test_train_retrains_a_regressor_fitted_on_the_speech_parameters(trained, syn
             "--states", "20", "--max-components", "150"]
     capsys.readouterr()
     assert main(argv) == 0
+    assert "speech synthesisers up to date" in capsys.readouterr().out
+    assert main(argv + ["--regress-input", "26"]) == 0
     out = capsys.readouterr().out
     assert "hierarchy up to date" in out and "speech synthesisers up to date" not in out and "REGRESS" in out
     model = HierarchicalModel.load(model_dir)
     assert model.manifest["stages"]["speech"]["regress_input_mfcc"] == 26
-    assert load_speech_stage(model).synths["regress"].input_mfcc == 26
-    assert main(argv) == 0
-    assert "speech synthesisers up to date" in capsys.readouterr().out
-    # --regress-input 0: the regressor on the speech PCA, as before (a change of it refits the stage)
-    assert main(argv + ["--regress-input", "0"]) == 0
-    assert "speech synthesisers up to date" not in capsys.readouterr().out
-    model = HierarchicalModel.load(model_dir)
     synth = load_speech_stage(model)
+    assert synth.synths["regress"].input_mfcc == 26 and synth.synths["regress"].n_features_in_ == 26
+    assert main(argv + ["--regress-input", "26"]) == 0
+    assert "speech synthesisers up to date" in capsys.readouterr().out
+    assert main(argv) == 0  # back to the default: the speech PCA
+    assert "speech synthesisers up to date" not in capsys.readouterr().out
+    synth = load_speech_stage(HierarchicalModel.load(model_dir))
     assert synth.synths["regress"].input_mfcc == 0
     assert synth.synths["regress"].n_features_in_ == synth.speech_model.n_components_
-    assert main(argv + ["--regress-input", "0"]) == 0
-    assert "speech synthesisers up to date" in capsys.readouterr().out
     assert main(argv + ["--regress-input", "27"]) == 2  # a HierfaceError: one line, no traceback
     assert "--regress-input 27" in capsys.readouterr().err

@@ -64,3 +64,33 @@ def test_evaluate_reports_other_speakers(vtln_model_dir, synthetic_corpus, tmp_p
     assert len(reg["own"]) == len(synthetic_corpus.observations)
     assert reg["mean_own"] > reg["mean_mismatched"] + 0.2  # its own sentence drives it best
     assert "predicted" not in reg
+
+
+@pytest.fixture(scope="module")
+def cepstra_model_dir(live_model_dir, synthetic_corpus, tmp_path_factory):
+    """The live model with its regressor refitted on the front end's 26 cepstra (``--regress-input 26``)."""
+    out = tmp_path_factory.mktemp("cepstra_model") / "m2"
+    shutil.copytree(live_model_dir, out)
+    assert main(["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(out),
+                 "--states", "20", "--max-components", "150", "--synth", "sam,regress",
+                 "--regress-input", "26"]) == 0
+    return out
+
+
+def test_serve_streams_the_cepstra_a_regressor_reads(cepstra_model_dir, speech_clip):
+    """A regressor on 26 cepstra: the session streams the front end's cepstra (not the speech PCA), and the
+    streamed mouth equals the offline live track."""
+    from hierface.live.engine import LiveModel
+    from hierface.live.offline import live_mouth_track
+    from hierface.live.window import stream_mfcc
+
+    live = LiveModel(cepstra_model_dir, idle=False)
+    assert stream_mfcc(live.predictor("regress")) == 26 and len(live.prior_mean) >= 26
+    pcm, audio = speech_clip
+    client, _ = _client(live)
+    with client, client.websocket_connect("/ws") as ws:
+        ready, frames, params, end = _run_stream(ws, pcm, chunk=517, start={**START, "params": True})
+    streamed = np.concatenate([params[i] for i in range(len(frames))])
+    offline = live_mouth_track(live, audio, 16000, lookahead=ready["lookahead_ms"] // 20)
+    assert_allclose(streamed, offline, rtol=0, atol=1e-12)
+    assert np.std(offline[:, 0]) > 0.1 * live.sds[live.node][0]  # the mouth moves

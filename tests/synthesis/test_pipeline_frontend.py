@@ -45,7 +45,8 @@ def test_frontend_feeds_hmcm_sam_and_regressor(frontend, tmp_path):
 
 @pytest.mark.parametrize("frontend", ["cmn", "cmvn", "vtln-cmvn"])
 def test_regressor_reads_the_front_ends_cepstra(frontend, tmp_path):
-    """The regressor reads the front end's 26 normalised cepstra (the speech PCA stays for SAM and HMCM);
+    """Asked to (``input_mfcc=26``), the regressor reads the front end's 26 normalised cepstra (the speech
+    PCA stays for SAM and HMCM);
     a warping front end has none without its fitted model, so there it reads the speech parameters; a
     regressor file from before ``input_mfcc`` reads the speech parameters as it was trained to."""
     from hierface.io.files import read_npz, write_npz
@@ -54,7 +55,7 @@ def test_regressor_reads_the_front_ends_cepstra(frontend, tmp_path):
 
     obs = _observations()
     synth = SpeechSynthesiser.fit(obs, node="mouth", methods=["sam", "regress"], n_states=4, n_clusters=4,
-                                  speech_frontend=frontend, regress_options={"model": "ridge"})
+                                  speech_frontend=frontend, regress_options={"model": "ridge", "input_mfcc": 26})
     reg = synth.synths["regress"]
     probe = vowel_speech(1.15, seed=99, f0=210.0).astype(np.float32)
     if frontend.startswith("vtln"):
@@ -88,3 +89,18 @@ def to50(o):
     from hierface.synthesis.pipeline import to_param_rate
 
     return to_param_rate(o.appearance, fps=o.fps)
+
+
+def test_the_default_regressor_reads_the_speech_parameters():
+    """By default the regressor reads the speech PCA that SAM and HMCM read (it follows other voices better
+    than the cepstra, docs/synthesis.md)."""
+    from hierface.synthesis.pipeline import REGRESS_DEFAULTS, regressor_input_mfcc
+
+    assert REGRESS_DEFAULTS["input_mfcc"] == 0 and regressor_input_mfcc("cmn") == 0
+    synth = SpeechSynthesiser.fit(_observations(), node="mouth", methods=["regress"], n_states=4, n_clusters=4,
+                                  regress_options={"model": "ridge"})
+    reg = synth.synths["regress"]
+    assert reg.input_mfcc == 0 and reg.n_features_in_ == synth.speech_model.n_components_
+    assert synth.settings["regress_input_mfcc"] == 0
+    probe = vowel_speech(1.15, seed=98, f0=190.0).astype(np.float32)
+    assert_allclose(synth.regressor_input(probe, 16000, n_frames=150), synth.speech_params(probe, 16000, n_frames=150))

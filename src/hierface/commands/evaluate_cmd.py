@@ -30,12 +30,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speech-deltas", type=int, default=0, metavar="N",
                    help="cross-validation: append N orders of delta speech features (option; 0 = thesis). "
                         "Held-out evaluation uses the model's own setting")
+    p.add_argument("--regress-input", type=int, default=0, metavar="N",
+                   help="cross-validation: the trajectory regressor reads N of the front end's normalised "
+                        "cepstra (0 = the speech PCA, as hierface train fits by default). Held-out evaluation "
+                        "uses the model's own regressor")
     p.add_argument("--other-speakers", metavar="CORPUS3",
                    help="a corpus of other people speaking (needs --model): each clip's own speech drives the "
                         "model and its predicted mouth opening is correlated with the opening in that clip's "
                         "video and in the other clips' videos (metrics.json: other_speakers)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_run)
+
+
+def _fit_options(args: argparse.Namespace) -> dict | None:
+    """What cross-validation refits the speech stage with beyond the defaults (``--speech-deltas``,
+    ``--regress-input``)."""
+    from hierface.errors import HierfaceError
+
+    if not 0 <= args.regress_input <= 26:
+        raise HierfaceError(f"--regress-input {args.regress_input}: give 0 (the speech PCA) or 1 to 26 cepstra")
+    options: dict = {}
+    if args.speech_deltas:
+        options["speech_deltas"] = args.speech_deltas
+    if args.regress_input:
+        options["regress_options"] = {"input_mfcc": args.regress_input}
+    return options or None
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -82,7 +101,7 @@ def _run(args: argparse.Namespace) -> int:
         result = cross_validate(model, corpus, node=node, methods=methods, folds=folds, n_states=args.states,
                                 n_clusters=args.states, appearance_energy=args.energy, seed=args.seed,
                                 progress=say, max_folds=args.max_folds, mismatch_method=mismatch,
-                                fit_options={"speech_deltas": args.speech_deltas} if args.speech_deltas else None)
+                                fit_options=_fit_options(args))
     geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks))
     extra = {}
     if args.face_hmcm and not args.test_corpus:

@@ -68,8 +68,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="cepstral coefficients per speech frame (default 13; at most 26)")
     p.add_argument("--regress-input", type=int, default=None, metavar="N",
                    help="what the trajectory regressor reads: N of the front end's normalised cepstra, or 0 for "
-                        "the speech PCA that SAM and HMCM read (default 26: best for the training speaker's own "
-                        "voice; 0 follows other voices better, docs/synthesis.md)")
+                        "the speech PCA that SAM and HMCM read (default 0: follows other voices and synthetic speech "
+                        "best; 26 follows the training speaker's own voice about 1 %% better, docs/synthesis.md)")
     p.add_argument("--force", action="store_true", help="replace an existing, different model at --out")
     add_cluster_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -54,9 +54,11 @@ SYNTHESIS_METHODS: dict[str, tuple[str, dict]] = {
     "sam": ("sam", {}),
 }
 #: The trajectory regressor ``hierface train`` fits: the window and penalty chosen by ridge
-#: cross-validation, then an average of perceptrons on that window, on the front end's 26
-#: normalised cepstra rather than the speech PCA (docs/synthesis.md has the figures).
-REGRESS_DEFAULTS: dict = {"model": "mlp", "hidden": 256, "n_ensemble": 3, "input_mfcc": 26}
+#: cross-validation, then an average of perceptrons on that window, on the speech PCA that SAM
+#: and HMCM read (``input_mfcc`` 0). The front end's 26 normalised cepstra (``input_mfcc`` 26,
+#: ``train --regress-input 26``) follow the training speaker's own voice about 1 % better and
+#: other voices and synthetic speech clearly worse (docs/synthesis.md has the figures).
+REGRESS_DEFAULTS: dict = {"model": "mlp", "hidden": 256, "n_ensemble": 3, "input_mfcc": 0}
 #: The method ``animate`` and ``mcgurk build`` use unless told otherwise (the best on held-out data,
 #: docs/synthesis.md); ``THESIS_METHOD`` is the thesis's own.
 DEFAULT_METHOD = "select"
