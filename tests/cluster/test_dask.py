@@ -135,3 +135,28 @@ def test_encoding_blocks_sum_to_the_single_process_scatter(local_corpus, tmp_pat
             np.testing.assert_array_equal(one.params(name)[kind], sync.params(name)[kind])
         np.testing.assert_allclose(one.node_model(name).appearance.eigenvalues_,
                                    sync.node_model(name).appearance.eigenvalues_, rtol=1e-10)
+
+
+def test_progress_in_a_log_is_a_few_lines_not_bar_redraws(capsys):
+    """stderr not a terminal (pytest captures it): ``compute(progress=True)`` writes ``LABEL: k/n tasks done``
+    lines, at most one per interval and always the last, and no carriage-return redraws."""
+    import io
+
+    import dask
+    from distributed import Client
+
+    from hierface.cluster.dask_run import compute, report_progress
+
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as client:
+        tasks = [dask.delayed(pow)(i, 2) for i in range(5)]
+        assert compute(client, tasks, progress=True, label="squares") == [0, 1, 4, 9, 16]
+        err = capsys.readouterr().err
+        assert "squares: 5/5 tasks done" in err and "\r" not in err
+        every = io.StringIO()
+        report_progress(client.compute([dask.delayed(pow)(i, 3) for i in range(4)]), label="c", stream=every,
+                        every_s=0.0)
+        assert every.getvalue().splitlines() == [f"c: {k}/4 tasks done" for k in range(1, 5)]
+        last = io.StringIO()
+        report_progress(client.compute([dask.delayed(pow)(i, 3) for i in range(4)]), label="c", stream=last,
+                        every_s=1e9)
+        assert last.getvalue().splitlines() == ["c: 4/4 tasks done"]

@@ -15,7 +15,8 @@ from collections.abc import Iterator, Sequence
 
 from hierface.errors import HierfaceError
 
-__all__ = ["ClusterError", "SYNC", "scheduler_address", "open_client", "compute", "as_completed_results",
+__all__ = ["ClusterError", "SYNC", "scheduler_address", "open_client", "compute", "report_progress",
+           "as_completed_results",
            "add_cluster_options", "worker_environ"]
 
 log = logging.getLogger(__name__)
@@ -107,11 +108,19 @@ def worker_environ() -> dict:
 SYNC = "synchronous"
 
 
-def compute(client, tasks: Sequence, *, progress: bool, retries: int = 0) -> list:
+#: seconds between two progress lines when the output is not a terminal (a log file, CI)
+PROGRESS_LINE_S = 30.0
+
+
+def compute(client, tasks: Sequence, *, progress: bool, retries: int = 0, label: str = "cluster") -> list:
     """Compute ``dask.delayed`` tasks on ``client`` (a ``distributed.Client``, or :data:`SYNC`).
 
-    On a cluster, Dask's progress bar is shown on the terminal when ``progress``.
+    With ``progress``, on a terminal Dask's progress bar is shown; when stderr is not a terminal (a log
+    file), one line ``LABEL: k/n tasks done`` every :data:`PROGRESS_LINE_S` seconds and at the end, so
+    that a log is not flooded with bar redraws.
     """
+    import sys
+
     import dask
 
     if client == SYNC:
@@ -119,10 +128,30 @@ def compute(client, tasks: Sequence, *, progress: bool, retries: int = 0) -> lis
     from distributed import progress as bar, wait
 
     futures = client.compute(list(tasks), retries=retries)
-    if progress:
+    if progress and sys.stderr.isatty():
         bar(futures)
+    elif progress:
+        report_progress(futures, label=label, stream=sys.stderr)
     wait(futures)
     return client.gather(futures)
+
+
+def report_progress(futures: Sequence, *, label: str, stream, every_s: float | None = None) -> None:
+    """Write ``LABEL: k/n tasks done`` to ``stream`` as ``futures`` finish: at most one line per ``every_s``
+    seconds (default :data:`PROGRESS_LINE_S`), and always the last one. Failed tasks count as done (their
+    error is raised by the caller's ``gather``)."""
+    import time
+
+    from distributed import as_completed
+
+    every = PROGRESS_LINE_S if every_s is None else float(every_s)
+    n, done, last = len(futures), 0, time.monotonic()
+    for _ in as_completed(list(futures)):
+        done += 1
+        now = time.monotonic()
+        if done == n or now - last >= every:
+            print(f"{label}: {done}/{n} tasks done", file=stream, flush=True)
+            last = now
 
 
 def as_completed_results(client, tasks: Sequence, *, retries: int = 0):

@@ -208,7 +208,7 @@ def texture_pass_on_cluster(client, corpus, spec, states: dict, used_idx: np.nda
             (root,) = items.values()
             roots.append(delayed(finish_task)(root, settings.merge_energy, settings.max_components,
                                                          dask_key_name=f"hierface-final-{key}"))
-        done = compute(client, summaries + roots, progress=progress)
+        done = compute(client, summaries + roots, progress=progress, label="textures")
         results, finished = done[:n_chunks], dict(zip(keys, done[n_chunks:]))
     except BaseException:
         for w in lut_writers.values():
@@ -336,7 +336,7 @@ def encode_pass_on_cluster(client, corpus, spec, states: dict, enc: dict, used_i
             items[m.out] = delayed(add_scatters)(items.pop(m.left), items.pop(m.right),
                                                  dask_key_name=f"hierface-scatter-{m.out}")
         (root,) = items.values()
-        done = compute(client, summaries + [root], progress=progress)
+        done = compute(client, summaries + [root], progress=progress, label="encoding")
     finally:
         shutil.rmtree(work, ignore_errors=True)
     for name, e in enc.items():
