@@ -55,11 +55,38 @@ def _timed(cmd: list[str]) -> dict:
     return {"seconds": round(wall, 1), "peak_rss_mib": round(rss / 1024, 1)}
 
 
+def _write(rows: dict, args: argparse.Namespace, *, complete: bool) -> None:
+    """Write the JSON of the sizes measured so far (``complete`` False while more sizes are to come)."""
+    base = rows.get("360")
+    for r in rows.values():
+        if base:
+            r["time_vs_360"] = round(r["total_s"] / base["total_s"], 2)
+    doc = {"benchmark": "footage", "date": time.strftime("%Y-%m-%d"), "cpu": _cpu(),
+           "command": "benchmarks/bench_footage.py --sizes " + args.sizes, "complete": complete,
+           "sizes_asked": args.sizes.split(","), "rows": rows}
+    if "720" in rows and "1080" in rows:
+        doc["ratio_1080_vs_720"] = round(rows["1080"]["total_s"] / rows["720"]["total_s"], 2)
+        if complete:
+            print(f"1080p / 720p total time: {doc['ratio_1080_vs_720']}")
+    try:
+        doc["commit"] = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                       text=True).stdout.strip()
+    except OSError:
+        pass
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+    if complete:
+        print(f"wrote {args.json}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sizes", default="360,720,1080", help="comma-separated: 360, 720, 1080")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "footage.json"))
     args = ap.parse_args()
+    unknown = [s for s in args.sizes.split(",") if s not in SIZES]
+    if unknown:
+        raise SystemExit(f"--sizes: unknown {', '.join(unknown)}; choose from {', '.join(SIZES)}")
     hierface = str(Path(sys.executable).parent / "hierface")
     clips = sorted(DEV.glob("*.mpg"))
     if len(clips) < 2:
@@ -86,23 +113,8 @@ def main() -> int:
                   f"{r['n_observations']} obs, face node {r['face_pixels']} px | build {build['seconds']} s "
                   f"{build['peak_rss_mib']} MiB | train {train['seconds']} s {train['peak_rss_mib']} MiB | "
                   f"total {r['total_s']} s", flush=True)
-    base = rows.get("360")
-    for size, r in rows.items():
-        if base:
-            r["time_vs_360"] = round(r["total_s"] / base["total_s"], 2)
-    doc = {"benchmark": "footage", "date": time.strftime("%Y-%m-%d"), "cpu": _cpu(),
-           "command": "benchmarks/bench_footage.py --sizes " + args.sizes, "rows": rows}
-    if "720" in rows and "1080" in rows:
-        doc["ratio_1080_vs_720"] = round(rows["1080"]["total_s"] / rows["720"]["total_s"], 2)
-        print(f"1080p / 720p total time: {doc['ratio_1080_vs_720']}")
-    try:
-        doc["commit"] = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                       text=True).stdout.strip()
-    except OSError:
-        pass
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
-    print(f"wrote {args.json}")
+            _write(rows, args, complete=False)  # a stop in the next size keeps this one
+    _write(rows, args, complete=True)
     return 0
 
 
