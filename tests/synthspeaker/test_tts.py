@@ -70,3 +70,15 @@ def test_bad_options_raise(kwargs):
 def test_empty_text_raises():
     with pytest.raises(SpeechSynthError, match="nothing to say"):
         synthesize("   ")
+
+
+def test_the_voices_an_unknown_voice_error_suggests_exist():
+    """The error for an unknown voice names voices that espeak-ng has (each of them speaks)."""
+    import re
+
+    with pytest.raises(SpeechSynthError) as err:
+        synthesize("hello", voice="xx-nonexistent")
+    suggested = re.findall(r"'([^']+)'", str(err.value).split(";", 1)[1])
+    assert len(suggested) >= 2
+    for voice in suggested:
+        assert len(synthesize("hello", voice=voice).audio) > 0

@@ -200,7 +200,7 @@ class _Engine:
         lib = self.lib
         if voice != self._voice:
             if lib.espeak_SetVoiceByName(voice.encode("utf-8")) != 0:
-                raise SpeechSynthError(f"espeak-ng has no voice {voice!r}; try 'en-us', 'en' or 'en-gb'")
+                raise SpeechSynthError(f"espeak-ng has no voice {voice!r}; try 'en-us', 'en' (British) or 'en-gb-scotland'")
             self._voice = voice
         for param, value in ((_P_RATE, rate), (_P_PITCH, pitch), (_P_RANGE, pitch_range), (_P_WORDGAP, word_gap)):
             lib.espeak_SetParameter(param, int(value), 0)
