@@ -106,8 +106,9 @@ STATIC = [
      "size F(2, 38) = 12.1 (responses **simulated**, not human)", "planted P(McGurk) real 0.45-0.75, synthetic "
      "0.35-0.42", "AMD EPYC, 2 CPUs, Chromium 156, load 12-15", "2026-12-17 22:11", "dd4b72a",
      "see [McGurk](#evaluate-mcgurk-experiment) (`benchmarks/results/mcgurk.md`)"),
-    ("Evaluate: synthetic speaker vs known truth", "opening r mean **0.802-0.807**, median 0.823-0.832",
-     "other clip's speech r 0.26", "2-core x86_64 VM", "2026-12-12 (kept)", "-",
+    ("Evaluate: synthetic speaker vs known truth", "HMCM + deltas: opening r mean **0.801**, median 0.834 (thesis "
+     "HMCM 0.761 / 0.795)", "other clip's speech r 0.263", "AMD EPYC, 2 CPUs, load 8-11", "2026-12-18 03:20",
+     "1652d17",
      "`.venv/bin/python -m pytest -s tests/synthesis/test_truth_opening.py`"),
     ("Test suite, fresh clone (CI=true)", "**875 passed**, 1 skipped in **995 s** of pytest (16.6 min; load 12-15 "
      "at its start, `make demo` beside it)", "quiet host, 5dc11a6: 871 passed in 641 s; 2-core VM, 2026-12-12: 565 "
