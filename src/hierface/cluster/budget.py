@@ -5,7 +5,9 @@ each BLAS (and OpenMP) call ``max(1, C // jobs)`` threads: with BLAS's default o
 core, two ``--jobs`` threads each start a multi-threaded BLAS and fight over the same cores
 (``hierface train`` of model1 on the 1-minute GRID dev corpus, 2 cores: 1.46x slower than with
 ``OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1``). The commands set this themselves, so nobody needs
-the environment variables.
+the environment variables. A long-running server whose every session is one thread of numpy work
+holds each BLAS (and OpenMP, and OpenCV) pool to one thread for the life of the process
+(:func:`hold_thread_budget`).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import logging
 import os
 from collections.abc import Iterator
 
-__all__ = ["available_cores", "threads_per_job", "thread_budget"]
+__all__ = ["available_cores", "threads_per_job", "thread_budget", "hold_thread_budget"]
 
 log = logging.getLogger(__name__)
 
@@ -46,3 +48,26 @@ def thread_budget(jobs: int, *, cores: int | None = None) -> Iterator[int]:
     log.debug("thread budget: %d job(s), %d BLAS/OpenMP thread(s) each", jobs, n)
     with threadpool_limits(limits=n):
         yield n
+
+
+def hold_thread_budget(threads: int = 1):
+    """Limit the BLAS, OpenMP and OpenCV thread pools to ``threads`` for the rest of the process.
+
+    For ``hierface serve``: every live session renders in its own thread, and a BLAS pool of a
+    thread per core makes each small matrix product spin threads that fight the other sessions (and
+    the encoder) for the cores (a live frame's reconstruction, compositing and JPEG on 2 cores:
+    ~15 ms of CPU with BLAS's default, ~6.6 ms with one thread). Call it once the libraries are
+    loaded: a BLAS library loaded later keeps its own default.
+
+    Returns the ``threadpoolctl`` limiter (``restore_original_limits()`` undoes the BLAS and OpenMP
+    part; OpenCV's pool stays as set).
+    """
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    n = int(threads)
+    if n < 1:
+        raise ValueError(f"threads must be at least 1, got {threads}")
+    cv2.setNumThreads(n)
+    log.debug("thread budget for the process: %d BLAS/OpenMP/OpenCV thread(s)", n)
+    return threadpool_limits(limits=n)

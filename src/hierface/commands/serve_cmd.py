@@ -27,9 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import cv2
-    from threadpoolctl import threadpool_limits
-
+    from hierface.cluster.budget import hold_thread_budget
     from hierface.errors import HierfaceError
     from hierface.live.engine import LiveModel
     from hierface.web.live_app import LiveService, live_app
@@ -52,8 +50,7 @@ def _run(args: argparse.Namespace) -> int:
     # every stream renders in its own thread: one BLAS and one OpenCV thread each (set after the model
     # has loaded every BLAS library: a BLAS thread per core fights the streams for the cores and
     # a stream falls behind within seconds on a busy machine)
-    cv2.setNumThreads(1)
-    threadpool_limits(1)
+    hold_thread_budget(1)
     service = LiveService(live, max_sessions=args.max_sessions, token=args.token, max_lag_s=args.max_lag)
     server = WebServer(live_app(service), sock=sock)
     url = server.url + (f"?token={args.token}" if args.token else "")
