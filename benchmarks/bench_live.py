@@ -259,6 +259,8 @@ def main() -> int:
     ap.add_argument("--max-sessions", type=int, default=2)
     ap.add_argument("--lookahead-ms", type=float)
     ap.add_argument("--max-lag", type=float, default=2.0, help="the server's --max-lag (s)")
+    ap.add_argument("--server-threads", type=int, metavar="N",
+                    help="the server's --threads (BLAS/OpenCV threads per stream; default: the server's own, 1)")
     ap.add_argument("--animate-repeats", type=int, default=0, metavar="N",
                     help="first time POST /animate on 8 s of speech N times (median of all but the first, x real time, "
                          "server CPU); 0 skips it")
@@ -269,8 +271,11 @@ def main() -> int:
     port = free_port()
     exe = Path(sys.executable).with_name("hierface")
     log = tempfile.NamedTemporaryFile("w+", prefix="bench_live_", suffix=".log")
-    proc = subprocess.Popen([str(exe), "-q", "serve", args.model, "--port", str(port), "--max-sessions",
-                             str(args.max_sessions), "--max-lag", str(args.max_lag)], stdout=log, stderr=subprocess.STDOUT, text=True)
+    cmd = [str(exe), "-q", "serve", args.model, "--port", str(port), "--max-sessions", str(args.max_sessions),
+           "--max-lag", str(args.max_lag)]
+    if args.server_threads is not None:
+        cmd += ["--threads", str(args.server_threads)]
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
         t_end = time.monotonic() + 300
         while "hierface live at" not in Path(log.name).read_text():
@@ -297,6 +302,7 @@ def main() -> int:
         proc.terminate()
         proc.wait(20)
     out = {"model": args.model, "seconds": args.seconds, "sessions": args.sessions, "cpu": cpu_name(),
+           "server_threads": args.server_threads,
            "date": time.strftime("%Y-%m-%d"),
            "rss_mb": {"start": round(rss0, 1), "at_10s": round(rss10, 1), "end": round(rss1, 1),
                       "growth": round(rss1 - rss0, 1), "growth_after_10s": round(rss1 - rss10, 1)},

@@ -32,6 +32,8 @@ def test_bad_options(tmp_path, capsys):
     assert "token is too short" in _one_error(capsys)
     assert main(["serve", str(tmp_path), "--max-sessions", "0"]) != 0
     assert "--max-sessions" in _one_error(capsys)
+    assert main(["serve", str(tmp_path), "--threads", "0"]) != 0
+    assert "--threads" in _one_error(capsys)
     assert main(["serve", str(tmp_path / "missing"), "--port", "0"]) != 0
     assert "no such model directory" in _one_error(capsys)
 

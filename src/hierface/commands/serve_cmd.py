@@ -22,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-lag", type=float, default=2.0, metavar="S",
                    help="stop a stream (close 1013, 'server overloaded') that falls this far behind real time "
                         "(default 2 s)")
+    p.add_argument("--threads", type=int, default=1, metavar="N",
+                   help="BLAS, OpenMP and OpenCV threads each stream's work may use (default 1: every stream "
+                        "is a thread of its own, and more threads per stream only spin against each other)")
     p.add_argument("--corpus", metavar="DIR", help="the training corpus, if it has moved since training")
     p.set_defaults(func=_run)
 
@@ -37,6 +40,8 @@ def _run(args: argparse.Namespace) -> int:
         raise HierfaceError("the token is too short: use at least 8 characters")
     if args.max_sessions < 1:
         raise HierfaceError("--max-sessions must be at least 1")
+    if args.threads < 1:
+        raise HierfaceError("--threads must be at least 1")
     if not args.max_lag > 0:
         raise HierfaceError("--max-lag must be a positive number of seconds")
     if args.host not in ("127.0.0.1", "localhost", "::1") and args.token is None:
@@ -50,7 +55,7 @@ def _run(args: argparse.Namespace) -> int:
     # every stream renders in its own thread: one BLAS and one OpenCV thread each (set after the model
     # has loaded every BLAS library: a BLAS thread per core fights the streams for the cores and
     # a stream falls behind within seconds on a busy machine)
-    hold_thread_budget(1)
+    hold_thread_budget(args.threads)
     service = LiveService(live, max_sessions=args.max_sessions, token=args.token, max_lag_s=args.max_lag)
     server = WebServer(live_app(service), sock=sock)
     url = server.url + (f"?token={args.token}" if args.token else "")
