@@ -20,9 +20,11 @@ thread does with each reconstruction):
 * ``yuv420p`` -- what the colour-dependent pieces cost on the frame's yuv420p planes instead of
   RGB, measured on the first 100 frames' own arguments: the ring box's remap (Y at full resolution, U and
   V at half resolution with the maps halved), the blend (Y, then U and V at half resolution), the
-  unsharp mask (the same planes), and the encoder's RGB -> yuv420p conversion that planes would
-  make unnecessary. The pieces that do not depend on the colour layout (maps, scans, the fit) are
-  left out: compositing in yuv420p cannot save more than ``yuv420p.saving_ms`` per frame.
+  unsharp mask (the same planes), the face's texture warp (``face``: on planes only the half-resolution
+  pass is counted, as if the full-resolution Y pass were free), and the encoder's RGB -> yuv420p
+  conversion that planes would make unnecessary. The pieces that do not depend on the colour layout
+  (maps, scans, the fit) are left out: compositing in yuv420p cannot save more than
+  ``yuv420p.saving_ms`` per frame.
 
 The CPU model, load and commit are recorded; figures are medians over ``--repeats``.
 """
@@ -50,6 +52,7 @@ _FUNCTIONS = ("warp_texture_rgb", "triangle_inverse_map", "unsharp_mask", "blend
 _METHODS = ("_warp_frame", "_coarse_maps", "_paint_face", "_face_shape")
 _CV2 = ("remap", "resize", "distanceTransform")
 _KEEP = 100  # frames whose colour-dependent calls are re-run on planes
+_KEPT = ("cv2.remap", "blend_face", "unsharp_mask", "warp_texture_rgb")
 
 
 class _Timers:
@@ -65,7 +68,7 @@ class _Timers:
             t = time.thread_time()
             out = fn(*args, **kwargs)
             self.total[name] += time.thread_time() - t
-            if self.keep and name in ("cv2.remap", "blend_face", "unsharp_mask") and len(self.calls[name]) < _KEEP:
+            if self.keep and name in _KEPT and len(self.calls[name]) < _KEEP:
                 self.calls[name].append(_snapshot(name, args, out))
             return out
         return run
@@ -77,6 +80,8 @@ def _snapshot(name: str, args, out):
         return np.array(args[0]), np.array(args[1]), out.shape
     if name == "blend_face":  # (region, face, distance, mask, band) after the blend
         return tuple(np.array(a) for a in args[:4]) + (float(args[4]),)
+    if name == "warp_texture_rgb":  # (src, dst, tris, x0, y0, texture, index, ref_h, ref_w, matrix, out, covered)
+        return tuple(np.array(a) if isinstance(a, np.ndarray) else a for a in args)
     return (np.array(args[0]),)
 
 
@@ -134,7 +139,7 @@ def _planes_estimate(timers: _Timers, frames: list[np.ndarray]) -> dict:
     """The colour-dependent calls on RGB (as captured) against the same work on yuv420p planes."""
     import cv2
 
-    from hierface.render.kernels import blend_face
+    from hierface.render.kernels import blend_face, warp_texture_rgb
     from hierface.render.postprocess import unsharp_mask
 
     rgb = collections.Counter()
@@ -161,6 +166,17 @@ def _planes_estimate(timers: _Timers, frames: list[np.ndarray]) -> dict:
         rgb["unsharp"] += _cpu_ms(lambda: unsharp_mask(face))
         fy, fuv = np.ascontiguousarray(face[:, :, 0]), _half(face[:, :, 1:])
         yuv["unsharp"] += _cpu_ms(lambda: (unsharp_mask(fy), unsharp_mask(fuv)))
+    for args in timers.calls["warp_texture_rgb"]:
+        # the face at half resolution (the U and V planes' pass); a Y pass at full resolution comes on top,
+        # so against the full-resolution RGB pass this bounds what planes could save from above
+        src, dst, tris, x0, y0, tex, index, rh, rw, mat, out, cov = args
+        hh, hw = -(-out.shape[0] // 2), -(-out.shape[1] // 2)
+        half_dst = np.ascontiguousarray((dst + 0.5) * 0.5 - 0.5)  # pixel centres at half resolution
+        rgb["face"] += _cpu_ms(lambda: warp_texture_rgb(src, dst, tris, x0, y0, tex, index, rh, rw, mat,
+                                                        np.empty_like(out), np.zeros_like(cov)))
+        yuv["face"] += _cpu_ms(lambda: warp_texture_rgb(src, half_dst, tris, x0 // 2, y0 // 2, tex, index, rh, rw, mat,
+                                                        np.empty((hh, hw, 3), np.float32),
+                                                        np.zeros((hh, hw), np.uint8)))
     for f in frames[:_KEEP]:
         rgb["rgb_to_yuv420p"] += _cpu_ms(lambda: cv2.cvtColor(f, cv2.COLOR_RGB2YUV_I420))
     n = min(len(frames), _KEEP)
