@@ -50,6 +50,7 @@ def test_serve_holds_blas_and_opencv_to_one_thread(live_model_dir, monkeypatch, 
     def fake_run(self):  # instead of serving: what the server's threads would run with
         seen["blas"] = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
         seen["opencv"] = cv2.getNumThreads()
+        self.server_close()
 
     monkeypatch.setattr(WebServer, "run", fake_run)
     old_cv = cv2.getNumThreads()

@@ -16,6 +16,10 @@ import contextlib
 import logging
 import os
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import threadpoolctl
 
 __all__ = ["available_cores", "threads_per_job", "thread_budget", "hold_thread_budget"]
 
@@ -50,14 +54,14 @@ def thread_budget(jobs: int, *, cores: int | None = None) -> Iterator[int]:
         yield n
 
 
-def hold_thread_budget(threads: int = 1):
+def hold_thread_budget(threads: int = 1) -> threadpoolctl.threadpool_limits:
     """Limit the BLAS, OpenMP and OpenCV thread pools to ``threads`` for the rest of the process.
 
     For ``hierface serve``: every live session renders in its own thread, and a BLAS pool of a
     thread per core makes each small matrix product spin threads that fight the other sessions (and
     the encoder) for the cores (a live frame's reconstruction, compositing and JPEG on 2 cores:
-    ~15 ms of CPU with BLAS's default, ~6.6 ms with one thread). Call it once the libraries are
-    loaded: a BLAS library loaded later keeps its own default.
+    ~6.6 ms of CPU with one thread, 15-57 ms with BLAS's default depending on the machine's load).
+    Call it once the libraries are loaded: a BLAS library loaded later keeps its own default.
 
     Returns the ``threadpoolctl`` limiter (``restore_original_limits()`` undoes the BLAS and OpenMP
     part; OpenCV's pool stays as set).
