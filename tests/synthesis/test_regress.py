@@ -235,3 +235,26 @@ def test_rest_gate_round_trip_and_older_files():
     # too few silent frames: no gate, no error
     none = TrajectoryRegressor(windows=[(1, 1)], alphas=[1.0]).fit(A, S, silent=[np.zeros(len(a), bool) for a in A])
     assert not none.has_rest_gate
+
+
+def test_fit_holds_about_one_design_matrix_at_a_time():
+    """Memory of a fit grows with the corpus through the window design matrix: the fit holds one of them
+    (centred in place, filled without a concatenated copy, one fold's held-out rows at a time), not the
+    four or more a naive fit holds (4.3x measured before; bound 2.5x the largest window's float64 matrix)."""
+    import tracemalloc
+
+    from hierface.synthesis.regress import DEFAULT_WINDOWS, window_offsets
+
+    rng = np.random.default_rng(0)
+    n_obs, T = 30, 250
+    A = [rng.standard_normal((T, 20)) for _ in range(n_obs)]
+    S = [rng.standard_normal((T, 11)) for _ in range(n_obs)]
+    sil = [np.r_[np.ones(40, bool), np.zeros(T - 80, bool), np.ones(40, bool)] for _ in A]
+    design = n_obs * T * 22 * max(len(window_offsets(p, f, 2)) for p, f in DEFAULT_WINDOWS) * 8
+    tracemalloc.start()
+    try:
+        TrajectoryRegressor(model="ridge", deltas=1, random_state=0).fit(A, S, silent=sil)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2.5 * design, peak / design

@@ -254,7 +254,15 @@ class TrajectoryRegressor:
         return append_deltas(S, order=self.deltas, window=self.delta_window) if self.deltas else S
 
     def _design(self, S_list: Sequence[np.ndarray], offsets: np.ndarray) -> np.ndarray:
-        return np.concatenate([stack_window((s - self.s_mean_) / self.s_std_, offsets) for s in S_list])
+        """Every observation's standardised window rows, one after another, filled into one array (its
+        only whole-corpus copy)."""
+        n_cols = S_list[0].shape[1] * len(offsets)
+        X = np.empty((sum(len(s) for s in S_list), n_cols))
+        at = 0
+        for s in S_list:
+            X[at:at + len(s)] = stack_window((s - self.s_mean_) / self.s_std_, offsets)
+            at += len(s)
+        return X
 
     def fit(self, A_list: np.ndarray | Sequence[np.ndarray], S_list: np.ndarray | Sequence[np.ndarray], *,
             frames: Sequence[np.ndarray] | None = None, fps: float | None = None,
@@ -288,9 +296,8 @@ class TrajectoryRegressor:
         for wi, (p, f) in enumerate(self.windows):
             if len(self.windows) == 1 and len(self.alphas) == 1 or n_folds < 2:
                 break
-            X = self._design(S, window_offsets(p, f, self.stride))
-            x_mean = X.mean(axis=0)
-            Xc = X - x_mean
+            Xc = self._design(S, window_offsets(p, f, self.stride))
+            Xc -= Xc.mean(axis=0)  # centred in place: one design matrix in memory, not two
             G = Xc.T @ Xc
             XtY = Xc.T @ Y
             for k in range(n_folds):
@@ -305,11 +312,15 @@ class TrajectoryRegressor:
                 XtYk = XtYk - n_tr * np.outer(mx, my)
                 evals, evecs = np.linalg.eigh(Gk)
                 proj = evecs.T @ XtYk
-                Xv = (Xk - mx) @ evecs
+                Xk -= mx  # Xk is a copy (boolean indexing)
+                Xv = Xk @ evecs
+                del Xk
                 for ai, alpha in enumerate(self.alphas):
                     pred = Xv @ (proj / (evals + alpha)[:, None]) + my
                     err = float(((pred - Yk) ** 2).sum())
                     table[wi, ai] = (0.0 if np.isnan(table[wi, ai]) else table[wi, ai]) + err
+                del Xv, pred  # one fold's held-out rows at a time
+            del Xc  # before the next window's design matrix is built
         if np.isfinite(table).any():
             table /= len(Y)
             wi, ai = np.unravel_index(np.nanargmin(table), table.shape)
@@ -319,16 +330,21 @@ class TrajectoryRegressor:
         self.past_, self.future_ = self.windows[wi]
         self.alpha_ = self.alphas[ai]
         offsets = window_offsets(self.past_, self.future_, self.stride)
-        X = self._design(S, offsets)
-        self.x_mean_ = X.mean(axis=0)
-        Xc = X - self.x_mean_
+        Xc = self._design(S, offsets)
+        self.x_mean_ = Xc.mean(axis=0)
+        Xc -= self.x_mean_
         if self.model == "ridge":
             self.coef_ = _ridge_solve(Xc.T @ Xc, Xc.T @ Y, self.alpha_)
             self.hidden_weights_ = np.zeros((0, 0))
             self.hidden_bias_ = np.zeros(0)
-        else:
-            self._fit_mlp(Xc, Y)
-        self._fit_rest_gate(Xc, A_all, A, silent)
+        # the perceptrons and the rest gate read the window in float32: one copy, and the float64
+        # matrix is let go before they run (memory grows with the corpus, docs/synthesis.md)
+        X32 = Xc.astype(np.float32)
+        del Xc
+        if self.model != "ridge":
+            self._fit_mlp(X32, Y)
+        self._fit_rest_gate(X32, A_all, A, silent)
+        del X32
         self.n_features_in_ = n_in
         self.n_outputs_ = int(A[0].shape[1])
         self._store_frames(frames, fps)
@@ -336,8 +352,9 @@ class TrajectoryRegressor:
                  self.past_, self.future_, self.stride, self.alpha_, self.model, len(Y))
         return self
 
-    def _fit_mlp(self, Xc: np.ndarray, Y: np.ndarray) -> None:
-        """``n_ensemble`` perceptrons (seeds ``random_state + i``), stored as one wide hidden layer.
+    def _fit_mlp(self, X32: np.ndarray, Y: np.ndarray) -> None:
+        """``n_ensemble`` perceptrons (seeds ``random_state + i``) on the centred float32 window ``X32``,
+        stored as one wide hidden layer.
 
         The mean of M one-hidden-layer networks of H units each is itself one network of M*H
         units whose output weights are divided by M, so prediction and storage stay the same."""
@@ -346,7 +363,6 @@ class TrajectoryRegressor:
 
         y_scale = float(np.sqrt((Y ** 2).mean())) or 1.0
         target = (Y / y_scale).astype(np.float32)
-        X32 = Xc.astype(np.float32)
         d = Y.shape[1]
         weights, biases, coefs, intercepts = [], [], [], []
         for i in range(max(1, self.n_ensemble)):
@@ -368,9 +384,10 @@ class TrajectoryRegressor:
         self.coef_ = np.concatenate(coefs) * (y_scale / m)
         self.a_mean_ = self.a_mean_ + np.mean(intercepts, axis=0) * y_scale
 
-    def _fit_rest_gate(self, Xc: np.ndarray, A_all: np.ndarray, A: Sequence[np.ndarray],
+    def _fit_rest_gate(self, X32: np.ndarray, A_all: np.ndarray, A: Sequence[np.ndarray],
                        silent: Sequence[np.ndarray] | None) -> None:
-        """The logistic P(silence | window) and the mean resting appearance (module notes)."""
+        """The logistic P(silence | window) on the centred float32 window ``X32`` and the mean resting
+        appearance (module notes)."""
         self._no_rest_gate()
         if silent is None:
             return
@@ -388,7 +405,7 @@ class TrajectoryRegressor:
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            gate = LogisticRegression(C=1.0, max_iter=500).fit(Xc.astype(np.float32), y)
+            gate = LogisticRegression(C=1.0, max_iter=500).fit(X32, y)
         self.rest_coef_ = np.asarray(gate.coef_[0], np.float64)
         self.rest_bias_ = float(gate.intercept_[0])
         resting = A_all[y]
@@ -397,7 +414,7 @@ class TrajectoryRegressor:
         self.rest_scale_ = np.maximum(resting[:, :k].std(axis=0), 1e-9)
         self.rest_radius_ = float(np.quantile(self._rest_distance(resting), self.rest_quantile))
         log.info("rest gate: %d silent of %d frames, training accuracy %.3f, radius %.2f", n_sil, len(y),
-                 float(gate.score(Xc.astype(np.float32), y)), self.rest_radius_)
+                 float(gate.score(X32, y)), self.rest_radius_)
 
     def _no_rest_gate(self) -> None:
         self.rest_coef_, self.rest_bias_ = np.zeros(0), 0.0
