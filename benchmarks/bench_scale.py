@@ -9,6 +9,10 @@ model1 --out DIR``), under ``/usr/bin/time -v`` in a fresh output directory. Usa
     python benchmarks/bench_scale.py train CORPUS [--hierface EXE ...] [--label L ...] [--repeats 1]
         # one or more hierface executables (e.g. another checkout's .venv/bin/hierface as a baseline),
         # alternating, on the same corpus; ratios against the first
+    python benchmarks/bench_scale.py length CORPUS_SHORT CORPUS_LONG [--label L ...] [--parallel]
+        # the README command on corpora of different lengths, same executable: peak RSS (and where in the
+        # run it was reached: RSS sampled against the progress the command reports), its ratio to the
+        # first corpus's and its growth in bytes per frame
     python benchmarks/bench_scale.py combine BASE.json NEW.json [--name train_model1] [--note TEXT]
         # several `train` results (e.g. two checkouts run side by side) in one results file, ratios
         # against the first
@@ -66,22 +70,91 @@ def git_commit() -> str:
         return "unknown"
 
 
-def timed(cmd: list[str], *, env: dict[str, str] | None = None, log: Path | None = None) -> dict:
-    """Run ``cmd`` under ``/usr/bin/time -v``; wall, user+system CPU seconds and peak RSS (GiB)."""
+def timed(cmd: list[str], *, env: dict[str, str] | None = None, log: Path | None = None,
+          sample_s: float = 2.0) -> dict:
+    """Run ``cmd`` under ``/usr/bin/time -v``; wall, user+system CPU seconds and peak RSS (GiB).
+
+    With ``log``, the command's output goes there and, every ``sample_s`` seconds, the resident memory of
+    its largest process is sampled with the progress it has reported (the last tqdm bar's name and count,
+    or the last line it printed): ``rss_timeline`` rows ``[seconds, MiB, stage, frames done]`` (also
+    appended to ``LOG.rss.jsonl`` as they are taken, so a run that is stopped still has them) and
+    ``peak_rss_by_stage_mib``.
+    """
     full_env = {k: v for k, v in os.environ.items() if k not in THREAD_VARS}
     full_env.update(env or {})
     t0 = time.perf_counter()
-    proc = subprocess.run(["/usr/bin/time", "-v", *cmd], capture_output=True, text=True, env=full_env)
-    wall = time.perf_counter() - t0
-    if log is not None:
-        log.write_text(proc.stdout + "\n" + proc.stderr)
-    if proc.returncode:
-        sys.stderr.write(proc.stderr[-4000:])
-        raise SystemExit(f"command failed ({proc.returncode}): {' '.join(cmd)}")
-    grab = lambda pat: float(re.search(pat, proc.stderr).group(1))  # noqa: E731
-    return {"wall_s": round(wall, 1),
-            "cpu_s": round(grab(r"User time \(seconds\): ([\d.]+)") + grab(r"System time \(seconds\): ([\d.]+)"), 1),
-            "peak_rss_gib": round(grab(r"Maximum resident set size \(kbytes\): (\d+)") / 1024**2, 3)}
+    if log is None:
+        proc = subprocess.run(["/usr/bin/time", "-v", *cmd], capture_output=True, text=True, env=full_env)
+        wall, out, err, rc, timeline = time.perf_counter() - t0, proc.stdout, proc.stderr, proc.returncode, None
+    else:
+        samples = log.with_name(log.name + ".rss.jsonl")
+        samples.unlink(missing_ok=True)
+        timeline = []
+        with open(log, "w") as fh:
+            child = subprocess.Popen(["/usr/bin/time", "-v", *cmd], stdout=fh, stderr=subprocess.STDOUT, env=full_env)
+            while child.poll() is None:
+                rss = process_tree_rss_mib(child.pid)
+                if rss:
+                    row = [round(time.perf_counter() - t0, 1), round(rss, 1), *last_progress(log)]
+                    timeline.append(row)
+                    with open(samples, "a") as sf:
+                        sf.write(json.dumps(row) + "\n")
+                time.sleep(sample_s)
+        wall, rc = time.perf_counter() - t0, child.returncode
+        out, err = "", log.read_text(errors="replace")
+    if log is not None and timeline is None:
+        log.write_text(out + "\n" + err)
+    if rc:
+        sys.stderr.write(err[-4000:])
+        raise SystemExit(f"command failed ({rc}): {' '.join(cmd)}")
+    grab = lambda pat: float(re.search(pat, err).group(1))  # noqa: E731
+    row = {"wall_s": round(wall, 1),
+           "cpu_s": round(grab(r"User time \(seconds\): ([\d.]+)") + grab(r"System time \(seconds\): ([\d.]+)"), 1),
+           "peak_rss_gib": round(grab(r"Maximum resident set size \(kbytes\): (\d+)") / 1024**2, 3)}
+    if timeline:
+        by_stage: dict[str, float] = {}
+        for _t, rss, stage, _n in timeline:
+            by_stage[stage] = max(by_stage.get(stage, 0.0), rss)
+        row["peak_rss_by_stage_mib"] = by_stage
+        row["rss_timeline"] = timeline
+    return row
+
+
+def process_tree_rss_mib(pid: int) -> float:
+    """Resident memory (MiB) of the largest process in the tree under ``pid`` (what ``time -v`` reports as
+    the maximum is that process's peak), 0 once it has gone."""
+    best, stack = 0.0, [pid]
+    while stack:
+        p = stack.pop()
+        try:
+            status = Path(f"/proc/{p}/status").read_text()
+            children = Path(f"/proc/{p}/task/{p}/children").read_text().split()
+        except OSError:
+            continue
+        m = re.search(r"^VmRSS:\s+(\d+) kB", status, re.M)
+        if m:
+            best = max(best, int(m.group(1)) / 1024)
+        stack += [int(c) for c in children]
+    return best
+
+
+_BAR = re.compile(r"([A-Za-z][\w ]*?):\s+\d+%\|.*?\|\s*(\d+)/(\d+)")
+
+
+def last_progress(log: Path, *, tail: int = 4096) -> tuple[str, int | None]:
+    """``(stage, frames done)`` from the end of a training log: the last tqdm bar, else the last line."""
+    with open(log, "rb") as fh:
+        fh.seek(max(0, fh.seek(0, os.SEEK_END) - tail))
+        text = fh.read().decode(errors="replace")
+    for part in reversed(re.split(r"[\r\n]", text)):
+        part = part.strip()
+        if not part:
+            continue
+        m = _BAR.search(part)
+        if m:
+            return m.group(1).strip(), int(m.group(2))
+        return part[:60], None
+    return "start", None
 
 
 def stage_times(model_dir: Path) -> dict:
@@ -177,6 +250,54 @@ def cmd_train(args: argparse.Namespace) -> None:
            "executables": dict(zip(labels, exes)), "args": dict(zip(labels, args.args or [""] * len(exes))), "runs": runs, "summary": _summarise(runs, labels[0])}
     res["figure"] = {lab: figure(row) for lab, row in res["summary"].items()}
     _write(args.name or "train_" + Path(args.corpus).name, res, args.json)
+
+
+def cmd_length(args: argparse.Namespace) -> None:
+    """The README command on corpora of different lengths (same executable): peak RSS against length."""
+    import threading
+
+    exe = args.hierface or str(Path(sys.executable).with_name("hierface"))
+    work = Path(args.work or tempfile.mkdtemp(prefix="bench_length_"))
+    labels = args.label or [Path(c).name for c in args.corpora]
+    if len(labels) != len(args.corpora):
+        raise SystemExit("give one --label per corpus")
+    runs: dict[str, dict] = {}
+
+    def one(lab: str, corpus: str) -> None:
+        r = train_once(exe, corpus, env=None, work=work, tag=lab, extra=(args.args or "").split())
+        r["n_frames"] = json.loads((Path(corpus) / "manifest.json").read_text())["n_frames"]
+        if not args.keep:
+            shutil.rmtree(work / lab, ignore_errors=True)
+        runs[lab] = r
+        print(lab, {k: v for k, v in r.items() if k != "rss_timeline"}, flush=True)
+
+    if args.parallel:
+        threads = [threading.Thread(target=one, args=(lab, c)) for lab, c in zip(labels, args.corpora)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if len(runs) != len(labels):
+            raise SystemExit("a run failed (see its log in the work folder)")
+    else:
+        for lab, c in zip(labels, args.corpora):
+            one(lab, c)
+    base = runs[labels[0]]
+    summary = {}
+    for lab in labels:
+        r = runs[lab]
+        row = {k: r[k] for k in ("wall_s", "cpu_s", "peak_rss_gib", "n_frames", "n_used")}
+        row["peak_rss_ratio_to_" + labels[0]] = round(r["peak_rss_gib"] / base["peak_rss_gib"], 3)
+        if r["n_frames"] != base["n_frames"]:
+            row["peak_growth_bytes_per_frame"] = round((r["peak_rss_gib"] - base["peak_rss_gib"]) * 2**30
+                                                       / (r["n_frames"] - base["n_frames"]), 1)
+        row["minutes"] = round(r["n_frames"] / 25 / 60, 1)
+        summary[lab] = row
+    res = {**_header(args), "corpus": dict(zip(labels, args.corpora)),
+           "command": f"hierface train CORPUS --hierarchy model1 --out DIR {args.args or ''}".strip(),
+           "parallel": bool(args.parallel), "runs": runs, "summary": summary}
+    res["figure"] = {lab: figure(runs[lab]) for lab in labels}
+    _write(args.name or "train_model1_length", res, args.json)
 
 
 def cmd_subset(args: argparse.Namespace) -> None:
@@ -348,6 +469,18 @@ def main() -> None:
     r.add_argument("--name")
     r.add_argument("--json")
     r.set_defaults(func=cmd_train)
+    g = sub.add_parser("length", help="peak RSS against corpus length: the README command on each corpus")
+    g.add_argument("corpora", nargs="+")
+    g.add_argument("--label", action="append")
+    g.add_argument("--hierface")
+    g.add_argument("--args", help="extra arguments of the train command")
+    g.add_argument("--parallel", action="store_true", help="run the corpora at the same time (peaks unaffected, "
+                   "times longer)")
+    g.add_argument("--keep", action="store_true", help="keep the trained models (default: deleted, logs kept)")
+    g.add_argument("--work")
+    g.add_argument("--name")
+    g.add_argument("--json")
+    g.set_defaults(func=cmd_length, corpus=None)
     s = sub.add_parser("subset")
     s.add_argument("corpus")
     s.add_argument("out")

@@ -125,11 +125,72 @@ def _chunk_fixture(n_frames=23):
     ref = np.array([[0, 0], [20, 0], [20, 15], [0, 15], [10, 7]], float)
     w = PiecewiseAffineWarp.from_shape(ref, margin=2)
     pts = np.array([ref * 1.2 + [4 + 0.1 * i, 3.0] for i in range(n_frames)], dtype=np.float32)
-    st = SimpleNamespace(warp=w, sampler=TextureSampler(w), points=None)
     used = np.array([i for i in range(n_frames) if i % 5 != 3])  # a few frames unused
-    st.points = pts[used]
+    st = SimpleNamespace(warp=w, sampler=TextureSampler(w), points=lambda rows: pts[used][rows])
     corpus = SimpleNamespace(iter_frames=lambda a, b: iter(frames[a:b]))
     return corpus, {"n": st}, used, frames, pts
+
+
+def _synthetic_landmarks(n: int, seed: int = 0) -> np.ndarray:
+    """(n, 68, 2) float32 landmarks of a drawn face moving, opening its mouth and blinking."""
+    from tests.landmarks.test_dsm import face_landmarks
+
+    rng = np.random.default_rng(seed)
+    return np.array([face_landmarks(tx=rng.normal(0, 3), ty=rng.normal(0, 3), mouth=rng.uniform(0, 1),
+                                    eye=rng.uniform(0.1, 1), width=rng.uniform(0.9, 1.1), smile=rng.uniform(0, 0.5))
+                     + rng.normal(0, 0.3, (68, 2)) for _ in range(n)], dtype=np.float32) * 2 + 60
+
+
+def _held_by_shape_pass(n: int) -> tuple[int, dict]:
+    """Bytes still allocated after the shape pass on ``n`` synthetic frames (the states kept alive)."""
+    import gc
+    import tracemalloc
+
+    from hierface.hierarchy.build import shape_pass
+
+    lm = _synthetic_landmarks(n)
+    used = np.flatnonzero(np.arange(n) % 7 != 3)
+    spec = load_spec("model1")
+    gc.collect()
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        states = shape_pass(spec, lm, used, TrainSettings())
+        gc.collect()
+        held = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+    return held, states
+
+
+def test_the_shape_pass_holds_nothing_per_frame():
+    """No whole-corpus per-frame array (node points, b_x, poses) is kept after pass 1: what the states
+    hold grows by less than 16 bytes per frame from N to 4N frames (per-frame node points alone are 1.6 KB
+    a frame in model1, their float64 shape parameters another 1.6 KB)."""
+    n = 400
+    small, _ = _held_by_shape_pass(n)
+    large, _ = _held_by_shape_pass(4 * n)
+    assert (large - small) / (3 * n) < 16, f"{(large - small) / (3 * n):.0f} bytes per frame held after pass 1"
+
+
+def test_points_and_shape_parameters_are_computed_block_by_block_as_from_all_frames():
+    from hierface.hierarchy.build import _PointBlocks
+
+    _, states = _held_by_shape_pass(60)
+    lm, used = states["face"].shapes.landmarks, states["face"].shapes.used_idx
+    for name, st in states.items():
+        node = load_spec("model1").node(name)
+        pts = node.points(lm[used].astype(np.float64))
+        np.testing.assert_array_equal(st.points(slice(5, 17)), pts[5:17].astype(np.float32))
+        np.testing.assert_array_equal(st.points(np.array([0, 9, 30])), pts[[0, 9, 30]].astype(np.float32))
+        b_x, pose = st.pdm.encode_many(pts)
+        got_b, got_pose = st.shape_params(slice(10, 40))
+        np.testing.assert_allclose(got_b, b_x[10:40], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got_pose, pose[10:40], rtol=1e-12, atol=1e-12)
+    blocks = _PointBlocks(states, 7)
+    for row in (0, 3, 6, 7, 20, 2, used.size - 1):  # forwards, then back: each row's points whatever came before
+        for name, p in blocks.at(row).items():
+            np.testing.assert_array_equal(p, states[name].points(slice(row, row + 1))[0])
 
 
 def test_texture_chunks_are_the_sequential_samples_decoded_one_chunk_ahead():

@@ -74,7 +74,7 @@ def _load_plan(plan_path: str):
 
 @lru_cache(maxsize=2)
 def _load_plan_cached(plan_path: str, _mtime_ns: int):
-    """The plan's corpus, nodes (points of used frames, warp, sampler)."""
+    """The plan's corpus, nodes (spec, warp, sampler; points are computed per task from the landmarks)."""
     from hierface.corpus.store import Corpus
     from hierface.hierarchy.model import spec_from_dict
     from hierface.hierarchy.node import TextureSampler
@@ -85,11 +85,10 @@ def _load_plan_cached(plan_path: str, _mtime_ns: int):
     corpus = Corpus(plan["corpus"])
     spec = spec_from_dict(plan["spec"])
     used_idx = arrays["used_idx"]
-    lm = corpus.landmarks.astype(np.float64)[used_idx]
     nodes = {}
     for node in spec.top_down():
         warp = PiecewiseAffineWarp.from_shape(arrays[f"{node.name}.mean_shape"], margin=plan["margin"])
-        nodes[node.name] = {"points": node.points(lm).astype(np.float32), "warp": warp,
+        nodes[node.name] = {"spec": node, "warp": warp,
                             "sampler": TextureSampler(warp), "norm_mean": arrays[f"{node.name}.norm_mean"]}
         if node.name in plan["children"]:
             nodes[node.name]["lut"] = (arrays[f"{node.name}.lut_lo"], arrays[f"{node.name}.lut_scale"])
@@ -98,13 +97,15 @@ def _load_plan_cached(plan_path: str, _mtime_ns: int):
 
 def _sampled_textures(corpus, used_idx: np.ndarray, nodes: dict, rows: np.ndarray) -> dict[str, np.ndarray]:
     """Every node's YIQ textures (``(rows, pixels, 3)`` float32) of used frames ``rows``, decoded here."""
-    from hierface.hierarchy.build import _iter_used
+    from hierface.hierarchy.build import ShapeRows, _iter_used
 
+    shapes = ShapeRows(corpus.landmarks, used_idx)
+    points = {name: shapes.node_points(nd["spec"], rows).astype(np.float32) for name, nd in nodes.items()}
     bufs = {name: np.empty((rows.size, nd["warp"].n_pixels, 3), dtype=np.float32) for name, nd in nodes.items()}
-    for k, (row, _i, frame) in enumerate(_iter_used(corpus, used_idx, rows)):
+    for k, (_row, _i, frame) in enumerate(_iter_used(corpus, used_idx, rows)):
         f = np.ascontiguousarray(frame)  # uint8 sampled as is (the same values as frame_to_float's)
         for name, nd in nodes.items():
-            bufs[name][k] = nd["sampler"].sample(f, nd["points"][row])
+            bufs[name][k] = nd["sampler"].sample(f, points[name][k])
     return bufs
 
 
@@ -306,8 +307,9 @@ def encode_pass_on_cluster(client, corpus, spec, states: dict, enc: dict, used_i
     from dask import delayed
 
     from hierface.cluster.dask_run import SYNC, compute
-    from hierface.hierarchy.build import _ENCODE_ROWS, SPILL_DIR
+    from hierface.hierarchy.build import _ENCODE_ROWS, SHAPE_BLOCK, SPILL_DIR
     from hierface.hierarchy.model import PARAMS_DTYPE
+    from hierface.io.rowfile import NpyRowWriter
 
     n_used = used_idx.size
     block = _ENCODE_ROWS * max(1, cs // _ENCODE_ROWS)
@@ -316,9 +318,15 @@ def encode_pass_on_cluster(client, corpus, spec, states: dict, enc: dict, used_i
     work.mkdir(parents=True, exist_ok=True)
     try:
         b_x_files = {}
-        for name, st in states.items():
-            b_x_files[name] = str(work / f"{name}.b_x.npy")
-            np.save(b_x_files[name], np.ascontiguousarray(st.b_x, dtype=np.float64))
+        for name, st in states.items():  # float64 shape parameters for the tasks, written block by block
+            w = NpyRowWriter(work / f"{name}.b_x.npy", (n_used, st.pdm.n_components), np.float64)
+            try:
+                for rows in st.shapes.blocks(SHAPE_BLOCK):
+                    w.write_rows(rows.start, st.shape_params(rows)[0])
+            except BaseException:
+                w.abort()
+                raise
+            b_x_files[name] = str(w.close())
         encode = {"b_x": b_x_files, "dtype": np.dtype(PARAMS_DTYPE).str,
                   "weights": {name: e.open_weight_files() for name, e in enc.items()}}
         plan = write_plan(work, corpus_root=str(Path(corpus.root).resolve()), spec=spec, states=states,

@@ -66,7 +66,7 @@ from hierface.models.scatter import EXACT_MAX_DIM, ScatterSum
 from hierface.models.texture import GreyLevelModel, normalise_texture, normalise_textures
 from hierface.models.warp import PiecewiseAffineWarp
 
-__all__ = ["TrainSettings", "train_hierarchy", "select_frames", "chunk_pca", "StreamingPCA", "node_energy",
+__all__ = ["TrainSettings", "train_hierarchy", "shape_pass", "ShapeRows", "select_frames", "chunk_pca", "StreamingPCA", "node_energy",
            "channel_data", "save_pca", "load_pca", "save_partial", "load_partial", "exact_channel"]
 
 log = logging.getLogger(__name__)
@@ -406,15 +406,43 @@ class StreamingPCA:
 # --------------------------------------------------------------------------------------
 
 
+class ShapeRows:
+    """The landmarks of the used frames, from which every node's points and shape parameters of any rows
+    are computed when they are needed (nothing per frame is held but the corpus's own landmark array).
+
+    Parameters
+    ----------
+    landmarks : (F, 68, 2) landmarks of every corpus frame (the corpus's array; not copied).
+    used_idx : (N,) corpus frame of each used frame ("row").
+    """
+
+    def __init__(self, landmarks: np.ndarray, used_idx: np.ndarray) -> None:
+        self.landmarks, self.used_idx = landmarks, np.asarray(used_idx)
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.used_idx.size)
+
+    def node_points(self, node: NodeSpec, rows) -> np.ndarray:
+        """(n, P, 2) float64 points of ``node`` in used frames ``rows`` (a slice or an index array)."""
+        return node.points(np.asarray(self.landmarks[self.used_idx[rows]], dtype=np.float64))
+
+    def blocks(self, size: int):
+        """Slices of consecutive rows, ``size`` at a time, covering every used frame."""
+        return (slice(a, min(a + size, self.n_rows)) for a in range(0, self.n_rows, size))
+
+
+#: rows of node points and shape parameters computed at once (bounds their float64 temporaries)
+SHAPE_BLOCK = 1000
+
+
 @dataclass
 class _NodeState:
     spec: NodeSpec
     energy: float
     pdm: PointDistributionModel
     warp: PiecewiseAffineWarp
-    points: np.ndarray  # (F_used, P, 2) float32 node points of used frames
-    b_x: np.ndarray
-    pose: np.ndarray
+    shapes: ShapeRows
     norm_mean: np.ndarray | None = None
     streams: dict[str, StreamingPCA] = field(default_factory=dict)
     lut_writer: LUTValueWriter | None = None
@@ -423,6 +451,14 @@ class _NodeState:
     beta: np.ndarray | None = None
     sampler: object = None
     stream_cpu_s: dict | None = None  # per channel, CPU seconds of the chunk PCAs and merges (single process)
+
+    def points(self, rows) -> np.ndarray:
+        """(n, P, 2) float32 sampling points of used frames ``rows`` (a slice or an index array)."""
+        return self.shapes.node_points(self.spec, rows).astype(np.float32)
+
+    def shape_params(self, rows) -> tuple[np.ndarray, np.ndarray]:
+        """``(b_x, pose)`` (float64) of used frames ``rows``: the shape model's encoding of their points."""
+        return self.pdm.encode_many(self.shapes.node_points(self.spec, rows))
 
 
 def _iter_used(corpus: Corpus, used_idx: np.ndarray, wanted: np.ndarray | None = None):
@@ -451,18 +487,38 @@ def _texture_chunks(corpus: Corpus, used_idx: np.ndarray, states: dict, chunk: i
     def new_buffers() -> dict:
         return {name: np.empty((chunk, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
 
+    points = _PointBlocks(states, chunk)
+
     def fill(bufs: dict, k: int, row: int, frame: np.ndarray) -> None:
-        _sample_nodes(states, frame, row, bufs, k)
+        _sample_nodes(states, frame, points.at(row), bufs, k)
 
     return _decoded_chunks(corpus, used_idx, chunk, new_buffers=new_buffers, fill=fill, desc=desc, progress=progress)
 
 
-def _sample_nodes(states: dict, frame: np.ndarray, row: int, into: dict, k: int) -> None:
-    """Every node's YIQ texture of used frame ``row`` into slot ``k`` of ``into[node]`` (a uint8 frame is
-    sampled as it is: the same values as :func:`~hierface.hierarchy.node.frame_to_float`'s)."""
+class _PointBlocks:
+    """Every node's sampling points of consecutive used frames, computed ``block`` rows at a time from the
+    landmarks as a sequential reader reaches them (one block held, not the whole corpus's)."""
+
+    def __init__(self, states: dict, block: int) -> None:
+        self.states, self.block = states, int(block)
+        self._first, self._points = 0, None
+
+    def at(self, row: int) -> dict[str, np.ndarray]:
+        """``{node: (P, 2) points}`` of used frame ``row``."""
+        first = self._first
+        if self._points is None or not first <= row < first + self.block:
+            self._first = first = row
+            rows = slice(row, row + self.block)
+            self._points = {name: st.points(rows) for name, st in self.states.items()}
+        return {name: pts[row - first] for name, pts in self._points.items()}
+
+
+def _sample_nodes(states: dict, frame: np.ndarray, points: dict[str, np.ndarray], into: dict, k: int) -> None:
+    """Every node's YIQ texture of one frame (its points ``points[node]``) into slot ``k`` of ``into[node]``
+    (a uint8 frame is sampled as it is: the same values as :func:`~hierface.hierarchy.node.frame_to_float`'s)."""
     f = np.ascontiguousarray(frame)
     for name, st in states.items():
-        into[name][k] = st.sampler.sample(f, st.points[row])
+        into[name][k] = st.sampler.sample(f, points[name])
 
 
 def _frame_blocks(corpus: Corpus, used_idx: np.ndarray, block: int, *, desc: str, progress: bool):
@@ -554,6 +610,7 @@ def _sample_subset(corpus: Corpus, states: dict, used_idx: np.ndarray, rows: np.
     """Every node's (len(rows), pixels, 3) textures of the used frames ``rows`` (sorted), decoded in
     ``parts`` threads, each decoding its own consecutive run of ``rows`` (the same values as one pass)."""
     out = {name: np.empty((rows.size, st.warp.n_pixels, 3), dtype=np.float32) for name, st in states.items()}
+    points = {name: st.points(rows) for name, st in states.items()}
     bar = _progress(range(rows.size), total=rows.size, desc="subsample", enabled=progress)
     lock = threading.Lock()
 
@@ -561,7 +618,7 @@ def _sample_subset(corpus: Corpus, states: dict, used_idx: np.ndarray, rows: np.
         if span.size == 0:
             return
         for j, (row, _i, frame) in zip(span, _iter_used(corpus, used_idx, rows[span])):
-            _sample_nodes(states, frame, row, out, j)
+            _sample_nodes(states, frame, {name: pts[j] for name, pts in points.items()}, out, j)
             if progress:
                 with lock:
                     bar.update(1)
@@ -824,7 +881,7 @@ class _NodeEncoding:
     table keys (``b_l``) are read back from the parameter file when the keys file is written."""
 
     def __init__(self, st: "_NodeState", md: dict, files: _ParamFiles, n_used: int, *, lut: bool) -> None:
-        self.st, self.md, self.files, self.lut = st, md, files, lut
+        self.st, self.md, self.files, self.lut, self.n_used = st, md, files, lut, int(n_used)
         self.r = shape_weight(st.pdm.pca_.eigenvalues_, md["glm"].pca_.eigenvalues_)
         kx, kg = st.pdm.pca_.n_components, md["glm"].n_components
         self.scatter = np.zeros((kx + kg, kx + kg))
@@ -832,8 +889,12 @@ class _NodeEncoding:
         self.res2 = np.empty(rows)
         self.colour_z = np.empty(rows, dtype=np.float32)
         name = st.spec.name
-        for kind, values in (("b_x", st.b_x), ("pose", st.pose), ("alpha", st.alpha), ("beta", st.beta)):
+        for kind, values in (("alpha", st.alpha), ("beta", st.beta)):
             files.write(f"{name}.{kind}", 0, values)
+        for rows in st.shapes.blocks(SHAPE_BLOCK):  # recomputed from the landmarks, block by block
+            b_x, pose = st.shape_params(rows)
+            files.write(f"{name}.b_x", rows.start, b_x)
+            files.write(f"{name}.pose", rows.start, pose)
         self.coder = TextureCoder(md, self.r, lut=lut)
         self._buf: np.ndarray | None = None
 
@@ -854,15 +915,16 @@ class _NodeEncoding:
         n = frames.shape[0]
         if self._buf is None or self._buf.shape[0] < n:
             self._buf = np.empty((n, self.st.warp.n_pixels, 3), dtype=np.float32)
-        B, pts, sampler = self._buf[:n], self.st.points[first_row:first_row + n], self.st.sampler
+        B, sampler = self._buf[:n], self.st.sampler
+        rows = slice(first_row, first_row + n)
+        pts = self.st.points(rows)
         for k in range(n):
             B[k] = sampler.sample(frames[k], pts[k])
-        self._encode_rows(B, first_row)
+        self._encode_rows(B, first_row, self.st.shape_params(rows)[0])
 
-    def _encode_rows(self, B: np.ndarray, first_row: int) -> None:
+    def _encode_rows(self, B: np.ndarray, first_row: int, b_x: np.ndarray) -> None:
         name = self.st.spec.name
-        sl = slice(first_row, first_row + B.shape[0])
-        weights, scatter, res2, colour_z = self.coder.encode(B, self.st.b_x[sl])
+        weights, scatter, res2, colour_z = self.coder.encode(B, b_x)
         for kind in ENCODED_KINDS:
             self.files.write(f"{name}.{kind}", first_row, weights[kind])
         self.add_scatter(scatter)
@@ -879,23 +941,58 @@ class _NodeEncoding:
         self.res2[sl], self.colour_z[sl] = res2, colour_z
 
     def appearance_model(self, energy: float) -> AppearanceModel:
-        return AppearanceModel.from_scatter(self.scatter, self.st.b_x.shape[0], shape_weight_r=self.r,
+        return AppearanceModel.from_scatter(self.scatter, self.n_used, shape_weight_r=self.r,
                                             shape_pca=self.st.pdm.pca_, texture_pca=self.md["glm"].pca_,
                                             energy=energy)
 
     def lut_keys(self, chunk: int) -> RowBlocks:
         """The look-up table keys (every used frame's ``b_l``), read back from the parameter file block by block."""
-        name, n = self.st.spec.name, self.st.b_x.shape[0]
+        name, n = self.st.spec.name, self.n_used
         blocks = lambda: (self.files.read(f"{name}.b_l", first, min(chunk, n - first))  # noqa: E731
                           for first in range(0, n, chunk))
         return RowBlocks((n, self.md["lum"].n_components), np.float32, blocks)
 
     def write_c(self, app: AppearanceModel, chunk: int) -> None:
         name = self.st.spec.name
-        for first in range(0, self.st.b_x.shape[0], chunk):
-            bx = self.st.b_x[first:first + chunk]
-            bg = self.files.read(f"{name}.b_g", first, bx.shape[0]).astype(np.float64)
-            self.files.write(f"{name}.c", first, app.encode(bx, bg))
+        for rows in self.st.shapes.blocks(chunk):
+            bx = self.st.shape_params(rows)[0]
+            bg = self.files.read(f"{name}.b_g", rows.start, bx.shape[0]).astype(np.float64)
+            self.files.write(f"{name}.c", rows.start, app.encode(bx, bg))
+
+
+def shape_pass(spec: HierarchySpec, landmarks: np.ndarray, used_idx: np.ndarray,
+               settings: TrainSettings) -> dict[str, "_NodeState"]:
+    """Pass 1: every node's shape model (PDM) and reference frame from the landmarks of the used frames.
+
+    Parameters
+    ----------
+    spec : HierarchySpec
+    landmarks : (F, 68, 2) landmarks of every corpus frame (kept by reference: the nodes' points and shape
+        parameters are recomputed from them, block by block, where later passes need them).
+    used_idx : (N,) corpus frames to train on.
+    settings : TrainSettings
+
+    Returns
+    -------
+    dict
+        Per node (top-down order) its training state; nothing in it grows with the number of frames.
+    """
+    lm = np.asarray(landmarks[used_idx], dtype=np.float64)  # the used frames; a temporary of this pass
+    frame_scale = reference_scale(spec, lm, max_face_px=settings.max_face_px)
+    if frame_scale < 1:
+        log.info("face wider than %g px: reference frames at %.3f x the image scale", settings.max_face_px, frame_scale)
+    shapes = ShapeRows(landmarks, used_idx)
+    states: dict[str, _NodeState] = {}
+    for node in spec.top_down():
+        e = node_energy(node, settings)
+        pts = node.points(lm)
+        pdm = PointDistributionModel(scale=node.scale_alignment, energy=e, frame_scale=frame_scale).fit(pts)
+        del pts
+        warp = PiecewiseAffineWarp.from_shape(pdm.mean_shape_, margin=settings.margin)
+        states[node.name] = _NodeState(node, e, pdm, warp, shapes, sampler=TextureSampler(warp))
+        log.info("node %-14s shape model: %d points, %d modes; reference frame %dx%d, %d pixels",
+                 node.name, node.n_points, pdm.n_components, warp.frame_shape[1], warp.frame_shape[0], warp.n_pixels)
+    return states
 
 
 class _PhaseClock:
@@ -963,27 +1060,12 @@ def train_hierarchy(
     n_used = int(used_idx.size)
     if n_used < 3:
         raise CorpusError(f"{corpus.root}: only {n_used} frame(s) with a face; training needs at least 3")
-    lm = corpus.landmarks[used_idx].astype(np.float64)  # used frames only; dropped after pass 1
-    check_geometry(spec, np.nanmean(lm, axis=0))
+    check_geometry(spec, np.nanmean(corpus.landmarks[used_idx], axis=0, dtype=np.float64))
     log.info("training %s on %d of %d frames (%s)", spec.name, n_used, corpus.n_frames, corpus.root)
 
     # ---- pass 1: shape models ------------------------------------------------------
-    states: dict[str, _NodeState] = {}
-    frame_scale = reference_scale(spec, lm, max_face_px=settings.max_face_px)
-    if frame_scale < 1:
-        log.info("face wider than %g px: reference frames at %.3f x the image scale", settings.max_face_px, frame_scale)
-    for node in spec.top_down():
-        e = node_energy(node, settings)
-        pts = node.points(lm)
-        pdm = PointDistributionModel(scale=node.scale_alignment, energy=e, frame_scale=frame_scale).fit(pts)
-        b_x, pose = pdm.encode_many(pts)
-        warp = PiecewiseAffineWarp.from_shape(pdm.mean_shape_, margin=settings.margin)
-        states[node.name] = _NodeState(node, e, pdm, warp, pts.astype(np.float32), b_x, pose,
-                                       sampler=TextureSampler(warp))
-        log.info("node %-14s shape model: %d points, %d modes; reference frame %dx%d, %d pixels",
-                 node.name, node.n_points, pdm.n_components, warp.frame_shape[1], warp.frame_shape[0], warp.n_pixels)
+    states = shape_pass(spec, corpus.landmarks, used_idx, settings)
     clock.lap("shape")
-    del lm
 
     # ---- pass 2: normalisation mean and LUT ranges from a seeded subsample ---------
     rng = np.random.default_rng(settings.seed)

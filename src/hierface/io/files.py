@@ -181,8 +181,8 @@ def read_npz(path: str | os.PathLike, *, mmap: bool = False,
     first touched (a model's large PCA bases, of which a renderer uses a part). The zip's CRC
     is then not checked (the ``.npy`` headers and the array sizes are); compressed members are
     read as usual. Given a dict ``checksums``, it is filled with every array's
-    :func:`file_checksums` value, computed from the same map before the array's header is
-    parsed (the pages are read once, for both).
+    :func:`file_checksums` value, read from the file rather than the map (so the check leaves
+    the pages a caller never uses unmapped and out of its resident memory).
     """
     path = Path(path)
     try:
@@ -232,8 +232,8 @@ def _read_npz_mapped(path: Path, checksums: dict[str, str] | None = None) -> dic
                     out[name] = np.lib.format.read_array(member, allow_pickle=False)
                 continue
             start = _member_start(fh, info)
-            if checksums is not None:
-                checksums[name] = _hash_span(mapped, start, info.file_size)
+            if checksums is not None:  # read, not hashed from the map: untouched pages stay unread
+                checksums[name] = _hash_file_span(fh, start, info.file_size)
             fh.seek(start)
             version = np.lib.format.read_magic(fh)
             read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
@@ -274,25 +274,27 @@ def sha1_of_file(path: str | os.PathLike, *, chunk: int = 1 << 20) -> str:
 # ----------------------------------------------------------------------------- checksums
 
 
-def _hash_span(mapped, start: int, size: int) -> str:
-    """Checksum of ``size`` bytes of a memory map from ``start``, without copying them."""
-    if start + size > len(mapped):
-        raise EOFError("the file ends inside an array")
-    with memoryview(mapped) as view, view[start:start + size] as part:
-        return xxhash.xxh3_64_hexdigest(part)
-
-
-def _hash_stream(stream) -> str:
+def _hash_stream(stream, size: int | None = None) -> str:
+    """Checksum of what ``stream`` reads (at most ``size`` bytes), block by block: read, not mapped, so a
+    large file's pages never count in this process's resident memory."""
     h = xxhash.xxh3_64()
     buf = memoryview(bytearray(_BLOCK))
-    while n := stream.readinto(buf):
+    left = size
+    while left is None or left > 0:
+        n = stream.readinto(buf if left is None or left >= _BLOCK else buf[:left])
+        if not n:
+            break
         h.update(buf[:n])
+        left = None if left is None else left - n
+    if left:
+        raise EOFError("the file ends inside an array")
     return h.hexdigest()
 
 
-def _map(fh) -> _mmap.mmap | None:
-    """A read-only map of an open file (None for an empty file, which cannot be mapped)."""
-    return _mmap.mmap(fh.fileno(), 0, access=_mmap.ACCESS_READ) if os.fstat(fh.fileno()).st_size else None
+def _hash_file_span(fh, start: int, size: int) -> str:
+    """Checksum of ``size`` bytes of an open file from ``start``."""
+    fh.seek(start)
+    return _hash_stream(fh, size)
 
 
 def file_checksums(path: str | os.PathLike) -> dict[str, str]:
@@ -302,8 +304,9 @@ def file_checksums(path: str | os.PathLike) -> dict[str, str]:
     stored: a flipped byte anywhere in it, or a changed shape or dtype, changes
     it. Members of an ``.npz`` are keyed by array name; a ``.npy`` file's one
     array is keyed ``"values"``; any other file gets one checksum of all its
-    bytes under :data:`WHOLE_FILE`. Stored bytes are hashed in place through a
-    read-only memory map (no copy); compressed members as they decompress.
+    bytes under :data:`WHOLE_FILE`. Stored bytes are read block by block (never
+    memory-mapped, so hashing a large table adds nothing to the resident memory);
+    compressed members are hashed as they decompress.
 
     Raises
     ------
@@ -313,18 +316,15 @@ def file_checksums(path: str | os.PathLike) -> dict[str, str]:
     path = Path(path)
     if path.suffix != ".npz":
         with open(path, "rb") as fh:
-            key = "values" if path.suffix == ".npy" else WHOLE_FILE
-            mapped = _map(fh)
-            return {key: xxhash.xxh3_64_hexdigest(b"") if mapped is None else _hash_span(mapped, 0, len(mapped))}
+            return {"values" if path.suffix == ".npy" else WHOLE_FILE: _hash_stream(fh)}
     out = {}
     with zipfile.ZipFile(path) as zf, open(path, "rb") as fh:
-        mapped = _map(fh)
         for info in zf.infolist():
             if not info.filename.endswith(".npy"):
                 continue
             name = info.filename[:-4]
             if _is_stored(info):
-                out[name] = _hash_span(mapped, _member_start(fh, info), info.file_size)
+                out[name] = _hash_file_span(fh, _member_start(fh, info), info.file_size)
             else:  # compressed: hash what it decompresses to (the zip's CRC is checked on the way)
                 with zf.open(info) as member:
                     out[name] = _hash_stream(member)
