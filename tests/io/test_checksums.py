@@ -27,6 +27,35 @@ def test_checksums_are_per_array_and_the_same_compressed_or_not(tmp_path):
     assert changed["a"] != stored["a"] and changed["b"] == stored["b"]
 
 
+def test_checksums_read_the_files_and_never_map_them(tmp_path, monkeypatch):
+    """A mapped file's pages count in the process's resident memory (a model's look-up tables grow with the
+    corpus): checksums are computed from reads, with the same values as hashing the stored bytes at once."""
+    import xxhash
+
+    import hierface.io.files as files
+    from hierface.io.files import read_npz
+
+    big = np.arange(3 * files._BLOCK // 8 + 5, dtype=np.float64)  # more than two read blocks
+    np.save(tmp_path / "v.npy", big)
+    write_npz(tmp_path / "s.npz", {**ARRAYS, "big": big}, compress=False)
+    (tmp_path / "raw.bin").write_bytes(b"xyz" * 1000)
+
+    def no_map(*_a, **_k):
+        raise AssertionError("checksums mapped a file")
+
+    monkeypatch.setattr(files._mmap, "mmap", no_map)
+    assert file_checksums(tmp_path / "v.npy") == {"values": xxhash.xxh3_64_hexdigest((tmp_path / "v.npy").read_bytes())}
+    assert file_checksums(tmp_path / "raw.bin") == {WHOLE_FILE: xxhash.xxh3_64_hexdigest(b"xyz" * 1000)}
+    got = file_checksums(tmp_path / "s.npz")
+    with zipfile.ZipFile(tmp_path / "s.npz") as zf:
+        assert got == {name[:-4]: xxhash.xxh3_64_hexdigest(zf.read(name)) for name in zf.namelist()}
+    monkeypatch.undo()
+    mapped: dict[str, str] = {}
+    arrays = read_npz(tmp_path / "s.npz", mmap=True, checksums=mapped)  # arrays mapped, checksums read
+    assert mapped == got
+    np.testing.assert_array_equal(arrays["big"], big)
+
+
 def test_a_flipped_byte_names_its_array(tmp_path):
     p = tmp_path / "s.npz"
     write_npz(p, ARRAYS, compress=False)

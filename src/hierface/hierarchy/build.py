@@ -3,8 +3,8 @@
 :func:`train_hierarchy` makes four passes, none of which holds the textures
 of all frames:
 
-1. **landmarks** (no decoding): per node, the PDM (Procrustes + PCA) on the
-   node's points of every used frame; its mean shape placed in a pixel frame
+1. **landmarks** (no decoding, :func:`shape_pass`): per node, the PDM (Procrustes + PCA) on the
+   node's points of every used frame (a temporary of the pass); its mean shape placed in a pixel frame
    gives the node's reference frame (:class:`~hierface.models.warp.PiecewiseAffineWarp`).
 2. **subsample** (decoding, sampling only ``subsample`` seeded frames, in ``jobs`` threads): the
    photometric normalisation mean of each node's luminance by the thesis's
@@ -32,8 +32,9 @@ of all frames:
    (:meth:`~hierface.models.appearance.AppearanceModel.from_scatter`), each frame's
    ``c`` (chunk by chunk from the stored ``b_g``) and the look-up tables' keys.
 
-What stays in memory grows only by a few KB per frame (landmarks, node points,
-``b_x``, pose, ``alpha``/``beta``, the child nodes' residuals and colour scores); the
+What stays in memory grows by under 1 KB per frame (the corpus's landmarks, ``alpha``/``beta``,
+the child nodes' residuals and colour scores): each node's points and shape parameters are
+computed from the landmarks block by block where a pass needs them (:class:`ShapeRows`); the
 per-frame parameters, the look-up tables and their keys go to disk chunk by chunk (the keys
 are read back from the ``b_l`` files into the keys file block by block).
 """
