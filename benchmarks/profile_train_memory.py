@@ -28,7 +28,6 @@ import tracemalloc
 from datetime import datetime, timezone
 from pathlib import Path
 
-RESULTS = Path(__file__).resolve().parent / "results"
 #: allocation sites below this many bytes at the end of a pass are not recorded
 MIN_SITE_BYTES = 64 * 1024
 
@@ -121,23 +120,22 @@ def main() -> None:
         else:
             for n in args.observations:
                 shutil.rmtree(work / f"obs{n}", ignore_errors=True)
-    import subprocess as sp
+    from bench_scale import _write, cpu_model, git_commit  # same folder
 
-    commit = sp.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                    cwd=Path(__file__).resolve().parent).stdout.strip()
-    result = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": commit,
-              "corpus": args.corpus, "hierarchy": args.hierarchy, "observations": args.observations,
-              "n_used": [r["n_used"] for r in runs], "passes": growth(runs[0], runs[1])}
+    result = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "cpu": cpu_model(),
+              "commit": git_commit(), "corpus": args.corpus, "hierarchy": args.hierarchy,
+              "observations": args.observations, "n_used": [r["n_used"] for r in runs],
+              "passes": growth(runs[0], runs[1])}
     for phase, row in result["passes"].items():
         print(f"{phase:10s} peak traced {row['peak_traced_mib'][0]:8.1f} -> {row['peak_traced_mib'][1]:8.1f} MiB "
               f"({row['peak_bytes_per_frame']:+.0f} B/frame), held {row['live_traced_mib'][0]:7.1f} -> "
               f"{row['live_traced_mib'][1]:7.1f} MiB ({row['live_bytes_per_frame']:+.0f} B/frame)")
         for site, g in list(row["growing_sites"].items())[:8]:
             print(f"    {site:32s} {g['bytes_per_frame']:+8.1f} B/frame  ({g['mib'][0]} -> {g['mib'][1]} MiB)")
-    RESULTS.mkdir(exist_ok=True)
-    dest = Path(args.json) if args.json else RESULTS / "train_memory_profile.json"
-    dest.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {dest}")
+    result["summary"] = {phase: {"held_bytes_per_frame": row["live_bytes_per_frame"],
+                                 "peak_bytes_per_frame": row["peak_bytes_per_frame"]}
+                         for phase, row in result["passes"].items()}
+    _write("train_memory_profile", result, args.json)
 
 
 if __name__ == "__main__":
