@@ -12,7 +12,10 @@ model1 --out DIR``), under ``/usr/bin/time -v`` in a fresh output directory. Usa
     python benchmarks/bench_scale.py length CORPUS_SHORT CORPUS_LONG [--label L ...] [--parallel]
         # the README command on corpora of different lengths, same executable: peak RSS (and where in the
         # run it was reached: RSS sampled against the progress the command reports), its ratio to the
-        # first corpus's and its growth in bytes per frame
+        # first corpus's and its growth in bytes per frame, for the whole command and separately for the
+        # hierarchy and for the speech stage after it
+    python benchmarks/bench_scale.py length-rescore RESULTS.json [--note TEXT]
+        # the summary of a `length` results file recomputed from its runs
     python benchmarks/bench_scale.py combine BASE.json NEW.json [--name train_model1] [--note TEXT]
         # several `train` results (e.g. two checkouts run side by side) in one results file, ratios
         # against the first
@@ -252,6 +255,62 @@ def cmd_train(args: argparse.Namespace) -> None:
     _write(args.name or "train_" + Path(args.corpus).name, res, args.json)
 
 
+#: the line ``hierface train`` prints when the hierarchy is saved; the speech stage follows it
+_HIERARCHY_DONE = "trained model1 into"
+
+
+def split_peaks(timeline: list) -> dict:
+    """Peak sampled RSS (MiB) of the hierarchy (pass 1 to its save) and of what follows (speech stage,
+    mode semantics), and the stage at which each was reached, from a :func:`timed` ``rss_timeline``."""
+    out: dict = {}
+    part = "hierarchy"
+    for _t, rss, stage, n in timeline:
+        if stage.startswith(_HIERARCHY_DONE):
+            part = "speech_stage"
+        if rss > out.get(f"peak_rss_{part}_mib", -1.0):
+            out[f"peak_rss_{part}_mib"] = rss
+            out[f"peak_{part}_at"] = [stage, n]
+    return out
+
+
+def length_summary(runs: dict[str, dict], labels: list[str]) -> dict:
+    """Per run: times, peak RSS and its ratio to the first run's, the growth per frame, and the same for the
+    hierarchy and speech-stage peaks of the sampled RSS."""
+    base = runs[labels[0]]
+    base_split = split_peaks(base.get("rss_timeline") or [])
+    summary = {}
+    for lab in labels:
+        r = runs[lab]
+        row = {k: r[k] for k in ("wall_s", "cpu_s", "peak_rss_gib", "n_frames", "n_used")}
+        row["minutes"] = round(r["n_frames"] / 25 / 60, 1)
+        row["peak_rss_ratio_to_" + labels[0]] = round(r["peak_rss_gib"] / base["peak_rss_gib"], 3)
+        frames = r["n_frames"] - base["n_frames"]
+        if frames:
+            row["peak_growth_bytes_per_frame"] = round((r["peak_rss_gib"] - base["peak_rss_gib"]) * 2**30 / frames, 1)
+        split = split_peaks(r.get("rss_timeline") or [])
+        for part in ("hierarchy", "speech_stage"):
+            key = f"peak_rss_{part}_mib"
+            if key in split and key in base_split:
+                row[key] = split[key]
+                row[f"peak_{part}_at"] = split[f"peak_{part}_at"]
+                row[f"{key[:-4]}_ratio_to_{labels[0]}"] = round(split[key] / base_split[key], 3)
+                if frames:
+                    row[f"{part}_growth_bytes_per_frame"] = round((split[key] - base_split[key]) * 2**20 / frames, 1)
+        summary[lab] = row
+    return summary
+
+
+def cmd_length_rescore(args: argparse.Namespace) -> None:
+    """Recompute a ``length`` results file's summary (e.g. after this script learnt new figures)."""
+    res = json.loads(Path(args.results).read_text())
+    labels = list(res["runs"])
+    res["summary"] = length_summary(res["runs"], labels)
+    res["figure"] = {lab: figure(res["runs"][lab]) for lab in labels}
+    if args.note:
+        res["note"] = args.note
+    _write(Path(args.results).stem, res, args.results)
+
+
 def cmd_length(args: argparse.Namespace) -> None:
     """The README command on corpora of different lengths (same executable): peak RSS against length."""
     import threading
@@ -282,17 +341,7 @@ def cmd_length(args: argparse.Namespace) -> None:
     else:
         for lab, c in zip(labels, args.corpora):
             one(lab, c)
-    base = runs[labels[0]]
-    summary = {}
-    for lab in labels:
-        r = runs[lab]
-        row = {k: r[k] for k in ("wall_s", "cpu_s", "peak_rss_gib", "n_frames", "n_used")}
-        row["peak_rss_ratio_to_" + labels[0]] = round(r["peak_rss_gib"] / base["peak_rss_gib"], 3)
-        if r["n_frames"] != base["n_frames"]:
-            row["peak_growth_bytes_per_frame"] = round((r["peak_rss_gib"] - base["peak_rss_gib"]) * 2**30
-                                                       / (r["n_frames"] - base["n_frames"]), 1)
-        row["minutes"] = round(r["n_frames"] / 25 / 60, 1)
-        summary[lab] = row
+    summary = length_summary(runs, labels)
     res = {**_header(args), "corpus": dict(zip(labels, args.corpora)),
            "command": f"hierface train CORPUS --hierarchy model1 --out DIR {args.args or ''}".strip(),
            "parallel": bool(args.parallel), "runs": runs, "summary": summary}
@@ -481,6 +530,10 @@ def main() -> None:
     g.add_argument("--name")
     g.add_argument("--json")
     g.set_defaults(func=cmd_length, corpus=None)
+    g2 = sub.add_parser("length-rescore", help="recompute the summary of a `length` results file")
+    g2.add_argument("results")
+    g2.add_argument("--note")
+    g2.set_defaults(func=cmd_length_rescore, corpus=None)
     s = sub.add_parser("subset")
     s.add_argument("corpus")
     s.add_argument("out")

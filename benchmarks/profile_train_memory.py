@@ -28,6 +28,12 @@ import tracemalloc
 from datetime import datetime, timezone
 from pathlib import Path
 
+#: how to read the figures (written into the results)
+NOTE = ("Below the 800-component cap (a few thousand frames) the texture models' rank still grows with the frame "
+        "count: pca.py (components), TextureCoder's float32 bases and the appearance scatter grow with it and "
+        "saturate at the cap; they are not per-frame arrays. The per-frame arrays are the sites that grow by a "
+        "constant number of bytes per frame in every pass (build.py's node points, pca.py:379 b_x, the poses) in the "
+        "shape pass's 'held' figure.")
 #: allocation sites below this many bytes at the end of a pass are not recorded
 MIN_SITE_BYTES = 64 * 1024
 
@@ -132,6 +138,7 @@ def main() -> None:
               f"{row['live_traced_mib'][1]:7.1f} MiB ({row['live_bytes_per_frame']:+.0f} B/frame)")
         for site, g in list(row["growing_sites"].items())[:8]:
             print(f"    {site:32s} {g['bytes_per_frame']:+8.1f} B/frame  ({g['mib'][0]} -> {g['mib'][1]} MiB)")
+    result["note"] = NOTE
     result["summary"] = {phase: {"held_bytes_per_frame": row["live_bytes_per_frame"],
                                  "peak_bytes_per_frame": row["peak_bytes_per_frame"]}
                          for phase, row in result["passes"].items()}
