@@ -8,6 +8,11 @@ core, two ``--jobs`` threads each start a multi-threaded BLAS and fight over the
 the environment variables. A long-running server whose every session is one thread of numpy work
 holds each BLAS (and OpenMP, and OpenCV) pool to one thread for the life of the process
 (:func:`hold_thread_budget`).
+
+:func:`release_free_heap` hands memory the process has freed back to the OS between stages: glibc keeps
+freed heap (in every thread's arena) for reuse, so after the hierarchy of ``hierface train`` the
+process held 600 MB on the 1-minute dev corpus of which 310 MB were free (1.07 GB after 63
+minutes), and the speech stage started from there.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import threadpoolctl
 
-__all__ = ["available_cores", "threads_per_job", "thread_budget", "hold_thread_budget"]
+__all__ = ["available_cores", "threads_per_job", "thread_budget", "hold_thread_budget", "release_free_heap"]
 
 log = logging.getLogger(__name__)
 
@@ -75,3 +80,23 @@ def hold_thread_budget(threads: int = 1) -> threadpoolctl.threadpool_limits:
     cv2.setNumThreads(n)
     log.debug("thread budget for the process: %d BLAS/OpenMP/OpenCV thread(s)", n)
     return threadpool_limits(limits=n)
+
+
+def release_free_heap() -> bool:
+    """Return the heap the process has freed to the OS (a garbage collection, then glibc's ``malloc_trim``).
+
+    Returns False where there is no glibc (nothing else is done there); the memory in use is unchanged.
+    """
+    import ctypes
+    import ctypes.util
+    import gc
+
+    gc.collect()
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):  # pragma: no cover - not glibc
+        return False
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    trim(0)
+    return True

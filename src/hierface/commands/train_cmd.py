@@ -147,6 +147,9 @@ def _train_in_budget(args: argparse.Namespace) -> int:
     with open_client(scheduler=args.scheduler, workers=args.workers) as client:
         model = train_hierarchy(corpus, spec, out, settings=settings, jobs=args.jobs, progress=not args.quiet,
                                 client=client)
+    from hierface.cluster.budget import release_free_heap
+
+    release_free_heap()  # the hierarchy's freed texture models back to the OS before the speech stage
     t = model.manifest["timings"]
     print(f"trained {spec.name} into {out}: {len(spec.nodes)} nodes, {model.manifest['n_used']} of "
           f"{model.n_frames} frames, {t['total_s']:.1f} s")
