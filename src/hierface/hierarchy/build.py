@@ -67,8 +67,9 @@ from hierface.models.scatter import EXACT_MAX_DIM, ScatterSum
 from hierface.models.texture import GreyLevelModel, normalise_texture, normalise_textures
 from hierface.models.warp import PiecewiseAffineWarp
 
-__all__ = ["TrainSettings", "train_hierarchy", "shape_pass", "ShapeRows", "select_frames", "chunk_pca", "StreamingPCA", "node_energy",
-           "channel_data", "save_pca", "load_pca", "save_partial", "load_partial", "exact_channel"]
+__all__ = ["TrainSettings", "train_hierarchy", "shape_pass", "ShapeRows", "select_frames", "chunk_pca",
+           "StreamingPCA", "node_energy", "channel_data", "save_pca", "load_pca", "save_partial", "load_partial",
+           "exact_channel"]
 
 log = logging.getLogger(__name__)
 
