@@ -14,19 +14,38 @@ from hierface.cli import main
 from tests.live.test_serve import START, _client, _run_stream
 
 
-@pytest.fixture(scope="module")
-def vtln_model_dir(live_model_dir, synthetic_corpus, tmp_path_factory):
-    out = tmp_path_factory.mktemp("vtln_model") / "m2"
+def _speech_stage_retrained(live_model_dir, synthetic_corpus, tmp_path_factory, name: str, *options: str):
+    """A copy of the live model with its speech stage retrained by ``hierface train ... OPTIONS``."""
+    out = tmp_path_factory.mktemp(name) / "m2"
     shutil.copytree(live_model_dir, out)
     assert main(["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(out),
-                 "--states", "20", "--max-components", "150", "--synth", "regress",
-                 "--speech-frontend", "vtln"]) == 0
+                 "--states", "20", "--max-components", "150", *options]) == 0
     return out
+
+
+def _assert_stream_equals_offline(live, speech_clip, *, chunk: int) -> None:
+    """The mouth streamed through the WebSocket (audio in ``chunk``-sample pieces) equals the offline live
+    track, and it moves."""
+    from hierface.live.offline import live_mouth_track
+
+    pcm, audio = speech_clip
+    client, _ = _client(live)
+    with client, client.websocket_connect("/ws") as ws:
+        ready, frames, params, end = _run_stream(ws, pcm, chunk=chunk, start={**START, "params": True})
+    streamed = np.concatenate([params[i] for i in range(len(frames))])
+    offline = live_mouth_track(live, audio, 16000, lookahead=ready["lookahead_ms"] // 20)
+    assert_allclose(streamed, offline, rtol=0, atol=1e-12)
+    assert np.std(offline[:, 0]) > 0.1 * live.sds[live.node][0]  # the mouth moves
+
+
+@pytest.fixture(scope="module")
+def vtln_model_dir(live_model_dir, synthetic_corpus, tmp_path_factory):
+    return _speech_stage_retrained(live_model_dir, synthetic_corpus, tmp_path_factory, "vtln_model",
+                                   "--synth", "regress", "--speech-frontend", "vtln")
 
 
 def test_train_stores_the_front_end_and_serve_streams_it(vtln_model_dir, speech_clip):
     from hierface.live.engine import LiveModel
-    from hierface.live.offline import live_mouth_track
     from hierface.synthesis.pipeline import SpeechSynthesiser
 
     synth = SpeechSynthesiser.load(vtln_model_dir / "speech")
@@ -36,14 +55,7 @@ def test_train_stores_the_front_end_and_serve_streams_it(vtln_model_dir, speech_
     assert manifest["stages"]["speech"]["speech_frontend"] == "vtln"
     live = LiveModel(vtln_model_dir, idle=False)
     assert live.prior_var is not None and np.all(live.prior_var > 0)
-    pcm, audio = speech_clip
-    client, _ = _client(live)
-    with client, client.websocket_connect("/ws") as ws:
-        ready, frames, params, end = _run_stream(ws, pcm, chunk=333, start={**START, "params": True})
-    streamed = np.concatenate([params[i] for i in range(len(frames))])
-    offline = live_mouth_track(live, audio, 16000, lookahead=ready["lookahead_ms"] // 20)
-    assert_allclose(streamed, offline, rtol=0, atol=1e-12)
-    assert np.std(offline[:, 0]) > 0.1 * live.sds[live.node][0]  # the mouth moves
+    _assert_stream_equals_offline(live, speech_clip, chunk=333)
 
 
 def test_a_retrain_with_the_same_front_end_is_up_to_date(vtln_model_dir, synthetic_corpus, capsys):
@@ -69,28 +81,16 @@ def test_evaluate_reports_other_speakers(vtln_model_dir, synthetic_corpus, tmp_p
 @pytest.fixture(scope="module")
 def cepstra_model_dir(live_model_dir, synthetic_corpus, tmp_path_factory):
     """The live model with its regressor refitted on the front end's 26 cepstra (``--regress-input 26``)."""
-    out = tmp_path_factory.mktemp("cepstra_model") / "m2"
-    shutil.copytree(live_model_dir, out)
-    assert main(["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(out),
-                 "--states", "20", "--max-components", "150", "--synth", "sam,regress",
-                 "--regress-input", "26"]) == 0
-    return out
+    return _speech_stage_retrained(live_model_dir, synthetic_corpus, tmp_path_factory, "cepstra_model",
+                                   "--synth", "sam,regress", "--regress-input", "26")
 
 
 def test_serve_streams_the_cepstra_a_regressor_reads(cepstra_model_dir, speech_clip):
     """A regressor on 26 cepstra: the session streams the front end's cepstra (not the speech PCA), and the
     streamed mouth equals the offline live track."""
     from hierface.live.engine import LiveModel
-    from hierface.live.offline import live_mouth_track
     from hierface.live.window import stream_mfcc
 
     live = LiveModel(cepstra_model_dir, idle=False)
     assert stream_mfcc(live.predictor("regress")) == 26 and len(live.prior_mean) >= 26
-    pcm, audio = speech_clip
-    client, _ = _client(live)
-    with client, client.websocket_connect("/ws") as ws:
-        ready, frames, params, end = _run_stream(ws, pcm, chunk=517, start={**START, "params": True})
-    streamed = np.concatenate([params[i] for i in range(len(frames))])
-    offline = live_mouth_track(live, audio, 16000, lookahead=ready["lookahead_ms"] // 20)
-    assert_allclose(streamed, offline, rtol=0, atol=1e-12)
-    assert np.std(offline[:, 0]) > 0.1 * live.sds[live.node][0]  # the mouth moves
+    _assert_stream_equals_offline(live, speech_clip, chunk=517)
