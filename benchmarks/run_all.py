@@ -110,13 +110,13 @@ STATIC = [
      "HMCM 0.761 / 0.795)", "other clip's speech r 0.263", "AMD EPYC, 2 CPUs, load 8-11", "2026-12-18 03:20",
      "1652d17",
      "`.venv/bin/python -m pytest -s tests/synthesis/test_truth_opening.py`"),
-    ("Test suite, fresh clone (CI=true)", "**875 passed**, 1 skipped in **995 s** of pytest (16.6 min; load 12-15 "
-     "at its start, `make demo` beside it)", "quiet host, 5dc11a6: 871 passed in 641 s; 2-core VM, 2026-12-12: 565 "
-     "passed in 400 s", "AMD EPYC, 2 CPUs", "2026-12-18 02:10", "2734c1c", "`CI=true bash .ci/run`"),
-    ("Demo (`make demo`, fresh clone, including its install)", "**5 min 17 s**, exit 0; default `select` mouth vs "
-     "the generator's true opening r = 0.802", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765); AMD EPYC, "
-     "2026-12-17, 03e0c14, load ~1: 4 min 20 s (r 0.794)",
-     "AMD EPYC, 2 CPUs, the test suite running beside it", "2026-12-17", "02da9e5", "`make demo`"),
+    ("Test suite, fresh clone (CI=true)", "**892 passed**, 1 skipped in **1000 s** of pytest (16.7 min; `make demo` "
+     "and a live test file beside it)", "quiet host, 5dc11a6: 871 passed in 641 s; 2-core VM, 2026-12-12: 565 "
+     "passed in 400 s", "AMD EPYC, 2 CPUs", "2026-12-18 04:59", "a22efd9", "`CI=true bash .ci/run`"),
+    ("Demo (`make demo`, fresh clone, including its install)", "**6 min 38 s**, exit 0, 1.76 GiB peak; default "
+     "`select` mouth vs the generator's true opening r = 0.802", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765); "
+     "AMD EPYC, 2026-12-17, 03e0c14, load ~1: 4 min 20 s (r 0.794)",
+     "AMD EPYC, 2 CPUs, the test suite running beside it", "2026-12-18 04:47", "a22efd9", "`make demo`"),
 ]
 
 
