@@ -45,15 +45,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _fit_options(args: argparse.Namespace) -> dict | None:
     """What cross-validation refits the speech stage with beyond the defaults (``--speech-deltas``,
     ``--regress-input``)."""
-    from hierface.errors import HierfaceError
+    from hierface.commands.train_cmd import regress_input_options
 
-    if not 0 <= args.regress_input <= 26:
-        raise HierfaceError(f"--regress-input {args.regress_input}: give 0 (the speech PCA) or 1 to 26 cepstra")
     options: dict = {}
     if args.speech_deltas:
         options["speech_deltas"] = args.speech_deltas
-    if args.regress_input:
-        options["regress_options"] = {"input_mfcc": args.regress_input}
+    if args.regress_input:  # 0 is the default regressor
+        options["regress_options"] = regress_input_options(args.regress_input)
     return options or None
 
 

@@ -76,6 +76,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_train)
 
 
+def regress_input_options(regress_input: int | None) -> dict | None:
+    """The regressor options of a ``--regress-input N`` flag (None when not given); one line for a bad N."""
+    from hierface.errors import HierfaceError
+
+    if regress_input is None:
+        return None
+    if not 0 <= regress_input <= 26:
+        raise HierfaceError(f"--regress-input {regress_input}: give 0 (the speech PCA) or 1 to 26 cepstra")
+    return {"input_mfcc": int(regress_input)}
+
+
 def _same_model(manifest: dict, spec_dict: dict, corpus_path: str, settings: dict) -> bool:
     return (manifest.get("spec") == spec_dict and manifest.get("corpus", {}).get("path") == corpus_path
             and manifest.get("settings") == settings)
@@ -184,10 +195,7 @@ def _train_speech(model, args: argparse.Namespace) -> None:
         return
     if not 1 <= args.speech_mfcc <= 26:
         raise HierfaceError(f"--speech-mfcc {args.speech_mfcc}: give 1 to 26 (the 26 mel filters' cepstra)")
-    regress_input = getattr(args, "regress_input", None)
-    if regress_input is not None and not 0 <= regress_input <= 26:
-        raise HierfaceError(f"--regress-input {regress_input}: give 0 (the speech PCA) or 1 to 26 cepstra")
-    regress_options = None if regress_input is None else {"input_mfcc": int(regress_input)}
+    regress_options = regress_input_options(getattr(args, "regress_input", None))
     wanted = {"methods": methods, "n_states": args.states, "appearance_energy": args.synth_energy, "seed": args.seed,
               "speech_deltas": args.speech_deltas, "speech_frontend": args.speech_frontend,
               "speech_n_mfcc": args.speech_mfcc}
