@@ -10,8 +10,11 @@ the non-training frames.
 
 Usage::
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_dsm.py --clips 6 --frames 40 --patch-step 2 \
+    .venv/bin/python benchmarks/bench_dsm.py --clips 6 --frames 40 --patch-step 2 \
         --json benchmarks/results/dsm_dev6.json
+
+It holds BLAS, OpenMP and OpenCV at one thread itself, as ``hierface corpus build``'s landmarking
+workers do, so no thread variables are needed.
 
 The JSON names the CPU (``lscpu``), the commit and the load average, beside the figures.
 """
@@ -78,6 +81,9 @@ def main() -> None:
     ap.add_argument("--no-hint", action="store_true", help="track from the previous frame only (standalone)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
+    from hierface.cluster.budget import hold_thread_budget
+
+    hold_thread_budget(1)  # the budget of corpus build's landmarking workers
 
     clips = sorted(DATA.glob("*.mpg"))[: args.clips]
     detector = dlib.get_frontal_face_detector()
