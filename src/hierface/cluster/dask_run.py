@@ -14,6 +14,7 @@ import os
 from collections.abc import Iterator, Sequence
 
 from hierface.errors import HierfaceError
+from hierface.progress import PROGRESS_LINE_S  # noqa: F401  (re-exported: the interval of every progress line)
 
 __all__ = ["ClusterError", "SYNC", "scheduler_address", "open_client", "compute", "report_progress",
            "as_completed_results",
@@ -106,10 +107,6 @@ def worker_environ() -> dict:
 #: pass this instead of a client to run the same task graph on Dask's synchronous scheduler
 #: (one thread, in order: tests and debugging)
 SYNC = "synchronous"
-
-
-#: seconds between two progress lines when the output is not a terminal (a log file, CI)
-PROGRESS_LINE_S = 30.0
 
 
 def compute(client, tasks: Sequence, *, progress: bool, retries: int = 0, label: str = "cluster") -> list:

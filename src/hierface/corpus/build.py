@@ -140,9 +140,9 @@ def _landmark_unit(unit: _Unit) -> tuple[str, int]:
 
 # -- main side ---------------------------------------------------------------------
 def _progress(total: int, desc: str, enabled: bool):
-    from tqdm import tqdm
+    from hierface.progress import progress_bar
 
-    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr, dynamic_ncols=True)
+    return progress_bar(total=total, desc=desc, unit="frame", enabled=enabled)
 
 
 def _read_alignments(videos: Sequence[Path], infos: Sequence[ClipCheck], align_dir: Path | None):

@@ -83,7 +83,7 @@ def run_dsm_pass(videos: Sequence[Path], sources: Sequence[Source], lm: dict[str
                  seed_landmarks: str | os.PathLike | None, work: Path, progress: bool,
                  options: dict, n_train: int = 200) -> dict[str, np.ndarray]:
     """Return ``lm`` with its landmarks replaced by the DSM tracker's."""
-    from tqdm import tqdm
+    from hierface.progress import progress_bar
 
     frames = LazyGreyFrames(videos, sources)
     n = len(frames)
@@ -110,7 +110,7 @@ def run_dsm_pass(videos: Sequence[Path], sources: Sequence[Source], lm: dict[str
     log.info("training the DSM tracker on %d detector-landmarked frames", len(train))
     tracker.fit([frames[int(i)] for i in train], lm["landmarks"][train])
     refined = out["landmarks"]
-    with tqdm(total=n, desc="DSM refine", unit="frame", disable=not progress) as bar:
+    with progress_bar(total=n, desc="DSM refine", unit="frame", enabled=progress) as bar:
         for k, src in enumerate(sources):
             ckpt = work / f"dsm_{src.sha1[:16]}.npz"
             sl = slice(src.frame_offset, src.frame_offset + src.n_frames)

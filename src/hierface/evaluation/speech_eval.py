@@ -306,13 +306,13 @@ def cross_validate(model, corpus, *, node: str, methods: Sequence[str], folds: s
 
 def encode_corpus_node(model, corpus, node: str, *, progress: bool = False) -> np.ndarray:
     """Encode every frame of another corpus through ``node``'s models: (F, k) ``c`` (NaN without a face)."""
-    from tqdm import tqdm
+    from hierface.progress import progress_bar
 
     nm = model.node_model(node)
     out = np.full((corpus.n_frames, nm.appearance.n_components), np.nan)
     lm = corpus.landmarks
-    for i, frame in enumerate(tqdm(corpus.iter_frames(), total=corpus.n_frames, desc=f"encoding {node}",
-                                   disable=not progress)):
+    for i, frame in enumerate(progress_bar(corpus.iter_frames(), total=corpus.n_frames, desc=f"encoding {node}",
+                                           enabled=progress)):
         if np.isfinite(lm[i]).all():
             out[i] = nm.encode(frame, lm[i])["c"]
     return out

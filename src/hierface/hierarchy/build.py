@@ -639,9 +639,9 @@ def _sample_subset(corpus: Corpus, states: dict, used_idx: np.ndarray, rows: np.
 def _progress(iterable, *, total: int, desc: str, enabled: bool):
     if not enabled:
         return iterable
-    from tqdm import tqdm
+    from hierface.progress import progress_bar
 
-    return tqdm(iterable, total=total, desc=desc, unit="frame", leave=False, dynamic_ncols=True)
+    return progress_bar(iterable, total=total, desc=desc, unit="frame", leave=False)
 
 
 def channel_data(B: np.ndarray, ch: str, norm_mean: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:

@@ -560,7 +560,7 @@ class DSMTracker:
         multi_start
             Use the k-means starts.
         progress
-            Show a tqdm progress bar.
+            Show progress (a bar on a terminal, a line every half minute in a log).
 
         Yields
         ------
@@ -571,9 +571,9 @@ class DSMTracker:
         hint_iter = iter(hints) if hints is not None else None
         it: Iterable[np.ndarray] = images
         if progress:
-            from tqdm import tqdm
+            from hierface.progress import progress_bar
 
-            it = tqdm(images, desc="DSM tracking", unit="frame")
+            it = progress_bar(images, desc="DSM tracking", unit="frame")
         for i, img in enumerate(it):
             hint = None
             if hint_iter is not None:
@@ -652,9 +652,9 @@ class DSMTracker:
             labelled[f] = True
         bar = None
         if progress is True:
-            from tqdm import tqdm
+            from hierface.progress import progress_bar
 
-            bar = tqdm(total=n_frames, initial=int(labelled.sum()), desc="DSM bootstrap", unit="frame")
+            bar = progress_bar(total=n_frames, initial=int(labelled.sum()), desc="DSM bootstrap", unit="frame")
         size = float(batch_size)
         round_no = 0
         while not labelled.all():

@@ -297,9 +297,9 @@ def build_stimuli(tuples: TupleSet, out: str | os.PathLike, *, model: str | os.P
     items = list(tuples.tuples)
     it = items
     if progress:
-        from tqdm import tqdm
+        from hierface.progress import progress_bar
 
-        it = tqdm(items, desc="stimuli", unit="tuple", leave=False, dynamic_ncols=True)
+        it = progress_bar(items, desc="stimuli", unit="tuple", leave=False)
     for t in it:
         entries += one(t, ("real",) if real_only else TYPES, list(sizes), "stimuli")
     for e in tuples.examples:

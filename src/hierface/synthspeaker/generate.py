@@ -319,7 +319,7 @@ def generate_speaker(
     GeneratedSpeaker
         Paths and totals of what was written.
     """
-    from tqdm.auto import tqdm
+    from hierface.progress import progress_bar
 
     if minutes <= 0:
         raise ValueError("minutes must be positive")
@@ -369,7 +369,7 @@ def generate_speaker(
     full_audio = np.concatenate([c.audio for c in clips])
     w, h = photo.size
     show = sys.stderr.isatty() if progress is None else bool(progress)
-    bar = tqdm(total=total_frames, unit="frame", desc="synth-speaker", disable=not show)
+    bar = progress_bar(total=total_frames, unit="frame", desc="synth-speaker", enabled=show)
     f0 = 0
     # one x264 thread: multi-threaded x264 output varied from run to run on a busy machine (it costs
     # nothing here, the face rendering dominates). Not yet bit for bit: now and then one frame still
