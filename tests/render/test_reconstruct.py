@@ -275,6 +275,26 @@ def test_stream_batches_do_not_change_the_frames(model1):
         next(Reconstructor(model1).stream(iter(frames), first_batch=0))
 
 
+def test_steps_of_any_batching_give_the_stream(model1):
+    """ReconstructionSteps with batches of changing size (the live worker's) = Reconstructor.stream."""
+    cs = {n: model1.params(n)["c"][:20] for n in model1.node_names}
+    frames = [{n: cs[n][i] for n in cs} for i in range(20)]
+    for smoothing in (True, False):
+        want = list(Reconstructor(model1, lut_smoothing=smoothing).stream(iter(frames), batch=1))
+        steps = Reconstructor(model1, lut_smoothing=smoothing).steps()
+        got, at = [], 0
+        for size in (3, 1, 2, 4, 1, 3, 6):
+            got += steps.push(frames[at:at + size])
+            at += size
+        assert steps.push([]) == []
+        got += steps.flush()
+        assert len(got) == 20
+        for a, b in zip(got, want):
+            np.testing.assert_allclose(a.texture, b.texture, atol=2e-5)
+            np.testing.assert_allclose(a.shape, b.shape, atol=1e-9)
+            assert a.lut_rows == b.lut_rows
+
+
 def test_reconstructed_training_frame_is_close(model1):
     from hierface.corpus.store import Corpus
     from hierface.models.colour import rgb_to_yiq

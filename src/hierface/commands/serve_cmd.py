@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from hierface.live import LIVE_BATCH, MAX_BATCH
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -25,6 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=1, metavar="N",
                    help="BLAS, OpenMP and OpenCV threads each stream's work may use (default 1: every stream "
                         "is a thread of its own, and more threads per stream only spin against each other)")
+    p.add_argument("--batch", type=int, default=None, metavar="B",
+                   help="reconstruct up to B due frames of a stream together, holding a frame at most B-1 frame "
+                        "periods (default %d: less CPU per frame for a few tens of ms of latency; 1: each frame "
+                        "alone, as soon as it is due)" % LIVE_BATCH)
     p.add_argument("--corpus", metavar="DIR", help="the training corpus, if it has moved since training")
     p.set_defaults(func=_run)
 
@@ -42,6 +48,8 @@ def _run(args: argparse.Namespace) -> int:
         raise HierfaceError("--max-sessions must be at least 1")
     if args.threads < 1:
         raise HierfaceError("--threads must be at least 1")
+    if args.batch is not None and not 1 <= args.batch <= MAX_BATCH:
+        raise HierfaceError(f"--batch must be 1..{MAX_BATCH}")
     if not args.max_lag > 0:
         raise HierfaceError("--max-lag must be a positive number of seconds")
     if args.host not in ("127.0.0.1", "localhost", "::1") and args.token is None:
@@ -56,7 +64,8 @@ def _run(args: argparse.Namespace) -> int:
     # has loaded every BLAS library: a BLAS thread per core fights the streams for the cores and
     # a stream falls behind within seconds on a busy machine)
     hold_thread_budget(args.threads)
-    service = LiveService(live, max_sessions=args.max_sessions, token=args.token, max_lag_s=args.max_lag)
+    service = LiveService(live, max_sessions=args.max_sessions, token=args.token, max_lag_s=args.max_lag,
+                          batch=args.batch)
     server = WebServer(live_app(service), sock=sock)
     url = server.url + (f"?token={args.token}" if args.token else "")
     print(f"hierface live at {url} (model loaded in {live.load_seconds:.1f} s; method {live.method()}, "

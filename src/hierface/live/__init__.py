@@ -9,3 +9,8 @@
 * :mod:`~hierface.live.offline` -- the same computation on a whole recording (``POST /animate``,
   the tests' reference).
 """
+
+# how many due frames a stream reconstructs together (docs/live.md, "Batches"; chosen by measurement) and
+# the most a session accepts; here rather than in ``session`` so the command line reads them without numpy
+LIVE_BATCH = 3
+MAX_BATCH = 16

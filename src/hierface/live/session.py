@@ -5,8 +5,13 @@ A :class:`LiveSession` owns one worker thread. Audio (float samples at 16 kHz) g
 :class:`~hierface.live.window.StreamingWindow`; every ``50 / fps`` speech-parameter rows make one
 output frame (their mean: the 25 fps frame's centre, as :mod:`hierface.synthesis.interpolate`
 resamples), to which :class:`~hierface.live.idle.IdleLife` adds blinks and behaviours. The
-frames are reconstructed one at a time (no batching: the latency is one frame's work), pasted on
-the training video's background, JPEG-encoded and handed to ``on_frame``.
+frames that are due are reconstructed in small batches (up to ``batch``, :data:`LIVE_BATCH` by
+default: one batch's matrix products cost little more than one frame's), pasted on the training
+video's background, JPEG-encoded and handed to ``on_frame``. A frame waits for the rest of its batch
+at most ``batch - 1`` frame periods (the time the batch's other frames need to arrive at real-time
+pace, plus :data:`HOLD_SLACK_S` for the client's timing jitter); a batch-1 session renders each frame
+as soon as it is due. The batching changes neither the frames (the same up to float32 rounding: BLAS
+blocks its products by batch size), their order, their stamps nor the mouth parameters.
 
 Frame ``i`` is stamped with time ``i / fps`` on the audio clock: the time, in the stream's own
 audio, where the frame begins. Nothing depends on wall-clock time, so audio and video cannot
@@ -27,6 +32,7 @@ import cv2
 import numpy as np
 
 from hierface.errors import HierfaceError
+from hierface.live import LIVE_BATCH, MAX_BATCH
 from hierface.live.features import StreamingSpeech
 from hierface.live.idle import IdleLife
 from hierface.live.window import StreamingWindow, stream_mfcc
@@ -34,6 +40,7 @@ from hierface.live.window import StreamingWindow, stream_mfcc
 log = logging.getLogger(__name__)
 
 PARAM_RATE = 50
+HOLD_SLACK_S = 0.010  # beyond the batch's frame periods, for audio that arrives a little late
 
 
 @dataclass
@@ -59,6 +66,7 @@ class SessionOptions:
     background: str = "corpus"
     record: bool = False  # keep every 50 Hz mouth row in ``mouth_rows``
     params: bool = False  # the client wants each frame's mouth rows too
+    batch: int = LIVE_BATCH  # at most this many due frames reconstructed together (1: each frame alone)
 
 
 class LiveSession:
@@ -80,6 +88,8 @@ class LiveSession:
             raise HierfaceError(f"fps must be 25 or 50, got {options.fps}")
         if not 10 <= int(options.quality) <= 100:
             raise HierfaceError(f"quality must be 10..100, got {options.quality}")
+        if not 1 <= int(options.batch) <= MAX_BATCH:
+            raise HierfaceError(f"batch must be 1..{MAX_BATCH}, got {options.batch}")
         self.live = live
         self.options = options
         self.method = live.method(options.method)
@@ -87,6 +97,9 @@ class LiveSession:
         self.lookahead = live.lookahead_frames(self.method, options.lookahead_ms)
         self.fps = int(options.fps)
         self.rows_per_frame = PARAM_RATE // self.fps
+        self.batch = int(options.batch)
+        # how long the oldest due frame may wait for the rest of its batch (s)
+        self.hold_s = (self.batch - 1) / self.fps + HOLD_SLACK_S if self.batch > 1 else 0.0
         self.speech = StreamingSpeech(live.synth.speech_model, live.prior_mean, prior_var=live.prior_var,
                                       n_mfcc=stream_mfcc(self.predictor))
         self.window = StreamingWindow(self.predictor, lookahead=self.lookahead)
@@ -135,10 +148,11 @@ class LiveSession:
 
     def feed(self, samples: np.ndarray) -> None:
         """Queue mono float samples at the speech model's rate (16 kHz)."""
+        now = time.monotonic()
         if self.first_audio is None:
-            self.first_audio = time.monotonic()
+            self.first_audio = now
         self.samples_in += len(samples)
-        self.inbox.put(("audio", samples))
+        self.inbox.put(("audio", (samples, now)))
 
     def behaviour(self, name: str) -> None:
         """Queue a behaviour (checked now: an unknown name raises HierfaceError)."""
@@ -181,30 +195,27 @@ class LiveSession:
         params[self.live.node] = mouth
         return params
 
-    def _params(self):
-        """The stream of per-frame ``{node: c}``, driven by the inbox."""
-        while not self._closed.is_set():
-            kind, value = self.inbox.get()
-            if kind == "close":
-                return
-            if kind == "behaviour":
-                try:
-                    self.idle.trigger(value)
-                except HierfaceError as exc:
-                    log.warning("%s", exc)
-                continue
-            if kind == "audio":
-                out = self.window.push(self.speech.push(value))
-                final = False
-            else:  # end
-                rest = self.speech.flush()
-                parts = [p for p in (self.window.push(rest), self.window.flush()) if p.size]
-                out = np.concatenate(parts) if parts else np.zeros((0, 0))
-                final = True
-            for mouth in self._frames_from(out, final=final):
-                yield self._frame_params(mouth)
-            if final:
-                return
+    def _handle(self, kind: str, value) -> tuple[list[dict[str, np.ndarray]], bool]:
+        """One inbox message: the frames' ``{node: c}`` it makes due (oldest first) and whether it ends
+        the stream. Messages are handled in the order they came, whatever the batching, so a behaviour
+        starts on the same frame as it would unbatched."""
+        if kind == "close":
+            return [], True
+        if kind == "behaviour":
+            try:
+                self.idle.trigger(value)
+            except HierfaceError as exc:
+                log.warning("%s", exc)
+            return [], False
+        if kind == "audio":
+            out = self.window.push(self.speech.push(value[0]))
+            final = False
+        else:  # end
+            rest = self.speech.flush()
+            parts = [p for p in (self.window.push(rest), self.window.flush()) if p.size]
+            out = np.concatenate(parts) if parts else np.zeros((0, 0))
+            final = True
+        return [self._frame_params(mouth) for mouth in self._frames_from(out, final=final)], final
 
     def _composite(self, i: int, rec) -> np.ndarray:
         r = self.renderer
@@ -217,20 +228,8 @@ class LiveSession:
 
     def _run(self) -> None:
         error = None
-        q = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.options.quality)]
         try:
-            for i, rec in enumerate(self.renderer.rec.stream(self._params(), batch=1)):
-                t = time.perf_counter()
-                img = self._composite(i, rec)
-                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), q)
-                if not ok:
-                    raise HierfaceError("JPEG encoding failed")
-                now = time.perf_counter()
-                self.frames_out = i + 1
-                if self._closed.is_set():
-                    break
-                rows = self._groups.popleft() if self._groups else None
-                self.on_frame(LiveFrame(i, i / self.fps, buf.tobytes(), now - t, rows))
+            self._serve()
         except Exception as exc:  # reported to the client by on_done
             log.exception("live session failed")
             error = exc
@@ -238,3 +237,51 @@ class LiveSession:
             self.renderer = None  # drop the background frames now
             if self.on_done is not None:
                 self.on_done(error)
+
+    def _serve(self) -> None:
+        """The worker's loop: messages in; due frames reconstructed in batches of up to ``batch``, each
+        batch as soon as it is full, or when its oldest frame has waited ``hold_s``, or at the end."""
+        steps = self.renderer.rec.steps()
+        due: list[dict[str, np.ndarray]] = []  # frames' parameters not yet reconstructed, oldest first
+        due_at: list[float] = []  # when each became due (its audio's arrival, monotonic s)
+        while not self._closed.is_set():
+            if not due:
+                kind, value = self.inbox.get()
+            else:
+                wait = due_at[0] + self.hold_s - time.monotonic()
+                try:
+                    kind, value = self.inbox.get(timeout=wait) if wait > 0 else self.inbox.get_nowait()
+                except queue.Empty:
+                    kind = None  # the oldest frame has waited long enough
+            if kind == "close":
+                return
+            final = False
+            if kind is not None:
+                made, final = self._handle(kind, value)
+                due.extend(made)
+                due_at.extend([value[1] if kind == "audio" else time.monotonic()] * len(made))
+            while len(due) >= self.batch or (due and (kind is None or final)):
+                batch, due, due_at = due[:self.batch], due[self.batch:], due_at[self.batch:]
+                if not self._emit(steps.push(batch)):
+                    return
+            if final:
+                self._emit(steps.flush())
+                return
+
+    def _emit(self, recs) -> bool:
+        """Composite, JPEG-encode and hand on reconstructed frames, in order; False once the session is closed."""
+        q = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.options.quality)]
+        for rec in recs:
+            i = self.frames_out
+            t = time.perf_counter()
+            img = self._composite(i, rec)
+            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), q)
+            if not ok:
+                raise HierfaceError("JPEG encoding failed")
+            now = time.perf_counter()
+            self.frames_out = i + 1
+            if self._closed.is_set():
+                return False
+            rows = self._groups.popleft() if self._groups else None
+            self.on_frame(LiveFrame(i, i / self.fps, buf.tobytes(), now - t, rows))
+        return True

@@ -57,6 +57,7 @@ from hierface.render.batch_kernels import (interpolate_elements, inverse_sd_wind
 __all__ = [
     "Reconstructor",
     "Reconstruction",
+    "ReconstructionSteps",
     "NodeOutput",
     "MergeOperator",
     "ChromaGrid",
@@ -1180,42 +1181,23 @@ class Reconstructor:
             raise ValueError("batch and first_batch must be >= 1")
         size = batch if first_batch is None else min(int(first_batch), batch)
         photo = iter(photometric) if photometric is not None else None
-        filters = {n: StreamingInverseSD() for n in self.order} if self.lut_smoothing else None
-        pending: dict[str, _NodeFrames] | None = None  # decoded, not yet filtered and assembled
-
-        def filtered(new: dict[str, _NodeFrames]) -> dict[str, _NodeFrames] | None:
-            """Push ``new`` through the filters; the frames now filtered (oldest first), None if none."""
-            nonlocal pending
-            pending = new if pending is None else {n: _NodeFrames.concat(pending[n], new[n]) for n in self.order}
-            if filters is None:
-                ready, pending = pending, None
-                return ready
-            ready = {}
-            for n in self.order:
-                f = new[n]
-                hs = filters[n].push_batch(f.hs.reshape(len(f), -1))
-                k = len(hs)
-                ready[n] = pending[n].take(slice(0, k)).with_colour(hs)
-                pending[n] = pending[n].take(slice(k, None))
-            return ready if k else None
-
+        steps = self.steps()
         chunk: list = []
         pchunk: list = []
         for p in frames:
             chunk.append(p)
             pchunk.append(next(photo) if photo else None)
             if len(chunk) == size:
-                ready = filtered(self._decode(chunk, pchunk))
+                yield from steps.push(chunk, pchunk)
                 chunk, pchunk = [], []
                 size = min(2 * size, batch)
-                if ready is not None:
-                    yield from self._assemble_frames(ready)
         if chunk:
-            ready = filtered(self._decode(chunk, pchunk))
-            if ready is not None:
-                yield from self._assemble_frames(ready)
-        if filters is not None and pending is not None and len(pending[self.order[0]]):
-            yield from self._assemble_frames({n: pending[n].with_colour(filters[n].flush()) for n in self.order})
+            yield from steps.push(chunk, pchunk)
+        yield from steps.flush()
+
+    def steps(self) -> "ReconstructionSteps":
+        """A :class:`ReconstructionSteps`: :meth:`stream` for a caller that decides each batch itself."""
+        return ReconstructionSteps(self)
 
     # ------------------------------------------------------------------ images in the reference frame
 
@@ -1241,3 +1223,51 @@ class Reconstructor:
     @property
     def n_children(self) -> int:
         return len(self.order)
+
+
+class ReconstructionSteps:
+    """One sequence of frames reconstructed in batches the caller chooses (:meth:`Reconstructor.steps`).
+
+    :meth:`Reconstructor.stream` reads its frames from an iterator ``batch`` at a time, so a batch
+    waits until it is full. A live stream cannot wait that way: it decides, frame by frame, whether
+    to reconstruct what it has now or to hold it for the next frame's audio. ``push`` takes a batch of
+    any size (>= 1) and returns the frames reconstructed so far, oldest first; ``flush`` the ones the
+    look-up-table filter still holds (it needs one frame of look-ahead; without ``lut_smoothing``
+    every pushed frame comes straight back). The frames are those of :meth:`Reconstructor.stream` for
+    any batching (the filter's and the parent approximation's state carries from one batch to the
+    next), up to float32 rounding: BLAS blocks its products by batch size.
+    """
+
+    def __init__(self, rec: Reconstructor) -> None:
+        self.rec = rec
+        self._filters = {n: StreamingInverseSD() for n in rec.order} if rec.lut_smoothing else None
+        self._pending: dict[str, _NodeFrames] | None = None  # decoded, not yet filtered and assembled
+
+    def push(self, frames: list[Mapping[str, np.ndarray | None]],
+             photometric: list[Mapping[str, tuple[float, float]] | None] | None = None) -> list[Reconstruction]:
+        """Reconstruct ``frames`` (``{node: c}`` each) as one batch; returns the frames now ready."""
+        if not frames:
+            return []
+        rec = self.rec
+        new = rec._decode(list(frames), photometric)
+        pending = self._pending
+        pending = new if pending is None else {n: _NodeFrames.concat(pending[n], new[n]) for n in rec.order}
+        if self._filters is None:
+            self._pending = None
+            return rec._assemble_frames(pending)
+        ready = {}
+        for n in rec.order:
+            f = new[n]
+            hs = self._filters[n].push_batch(f.hs.reshape(len(f), -1))
+            k = len(hs)
+            ready[n] = pending[n].take(slice(0, k)).with_colour(hs)
+            pending[n] = pending[n].take(slice(k, None))
+        self._pending = pending
+        return rec._assemble_frames(ready) if k else []
+
+    def flush(self) -> list[Reconstruction]:
+        """The frames still held by the look-up-table filter (the end of the sequence)."""
+        pending, self._pending = self._pending, None
+        if self._filters is None or pending is None or not len(pending[self.rec.order[0]]):
+            return []
+        return self.rec._assemble_frames({n: pending[n].with_colour(self._filters[n].flush()) for n in self.rec.order})

@@ -16,6 +16,7 @@ Without a token only this machine may connect (HTTP 403, WebSocket close 1008); 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import io
 import json
 import logging
@@ -127,8 +128,12 @@ class LiveService:
     footage) costs about as much as rendering 8 s of speech.
     """
 
-    def __init__(self, live, *, max_sessions: int = 2, token: str | None = None, max_lag_s: float = MAX_LAG_S) -> None:
+    def __init__(self, live, *, max_sessions: int = 2, token: str | None = None, max_lag_s: float = MAX_LAG_S,
+                 batch: int | None = None) -> None:
+        from hierface.live import LIVE_BATCH
+
         self.live = live
+        self.batch = LIVE_BATCH if batch is None else int(batch)  # frames a stream reconstructs together
         self.max_sessions = int(max_sessions)
         self.max_lag_s = float(max_lag_s)
         self.token = token
@@ -222,7 +227,7 @@ async def stream_endpoint(ws: WebSocket, service: LiveService) -> None:
             raise StreamClosed(CLOSE_UNSUPPORTED, "the first message must be the JSON start message")
         if len(first["text"]) > MAX_TEXT_MESSAGE:
             raise StreamClosed(CLOSE_TOO_BIG, f"text messages are at most {MAX_TEXT_MESSAGE} bytes")
-        options = parse_start(first["text"])
+        options = dataclasses.replace(parse_start(first["text"]), batch=service.batch)
 
         def on_frame(frame) -> None:
             loop.call_soon_threadsafe(out.put_nowait, ("frame", frame))
