@@ -218,6 +218,7 @@ def summarise(res: dict, *, seconds: float) -> dict:
     wins = [np.sum((arrival >= t) & (arrival < t + 10)) / 10 for t in np.arange(arrival[0], arrival[-1] - 10, 1.0)]
     return {
         "fps_out": fps, "lookahead_ms": res["ready"]["lookahead_ms"], "method": res["ready"]["method"],
+        "batch": res["ready"].get("batch"), "batches": res.get("end", {}).get("batches"),
         "frames": len(frames), "expected_frames": expected,
         "dropped": int(expected - len(set(idx.tolist()) & set(range(expected)))),
         "late": int(np.sum(arrival > deadline)),
@@ -251,23 +252,8 @@ async def bench(url: str, pcm: np.ndarray, *, sessions: int, lookahead_ms: float
     return res, rss
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", required=True)
-    ap.add_argument("--seconds", type=float, default=120.0)
-    ap.add_argument("--sessions", type=int, default=1)
-    ap.add_argument("--max-sessions", type=int, default=2)
-    ap.add_argument("--lookahead-ms", type=float)
-    ap.add_argument("--max-lag", type=float, default=2.0, help="the server's --max-lag (s)")
-    ap.add_argument("--server-threads", type=int, metavar="N",
-                    help="the server's --threads (BLAS/OpenCV threads per stream; default: the server's own, 1)")
-    ap.add_argument("--animate-repeats", type=int, default=0, metavar="N",
-                    help="first time POST /animate on 8 s of speech N times (median of all but the first, x real time, "
-                         "server CPU); 0 skips it")
-    ap.add_argument("--streams", action=argparse.BooleanOptionalAction, default=True,
-                    help="run the streaming part (default yes)")
-    ap.add_argument("--json", metavar="FILE")
-    args = ap.parse_args()
+def measure(args, batch: int | None) -> dict:
+    """Start ``hierface serve`` (``--batch batch``; None: the server's default), measure, stop it."""
     port = free_port()
     exe = Path(sys.executable).with_name("hierface")
     log = tempfile.NamedTemporaryFile("w+", prefix="bench_live_", suffix=".log")
@@ -275,6 +261,8 @@ def main() -> int:
            "--max-lag", str(args.max_lag)]
     if args.server_threads is not None:
         cmd += ["--threads", str(args.server_threads)]
+    if batch is not None:
+        cmd += ["--batch", str(batch)]
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
         t_end = time.monotonic() + 300
@@ -282,13 +270,14 @@ def main() -> int:
             if proc.poll() is not None or time.monotonic() > t_end:
                 raise SystemExit("the server did not start:\n" + Path(log.name).read_text())
             time.sleep(0.2)
-        print(Path(log.name).read_text().strip())
+        print(Path(log.name).read_text().strip(), f"(batch {batch if batch is not None else 'default'})", flush=True)
         time.sleep(0.5)
         animate = time_animate(port, args.animate_repeats, pid=proc.pid) if args.animate_repeats else None
         if not args.streams:
-            emit({"model": args.model, "animate": animate, "cpu": cpu_name(), "date": time.strftime("%Y-%m-%d %H:%M"),
-                  "commit": _commit(), "load_average": Path("/proc/loadavg").read_text().split()[:3]}, args.json)
-            return 0
+            return {"model": args.model, "batch": batch, "animate": animate, "cpu": cpu_name(),
+                    "date": time.strftime("%Y-%m-%d %H:%M"), "commit": _commit(),
+                    "load_average": Path("/proc/loadavg").read_text().split()[:3]}
+        load0 = Path("/proc/loadavg").read_text().split()[:3]
         rss0 = rss_mb(proc.pid)
         cpu0 = cpu_seconds(proc.pid)
         pcm = speech_pcm(args.seconds)
@@ -302,8 +291,8 @@ def main() -> int:
         proc.terminate()
         proc.wait(20)
     out = {"model": args.model, "seconds": args.seconds, "sessions": args.sessions, "cpu": cpu_name(),
-           "server_threads": args.server_threads,
-           "date": time.strftime("%Y-%m-%d"),
+           "server_threads": args.server_threads, "batch": batch,
+           "date": time.strftime("%Y-%m-%d"), "time": time.strftime("%H:%M"),
            "rss_mb": {"start": round(rss0, 1), "at_10s": round(rss10, 1), "end": round(rss1, 1),
                       "growth": round(rss1 - rss0, 1), "growth_after_10s": round(rss1 - rss10, 1)},
            "per_session": [summarise(r, seconds=args.seconds) for r in results]}
@@ -313,7 +302,53 @@ def main() -> int:
     streamed = max((p.get("streamed_s", 0) for p in out["per_session"]), default=0)
     out["server_cpu"] = {"seconds": round(cpu1 - cpu0, 2), "ms_per_frame": round(1000 * (cpu1 - cpu0) / max(n_frames, 1), 2),
                          "cores_used": round((cpu1 - cpu0) / max(streamed, 1e-9), 3)}
+    out["load_average_start"] = load0
     out["load_average"] = Path("/proc/loadavg").read_text().split()[:3]
+    return out
+
+
+def brief(run: dict) -> dict:
+    """The figures of one run that a batch comparison sets side by side."""
+    per = [{k: p.get(k) for k in ("latency_ms", "fps", "fps_min_10s", "dropped", "late", "drift_ms", "closed",
+                                  "batches")}
+           for p in run.get("per_session", [])]
+    return {"batch": run.get("batch"), "time": run.get("time"), "server_cpu_ms_per_frame": run["server_cpu"]["ms_per_frame"],
+            "cores_used": run["server_cpu"]["cores_used"], "rss_growth_after_10s_mb": run["rss_mb"]["growth_after_10s"],
+            "load_average": [run["load_average_start"], run["load_average"]], "per_session": per}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--seconds", type=float, default=120.0)
+    ap.add_argument("--sessions", type=int, default=1)
+    ap.add_argument("--max-sessions", type=int, default=2)
+    ap.add_argument("--lookahead-ms", type=float)
+    ap.add_argument("--max-lag", type=float, default=2.0, help="the server's --max-lag (s)")
+    ap.add_argument("--server-threads", type=int, metavar="N",
+                    help="the server's --threads (BLAS/OpenCV threads per stream; default: the server's own, 1)")
+    ap.add_argument("--batches", metavar="B,...",
+                    help="measure once per value of the server's --batch, in this order, one server each (e.g. "
+                         "1,3,1,3: batch 1 against 3, interleaved); the JSON's figures are the last run's, "
+                         "'batch_runs' has every run side by side. Default: one run, the server's default batch")
+    ap.add_argument("--animate-repeats", type=int, default=0, metavar="N",
+                    help="first time POST /animate on 8 s of speech N times (median of all but the first, x real time, "
+                         "server CPU); 0 skips it")
+    ap.add_argument("--streams", action=argparse.BooleanOptionalAction, default=True,
+                    help="run the streaming part (default yes)")
+    ap.add_argument("--json", metavar="FILE")
+    args = ap.parse_args()
+    batches = [int(b) for b in args.batches.split(",")] if args.batches else [None]
+    runs = []
+    for k, b in enumerate(batches):
+        runs.append(measure(args, b))
+        if k < len(batches) - 1:
+            args.animate_repeats = 0  # (POST /animate does not batch: timed once, with the first server)
+    out = dict(runs[-1])
+    if runs[0].get("animate") and not out.get("animate"):
+        out["animate"] = runs[0]["animate"]
+    if len(runs) > 1 and args.streams:
+        out["batch_runs"] = [brief(r) for r in runs]
     emit(out, args.json)
     return 0
 

@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/bench_live_frame.py --model bench_work/m2 [--frames 100] [--repeats 3] \\
-        [--chroma-steps 1,2] [--threads 1,2,default] --json benchmarks/results/live_frame.json
+        [--chroma-steps 1,2] [--threads 1,2,default] [--batches 1,2,3,4,8] --json benchmarks/results/live_frame.json
 
 For each ``chroma_step`` (1: every texture element's chroma; 2: the chroma at the frame's resolution,
 what sessions use since 2c787cb) a renderer is made as a session makes it (corpus background played
@@ -19,6 +19,8 @@ and commit are recorded: wall times on a shared host mean little, CPU per frame 
 OpenCV at one thread each), ``2`` two threads each, ``default`` the libraries' own defaults (a
 thread per core; no thread variables needed). ``chroma_steps`` reports the first budget given,
 ``threads`` every budget at the last chroma step, with the wall time per frame beside the CPU.
+``--batches`` times the same frames reconstructed in batches of each size (what a session does when
+that many frames are due together, ``hierface serve --batch``), interleaved, first budget, last step.
 """
 
 from __future__ import annotations
@@ -69,7 +71,7 @@ def _budget(threads: str):
 
 
 def measure(model_dir: str, *, steps: list[int], frames: int, repeats: int, threads: list[str] | None = None,
-            seed: int = 0) -> dict:
+            batches: list[int] | None = None, seed: int = 0) -> dict:
     import cv2
 
     from hierface.hierarchy.model import HierarchicalModel
@@ -102,6 +104,24 @@ def measure(model_dir: str, *, steps: list[int], frames: int, repeats: int, thre
             finally:
                 undo()
     b0, s_last = threads[0], steps[-1]
+    by_batch = {}
+    if batches:
+        undo = _budget(b0)
+        try:
+            r = renderers[s_last]
+            cpu: dict[int, list[float]] = {n: [] for n in batches}
+            for _ in range(repeats):
+                for n in batches:  # interleaved: every batch size in every repeat
+                    t = time.process_time()
+                    for i, rec in enumerate(r.rec.stream(iter(params), batch=n)):
+                        _frame_jpeg(r, rec, i)
+                    cpu[n].append((time.process_time() - t) / frames * 1000)
+        finally:
+            undo()
+        one = statistics.median(cpu[batches[0]])
+        by_batch = {str(n): {"chroma_step": s_last, "cpu_ms_per_frame": [round(x, 3) for x in cpu[n]],
+                             "median_ms": round(statistics.median(cpu[n]), 3),
+                             "ratio": round(statistics.median(cpu[n]) / one, 3)} for n in batches}
     base = statistics.median(ms[b0, steps[0]])
     rows = {str(s): {"cpu_ms_per_frame": [round(x, 3) for x in ms[b0, s]],
                      "median_ms": round(statistics.median(ms[b0, s]), 3),
@@ -113,7 +133,8 @@ def measure(model_dir: str, *, steps: list[int], frames: int, repeats: int, thre
                       "median_ms": round(statistics.median(ms[b, s_last]), 3),
                       "ratio": round(statistics.median(ms[b, s_last]) / base_b, 3),
                       "median_wall_ms": round(statistics.median(wall[b, s_last]), 3)} for b in threads}
-    return {"frames": frames, "repeats": repeats, "thread_budget": b0, "chroma_steps": rows, "threads": by_threads}
+    return {"frames": frames, "repeats": repeats, "thread_budget": b0, "chroma_steps": rows, "threads": by_threads,
+            "batches": by_batch}
 
 
 def main() -> None:
@@ -124,6 +145,9 @@ def main() -> None:
     ap.add_argument("--chroma-steps", default="1,2")
     ap.add_argument("--threads", default="1", help="thread budgets to compare: 1 (as hierface serve holds), 2, ..., "
                                                    "default (the libraries' own); comma-separated")
+    ap.add_argument("--batches", default="",
+                    help="also time the frames reconstructed in batches of these sizes (e.g. 1,2,3,4,8: what "
+                         "`hierface serve --batch B` does when B frames are due), at the last chroma step")
     ap.add_argument("--json")
     args = ap.parse_args()
     steps = [int(x) for x in args.chroma_steps.split(",")]
@@ -132,7 +156,11 @@ def main() -> None:
         raise SystemExit("--chroma-steps, --frames and --repeats must be positive")
     if not all(b == "default" or (b.isdigit() and int(b) >= 1) for b in threads):
         raise SystemExit("--threads takes positive counts or 'default', comma-separated")
-    result = measure(args.model, steps=steps, frames=args.frames, repeats=args.repeats, threads=threads)
+    batches = [int(x) for x in args.batches.split(",") if x.strip()]
+    if batches and min(batches) < 1:
+        raise SystemExit("--batches takes positive batch sizes, comma-separated")
+    result = measure(args.model, steps=steps, frames=args.frames, repeats=args.repeats, threads=threads,
+                     batches=batches)
     from bench_scale import cpu_model, git_commit  # same folder
 
     out = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "cpu": cpu_model(), "commit": git_commit(),
@@ -143,6 +171,9 @@ def main() -> None:
     for b, row in result["threads"].items():
         print(f"threads {b} (chroma_step {row['chroma_step']}): {row['median_ms']:.2f} ms of CPU per frame "
               f"({row['ratio']:.3f}x), {row['median_wall_ms']:.2f} ms wall")
+    for n, row in result["batches"].items():
+        print(f"batch {n} (chroma_step {row['chroma_step']}, threads {threads[0]}): {row['median_ms']:.2f} ms of CPU "
+              f"per frame ({row['ratio']:.3f}x)")
     dest = Path(args.json) if args.json else RESULTS / "live_frame.json"
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(out, indent=1) + "\n")

@@ -12,5 +12,5 @@
 
 # how many due frames a stream reconstructs together (docs/live.md, "Batches"; chosen by measurement) and
 # the most a session accepts; here rather than in ``session`` so the command line reads them without numpy
-LIVE_BATCH = 3
+LIVE_BATCH = 4
 MAX_BATCH = 16

@@ -5,9 +5,9 @@ A :class:`LiveSession` owns one worker thread. Audio (float samples at 16 kHz) g
 :class:`~hierface.live.window.StreamingWindow`; every ``50 / fps`` speech-parameter rows make one
 output frame (their mean: the 25 fps frame's centre, as :mod:`hierface.synthesis.interpolate`
 resamples), to which :class:`~hierface.live.idle.IdleLife` adds blinks and behaviours. The
-frames that are due are reconstructed in small batches (up to ``batch``, :data:`LIVE_BATCH` by
-default: one batch's matrix products cost little more than one frame's), pasted on the training
-video's background, JPEG-encoded and handed to ``on_frame``. A frame waits for the rest of its batch
+frames that are due are reconstructed in small batches (up to ``batch``, :data:`~hierface.live.LIVE_BATCH`
+by default: a float32 product of four rows costs BLAS ~2.3x one row's, docs/live.md "Batches"), pasted
+on the training video's background, JPEG-encoded and handed to ``on_frame``. A frame waits for the rest of its batch
 at most ``batch - 1`` frame periods (the time the batch's other frames need to arrive at real-time
 pace, plus :data:`HOLD_SLACK_S` for the client's timing jitter); a batch-1 session renders each frame
 as soon as it is due. The batching changes neither the frames (the same up to float32 rounding: BLAS
@@ -40,7 +40,7 @@ from hierface.live.window import StreamingWindow, stream_mfcc
 log = logging.getLogger(__name__)
 
 PARAM_RATE = 50
-HOLD_SLACK_S = 0.010  # beyond the batch's frame periods, for audio that arrives a little late
+HOLD_SLACK_S = 0.020  # beyond the batch's frame periods: half a 25 fps period, for audio that arrives late
 
 
 @dataclass
@@ -116,6 +116,7 @@ class LiveSession:
         self.samples_in = 0
         self.frames_out = 0
         self.mouth_rows: list[np.ndarray] = []
+        self.batch_sizes: collections.Counter = collections.Counter()  # batch size -> batches reconstructed
         self._pending: list[np.ndarray] = []
         self._groups: collections.deque = collections.deque()  # rows of the frames being rendered
         self._closed = threading.Event()
@@ -262,6 +263,7 @@ class LiveSession:
                 due_at.extend([value[1] if kind == "audio" else time.monotonic()] * len(made))
             while len(due) >= self.batch or (due and (kind is None or final)):
                 batch, due, due_at = due[:self.batch], due[self.batch:], due_at[self.batch:]
+                self.batch_sizes[len(batch)] += 1
                 if not self._emit(steps.push(batch)):
                     return
             if final:

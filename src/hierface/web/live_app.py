@@ -242,6 +242,7 @@ async def stream_endpoint(ws: WebSocket, service: LiveService) -> None:
         session.start()
         await ws.send_text(json.dumps({"type": "ready", "method": session.method, "fps": session.fps,
                                        "lookahead_ms": 20 * session.lookahead, "sample_rate": SAMPLE_RATE,
+                                       "batch": session.batch,
                                        "frame_format": "jpeg", "header": "<4sId: HFV1, index, audio time (s)"}))
         sender = asyncio.create_task(_send_frames(ws, out, session, service))
         while True:
@@ -324,7 +325,8 @@ async def _send_loop(ws: WebSocket, out: asyncio.Queue, session, service: LiveSe
                 await _close(ws, CLOSE_INTERNAL, "internal error")
                 return
             await ws.send_text(json.dumps({"type": "end", "frames": session.frames_out,
-                                           "audio_s": round(session.audio_s, 3)}))
+                                           "audio_s": round(session.audio_s, 3),
+                                           "batches": {str(k): v for k, v in sorted(session.batch_sizes.items())}}))
             await _close(ws, CLOSE_NORMAL, "end of stream")
             return
 
