@@ -82,7 +82,7 @@ def bench(work: str) -> list[dict]:
         dict(name="live", capability="Live serving: `hierface serve`, 1 stream of 10 minutes (model2)",
              json="live_model2_600s.json", row=row_live,
              cmd=f"{PY} benchmarks/bench_live.py --model {m2} --seconds 600 --max-lag 600 --animate-repeats 5"
-                 " --json benchmarks/results/live_model2_600s.json"),
+                 " --batches 1,4 --json benchmarks/results/live_model2_600s.json"),
     ]
 
 
@@ -256,6 +256,12 @@ def row_live(d):
     if rss:
         fig += f"; RSS +{rss['growth_after_10s']:.0f} MB after the first 10 s (+{rss['growth']:.0f} MB with the session's set-up)"
     floor = f"real time: {s['fps_out']} fps = {1000 / s['fps_out']:.0f} ms/frame"
+    one = next((r for r in d.get("batch_runs", []) if r.get("batch") == 1), None)
+    if one is not None and d.get("batch") not in (None, 1):
+        fig = f"`--batch {d['batch']}`: " + fig
+        p1 = one["per_session"][0]
+        floor = (f"`--batch 1`, same run: {one['server_cpu_ms_per_frame']:.1f} ms/frame, latency median "
+                 f"{p1['latency_ms']['median']:.0f} ms, p95 {p1['latency_ms']['p95']:.0f} ms, {p1['dropped']} dropped; " + floor)
     if d.get("animate"):
         a = d["animate"]
         floor += f"; POST /animate of {a['audio_s']:.0f} s **{a['x_real_time']:.2f}x** real time"
