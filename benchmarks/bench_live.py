@@ -252,8 +252,18 @@ async def bench(url: str, pcm: np.ndarray, *, sessions: int, lookahead_ms: float
     return res, rss
 
 
-def measure(args, batch: int | None) -> dict:
-    """Start ``hierface serve`` (``--batch batch``; None: the server's default), measure, stop it."""
+def parse_batch(token: str) -> tuple[int, str | None]:
+    """``B`` or ``B:HOLD`` of ``--batches``: the server's ``--batch`` and ``--batch-hold-ms`` (or None)."""
+    b, _, hold = token.partition(":")
+    try:
+        return int(b), (hold or None)
+    except ValueError:
+        raise SystemExit(f"--batches: {token!r} is not B or B:HOLD_MS") from None
+
+
+def measure(args, batch: int | None, hold: str | None = None) -> dict:
+    """Start ``hierface serve`` (``--batch batch``, ``--batch-hold-ms hold``; None: the server's defaults),
+    measure, stop it."""
     port = free_port()
     exe = Path(sys.executable).with_name("hierface")
     log = tempfile.NamedTemporaryFile("w+", prefix="bench_live_", suffix=".log")
@@ -263,6 +273,8 @@ def measure(args, batch: int | None) -> dict:
         cmd += ["--threads", str(args.server_threads)]
     if batch is not None:
         cmd += ["--batch", str(batch)]
+    if hold is not None:
+        cmd += ["--batch-hold-ms", hold]
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
         t_end = time.monotonic() + 300
@@ -270,7 +282,8 @@ def measure(args, batch: int | None) -> dict:
             if proc.poll() is not None or time.monotonic() > t_end:
                 raise SystemExit("the server did not start:\n" + Path(log.name).read_text())
             time.sleep(0.2)
-        print(Path(log.name).read_text().strip(), f"(batch {batch if batch is not None else 'default'})", flush=True)
+        print(Path(log.name).read_text().strip(), f"(batch {batch if batch is not None else 'default'}, "
+              f"hold {hold if hold is not None else 'default'})", flush=True)
         time.sleep(0.5)
         animate = time_animate(port, args.animate_repeats, pid=proc.pid) if args.animate_repeats else None
         if not args.streams:
@@ -291,7 +304,7 @@ def measure(args, batch: int | None) -> dict:
         proc.terminate()
         proc.wait(20)
     out = {"model": args.model, "seconds": args.seconds, "sessions": args.sessions, "cpu": cpu_name(),
-           "server_threads": args.server_threads, "batch": batch,
+           "server_threads": args.server_threads, "batch": batch, "batch_hold_ms": hold,
            "date": time.strftime("%Y-%m-%d"), "time": time.strftime("%H:%M"),
            "rss_mb": {"start": round(rss0, 1), "at_10s": round(rss10, 1), "end": round(rss1, 1),
                       "growth": round(rss1 - rss0, 1), "growth_after_10s": round(rss1 - rss10, 1)},
@@ -312,7 +325,8 @@ def brief(run: dict) -> dict:
     per = [{k: p.get(k) for k in ("latency_ms", "fps", "fps_min_10s", "dropped", "late", "drift_ms", "closed",
                                   "batches")}
            for p in run.get("per_session", [])]
-    return {"batch": run.get("batch"), "time": run.get("time"), "server_cpu_ms_per_frame": run["server_cpu"]["ms_per_frame"],
+    return {"batch": run.get("batch"), "batch_hold_ms": run.get("batch_hold_ms"), "time": run.get("time"),
+            "server_cpu_ms_per_frame": run["server_cpu"]["ms_per_frame"],
             "cores_used": run["server_cpu"]["cores_used"], "rss_growth_after_10s_mb": run["rss_mb"]["growth_after_10s"],
             "load_average": [run["load_average_start"], run["load_average"]], "per_session": per}
 
@@ -329,7 +343,8 @@ def main() -> int:
                     help="the server's --threads (BLAS/OpenCV threads per stream; default: the server's own, 1)")
     ap.add_argument("--batches", metavar="B,...",
                     help="measure once per value of the server's --batch, in this order, one server each (e.g. "
-                         "1,3,1,3: batch 1 against 3, interleaved); the JSON's figures are the last run's, "
+                         "1,3,1,3: batch 1 against 3, interleaved; B:MS also sets --batch-hold-ms, e.g. 4:auto); "
+                         "the JSON's figures are the last run's, "
                          "'batch_runs' has every run side by side. Default: one run, the server's default batch")
     ap.add_argument("--animate-repeats", type=int, default=0, metavar="N",
                     help="first time POST /animate on 8 s of speech N times (median of all but the first, x real time, "
@@ -338,10 +353,10 @@ def main() -> int:
                     help="run the streaming part (default yes)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
-    batches = [int(b) for b in args.batches.split(",")] if args.batches else [None]
+    batches = [parse_batch(b) for b in args.batches.split(",")] if args.batches else [(None, None)]
     runs = []
-    for k, b in enumerate(batches):
-        runs.append(measure(args, b))
+    for k, (b, hold) in enumerate(batches):
+        runs.append(measure(args, b, hold))
         if k < len(batches) - 1:
             args.animate_repeats = 0  # (POST /animate does not batch: timed once, with the first server)
     out = dict(runs[-1])

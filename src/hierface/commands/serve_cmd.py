@@ -28,9 +28,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="BLAS, OpenMP and OpenCV threads each stream's work may use (default 1: every stream "
                         "is a thread of its own, and more threads per stream only spin against each other)")
     p.add_argument("--batch", type=int, default=None, metavar="B",
-                   help="reconstruct up to B due frames of a stream together, holding a frame at most B-1 frame "
-                        "periods (default %d: less CPU per frame for a few tens of ms of latency; 1: each frame "
-                        "alone, as soon as it is due)" % LIVE_BATCH)
+                   help="reconstruct up to B due frames of a stream together (default %d; 1: each frame alone). "
+                        "Without --batch-hold-ms a batch is what is already due, so a stream that keeps up "
+                        "sends each frame at once and one that fell behind catches up B at a time" % LIVE_BATCH)
+    p.add_argument("--batch-hold-ms", default="0", metavar="MS",
+                   help="let a due frame wait up to MS ms for the rest of its batch: less CPU per frame for that "
+                        "much latency ('auto': B-1 frame periods + 20 ms, 140 ms at B=4; default 0)")
     p.add_argument("--corpus", metavar="DIR", help="the training corpus, if it has moved since training")
     p.set_defaults(func=_run)
 
@@ -50,6 +53,7 @@ def _run(args: argparse.Namespace) -> int:
         raise HierfaceError("--threads must be at least 1")
     if args.batch is not None and not 1 <= args.batch <= MAX_BATCH:
         raise HierfaceError(f"--batch must be 1..{MAX_BATCH}")
+    hold_ms = _batch_hold_ms(args.batch_hold_ms)
     if not args.max_lag > 0:
         raise HierfaceError("--max-lag must be a positive number of seconds")
     if args.host not in ("127.0.0.1", "localhost", "::1") and args.token is None:
@@ -65,7 +69,7 @@ def _run(args: argparse.Namespace) -> int:
     # a stream falls behind within seconds on a busy machine)
     hold_thread_budget(args.threads)
     service = LiveService(live, max_sessions=args.max_sessions, token=args.token, max_lag_s=args.max_lag,
-                          batch=args.batch)
+                          batch=args.batch, hold_ms=hold_ms)
     server = WebServer(live_app(service), sock=sock)
     url = server.url + (f"?token={args.token}" if args.token else "")
     print(f"hierface live at {url} (model loaded in {live.load_seconds:.1f} s; method {live.method()}, "
@@ -73,3 +77,19 @@ def _run(args: argparse.Namespace) -> int:
     print("press Ctrl-C to stop", flush=True)
     server.run()
     return 0
+
+
+def _batch_hold_ms(text: str) -> float | None:
+    """``--batch-hold-ms``: milliseconds 0..MAX_HOLD_MS, or ``auto`` (None: the batch's own frame periods)."""
+    from hierface.errors import HierfaceError
+    from hierface.live import MAX_HOLD_MS
+
+    if str(text).strip().lower() == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise HierfaceError(f"--batch-hold-ms must be a number of milliseconds or 'auto', got {text!r}") from None
+    if not 0 <= value <= MAX_HOLD_MS:
+        raise HierfaceError(f"--batch-hold-ms must be 0..{MAX_HOLD_MS:.0f}, got {text}")
+    return value

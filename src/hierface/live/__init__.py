@@ -14,3 +14,4 @@
 # the most a session accepts; here rather than in ``session`` so the command line reads them without numpy
 LIVE_BATCH = 4
 MAX_BATCH = 16
+MAX_HOLD_MS = 1000.0  # the longest a due frame may be held for its batch (``--batch-hold-ms``)

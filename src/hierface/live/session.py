@@ -7,10 +7,13 @@ output frame (their mean: the 25 fps frame's centre, as :mod:`hierface.synthesis
 resamples), to which :class:`~hierface.live.idle.IdleLife` adds blinks and behaviours. The
 frames that are due are reconstructed in small batches (up to ``batch``, :data:`~hierface.live.LIVE_BATCH`
 by default: a float32 product of four rows costs BLAS ~2.3x one row's, docs/live.md "Batches"), pasted
-on the training video's background, JPEG-encoded and handed to ``on_frame``. A frame waits for the rest of its batch
-at most ``batch - 1`` frame periods (the time the batch's other frames need to arrive at real-time
-pace, plus :data:`HOLD_SLACK_S` for the client's timing jitter); a batch-1 session renders each frame
-as soon as it is due. The batching changes neither the frames (the same up to float32 rounding: BLAS
+on the training video's background, JPEG-encoded and handed to ``on_frame``. By default (``hold_ms=0``)
+no frame waits for a batch: a batch is whatever is due when the worker gets to it, so a stream that
+keeps up renders each frame as soon as it is due and one that fell behind (a busy host, audio sent
+faster than real time) catches up B frames at a time. With ``hold_ms`` > 0 (``None``: ``batch - 1``
+frame periods plus :data:`HOLD_SLACK_S`, the time the batch's other frames need to arrive at real-time
+pace) the oldest due frame waits up to that long for the rest of its batch: less CPU per frame at
+that cost in latency. The batching changes neither the frames (the same up to float32 rounding: BLAS
 blocks its products by batch size), their order, their stamps nor the mouth parameters.
 
 Frame ``i`` is stamped with time ``i / fps`` on the audio clock: the time, in the stream's own
@@ -32,7 +35,7 @@ import cv2
 import numpy as np
 
 from hierface.errors import HierfaceError
-from hierface.live import LIVE_BATCH, MAX_BATCH
+from hierface.live import LIVE_BATCH, MAX_BATCH, MAX_HOLD_MS
 from hierface.live.features import StreamingSpeech
 from hierface.live.idle import IdleLife
 from hierface.live.window import StreamingWindow, stream_mfcc
@@ -67,6 +70,7 @@ class SessionOptions:
     record: bool = False  # keep every 50 Hz mouth row in ``mouth_rows``
     params: bool = False  # the client wants each frame's mouth rows too
     batch: int = LIVE_BATCH  # at most this many due frames reconstructed together (1: each frame alone)
+    hold_ms: float | None = 0.0  # how long a due frame may wait for its batch (None: the batch's own periods)
 
 
 class LiveSession:
@@ -90,6 +94,8 @@ class LiveSession:
             raise HierfaceError(f"quality must be 10..100, got {options.quality}")
         if not 1 <= int(options.batch) <= MAX_BATCH:
             raise HierfaceError(f"batch must be 1..{MAX_BATCH}, got {options.batch}")
+        if options.hold_ms is not None and not 0 <= float(options.hold_ms) <= MAX_HOLD_MS:
+            raise HierfaceError(f"batch hold must be 0..{MAX_HOLD_MS:.0f} ms, got {options.hold_ms}")
         self.live = live
         self.options = options
         self.method = live.method(options.method)
@@ -99,7 +105,12 @@ class LiveSession:
         self.rows_per_frame = PARAM_RATE // self.fps
         self.batch = int(options.batch)
         # how long the oldest due frame may wait for the rest of its batch (s)
-        self.hold_s = (self.batch - 1) / self.fps + HOLD_SLACK_S if self.batch > 1 else 0.0
+        if self.batch == 1:
+            self.hold_s = 0.0
+        elif options.hold_ms is None:
+            self.hold_s = (self.batch - 1) / self.fps + HOLD_SLACK_S
+        else:
+            self.hold_s = float(options.hold_ms) / 1000.0
         self.speech = StreamingSpeech(live.synth.speech_model, live.prior_mean, prior_var=live.prior_var,
                                       n_mfcc=stream_mfcc(self.predictor))
         self.window = StreamingWindow(self.predictor, lookahead=self.lookahead)

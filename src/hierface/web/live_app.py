@@ -129,11 +129,12 @@ class LiveService:
     """
 
     def __init__(self, live, *, max_sessions: int = 2, token: str | None = None, max_lag_s: float = MAX_LAG_S,
-                 batch: int | None = None) -> None:
+                 batch: int | None = None, hold_ms: float | None = 0.0) -> None:
         from hierface.live import LIVE_BATCH
 
         self.live = live
         self.batch = LIVE_BATCH if batch is None else int(batch)  # frames a stream reconstructs together
+        self.hold_ms = hold_ms  # how long a due frame may wait for its batch (None: the batch's periods)
         self.max_sessions = int(max_sessions)
         self.max_lag_s = float(max_lag_s)
         self.token = token
@@ -227,7 +228,7 @@ async def stream_endpoint(ws: WebSocket, service: LiveService) -> None:
             raise StreamClosed(CLOSE_UNSUPPORTED, "the first message must be the JSON start message")
         if len(first["text"]) > MAX_TEXT_MESSAGE:
             raise StreamClosed(CLOSE_TOO_BIG, f"text messages are at most {MAX_TEXT_MESSAGE} bytes")
-        options = dataclasses.replace(parse_start(first["text"]), batch=service.batch)
+        options = dataclasses.replace(parse_start(first["text"]), batch=service.batch, hold_ms=service.hold_ms)
 
         def on_frame(frame) -> None:
             loop.call_soon_threadsafe(out.put_nowait, ("frame", frame))
@@ -242,7 +243,7 @@ async def stream_endpoint(ws: WebSocket, service: LiveService) -> None:
         session.start()
         await ws.send_text(json.dumps({"type": "ready", "method": session.method, "fps": session.fps,
                                        "lookahead_ms": 20 * session.lookahead, "sample_rate": SAMPLE_RATE,
-                                       "batch": session.batch,
+                                       "batch": session.batch, "batch_hold_ms": round(1000 * session.hold_s, 1),
                                        "frame_format": "jpeg", "header": "<4sId: HFV1, index, audio time (s)"}))
         sender = asyncio.create_task(_send_frames(ws, out, session, service))
         while True:
