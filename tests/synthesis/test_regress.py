@@ -243,6 +243,8 @@ def test_fit_holds_about_one_design_matrix_at_a_time():
     four or more a naive fit holds (4.3x measured before; bound 2.5x the largest window's float64 matrix)."""
     import tracemalloc
 
+    import sklearn.linear_model  # noqa: F401  (imported before tracing, as when other tests ran first)
+
     from hierface.synthesis.regress import DEFAULT_WINDOWS, window_offsets
 
     rng = np.random.default_rng(0)
@@ -258,3 +260,101 @@ def test_fit_holds_about_one_design_matrix_at_a_time():
     finally:
         tracemalloc.stop()
     assert peak < 2.5 * design, peak / design
+
+
+def _one_shot_ridge_cv(A, S, r):
+    """The reference fit, written out: the whole window design matrix of every candidate window, each fold's
+    ridge fitted on the other folds' rows (centred on their own means) and scored on the fold's rows."""
+    S_all = np.concatenate(S)
+    Y = np.concatenate(A) - np.concatenate(A).mean(axis=0)
+    mu, sd = S_all.mean(axis=0), np.maximum(S_all.std(axis=0), 1e-8)
+    order = np.random.default_rng(r.random_state).permutation(len(A))
+    fold_of_obs = np.empty(len(A), np.int64)
+    fold_of_obs[order] = np.arange(len(A)) % r.cv_folds
+    fold = np.repeat(fold_of_obs, [len(a) for a in A])
+    table = np.zeros((len(r.windows), len(r.alphas)))
+    for wi, (p, f) in enumerate(r.windows):
+        X = np.concatenate([stack_window((s - mu) / sd, window_offsets(p, f, r.stride)) for s in S])
+        for k in range(r.cv_folds):
+            tr, te = fold != k, fold == k
+            mx, my = X[tr].mean(axis=0), Y[tr].mean(axis=0)
+            Xt = X[tr] - mx
+            for ai, alpha in enumerate(r.alphas):
+                W = np.linalg.solve(Xt.T @ Xt + alpha * np.eye(X.shape[1]), Xt.T @ (Y[tr] - my))
+                table[wi, ai] += (((X[te] - mx) @ W + my - Y[te]) ** 2).sum()
+    table /= len(Y)
+    wi, ai = np.unravel_index(np.argmin(table), table.shape)
+    p, f = r.windows[wi]
+    X = np.concatenate([stack_window((s - mu) / sd, window_offsets(p, f, r.stride)) for s in S])
+    Xc = X - X.mean(axis=0)
+    coef = np.linalg.solve(Xc.T @ Xc + r.alphas[ai] * np.eye(X.shape[1]), Xc.T @ Y)
+    return table, (p, f, r.alphas[ai]), X.mean(axis=0), coef
+
+
+@pytest.mark.parametrize("chunk_rows", [1, 37, 100_000])
+def test_chunked_fit_equals_the_one_shot_fit(monkeypatch, chunk_rows):
+    """The fit builds the window rows a few observations at a time and cross-validates from per-fold
+    moments (sums, Grams, cross-products); on hand-made tracks of uneven lengths it gives the one-shot
+    fit's cross-validation table, window, penalty, input mean and coefficients, whatever the chunk size."""
+    import hierface.synthesis.regress as regress
+
+    rng = np.random.default_rng(4)
+    A, S = [], []
+    for T in (9, 14, 11, 20, 8, 17, 12, 15):
+        s = np.cumsum(rng.normal(size=(T, 2)), axis=0) * 0.3 + rng.normal(size=(T, 2))
+        A.append(np.stack([s[:, 0] - 0.4 * np.roll(s[:, 1], -2), 0.5 * s[:, 1]], axis=1) + 0.2 * rng.normal(size=(T, 2)))
+        S.append(s)
+    monkeypatch.setattr(regress, "CHUNK_ROWS", chunk_rows)
+    r = TrajectoryRegressor(windows=((1, 2), (2, 3)), alphas=(0.1, 3.0, 100.0), stride=1, cv_folds=3,
+                            rest_gate=False).fit(A, S)
+    table, choice, x_mean, coef = _one_shot_ridge_cv(A, S, r)
+    np.testing.assert_allclose(r.cv_table_, table, rtol=1e-9)
+    assert (r.past_, r.future_, r.alpha_) == choice
+    np.testing.assert_allclose(r.x_mean_, x_mean, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(r.coef_, coef, rtol=1e-9, atol=1e-12)
+
+
+def test_chunk_size_changes_nothing_but_rounding(monkeypatch):
+    """The perceptron and the rest gate read the same float32 window rows whatever the chunk size: the
+    fitted arrays agree to the last bits (the input mean is summed in the same order)."""
+    import hierface.synthesis.regress as regress
+
+    A, S = _fir_data(n_obs=8, T=60, seed=2, noise=0.1)
+    sil = [np.r_[np.ones(10, bool), np.zeros(40, bool), np.ones(10, bool)] for _ in A]
+    fits = []
+    for rows in (50, 100_000):
+        monkeypatch.setattr(regress, "CHUNK_ROWS", rows)
+        fits.append(TrajectoryRegressor(model="mlp", hidden=8, windows=((2, 4), (3, 6)), deltas=1,
+                                        random_state=0).fit(A, S, silent=sil).to_arrays())
+    for key, value in fits[0].items():
+        if np.asarray(value).dtype.kind == "f" and key != "cv_table":
+            np.testing.assert_array_equal(fits[1][key], value, err_msg=key)
+    np.testing.assert_allclose(fits[1]["cv_table"], fits[0]["cv_table"], rtol=1e-12)
+
+
+def test_fit_memory_grows_by_the_float32_window_only():
+    """Peak traced memory against corpus length: the fit builds the float64 window rows a chunk at a time
+    and keeps one whole-corpus array, the chosen window's centred rows in float32 (plus the per-frame
+    tracks themselves). Measured growth per 50 Hz frame: 0.16 of the widest float64 design row; the fit
+    that built whole design matrices grew by 1.62 rows per frame. Bound: 0.5."""
+    import tracemalloc
+
+    import sklearn.linear_model  # noqa: F401  (imported before tracing: a module is not a per-frame array)
+
+    from hierface.synthesis.regress import DEFAULT_WINDOWS
+
+    def peak(n_obs, T=250):
+        rng = np.random.default_rng(0)
+        A = [rng.standard_normal((T, 20)) for _ in range(n_obs)]
+        S = [rng.standard_normal((T, 11)) for _ in range(n_obs)]
+        sil = [np.r_[np.ones(40, bool), np.zeros(T - 80, bool), np.ones(40, bool)] for _ in A]
+        tracemalloc.start()
+        try:
+            TrajectoryRegressor(model="ridge", deltas=1, random_state=0).fit(A, S, silent=sil)
+            return tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+
+    row = 22 * max(len(window_offsets(p, f, 2)) for p, f in DEFAULT_WINDOWS) * 8
+    growth = (peak(60) - peak(20)) / (40 * 250)
+    assert growth < 0.5 * row, growth / row

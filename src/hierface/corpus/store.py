@@ -294,8 +294,33 @@ class Corpus:
         return data
 
     def observation_audio(self, name: str) -> np.ndarray:
+        """One observation's audio, mono float32 at :attr:`audio_sample_rate`.
+
+        Read from ``audio.flac`` by seeking to its first sample, so that a caller going through the
+        observations one at a time holds one observation's audio, not the whole corpus's (0.67 GB for an
+        hour at 44.1 kHz); once :attr:`audio` has been read, a slice of it."""
         obs = self.observation(name)
-        return self.audio[obs.sample_start:obs.sample_stop]
+        if "audio" in self.__dict__:  # the whole audio is already in memory
+            return self.audio[obs.sample_start:obs.sample_stop]
+        return self.read_audio(obs.sample_start, obs.sample_stop)
+
+    def read_audio(self, start: int, stop: int) -> np.ndarray:
+        """Samples ``start:stop`` of the corpus audio (the same values as ``audio[start:stop]``), read
+        without decoding the rest of the file."""
+        import soundfile as sf
+
+        path = self.root / "audio.flac"
+        try:
+            with sf.SoundFile(str(path)) as f:
+                if f.samplerate != self.audio_sample_rate:
+                    raise CorpusError(f"{path}: sample rate {f.samplerate} differs from the manifest's "
+                                      f"{self.audio_sample_rate}")
+                start, stop = max(0, int(start)), min(int(stop), f.frames)
+                f.seek(start)
+                data = f.read(max(0, stop - start), dtype="float32", always_2d=False)
+        except (OSError, RuntimeError, sf.LibsndfileError) as exc:
+            raise CorpusError(f"{path}: cannot read the corpus audio ({exc})") from None
+        return data
 
     # -- summary --------------------------------------------------------------
     def info(self) -> dict:

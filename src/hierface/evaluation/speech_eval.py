@@ -218,18 +218,19 @@ def score_observations(geom: NodeGeometry, synth: SpeechSynthesiser, test: Seque
         n50 = int(round(len(truth_c) * PARAM_RATE / obs.fps))
         truth = geom.decode(truth_c[valid])
         preds: dict[str, np.ndarray] = {}
+        audio_i = obs.signal()  # read once for all methods (a corpus observation's audio is read on demand)
         for m in methods:
             if m in VARIANTS:
                 base_m, opts = VARIANTS[m]
                 if base_m not in synth.synths:
                     continue
-                c50 = synth.predict(obs.audio, obs.audio_rate, method=base_m, n_frames=n50, **opts)
+                c50 = synth.predict(audio_i, obs.audio_rate, method=base_m, n_frames=n50, **opts)
             elif m == "mean_mouth":
                 c50 = np.zeros((n50, truth_c.shape[1]))
             elif m == "nearest_frame":
                 if nearest is None:
                     continue
-                c50 = nearest.predict(obs.audio, obs.audio_rate, n_frames=n50)
+                c50 = nearest.predict(audio_i, obs.audio_rate, n_frames=n50)
             elif m == "mismatched_audio":
                 if len(test) < 2:
                     continue
@@ -237,7 +238,7 @@ def score_observations(geom: NodeGeometry, synth: SpeechSynthesiser, test: Seque
                 if base_m not in synth.synths:
                     continue
                 other = test[(i + 1) % len(test)]
-                audio = _fit_length(other.audio, len(obs.audio))
+                audio = _fit_length(other.signal(), len(audio_i))
                 c50 = synth.predict(audio, obs.audio_rate, method=base_m, n_frames=n50, **opts)
             else:
                 raise ValueError(f"unknown method {m!r}; choose from {', '.join(list(VARIANTS) + list(BASELINES))}")

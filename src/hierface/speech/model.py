@@ -333,10 +333,30 @@ class SpeechModel:
             X = np.concatenate(tracks, axis=0)
             self.training_warps_ = np.asarray(warps)
             log.info("VTLN: training warps %s", dict(zip(*np.unique(np.round(warps, 2), return_counts=True))))
+        return self._fit_pca(X, n_recordings=len(tracks))
+
+    def fit_features(self, tracks: Sequence[np.ndarray]) -> "SpeechModel":
+        """:meth:`fit` on the recordings' :meth:`features`, computed beforehand (one recording's audio at a
+        time, by a caller that lets each go after its features): the same model as :meth:`fit` on the
+        signals. Not for the front ends that warp the filterbank (their warp needs the audio)."""
+        tracks = list(tracks)
+        if not tracks:
+            raise AudioError("no recordings given; the speech model needs at least one")
+        check_frontend(self.frontend)
+        if self.cmn and uses_warp(self.frontend):
+            raise ValueError(f"the {self.frontend} front end warps the filterbank: fit it on the audio signals")
+        self.__dict__.pop("warp_selector_", None)
+        X = np.concatenate([np.asarray(t, dtype=np.float64) for t in tracks], axis=0)
+        if X.shape[0] < 2:
+            raise AudioError("the recordings give fewer than 2 speech frames; give more speech")
+        return self._fit_pca(X, n_recordings=len(tracks))
+
+    def _fit_pca(self, X: np.ndarray, *, n_recordings: int) -> "SpeechModel":
+        """The PCA of the stacked normalised MFCCs ``X`` of ``n_recordings`` recordings."""
         self.pca_ = PCAModel.fit(X, energy=self.energy, n_components=self.n_components)
         self.n_components_ = self.pca_.n_components
         self.explained_energy_ = self.pca_.explained_energy
-        self.n_recordings_ = len(tracks)
+        self.n_recordings_ = int(n_recordings)
         self.n_frames_ = int(X.shape[0])
         log.info(
             "speech model: %d recordings, %d frames, %d components hold %.2f %% of the variance",
@@ -357,6 +377,11 @@ class SpeechModel:
         """
         self._check_fitted()
         return self.pca_.project(self.features(signal, sample_rate=sample_rate, n_frames=n_frames))
+
+    def project_features(self, features: np.ndarray) -> np.ndarray:
+        """Speech parameters of a recording's :meth:`features` (what :meth:`transform` projects)."""
+        self._check_fitted()
+        return self.pca_.project(features)
 
     def transform_features(self, track: np.ndarray) -> np.ndarray:
         """Speech parameters of a precomputed ``(T, n_mfcc)`` MFCC track (CMN applied if enabled)."""

@@ -24,7 +24,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -69,15 +69,22 @@ THESIS_METHOD = "hmcm"
 class Observation:
     """One training observation: appearance at ``fps`` and its mono audio at ``audio_rate``.
 
+    ``audio``: the samples, or a function of no arguments that reads them (a corpus's observation
+    audio, read when the observation's features are computed and let go after them, so that fitting
+    on an hour of speech never holds the whole corpus's audio; :meth:`signal` gives the samples).
     ``silent`` (optional): ``(N,)`` bool, the frames in a silence of its word alignment; without it
     the silences are found from the audio's energy (:func:`hierface.speech.activity.energy_silence`)."""
 
     name: str
     appearance: np.ndarray  # (N, d), NaN rows allowed
-    audio: np.ndarray  # (n,)
+    audio: np.ndarray | Callable[[], np.ndarray]  # (n,), or a reader of them
     audio_rate: int
     fps: float
     silent: np.ndarray | None = None
+
+    def signal(self) -> np.ndarray:
+        """The ``(n,)`` audio samples (read now if :attr:`audio` is a reader)."""
+        return np.asarray(self.audio() if callable(self.audio) else self.audio)
 
 
 @dataclass
@@ -152,37 +159,61 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
     frames to each speech track (:func:`hierface.speech.context.append_deltas`; 0 = the thesis).
     ``speech_options``: further :class:`SpeechModel` settings (e.g. ``frontend="vtln"``, ``n_mfcc=26``).
     ``feature_mfcc`` > 0 also gives each observation's :func:`feature_model` features with that many
-    cepstra (``TrainingSet.features``; empty when the front end has none)."""
-    kept: list[tuple[str, np.ndarray, np.ndarray, int, np.ndarray]] = []
+    cepstra (``TrainingSet.features``; empty when the front end has none).
+
+    One observation's audio is in memory at a time: it is read, resampled, and turned into its
+    normalised MFCCs (and the regressor's features), which the speech model is then fitted on and
+    projects (the same numbers as fitting on the signals and transforming them, since both compute
+    these MFCCs). Only the front ends that warp the filterbank per recording (``vtln``, ``phones``)
+    need the signals again after the fit; for them the 16 kHz signals are kept until then."""
+    kept: list[tuple[str, np.ndarray, int, np.ndarray, np.ndarray]] = []
+    signals: list[np.ndarray] = []  # 16 kHz signals, only for a warping front end
+    mfccs: list[np.ndarray] = []  # normalised MFCCs, (T, n_mfcc), to fit the speech model on
+    speech: list[np.ndarray] = []  # speech parameters, when the speech model is given
+    features: list[np.ndarray] = []
     skipped: dict[str, str] = {}
+    front = speech_model if speech_model is not None else SpeechModel(energy=energy, **(speech_options or {}))
+    warp = front.cmn and uses_warp(front.frontend)
+    fm = feature_model(front, feature_mfcc) if feature_mfcc else None
     for obs in observations:
         app, missing = fill_gaps(obs.appearance)
         if missing > max_missing:
             skipped[obs.name] = f"{missing:.0%} of frames have no parameters (no face, or not used to train the model)"
             continue
         a50 = to_param_rate(app, fps=obs.fps)
-        sig = speech_signal(obs.audio, obs.audio_rate)
+        sig = speech_signal(obs.signal(), obs.audio_rate)
         try:
             check_speech(sig, sample_rate=SPEECH_RATE, source=obs.name)
         except AudioError as exc:
             skipped[obs.name] = str(exc)
             continue
-        kept.append((obs.name, a50, sig, len(a50), app, silence_labels(obs, sig, len(a50))))
+        kept.append((obs.name, a50, len(a50), app, silence_labels(obs, sig, len(a50))))
+        if speech_model is not None:
+            speech.append(speech_model.transform(sig, sample_rate=SPEECH_RATE, n_frames=len(a50)))
+        elif warp:
+            signals.append(sig)
+        else:
+            mfccs.append(front.features(sig, sample_rate=SPEECH_RATE, n_frames=len(a50)))
+        if fm is not None and not warp:
+            features.append(fm.features(sig, sample_rate=SPEECH_RATE, n_frames=len(a50)))
+        del sig
     if skipped:
         log.warning("left out %d observation(s): %s", len(skipped), "; ".join(f"{k}: {v}" for k, v in list(skipped.items())[:3]))
     if len(kept) < 2:
         raise ModelFileError("fewer than 2 usable observations for the speech models; is the corpus long enough?")
-    if speech_model is None:
-        speech_model = SpeechModel(energy=energy, **(speech_options or {})).fit(
-            [k[2] for k in kept], sample_rate=SPEECH_RATE, n_frames=[k[3] for k in kept])
-    speech = [append_deltas(speech_model.transform(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]),
-                            order=speech_deltas, window=delta_window) for k in kept]
-    fm = feature_model(speech_model, feature_mfcc) if feature_mfcc else None
-    features = ([fm.features(k[2], sample_rate=SPEECH_RATE, n_frames=k[3]) for k in kept] if fm is not None
-                else [])
+    lengths = [k[2] for k in kept]
+    if speech_model is None and warp:
+        speech_model = front.fit(signals, sample_rate=SPEECH_RATE, n_frames=lengths)
+        speech = [speech_model.transform(x, sample_rate=SPEECH_RATE, n_frames=n) for x, n in zip(signals, lengths)]
+        del signals
+    elif speech_model is None:
+        speech_model = front.fit_features(mfccs)
+        speech = [speech_model.project_features(m) for m in mfccs]
+        del mfccs
+    speech = [append_deltas(b, order=speech_deltas, window=delta_window) for b in speech]
     fps = float(observations[0].fps) if observations else 25.0
-    return (TrainingSet([k[0] for k in kept], [k[1] for k in kept], speech, skipped, [k[4] for k in kept], fps,
-                        [k[5] for k in kept], features), speech_model)
+    return (TrainingSet([k[0] for k in kept], [k[1] for k in kept], speech, skipped, [k[3] for k in kept], fps,
+                        [k[4] for k in kept], features), speech_model)
 
 
 def silence_labels(obs: Observation, signal: np.ndarray, n_frames: int) -> np.ndarray:

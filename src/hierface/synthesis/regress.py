@@ -89,6 +89,8 @@ __all__ = ["TrajectoryRegressor", "window_offsets", "stack_window", "viterbi_sel
 
 DEFAULT_WINDOWS = ((6, 12), (8, 16), (10, 20), (12, 24))
 DEFAULT_ALPHAS = tuple(float(a) for a in np.logspace(0, 5, 11))
+#: Rows of the window design matrix built at a time (about 14 MB of float64 for the widest default window)
+CHUNK_ROWS = 4096
 
 
 def window_offsets(past: int, future: int, stride: int = 1) -> np.ndarray:
@@ -253,16 +255,64 @@ class TrajectoryRegressor:
     def _features(self, S: np.ndarray) -> np.ndarray:
         return append_deltas(S, order=self.deltas, window=self.delta_window) if self.deltas else S
 
-    def _design(self, S_list: Sequence[np.ndarray], offsets: np.ndarray) -> np.ndarray:
-        """Every observation's standardised window rows, one after another, filled into one array (its
-        only whole-corpus copy)."""
-        n_cols = S_list[0].shape[1] * len(offsets)
-        X = np.empty((sum(len(s) for s in S_list), n_cols))
-        at = 0
-        for s in S_list:
-            X[at:at + len(s)] = stack_window((s - self.s_mean_) / self.s_std_, offsets)
-            at += len(s)
-        return X
+    def _design_chunks(self, S_list: Sequence[np.ndarray], offsets: np.ndarray, observations: Sequence[int],
+                       starts: np.ndarray, *, rows: int | None = None):
+        """The standardised window rows of ``observations`` (indices into ``S_list``), a few observations at
+        a time: yields ``(X, index)``, ``X`` ``(n, n_window_inputs)`` float64 rows of consecutive
+        observations and ``index`` their rows' positions in the concatenated corpus (``starts``: each
+        observation's first row). Memory: one block of about ``rows`` rows (default :data:`CHUNK_ROWS`),
+        refilled for the next chunk (so a caller may change ``X`` but must not keep it), never the
+        corpus's design matrix (3.3 KB per 50 Hz frame for the widest default window)."""
+        observations = list(observations)
+        if not observations:
+            return
+        rows = CHUNK_ROWS if rows is None else int(rows)
+        cap = rows + max(len(S_list[i]) for i in observations)
+        block = np.empty((cap, S_list[observations[0]].shape[1] * len(offsets)))
+        index = np.empty(cap, np.int64)
+        n = 0
+        for i in observations:
+            s = S_list[i]
+            block[n:n + len(s)] = stack_window((s - self.s_mean_) / self.s_std_, offsets)
+            index[n:n + len(s)] = np.arange(starts[i], starts[i] + len(s))
+            n += len(s)
+            if n >= rows:
+                yield block[:n], index[:n]
+                n = 0
+        if n:
+            yield block[:n], index[:n]
+
+    def _design_mean(self, S_list: Sequence[np.ndarray], offsets: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        """Column means of the whole design matrix, summed row after row as numpy's ``X.mean(axis=0)`` sums
+        them (so that the centred rows are the same numbers as centring the whole matrix)."""
+        total = None
+        for X, _ in self._design_chunks(S_list, offsets, range(len(S_list)), starts):
+            total = np.add.reduce(X if total is None else np.vstack([total[None], X]), axis=0)
+        return total / int(starts[-1] + len(S_list[-1]))
+
+    def _fold_moments(self, S_list: Sequence[np.ndarray], offsets: np.ndarray, Y: np.ndarray, starts: np.ndarray,
+                      fold_of_obs: np.ndarray, n_folds: int, x_center: np.ndarray) -> list[dict]:
+        """Per fold, the moments of its rows centred by ``x_center``: the count ``n``, sums ``sx``
+        and ``sy``, ``G = X^T X``, ``XtY = X^T Y`` and ``yy = sum ||y||^2`` (float64), built chunk by chunk.
+
+        Every cross-validation quantity follows from them: a fold's training part is the sum of the other
+        folds' moments (the whole's minus its own), its held-out error a quadratic form in its own."""
+        D, d = len(x_center), Y.shape[1]
+        out = []
+        for k in range(n_folds):
+            m = {"n": 0, "sx": np.zeros(D), "sy": np.zeros(d), "G": np.zeros((D, D)), "XtY": np.zeros((D, d)),
+                 "yy": 0.0}
+            for X, rows in self._design_chunks(S_list, offsets, np.flatnonzero(fold_of_obs == k), starts):
+                X -= x_center
+                Yk = Y[rows]
+                m["n"] += len(X)
+                m["sx"] += X.sum(axis=0)
+                m["sy"] += Yk.sum(axis=0)
+                m["G"] += X.T @ X
+                m["XtY"] += X.T @ Yk
+                m["yy"] += float(np.einsum("ij,ij->", Yk, Yk))
+            out.append(m)
+        return out
 
     def fit(self, A_list: np.ndarray | Sequence[np.ndarray], S_list: np.ndarray | Sequence[np.ndarray], *,
             frames: Sequence[np.ndarray] | None = None, fps: float | None = None,
@@ -283,44 +333,24 @@ class TrajectoryRegressor:
         A_all = np.concatenate(A)
         self.s_mean_ = S_all.mean(axis=0)
         self.s_std_ = np.maximum(S_all.std(axis=0), 1e-8)
+        del S_all
         self.a_mean_ = A_all.mean(axis=0)
         Y = A_all - self.a_mean_
         lengths = np.array([len(a) for a in A])
-        groups = np.repeat(np.arange(len(A)), lengths)
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
         n_folds = int(min(self.cv_folds, len(A)))
         order = np.random.default_rng(self.random_state).permutation(len(A))
         fold_of_obs = np.empty(len(A), np.int64)
         fold_of_obs[order] = np.arange(len(A)) % max(n_folds, 1)
-        fold = fold_of_obs[groups]
         table = np.full((len(self.windows), len(self.alphas)), np.nan)
         for wi, (p, f) in enumerate(self.windows):
             if len(self.windows) == 1 and len(self.alphas) == 1 or n_folds < 2:
                 break
-            Xc = self._design(S, window_offsets(p, f, self.stride))
-            Xc -= Xc.mean(axis=0)  # centred in place: one design matrix in memory, not two
-            G = Xc.T @ Xc
-            XtY = Xc.T @ Y
-            for k in range(n_folds):
-                m = fold == k
-                Xk, Yk = Xc[m], Y[m]
-                Gk, XtYk = G - Xk.T @ Xk, XtY - Xk.T @ Yk
-                # training-part means differ slightly from the full ones: correct the intercept
-                n_tr = int((~m).sum())
-                mx = (Xc.sum(0) - Xk.sum(0)) / n_tr
-                my = (Y.sum(0) - Yk.sum(0)) / n_tr
-                Gk = Gk - n_tr * np.outer(mx, mx)
-                XtYk = XtYk - n_tr * np.outer(mx, my)
-                evals, evecs = np.linalg.eigh(Gk)
-                proj = evecs.T @ XtYk
-                Xk -= mx  # Xk is a copy (boolean indexing)
-                Xv = Xk @ evecs
-                del Xk
-                for ai, alpha in enumerate(self.alphas):
-                    pred = Xv @ (proj / (evals + alpha)[:, None]) + my
-                    err = float(((pred - Yk) ** 2).sum())
-                    table[wi, ai] = (0.0 if np.isnan(table[wi, ai]) else table[wi, ai]) + err
-                del Xv, pred  # one fold's held-out rows at a time
-            del Xc  # before the next window's design matrix is built
+            offsets = window_offsets(p, f, self.stride)
+            folds = self._fold_moments(S, offsets, Y, starts, fold_of_obs, n_folds,
+                                       self._design_mean(S, offsets, starts))
+            table[wi] = self._cv_errors(folds)
+            del folds  # before the next window's (D x D per fold: constant in corpus length)
         if np.isfinite(table).any():
             table /= len(Y)
             wi, ai = np.unravel_index(np.nanargmin(table), table.shape)
@@ -330,17 +360,23 @@ class TrajectoryRegressor:
         self.past_, self.future_ = self.windows[wi]
         self.alpha_ = self.alphas[ai]
         offsets = window_offsets(self.past_, self.future_, self.stride)
-        Xc = self._design(S, offsets)
-        self.x_mean_ = Xc.mean(axis=0)
-        Xc -= self.x_mean_
+        self.x_mean_ = self._design_mean(S, offsets, starts)
         if self.model == "ridge":
-            self.coef_ = _ridge_solve(Xc.T @ Xc, Xc.T @ Y, self.alpha_)
+            D = len(self.x_mean_)
+            G, XtY = np.zeros((D, D)), np.zeros((D, Y.shape[1]))
+            for X, rows in self._design_chunks(S, offsets, range(len(S)), starts):
+                X -= self.x_mean_
+                G += X.T @ X
+                XtY += X.T @ Y[rows]
+            self.coef_ = _ridge_solve(G, XtY, self.alpha_)
             self.hidden_weights_ = np.zeros((0, 0))
             self.hidden_bias_ = np.zeros(0)
-        # the perceptrons and the rest gate read the window in float32: one copy, and the float64
-        # matrix is let go before they run (memory grows with the corpus, docs/synthesis.md)
-        X32 = Xc.astype(np.float32)
-        del Xc
+        # the perceptrons and the rest gate read the centred window in float32, the one whole-corpus copy of
+        # it, filled chunk by chunk (the same numbers as centring the float64 matrix and converting it)
+        X32 = np.empty((len(Y), len(self.x_mean_)), np.float32)
+        for X, rows in self._design_chunks(S, offsets, range(len(S)), starts):
+            X -= self.x_mean_
+            X32[rows[0]:rows[-1] + 1] = X
         if self.model != "ridge":
             self._fit_mlp(X32, Y)
         self._fit_rest_gate(X32, A_all, A, silent)
@@ -351,6 +387,37 @@ class TrajectoryRegressor:
         log.info("trajectory regressor: window -%d..+%d (stride %d), alpha %.3g, %s, %d frames",
                  self.past_, self.future_, self.stride, self.alpha_, self.model, len(Y))
         return self
+
+    def _cv_errors(self, folds: list[dict]) -> np.ndarray:
+        """Summed held-out squared error of every ``alpha`` over the folds, from the folds' moments
+        (:meth:`_fold_moments`).
+
+        For fold ``k``, the training part's centred Gram and cross-products are the other folds' sums
+        less their mean's outer products; the ridge solution for each ``alpha`` is taken in the Gram's
+        eigenbasis, and the held-out rows' error ``sum ||(x - m_x) W + m_y - y||^2`` expands into the
+        fold's own moments, so no held-out row is needed again."""
+        n_all = sum(m["n"] for m in folds)
+        G, XtY = sum(m["G"] for m in folds), sum(m["XtY"] for m in folds)
+        sx, sy = sum(m["sx"] for m in folds), sum(m["sy"] for m in folds)
+        errors = np.zeros(len(self.alphas))
+        for m in folds:
+            n_tr = n_all - m["n"]
+            mx, my = (sx - m["sx"]) / n_tr, (sy - m["sy"]) / n_tr
+            Gk = (G - m["G"]) - n_tr * np.outer(mx, mx)
+            XtYk = (XtY - m["XtY"]) - n_tr * np.outer(mx, my)
+            evals, evecs = np.linalg.eigh(Gk)
+            proj = evecs.T @ XtYk
+            # the held-out rows' moments about the training part's means, in the eigenbasis
+            Suu = m["G"] - np.outer(m["sx"], mx) - np.outer(mx, m["sx"]) + m["n"] * np.outer(mx, mx)
+            Suv = m["XtY"] - np.outer(m["sx"], my) - np.outer(mx, m["sy"]) + m["n"] * np.outer(mx, my)
+            Svv = m["yy"] - 2.0 * float(my @ m["sy"]) + m["n"] * float(my @ my)
+            Suu_e = evecs.T @ Suu @ evecs
+            Suv_e = evecs.T @ Suv
+            for ai, alpha in enumerate(self.alphas):
+                Q = proj / (evals + alpha)[:, None]
+                errors[ai] += float(np.einsum("ij,ij->", Q, Suu_e @ Q)) - 2.0 * float(np.einsum("ij,ij->", Q, Suv_e)) \
+                    + Svv
+        return errors
 
     def _fit_mlp(self, X32: np.ndarray, Y: np.ndarray) -> None:
         """``n_ensemble`` perceptrons (seeds ``random_state + i``) on the centred float32 window ``X32``,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from functools import partial
 from pathlib import Path
 from typing import Sequence
 
@@ -49,7 +50,11 @@ def model_corpus(model, corpus: str | os.PathLike | None = None) -> Corpus:
 def node_observations(model, corpus: Corpus, node: str, *, names: Sequence[str] | None = None,
                       key: str = "c") -> list[Observation]:
     """Per-observation appearance tracks of ``node`` (video rate, NaN rows unused) with their audio and,
-    where the corpus has word alignments, their silent frames."""
+    where the corpus has word alignments, their silent frames.
+
+    The audio is not read here: each observation carries a reader of its own samples
+    (:meth:`Corpus.observation_audio`), called when its features are computed, so the speech stage holds
+    one observation's audio at a time rather than the corpus's."""
     params = model.params(node)[key]
     wanted = None if names is None else set(names)
     out = []
@@ -58,7 +63,8 @@ def node_observations(model, corpus: Corpus, node: str, *, names: Sequence[str] 
             continue
         silent = silent_frames(o.words, o.n_frames, fps=corpus.fps) if o.words else None
         out.append(Observation(o.name, np.asarray(params[o.frame_start:o.frame_stop], np.float64),
-                               corpus.observation_audio(o.name), corpus.audio_sample_rate, corpus.fps, silent))
+                               partial(corpus.observation_audio, o.name), corpus.audio_sample_rate, corpus.fps,
+                               silent))
     return out
 
 
