@@ -23,10 +23,14 @@ from hierface.io.model_arrays import check_model_array, scalar
 
 __all__ = ["EnergyPCA", "mahalanobis_sq", "mahalanobis_assign", "floor_covs", "regularise_covs",
            "precision_cholesky", "log_gaussian_densities", "weighted_moments", "weighted_covariances",
+           "covariances_from_moments", "label_moments",
            "logsumexp_rows"]
 
 #: elements of the (k, rows, d) temporary of the batched kernels (about 32 MB of float64)
 _BLOCK_ELEMENTS = 1 << 22
+#: Rows per block where a whole-corpus ``(N, k)`` array (distances, responsibilities, one-hot weights) is
+#: replaced by blocks of it: 16384 rows x 120 Gaussians is 15 MB of float64
+ROW_BLOCK = 16384
 
 
 # ----------------------------------------------------------------------------
@@ -224,7 +228,13 @@ def weighted_covariances(X: np.ndarray, R: np.ndarray, *, mass_eps: float = 0.0)
     -------
     mass (k,), means (k, d), covs (k, d, d)
     """
-    r, sx, sxx = weighted_moments(X, R)
+    return covariances_from_moments(*weighted_moments(X, R), mass_eps=mass_eps)
+
+
+def covariances_from_moments(r: np.ndarray, sx: np.ndarray, sxx: np.ndarray, *,
+                             mass_eps: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`weighted_covariances` from moments already summed (:func:`weighted_moments` of the whole data,
+    or the sum of its blocks' moments, as :func:`label_moments` and the blocked E-steps give them)."""
     mass = r + mass_eps
     safe = np.where(mass > 0, mass, 1.0)
     mu = sx / safe[:, None]
@@ -234,17 +244,47 @@ def weighted_covariances(X: np.ndarray, R: np.ndarray, *, mass_eps: float = 0.0)
     return mass, mu, 0.5 * (covs + np.swapaxes(covs, 1, 2))
 
 
-def mahalanobis_assign(X: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+def label_moments(X: np.ndarray, labels: np.ndarray, k: int, *, rows: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`weighted_moments` of ``X`` under the one-hot weights of ``labels`` (N,) in ``0 .. k-1``, the
+    one-hot matrix built a block of ``rows`` rows at a time (default :data:`ROW_BLOCK`), never ``(N, k)``."""
+    X = np.asarray(X, dtype=np.float64)
+    labels = np.asarray(labels)
+    step = ROW_BLOCK if rows is None else max(1, int(rows))
+    d = X.shape[1]
+    r, sx, sxx = np.zeros(k), np.zeros((k, d)), np.zeros((k, d, d))
+    for s in range(0, X.shape[0], step):
+        lab = labels[s:s + step]
+        onehot = np.zeros((lab.size, k))
+        onehot[np.arange(lab.size), lab] = 1.0
+        rb, sxb, sxxb = weighted_moments(X[s:s + step], onehot)
+        r += rb
+        sx += sxb
+        sxx += sxxb
+    return r, sx, sxx
+
+
+def mahalanobis_assign(X: np.ndarray, means: np.ndarray, covs: np.ndarray, *, rows: int | None = None) -> np.ndarray:
     """Strict cluster assignment (5.3): the index of the nearest Gaussian by Mahalanobis distance.
 
     Ties go to the lowest index. Mixture weights and log-determinants are *not*
-    used (the thesis classifies by distance only).
+    used (the thesis classifies by distance only). The distances are computed a block of ``rows`` rows
+    at a time (default :data:`ROW_BLOCK`; the same result as all at once), so an hour of 50 Hz frames
+    never holds its ``(N, k)`` distance matrix.
 
     Returns
     -------
     ndarray (N,) of int64
     """
-    return np.argmin(mahalanobis_sq(X, means, covs), axis=1).astype(np.int64)
+    X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+    means = np.atleast_2d(np.asarray(means, dtype=np.float64))
+    covs = np.asarray(covs, dtype=np.float64)
+    prec = precision_cholesky(covs if covs.ndim == 3 else covs[None])
+    step = ROW_BLOCK if rows is None else max(1, int(rows))
+    out = np.empty(X.shape[0], np.int64)
+    for s in range(0, X.shape[0], step):
+        out[s:s + step] = np.argmin(_quadratic_forms(X[s:s + step], means, prec), axis=1)
+    return out
 
 
 def floor_covs(covs: np.ndarray, floor: float) -> np.ndarray:

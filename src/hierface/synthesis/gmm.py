@@ -19,13 +19,40 @@ from collections.abc import Mapping
 import numpy as np
 
 from hierface.io.model_arrays import check_model_array, scalar
-from hierface.models.gaussian import (log_gaussian_densities, logsumexp_rows, mahalanobis_assign, mahalanobis_sq,
-                                      precision_cholesky, regularise_covs, weighted_covariances)
+from hierface.models.gaussian import (ROW_BLOCK, covariances_from_moments, label_moments, log_gaussian_densities,
+                                      logsumexp_rows, mahalanobis_assign, mahalanobis_sq, precision_cholesky,
+                                      regularise_covs, weighted_moments)
 from hierface.models.tracks import TrackError
 
 log = logging.getLogger(__name__)
 
 __all__ = ["GMM"]
+
+
+def _e_step(Xc: np.ndarray, means: np.ndarray, prec_chol: np.ndarray, weights: np.ndarray, *,
+            moments: bool = True, rows: int | None = None):
+    """One E-step a block of rows at a time: the summed log-likelihood ``sum_n log p(x_n)`` and (with
+    ``moments``) the responsibilities' moments ``(sum_n r_nj, sum_n r_nj x_n, sum_n r_nj x_n x_n^T)``.
+
+    Each block's ``(rows, k)`` log-densities and responsibilities are let go before the next, so an hour
+    of 50 Hz frames never holds an ``(N, k)`` array (120 clusters: 0.9 KB per frame each)."""
+    N, d = Xc.shape
+    k = means.shape[0]
+    step = ROW_BLOCK if rows is None else max(1, int(rows))
+    log_w = np.log(weights)
+    total = 0.0
+    r, sx, sxx = np.zeros(k), np.zeros((k, d)), np.zeros((k, d, d))
+    for s in range(0, N, step):
+        Xb = Xc[s:s + step]
+        wlp = log_gaussian_densities(Xb, means, prec_chol) + log_w
+        norm = logsumexp_rows(wlp)
+        total += float(norm.sum())
+        if moments:
+            rb, sxb, sxxb = weighted_moments(Xb, np.exp(wlp - norm[:, None]))
+            r += rb
+            sx += sxb
+            sxx += sxxb
+    return total, ((r, sx, sxx) if moments else None)
 
 
 # ----------------------------------------------------------------------------
@@ -106,9 +133,7 @@ class GMM:
         labels = km.fit_predict(X)
         shift = X.mean(axis=0)  # EM runs on centred data (no large squared means cancel); means shifted back
         Xc = X - shift
-        onehot = np.zeros((N, k))
-        onehot[np.arange(N), labels] = 1.0
-        counts, means, covs = weighted_covariances(Xc, onehot)
+        counts, means, covs = covariances_from_moments(*label_moments(Xc, labels, k))
         covs[counts <= 1] = 0.0  # a singleton or empty k-means cluster starts from the ridge alone
         covs = regularise_covs(covs, reg)
         weights = np.maximum(counts, 1e-3)
@@ -121,12 +146,9 @@ class GMM:
         eye = np.eye(d)
         for n_iter in range(1, int(self.max_iter) + 1):
             prev = lower
-            wlp = log_gaussian_densities(Xc, means, prec_chol) + np.log(weights)
-            norm = logsumexp_rows(wlp)
-            lower = float(norm.mean())
-            resp = np.exp(wlp - norm[:, None])
-            del wlp
-            nk, means, covs = weighted_covariances(Xc, resp, mass_eps=10 * np.finfo(np.float64).eps)
+            total, moments = _e_step(Xc, means, prec_chol, weights)
+            lower = total / N
+            nk, means, covs = covariances_from_moments(*moments, mass_eps=10 * np.finfo(np.float64).eps)
             covs += reg * eye
             weights = nk / nk.sum()
             try:
@@ -142,7 +164,7 @@ class GMM:
         self.covariances_ = covs
         self.converged_ = converged
         self.n_iter_ = n_iter
-        self.nll_ = float(-logsumexp_rows(log_gaussian_densities(Xc, means, prec_chol) + np.log(weights)).sum())
+        self.nll_ = -_e_step(Xc, means, prec_chol, weights, moments=False)[0]
         if not self.converged_:
             log.info("GMM(k=%d) did not converge in %d EM iterations", k, self.max_iter)
         return self

@@ -336,6 +336,7 @@ class TrajectoryRegressor:
         del S_all
         self.a_mean_ = A_all.mean(axis=0)
         Y = A_all - self.a_mean_
+        del A_all  # the rest gate takes its silent rows from A itself
         lengths = np.array([len(a) for a in A])
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
         n_folds = int(min(self.cv_folds, len(A)))
@@ -379,7 +380,7 @@ class TrajectoryRegressor:
             X32[rows[0]:rows[-1] + 1] = X
         if self.model != "ridge":
             self._fit_mlp(X32, Y)
-        self._fit_rest_gate(X32, A_all, A, silent)
+        self._fit_rest_gate(X32, A, silent)
         del X32
         self.n_features_in_ = n_in
         self.n_outputs_ = int(A[0].shape[1])
@@ -451,7 +452,7 @@ class TrajectoryRegressor:
         self.coef_ = np.concatenate(coefs) * (y_scale / m)
         self.a_mean_ = self.a_mean_ + np.mean(intercepts, axis=0) * y_scale
 
-    def _fit_rest_gate(self, X32: np.ndarray, A_all: np.ndarray, A: Sequence[np.ndarray],
+    def _fit_rest_gate(self, X32: np.ndarray, A: Sequence[np.ndarray],
                        silent: Sequence[np.ndarray] | None) -> None:
         """The logistic P(silence | window) on the centred float32 window ``X32`` and the mean resting
         appearance (module notes)."""
@@ -475,7 +476,7 @@ class TrajectoryRegressor:
             gate = LogisticRegression(C=1.0, max_iter=500).fit(X32, y)
         self.rest_coef_ = np.asarray(gate.coef_[0], np.float64)
         self.rest_bias_ = float(gate.intercept_[0])
-        resting = A_all[y]
+        resting = np.concatenate([a[m] for a, m in zip(A, masks)])  # the silent rows, in corpus order
         self.rest_ = resting.mean(axis=0)
         k = max(1, min(self.rest_modes, resting.shape[1]))
         self.rest_scale_ = np.maximum(resting[:, :k].std(axis=0), 1e-9)

@@ -43,7 +43,8 @@ import numpy as np
 from hierface.errors import ModelFileError
 
 from hierface.io.model_arrays import check_format, check_model_array, scalar
-from hierface.models.gaussian import EnergyPCA, mahalanobis_assign, mahalanobis_sq, weighted_covariances
+from hierface.models.gaussian import (EnergyPCA, covariances_from_moments, label_moments, mahalanobis_assign,
+                                      mahalanobis_sq, weighted_covariances)
 from hierface.models.tracks import TrackError, as_track_list, paired_tracks
 
 from .gmm import GMM
@@ -231,16 +232,19 @@ class LocalLinear:
 
 
 def shrunk_speech_covs(
-    B: np.ndarray, weights: np.ndarray, *, reg_covar: float
+    B: np.ndarray, weights: np.ndarray, *, reg_covar: float, n_clusters: int | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-cluster (or per-state) weighted speech means and covariances with shrinkage.
 
     Parameters
     ----------
     B : (N, d_s) speech frames
-    weights : (N, k) membership weights (one-hot for strict clusters, gamma for HMM states)
+    weights : (N, k) membership weights (gamma for HMM states), or (N,) integer labels of strict
+        clusters (their one-hot weights, built a block of rows at a time: no (N, k) array)
     reg_covar : float
         Ridge, relative to the mean speech variance.
+    n_clusters : int
+        ``k`` when ``weights`` are labels.
 
     Returns
     -------
@@ -253,7 +257,12 @@ def shrunk_speech_covs(
     N, ds = B.shape
     gmean = B.mean(axis=0)
     # all clusters at once, on the centred frames (weighted_covariances: moments as matrix products)
-    mass, means, covs = weighted_covariances(B - gmean, weights)
+    if np.ndim(weights) == 1:
+        if n_clusters is None:
+            raise ValueError("n_clusters is required when weights are cluster labels")
+        mass, means, covs = covariances_from_moments(*label_moments(B - gmean, weights, int(n_clusters)))
+    else:
+        mass, means, covs = weighted_covariances(B - gmean, weights)
     means += gmean
     means[mass <= 0] = gmean
     pooled = np.einsum("j,jab->ab", mass, covs) / max(mass.sum(), 1e-300)
@@ -382,9 +391,8 @@ class SAM:
         self.local_ = LocalLinear(k, joint_energy=self.joint_energy, projection=self.projection, speech_weight=w).fit(
             C, B, self.labels_
         )
-        onehot = np.zeros((C.shape[0], k))
-        onehot[np.arange(C.shape[0]), self.labels_] = 1.0
-        self.speech_means_, self.speech_covs_, mass = shrunk_speech_covs(B, onehot, reg_covar=self.reg_covar)
+        self.speech_means_, self.speech_covs_, mass = shrunk_speech_covs(B, self.labels_, reg_covar=self.reg_covar,
+                                                                         n_clusters=k)
         self.active_ = mass > 0
         n_empty = int(np.sum(~self.active_))
         n_small = int(np.sum((mass > 0) & (mass <= B.shape[1])))
