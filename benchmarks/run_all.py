@@ -82,7 +82,7 @@ def bench(work: str) -> list[dict]:
         dict(name="live", capability="Live serving: `hierface serve`, 1 stream of 10 minutes (model2)",
              json="live_model2_600s.json", row=row_live,
              cmd=f"{PY} benchmarks/bench_live.py --model {m2} --seconds 600 --max-lag 600 --animate-repeats 5"
-                 " --batches 1,4 --json benchmarks/results/live_model2_600s.json"),
+                 " --batches 1,4:auto --json benchmarks/results/live_model2_600s.json"),
     ]
 
 
@@ -258,7 +258,8 @@ def row_live(d):
     floor = f"real time: {s['fps_out']} fps = {1000 / s['fps_out']:.0f} ms/frame"
     one = next((r for r in d.get("batch_runs", []) if r.get("batch") == 1), None)
     if one is not None and d.get("batch") not in (None, 1):
-        fig = f"`--batch {d['batch']}`: " + fig
+        hold = f" --batch-hold-ms {d['batch_hold_ms']}" if d.get("batch_hold_ms") not in (None, "0", 0) else ""
+        fig = f"`--batch {d['batch']}{hold}`: " + fig
         p1 = one["per_session"][0]
         floor = (f"`--batch 1`, same run: {one['server_cpu_ms_per_frame']:.1f} ms/frame, latency median "
                  f"{p1['latency_ms']['median']:.0f} ms, p95 {p1['latency_ms']['p95']:.0f} ms, {p1['dropped']} dropped; " + floor)
