@@ -1,0 +1,271 @@
+"""Trajectory-regressor variants side by side: own voice (dev, cross-validation) and other voices.
+
+For each named variant of the regressor that ``hierface train`` fits (``REGRESS_DEFAULTS`` with some
+options changed, :data:`VARIANTS`), on a model2 trained on GRID s1 ``train``:
+
+* ``dev`` -- the speech stage's regressor refitted on all of ``train`` (in memory; the model's
+  hierarchy and saved stage are not touched) and scored on the 20 ``dev`` clips as ``hierface
+  evaluate`` scores them: shape and luminance RMS as ratios to the same run's ``mean_mouth``,
+  mouth-opening r, for ``regress`` and ``select``;
+* ``cv`` -- the first ``--max-folds`` of ``--folds`` folds over ``train``'s sentences (the folds of
+  ``hierface evaluate --folds``), the regressor refitted on each fold's training part: the same
+  figures for ``regress``;
+* ``voices`` -- that refitted stage driven by the five ``grid_other`` speakers' own sentences and by
+  espeak-ng speech of the ``dev`` transcripts (``benchmarks/bench_voices.py``'s measures): mean
+  mouth-opening r for ``select`` and ``regress``.
+
+Only the regressor is refitted (no SAM or HMCM), so a variant costs one fit on ``train`` and one per
+fold. From a fresh clone, after ``benchmarks/bench_visual_speech.py`` has built ``bench_work/``::
+
+    .venv/bin/python benchmarks/bench_regress_variants.py --variants default,mfcc13 --max-folds 3
+
+Prints a table and writes ``benchmarks/results/regress_variants.json`` (``--json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench_visual_speech import _commit, _cpu  # noqa: E402  (a sibling script: benchmarks/ is on sys.path)
+from bench_voices import DATA, build_corpus  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: Named variants: options of :class:`hierface.synthesis.regress.TrajectoryRegressor` over
+#: ``REGRESS_DEFAULTS``.
+VARIANTS: dict[str, dict] = {
+    "default": {},
+    "mfcc13": {"input_mfcc": 13},
+    "mfcc16": {"input_mfcc": 16},
+    "mfcc20": {"input_mfcc": 20},
+    "cepstra26": {"input_mfcc": 26},
+    "mlp_alpha10": {"mlp_alpha": 10.0},
+    "mlp_alpha30": {"mlp_alpha": 30.0},
+    "mlp_alpha100": {"mlp_alpha": 100.0},
+    "alpha30_ensemble5": {"mlp_alpha": 30.0, "n_ensemble": 5},
+    "mfcc13_alpha30": {"input_mfcc": 13, "mlp_alpha": 30.0},
+    "ensemble5": {"n_ensemble": 5},
+    "future32": {"windows": ((8, 24), (12, 32), (16, 32))},
+    "window12_32": {"windows": ((12, 32),)},
+    "blend_hmcm10": {"blend_hmcm": 0.1},
+    "blend_hmcm20": {"blend_hmcm": 0.2},
+    "blend_hmcm30": {"blend_hmcm": 0.3},
+}
+
+
+def parse_variant(text: str) -> tuple[str, dict]:
+    """``NAME`` of :data:`VARIANTS`, or ``NAME=JSON`` (options as a JSON object)."""
+    name, eq, spec = text.partition("=")
+    if eq:
+        try:
+            opts = json.loads(spec)
+        except json.JSONDecodeError as exc:
+            raise SystemExit(f"variant {name}: options are not a JSON object ({exc})")
+        if not isinstance(opts, dict):
+            raise SystemExit(f"variant {name}: options must be a JSON object, got {spec}")
+        return name, opts
+    if name not in VARIANTS:
+        raise SystemExit(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)} or give NAME=JSON")
+    return name, VARIANTS[name]
+
+
+def summarise(result, methods: list[str]) -> dict:
+    """Mean shape / luminance RMS as ratios to ``mean_mouth``, and mean opening r, per method."""
+    s = result.summary()
+    base = s["mean_mouth"]
+    out = {}
+    for m in methods:
+        if m not in s:
+            continue
+        out[m] = {"shape_ratio": s[m]["rms_shape_px"]["mean"] / base["rms_shape_px"]["mean"],
+                  "luminance_ratio": s[m]["rms_luminance"]["mean"] / base["rms_luminance"]["mean"],
+                  "rms_shape_px": s[m]["rms_shape_px"]["mean"], "rms_luminance": s[m]["rms_luminance"]["mean"],
+                  "mouth_open_corr": s[m]["mouth_open_corr"]["mean"], "n": s[m]["n_observations"]}
+    return out
+
+
+class BlendedStage:
+    """A speech stage whose regressed trajectory is ``(1 - w) regress + w hmcm`` (``select`` picks real
+    mouths along that blend): the candidate "average of the regressor's and the HMCM's trajectories"."""
+
+    def __init__(self, synth, weight: float) -> None:
+        self.inner, self.weight = synth, float(weight)
+        self.node, self.synths, self.speech_model = synth.node, synth.synths, synth.speech_model
+
+    def predict(self, audio, audio_rate, *, method="regress", n_frames=None, **options):
+        out = options.pop("output", None)
+        if method == "select":
+            method, out = "regress", "select"
+        if method != "regress":
+            return self.inner.predict(audio, audio_rate, method=method, n_frames=n_frames, **options)
+        C = ((1.0 - self.weight) * self.inner.predict(audio, audio_rate, method="regress", n_frames=n_frames)
+             + self.weight * self.inner.predict(audio, audio_rate, method="hmcm", n_frames=n_frames))
+        return self.synths["regress"].select(C) if out == "select" else C
+
+
+def fit_stage(train_obs, node: str, options: dict):
+    """The speech stage with only the trajectory regressor, ``REGRESS_DEFAULTS`` updated by ``options``
+    (``blend_hmcm`` = w: also the HMCM, and the trajectory blended with it, :class:`BlendedStage`)."""
+    from hierface.synthesis.pipeline import REGRESS_DEFAULTS, SpeechSynthesiser
+
+    opts = dict(options)
+    blend = opts.pop("blend_hmcm", None)
+    key = (tuple(o.name for o in train_obs), json.dumps(opts, sort_keys=True, default=str), bool(blend))
+    if key not in _FITTED:  # blends of the same fit at other weights reuse it
+        _FITTED[key] = SpeechSynthesiser.fit(train_obs, node=node, methods=["regress"] + (["hmcm"] if blend else []),
+                                             regress_options={**REGRESS_DEFAULTS, **opts})
+    synth = _FITTED[key]
+    return BlendedStage(synth, blend) if blend else synth
+
+
+_FITTED: dict = {}
+
+
+def run_variant(name: str, options: dict, *, model, node, train_obs, dev_obs, dev_silences, dev, other, folds,
+                max_folds: int, skip_cv: bool, skip_dev: bool, skip_voices: bool) -> dict:
+    from hierface.evaluation.speech_eval import EvaluationResult, NodeGeometry, corpus_silences, score_observations
+    from hierface.evaluation.voices import cross_speaker, tts_against_speaker
+
+    geom = NodeGeometry(model.node_model(node), tuple(model.spec.node(node).landmarks))
+    row: dict = {"options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()}}
+    t0 = time.process_time()
+    if not skip_dev:
+        synth = fit_stage(train_obs, node, options)
+        reg = synth.synths["regress"]
+        row["fit_cpu_s"] = round(time.process_time() - t0, 1)
+        row["window"] = [int(reg.past_), int(reg.future_)]
+        row["alpha"] = float(reg.alpha_)
+        res = EvaluationResult()
+        score_observations(geom, synth, dev_obs, methods=["regress", "select", "mean_mouth"], result=res,
+                           silences=dev_silences)
+        row["dev"] = summarise(res, ["regress", "select"])
+        print(f"[{name}] dev: {json.dumps(row['dev'])}", flush=True)
+    if not skip_dev and not skip_voices:
+        row["voices"] = {}
+        for m in ("select", "regress"):
+            o = cross_speaker(model, synth, other, method=m)
+            t = tts_against_speaker(model, synth, dev, method=m)
+            row["voices"][m] = {"other_r": o["mean_own"], "other_min_r": o["min_own"],
+                                "other_mismatched_r": o["mean_mismatched"], "tts_r": t["mean"],
+                                "other_per_clip": o["own"]}
+        brief = {m: {k: v for k, v in x.items() if k != "other_per_clip"} for m, x in row["voices"].items()}
+        print(f"[{name}] voices: {json.dumps(brief)}", flush=True)
+
+    if not skip_cv:
+        by_name = {o.name: o for o in train_obs}
+        cv = EvaluationResult()
+        silences = corpus_silences(train_corpus_of(model))
+        for k, test_names in enumerate(folds[:max_folds]):
+            test = [by_name[n] for n in test_names]
+            train = [o for n, o in by_name.items() if n not in set(test_names)]
+            fold_synth = fit_stage(train, node, options)
+            row.setdefault("cv_windows", []).append([int(fold_synth.synths["regress"].past_),
+                                                     int(fold_synth.synths["regress"].future_)])
+            score_observations(geom, fold_synth, test, methods=["regress", "mean_mouth"], result=cv,
+                               silences=silences)
+            print(f"[{name}] fold {k + 1}/{max_folds} done", flush=True)
+        row["cv"] = summarise(cv, ["regress"])
+        print(f"[{name}] cv: {json.dumps(row['cv'])}", flush=True)
+    row["total_cpu_s"] = round(time.process_time() - t0, 1)
+    return row
+
+
+_CORPUS = {}
+
+
+def train_corpus_of(model):
+    from hierface.synthesis.stage import model_corpus
+
+    if "train" not in _CORPUS:
+        _CORPUS["train"] = model_corpus(model, _CORPUS.get("path"))
+    return _CORPUS["train"]
+
+
+def table(rows: dict) -> str:
+    head = ("| variant | window | dev regress shape / lum / r | dev select shape / lum / r | CV regress shape / lum / r "
+            "| other select r | other regress r | espeak select r | espeak regress r |")
+    lines = [head, "|---" * 9 + "|"]
+
+    def trio(d):
+        return f"{d['shape_ratio']:.3f} / {d['luminance_ratio']:.3f} / {d['mouth_open_corr']:.3f}" if d else "-"
+
+    for name, r in rows.items():
+        v = r.get("voices", {})
+        w = r.get("window") or (r.get("cv_windows") or [["?", "?"]])[0]
+        lines.append(f"| {name} | -{w[0]}..+{w[1]} | {trio(r.get('dev', {}).get('regress'))} | "
+                     f"{trio(r.get('dev', {}).get('select'))} | {trio(r.get('cv', {}).get('regress'))} | "
+                     + " | ".join(f"{v[m][k]:.3f}" if m in v else "-" for k in ("other_r", "tts_r")
+                                  for m in ("select", "regress")) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", default=str(ROOT / "bench_work" / "m2"), help="model2 trained on GRID s1 train")
+    ap.add_argument("--train-corpus", help="its training corpus, if it has moved")
+    ap.add_argument("--work", default=str(ROOT / "bench_work"), help="where the dev and grid_other corpora go (reused)")
+    ap.add_argument("--variants", default="default", help="comma-separated NAME or NAME=JSON (see VARIANTS)")
+    ap.add_argument("--folds", type=int, default=10)
+    ap.add_argument("--max-folds", type=int, default=3)
+    ap.add_argument("--skip-cv", action="store_true", help="no cross-validation")
+    ap.add_argument("--skip-dev", action="store_true", help="no fit on all of train (no dev and no voices figures)")
+    ap.add_argument("--skip-voices", action="store_true", help="no grid_other and espeak-ng figures")
+    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "regress_variants.json"))
+    args = ap.parse_args()
+
+    from hierface.corpus.store import Corpus
+    from hierface.evaluation.speech_eval import corpus_silences, encode_corpus_node, make_folds
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.synthesis.pipeline import Observation
+    from hierface.synthesis.stage import node_observations, speech_node
+
+    variants = [parse_variant(v) for v in args.variants.split(",") if v]
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    log = work / "bench_regress_variants.log"
+    other = Corpus(build_corpus(sorted(str(p) for p in (DATA / "grid_other").glob("*.mpg")), work / "grid_other",
+                                log))
+    dev_dir = DATA / "grid_s1" / "dev"
+    dev = Corpus(build_corpus(sorted(str(p) for p in dev_dir.glob("*.mpg")), work / "s1_dev", log,
+                              align_dir=dev_dir))
+    model = HierarchicalModel.load(args.model)
+    node = speech_node(model)
+    _CORPUS["path"] = args.train_corpus
+    train_obs = node_observations(model, train_corpus_of(model), node)
+    C = encode_corpus_node(model, dev, node)
+    dev_obs = [Observation(o.name, C[o.frame_start:o.frame_stop], dev.observation_audio(o.name),
+                           dev.audio_sample_rate, dev.fps) for o in dev.observations]
+    folds = make_folds([o.name for o in train_obs], args.folds, seed=0)
+    results = {"host": {"cpu": _cpu(), "python": platform.python_version(), "load": os.getloadavg()},
+               "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "model": str(args.model),
+               "command": "benchmarks/bench_regress_variants.py " + " ".join(sys.argv[1:]), "variants": {}}
+    dest = Path(args.json)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    for name, opts in variants:
+        results["variants"][name] = run_variant(name, opts, model=model, node=node, train_obs=train_obs,
+                                                dev_obs=dev_obs, dev_silences=corpus_silences(dev), dev=dev,
+                                                other=other, folds=folds, max_folds=args.max_folds,
+                                                skip_cv=args.skip_cv, skip_dev=args.skip_dev,
+                                                skip_voices=args.skip_voices)
+        results["host"]["load_end"] = os.getloadavg()
+        dest.write_text(json.dumps(results, indent=2, default=_jsonable) + "\n", encoding="utf-8")
+    print("\n" + table(results["variants"]))
+    print(f"\nwrote {dest}")
+
+
+def _jsonable(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    raise TypeError(f"not JSON: {type(x)}")
+
+
+if __name__ == "__main__":
+    main()
