@@ -17,7 +17,7 @@ options changed, :data:`VARIANTS`), on a model2 trained on GRID s1 ``train``:
 Only the regressor is refitted (no SAM or HMCM), so a variant costs one fit on ``train`` and one per
 fold. From a fresh clone, after ``benchmarks/bench_visual_speech.py`` has built ``bench_work/``::
 
-    .venv/bin/python benchmarks/bench_regress_variants.py --variants default,mfcc13 --max-folds 3
+    .venv/bin/python benchmarks/bench_regress_variants.py --variants speech_pca,mfcc13_alpha30 --max-folds 3
 
 Prints a table and writes ``benchmarks/results/regress_variants.json`` (``--json``).
 """
@@ -39,25 +39,34 @@ from bench_voices import DATA, build_corpus  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: The regressor ``hierface train`` fitted until 2026-12-23 (when ``REGRESS_DEFAULTS`` became 13 MFCCs
+#: with a perceptron penalty of 30): the speech PCA, scikit-learn's L2 penalty 0.01. The variants
+#: below are changes of it.
+SPEECH_PCA = {"input_mfcc": 0, "mlp_alpha": 0.01}
+
 #: Named variants: options of :class:`hierface.synthesis.regress.TrajectoryRegressor` over
-#: ``REGRESS_DEFAULTS``.
+#: ``REGRESS_DEFAULTS`` (``default``: today's, whatever it is), plus ``seed`` (the stage's seed) and
+#: ``blend_hmcm`` (:class:`BlendedStage`).
 VARIANTS: dict[str, dict] = {
     "default": {},
-    "mfcc13": {"input_mfcc": 13},
-    "mfcc16": {"input_mfcc": 16},
-    "mfcc20": {"input_mfcc": 20},
-    "cepstra26": {"input_mfcc": 26},
-    "mlp_alpha10": {"mlp_alpha": 10.0},
-    "mlp_alpha30": {"mlp_alpha": 30.0},
-    "mlp_alpha100": {"mlp_alpha": 100.0},
-    "alpha30_ensemble5": {"mlp_alpha": 30.0, "n_ensemble": 5},
-    "mfcc13_alpha30": {"input_mfcc": 13, "mlp_alpha": 30.0},
-    "ensemble5": {"n_ensemble": 5},
-    "future32": {"windows": ((8, 24), (12, 32), (16, 32))},
-    "window12_32": {"windows": ((12, 32),)},
-    "blend_hmcm10": {"blend_hmcm": 0.1},
-    "blend_hmcm20": {"blend_hmcm": 0.2},
-    "blend_hmcm30": {"blend_hmcm": 0.3},
+    "speech_pca": SPEECH_PCA,
+    "speech_pca_seed1": {**SPEECH_PCA, "seed": 1},
+    "mfcc13": {**SPEECH_PCA, "input_mfcc": 13},
+    "mfcc16": {**SPEECH_PCA, "input_mfcc": 16},
+    "mfcc20": {**SPEECH_PCA, "input_mfcc": 20},
+    "cepstra26": {**SPEECH_PCA, "input_mfcc": 26},
+    "mlp_alpha10": {**SPEECH_PCA, "mlp_alpha": 10.0},
+    "mlp_alpha30": {**SPEECH_PCA, "mlp_alpha": 30.0},
+    "mlp_alpha30_seed1": {**SPEECH_PCA, "mlp_alpha": 30.0, "seed": 1},
+    "mlp_alpha100": {**SPEECH_PCA, "mlp_alpha": 100.0},
+    "alpha30_ensemble5": {**SPEECH_PCA, "mlp_alpha": 30.0, "n_ensemble": 5},
+    "mfcc13_alpha30": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 30.0},
+    "mfcc13_alpha30_seed1": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 30.0, "seed": 1},
+    "mfcc13_alpha10": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 10.0},
+    "future32": {**SPEECH_PCA, "windows": ((8, 24), (12, 32), (16, 32))},
+    "blend_hmcm10": {**SPEECH_PCA, "blend_hmcm": 0.1},
+    "blend_hmcm20": {**SPEECH_PCA, "blend_hmcm": 0.2},
+    "blend_hmcm30": {**SPEECH_PCA, "blend_hmcm": 0.3},
 }
 
 
@@ -113,15 +122,17 @@ class BlendedStage:
 
 def fit_stage(train_obs, node: str, options: dict):
     """The speech stage with only the trajectory regressor, ``REGRESS_DEFAULTS`` updated by ``options``
-    (``blend_hmcm`` = w: also the HMCM, and the trajectory blended with it, :class:`BlendedStage`)."""
+    (``blend_hmcm`` = w: also the HMCM, and the trajectory blended with it, :class:`BlendedStage`;
+    ``seed``: the stage's seed, :meth:`SpeechSynthesiser.fit`)."""
     from hierface.synthesis.pipeline import REGRESS_DEFAULTS, SpeechSynthesiser
 
     opts = dict(options)
     blend = opts.pop("blend_hmcm", None)
-    key = (tuple(o.name for o in train_obs), json.dumps(opts, sort_keys=True, default=str), bool(blend))
+    seed = int(opts.pop("seed", 0))
+    key = (tuple(o.name for o in train_obs), json.dumps(opts, sort_keys=True, default=str), bool(blend), seed)
     if key not in _FITTED:  # blends of the same fit at other weights reuse it
         _FITTED[key] = SpeechSynthesiser.fit(train_obs, node=node, methods=["regress"] + (["hmcm"] if blend else []),
-                                             regress_options={**REGRESS_DEFAULTS, **opts})
+                                             seed=seed, regress_options={**REGRESS_DEFAULTS, **opts})
     synth = _FITTED[key]
     return BlendedStage(synth, blend) if blend else synth
 
