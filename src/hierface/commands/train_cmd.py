@@ -69,8 +69,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--regress-input", type=int, default=None, metavar="N",
                    help="what the trajectory regressor reads: N of the front end's normalised cepstra, or 0 for "
                         "the speech PCA that SAM and HMCM read (default 13: the MFCCs the speech PCA is made of, "
-                        "best for the own voice and other voices alike; 26 follows the training speaker's own "
-                        "voice better and other voices clearly worse, docs/synthesis.md)")
+                        "better than the PCA for the own voice and no worse for other voices; 26 follows the "
+                        "training speaker's own voice better and other voices clearly worse, docs/synthesis.md)")
     p.add_argument("--force", action="store_true", help="replace an existing, different model at --out")
     add_cluster_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
