@@ -96,9 +96,9 @@ def reconstruct_observation(model_dir: str | Path, observation: str, out: str | 
     frames = render_stream(model, tracks, rate=rate, fps=fps, n_frames=n_out, renderer=renderer)
     originals = corpus.iter_frames(obs.frame_start, obs.frame_stop)
     if progress:
-        from tqdm import tqdm
+        from hierface.progress import progress_bar
 
-        frames = tqdm(frames, total=n_out, desc="reconstruct", unit="frame", leave=False, dynamic_ncols=True)
+        frames = progress_bar(frames, total=n_out, desc="reconstruct", unit="frame", leave=False)
     audio = corpus.observation_audio(observation)
     W, H = corpus.frame_size
     size = (2 * W, H) if compare else (W, H)

@@ -1037,7 +1037,7 @@ def train_hierarchy(
     jobs : int
         Threads for the per-chunk PCAs (numpy releases the GIL).
     progress : bool
-        tqdm bars on stderr.
+        progress on stderr (a bar on a terminal, a line every 30 s in a log).
     client : dask.distributed.Client or hierface.cluster.dask_run.SYNC, optional
         Run the texture pass's chunk PCAs and merges on this cluster (same chunks, same merge
         tree, so the same model within round-off; :mod:`hierface.cluster`).

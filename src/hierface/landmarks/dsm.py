@@ -626,7 +626,8 @@ class DSMTracker:
             Train on at most this many labelled frames (evenly spread in time,
             always including every seed), bounding memory and fit time.
         progress
-            True for a tqdm bar, or a callable ``progress(done, total)``.
+            True for progress on stderr (a bar on a terminal, a line every 30 s in a log), or a callable
+            ``progress(done, total)``.
 
         Returns
         -------

@@ -904,9 +904,9 @@ def _encode_frames(model, tr, n, out_mp4, *, renderer, fps, audio, audio_rate, c
 
     it = render_frames(model, tr, rate=fps, fps=fps, n_frames=n, renderer=renderer)
     if progress:
-        from tqdm import tqdm
+        from hierface.progress import progress_bar
 
-        it = tqdm(it, total=n, desc="render", unit="frame", leave=False, dynamic_ncols=True)
+        it = progress_bar(it, total=n, desc="render", unit="frame", leave=False)
     it = iter(it)
     try:
         first = next(it)
