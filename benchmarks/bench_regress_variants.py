@@ -39,9 +39,9 @@ from bench_voices import DATA, build_corpus  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: The regressor ``hierface train`` fitted until 2026-12-23 (when ``REGRESS_DEFAULTS`` became 13 MFCCs
-#: with a perceptron penalty of 30): the speech PCA, scikit-learn's L2 penalty 0.01. The variants
-#: below are changes of it.
+#: The regressor ``hierface train`` fits (``REGRESS_DEFAULTS``): the speech PCA, scikit-learn's L2
+#: penalty 0.01, written out so that a run names what it compared against. The variants below are
+#: changes of it.
 SPEECH_PCA = {"input_mfcc": 0, "mlp_alpha": 0.01}
 
 #: Named variants: options of :class:`hierface.synthesis.regress.TrajectoryRegressor` over

@@ -102,11 +102,6 @@ STATIC = [
      "regressor 386 s wall (load ~15, commit e00ccc8)", "the fits before, same data: SAM 23.3 s, HMCM 96.9 s of CPU "
      "(3.4x, 10.4x)", "AMD EPYC, 2 CPUs", "2026-12-17", "fc77f8b",
      "`.venv/bin/python benchmarks/bench_speech_fit.py fit bench_work/m2 --out new.npz` (`benchmarks/results/speech_fit_m2r.json`)"),
-    ("Synthesise: other voices drive the mouth (five `grid_other` speakers; espeak-ng)", "select (default): other "
-     "speakers' opening r **0.626** (lowest 0.470), espeak-ng **0.360**; regress 0.640 / 0.325", "the regressor "
-     "before, same run: select 0.596 / 0.347, regress 0.615 / 0.321; mismatched sentences 0.374",
-     "AMD EPYC, 2 CPUs, load 13-19", "2026-12-23 19:52", "fcf3b7c",
-     "`.venv/bin/python benchmarks/bench_voices.py --model bench_work/m2`"),
     ("Evaluate: McGurk experiment (simulated 20 participants)", "planted effect recovered: type F(1, 19) = 68.9, "
      "size F(2, 38) = 12.1 (responses **simulated**, not human)", "planted P(McGurk) real 0.45-0.75, synthetic "
      "0.35-0.42", "AMD EPYC, 2 CPUs, Chromium 156, load 12-15", "2026-12-17 22:11", "dd4b72a",

@@ -143,8 +143,7 @@ def test_train_retrains_a_missing_synthesiser_of_a_model_without_checksums(train
 
 
 def test_evaluate_cross_validates_the_cepstra_regressor(trained, synthetic_corpus, tmp_path, monkeypatch, capsys):
-    """``evaluate --regress-input 26``: each fold's regressor reads 26 cepstra (not given: the default, 13
-    MFCCs; 0: the speech PCA)."""
+    """``evaluate --regress-input 26``: each fold's regressor reads 26 cepstra (the default, the speech PCA)."""
     from hierface.synthesis.pipeline import SpeechSynthesiser
 
     fitted = []
@@ -159,9 +158,8 @@ def test_evaluate_cross_validates_the_cepstra_regressor(trained, synthetic_corpu
     argv = ["-q", "evaluate", str(synthetic_corpus.root), "--model", str(trained), "--folds", "4",
             "--max-folds", "1", "--method", "regress,mean_mouth"]
     assert main(argv + ["--regress-input", "26", "--out", str(tmp_path / "e26")]) == 0
-    assert main(argv + ["--out", str(tmp_path / "e13")]) == 0
-    assert main(argv + ["--regress-input", "0", "--out", str(tmp_path / "e0")]) == 0
-    assert fitted == [26, 13, 0]
+    assert main(argv + ["--out", str(tmp_path / "e0")]) == 0
+    assert fitted == [26, 0]
     m = json.loads((tmp_path / "e26" / "metrics.json").read_text())
     assert m["regress"]["rms_shape_px"]["mean"] > 0 and m["regress"]["n_observations"] >= 2
     capsys.readouterr()
@@ -170,11 +168,9 @@ def test_evaluate_cross_validates_the_cepstra_regressor(trained, synthetic_corpu
 
 
 def test_train_regress_input_refits_only_the_speech_stage(trained, synthetic_corpus, tmp_path, capsys):
-    """The default regressor reads 13 MFCCs with a perceptron penalty of 30, so a stage saved before
-    ``regress_input_mfcc`` and ``regress_mlp_alpha`` were recorded (the speech PCA, penalty 0.01) is out
-    of date and refitted; ``--regress-input 26`` refits the speech stage alone (the hierarchy is kept) on
-    the front end's 26 cepstra, ``--regress-input 0`` on the speech PCA, and going back to the default
-    refits it again."""
+    """The default regressor reads the speech PCA, so a stage saved before ``regress_input_mfcc`` was
+    recorded is up to date; ``--regress-input 26`` refits the speech stage alone (the hierarchy is kept)
+    on the front end's 26 cepstra, and going back to the default refits it again."""
     import shutil
 
     from hierface.hierarchy.model import HierarchicalModel
@@ -182,20 +178,15 @@ def test_train_regress_input_refits_only_the_speech_stage(trained, synthetic_cor
 
     model_dir = tmp_path / "m2"
     shutil.copytree(trained, model_dir)
-    stage = HierarchicalModel.load(model_dir).manifest["stages"]["speech"]
-    assert stage["regress_input_mfcc"] == 13 and stage["regress_mlp_alpha"] == 30.0
+    assert HierarchicalModel.load(model_dir).manifest["stages"]["speech"]["regress_input_mfcc"] == 0
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    manifest["stages"]["speech"].pop("regress_input_mfcc")
+    (model_dir / "manifest.json").write_text(json.dumps(manifest))
     argv = ["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(model_dir),
             "--states", "20", "--max-components", "150"]
     capsys.readouterr()
     assert main(argv) == 0
     assert "speech synthesisers up to date" in capsys.readouterr().out
-    manifest = json.loads((model_dir / "manifest.json").read_text())
-    manifest["stages"]["speech"].pop("regress_input_mfcc")
-    manifest["stages"]["speech"].pop("regress_mlp_alpha")
-    (model_dir / "manifest.json").write_text(json.dumps(manifest))
-    assert main(argv) == 0  # a stage from before: the speech PCA, penalty 0.01
-    out = capsys.readouterr().out
-    assert "hierarchy up to date" in out and "speech synthesisers up to date" not in out and "REGRESS" in out
     assert main(argv + ["--regress-input", "26"]) == 0
     out = capsys.readouterr().out
     assert "hierarchy up to date" in out and "speech synthesisers up to date" not in out and "REGRESS" in out
@@ -205,15 +196,10 @@ def test_train_regress_input_refits_only_the_speech_stage(trained, synthetic_cor
     assert synth.synths["regress"].input_mfcc == 26 and synth.synths["regress"].n_features_in_ == 26
     assert main(argv + ["--regress-input", "26"]) == 0
     assert "speech synthesisers up to date" in capsys.readouterr().out
-    assert main(argv + ["--regress-input", "0"]) == 0  # the speech PCA
+    assert main(argv) == 0  # back to the default: the speech PCA
     assert "speech synthesisers up to date" not in capsys.readouterr().out
     synth = load_speech_stage(HierarchicalModel.load(model_dir))
     assert synth.synths["regress"].input_mfcc == 0
     assert synth.synths["regress"].n_features_in_ == synth.speech_model.n_components_
-    assert main(argv) == 0  # back to the default: 13 MFCCs
-    assert "speech synthesisers up to date" not in capsys.readouterr().out
-    synth = load_speech_stage(HierarchicalModel.load(model_dir))
-    assert synth.synths["regress"].input_mfcc == 13 and synth.synths["regress"].n_features_in_ == 13
-    assert synth.synths["regress"].mlp_alpha == 30.0
     assert main(argv + ["--regress-input", "27"]) == 2  # a HierfaceError: one line, no traceback
     assert "--regress-input 27" in capsys.readouterr().err

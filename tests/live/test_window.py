@@ -201,10 +201,10 @@ def test_real_speech_through_a_trained_regressor(live_model, shared_data):
 
     audio, rate = load_speech(sorted((shared_data / "speech" / "librivox").glob("*.wav"))[0])
     pred = live_model.predictor("regress")
-    assert stream_mfcc(pred) == 13  # the default regressor reads the 13 normalised MFCCs the speech PCA is made of
+    assert stream_mfcc(pred) is None  # the default regressor reads the speech PCA, as SAM does
     S = causal_speech_params(live_model.synth.speech_model, speech_signal(audio, rate), live_model.prior_mean,
                              n_mfcc=stream_mfcc(pred))
-    assert S.shape[1] == 13 > live_model.synth.speech_model.n_components_
+    assert S.shape[1] == live_model.synth.speech_model.n_components_
     L = live_model.lookahead_frames("regress", None)
     got = bounded_predict(pred, S, lookahead=L)
     want = _per_window(pred, S, L)

@@ -91,27 +91,16 @@ def to50(o):
     return to_param_rate(o.appearance, fps=o.fps)
 
 
-def test_the_default_regressor_reads_the_speech_pcas_own_mfccs():
-    """By default the regressor reads the front end's 13 normalised MFCCs, the rows the speech PCA of SAM
-    and HMCM is made of, none cut away (on GRID it follows the own voice and other voices both better than
-    the PCA, docs/synthesis.md), with a perceptron penalty of 30; a warping front end gives it the speech
-    parameters, and ``input_mfcc=0`` asks for them."""
+def test_the_default_regressor_reads_the_speech_parameters():
+    """By default the regressor reads the speech PCA that SAM and HMCM read (it follows other voices better
+    than the cepstra, docs/synthesis.md)."""
     from hierface.synthesis.pipeline import REGRESS_DEFAULTS, regressor_input_mfcc
 
-    assert REGRESS_DEFAULTS["input_mfcc"] == 13 and regressor_input_mfcc("cmn") == 13
-    assert regressor_input_mfcc("vtln-cmvn") == 0 and regressor_input_mfcc("cmn", {"input_mfcc": 0}) == 0
-    assert REGRESS_DEFAULTS["mlp_alpha"] == 30.0
+    assert REGRESS_DEFAULTS["input_mfcc"] == 0 and regressor_input_mfcc("cmn") == 0
     synth = SpeechSynthesiser.fit(_observations(), node="mouth", methods=["regress"], n_states=4, n_clusters=4,
                                   regress_options={"model": "ridge"})
     reg = synth.synths["regress"]
-    assert reg.input_mfcc == 13 and reg.n_features_in_ == 13 and reg.mlp_alpha == 30.0
-    assert synth.settings["regress_input_mfcc"] == 13 and synth.settings["regress_mlp_alpha"] == 30.0
-    assert synth.speech_model.n_components_ < 13  # the PCA keeps fewer: the regressor sees what it drops
+    assert reg.input_mfcc == 0 and reg.n_features_in_ == synth.speech_model.n_components_
+    assert synth.settings["regress_input_mfcc"] == 0
     probe = vowel_speech(1.15, seed=98, f0=190.0).astype(np.float32)
-    mfcc = synth.speech_model.features(probe, sample_rate=16000, n_frames=150)
-    assert_allclose(synth.regressor_input(probe, 16000, n_frames=150), mfcc, atol=1e-9)
-    pca = SpeechSynthesiser.fit(_observations(), node="mouth", methods=["regress"], n_states=4, n_clusters=4,
-                                regress_options={"model": "ridge", "input_mfcc": 0})
-    assert pca.synths["regress"].input_mfcc == 0
-    assert pca.synths["regress"].n_features_in_ == pca.speech_model.n_components_
-    assert_allclose(pca.regressor_input(probe, 16000, n_frames=150), pca.speech_params(probe, 16000, n_frames=150))
+    assert_allclose(synth.regressor_input(probe, 16000, n_frames=150), synth.speech_params(probe, 16000, n_frames=150))

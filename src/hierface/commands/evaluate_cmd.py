@@ -30,10 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speech-deltas", type=int, default=0, metavar="N",
                    help="cross-validation: append N orders of delta speech features (option; 0 = thesis). "
                         "Held-out evaluation uses the model's own setting")
-    p.add_argument("--regress-input", type=int, default=None, metavar="N",
+    p.add_argument("--regress-input", type=int, default=0, metavar="N",
                    help="cross-validation: the trajectory regressor reads N of the front end's normalised "
-                        "cepstra, or 0 the speech PCA (default: what hierface train fits, 13 cepstra). Held-out "
-                        "evaluation uses the model's own regressor")
+                        "cepstra (0 = the speech PCA, as hierface train fits by default). Held-out evaluation "
+                        "uses the model's own regressor")
     p.add_argument("--other-speakers", metavar="CORPUS3",
                    help="a corpus of other people speaking (needs --model): each clip's own speech drives the "
                         "model and its predicted mouth opening is correlated with the opening in that clip's "
@@ -50,7 +50,7 @@ def _fit_options(args: argparse.Namespace) -> dict | None:
     options: dict = {}
     if args.speech_deltas:
         options["speech_deltas"] = args.speech_deltas
-    if args.regress_input is not None:  # not given: the default regressor
+    if args.regress_input:  # 0 is the default regressor
         options["regress_options"] = regress_input_options(args.regress_input)
     return options or None
 

@@ -68,9 +68,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="cepstral coefficients per speech frame (default 13; at most 26)")
     p.add_argument("--regress-input", type=int, default=None, metavar="N",
                    help="what the trajectory regressor reads: N of the front end's normalised cepstra, or 0 for "
-                        "the speech PCA that SAM and HMCM read (default 13: the MFCCs the speech PCA is made of, "
-                        "better than the PCA for the own voice and no worse for other voices; 26 follows the "
-                        "training speaker's own voice better and other voices clearly worse, docs/synthesis.md)")
+                        "the speech PCA that SAM and HMCM read (default 0: follows other voices and synthetic speech "
+                        "best; 26 follows the training speaker's own voice about 1 %% better, docs/synthesis.md)")
     p.add_argument("--force", action="store_true", help="replace an existing, different model at --out")
     add_cluster_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -200,16 +199,12 @@ def _train_speech(model, args: argparse.Namespace) -> None:
     wanted = {"methods": methods, "n_states": args.states, "appearance_energy": args.synth_energy, "seed": args.seed,
               "speech_deltas": args.speech_deltas, "speech_frontend": args.speech_frontend,
               "speech_n_mfcc": args.speech_mfcc}
-    if "regress" in methods:  # a regressor on other input or with another penalty than today's is retrained
-        from hierface.synthesis.pipeline import REGRESS_DEFAULTS, regressor_input_mfcc
+    if "regress" in methods:  # a regressor on other input than today's default is retrained
+        from hierface.synthesis.pipeline import regressor_input_mfcc
 
         wanted["regress_input_mfcc"] = regressor_input_mfcc(args.speech_frontend, regress_options)
-        wanted["regress_mlp_alpha"] = float({**REGRESS_DEFAULTS, **(regress_options or {})}["mlp_alpha"])
-    from hierface.synthesis.pipeline import LEGACY_MLP_ALPHA
-
     # of a stage saved without them
-    defaults = {"speech_deltas": 0, "speech_frontend": "cmn", "speech_n_mfcc": 13, "regress_input_mfcc": 0,
-                "regress_mlp_alpha": LEGACY_MLP_ALPHA}
+    defaults = {"speech_deltas": 0, "speech_frontend": "cmn", "speech_n_mfcc": 13, "regress_input_mfcc": 0}
     done = model.manifest.get("stages", {}).get("speech")
     if done and all((sorted(done.get(k, [])) == sorted(v)) if k == "methods" else
                     done.get(k, defaults.get(k)) == v for k, v in wanted.items()

@@ -54,15 +54,11 @@ SYNTHESIS_METHODS: dict[str, tuple[str, dict]] = {
     "sam": ("sam", {}),
 }
 #: The trajectory regressor ``hierface train`` fits: the window and penalty chosen by ridge
-#: cross-validation, then an average of three perceptrons on that window with an L2 penalty of 30,
-#: on the front end's 13 normalised MFCCs (``input_mfcc`` 13: the speech PCA's own input, none of
-#: it cut away). Against the speech PCA (``input_mfcc`` 0) and scikit-learn's penalty 0.01 it
-#: follows the training speaker and other voices both a little better; the front end's 26 cepstra
-#: (``input_mfcc`` 26) follow the own voice better still and other voices clearly worse
-#: (docs/synthesis.md has the figures).
-REGRESS_DEFAULTS: dict = {"model": "mlp", "hidden": 256, "n_ensemble": 3, "mlp_alpha": 30.0, "input_mfcc": 13}
-#: ``mlp_alpha`` of a regressor stage saved before it was recorded (the perceptrons' default then).
-LEGACY_MLP_ALPHA = 0.01
+#: cross-validation, then an average of perceptrons on that window, on the speech PCA that SAM
+#: and HMCM read (``input_mfcc`` 0). The front end's 26 normalised cepstra (``input_mfcc`` 26,
+#: ``train --regress-input 26``) follow the training speaker's own voice about 1 % better and
+#: other voices and synthetic speech clearly worse (docs/synthesis.md has the figures).
+REGRESS_DEFAULTS: dict = {"model": "mlp", "hidden": 256, "n_ensemble": 3, "input_mfcc": 0}
 #: The method ``animate`` and ``mcgurk build`` use unless told otherwise (the best on held-out data,
 #: docs/synthesis.md); ``THESIS_METHOD`` is the thesis's own.
 DEFAULT_METHOD = "select"
@@ -298,7 +294,6 @@ class SpeechSynthesiser:
                     "speech_deltas": int(speech_deltas), "delta_window": int(delta_window), "seed": seed,
                     "speech_frontend": speech_frontend, "speech_n_mfcc": int(speech_n_mfcc),
                     "regress_input_mfcc": int(synths["regress"].input_mfcc) if "regress" in synths else 0,
-                    "regress_mlp_alpha": float(synths["regress"].mlp_alpha) if "regress" in synths else 0.0,
                     "n_observations": len(data.names), "n_frames_50hz": n_frames,
                     "skipped_observations": data.skipped, "speech_components": int(speech_model.n_components_),
                     "timings": timings}
