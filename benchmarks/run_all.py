@@ -110,13 +110,14 @@ STATIC = [
      "HMCM 0.761 / 0.795)", "other clip's speech r 0.263", "AMD EPYC, 2 CPUs, load 8-11", "2026-12-18 03:20",
      "1652d17",
      "`.venv/bin/python -m pytest -s tests/synthesis/test_truth_opening.py`"),
-    ("Test suite, fresh clone (CI=true)", "**892 passed**, 1 skipped in **1000 s** of pytest (16.7 min; `make demo` "
-     "and a live test file beside it)", "quiet host, 5dc11a6: 871 passed in 641 s; 2-core VM, 2026-12-12: 565 "
-     "passed in 400 s", "AMD EPYC, 2 CPUs", "2026-12-18 04:59", "a22efd9", "`CI=true bash .ci/run`"),
-    ("Demo (`make demo`, fresh clone, including its install)", "**6 min 38 s**, exit 0, 1.76 GiB peak; default "
-     "`select` mouth vs the generator's true opening r = 0.802", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765); "
-     "AMD EPYC, 2026-12-17, 03e0c14, load ~1: 4 min 20 s (r 0.794)",
-     "AMD EPYC, 2 CPUs, the test suite running beside it", "2026-12-18 04:47", "a22efd9", "`make demo`"),
+    ("Test suite, fresh clone (CI=true)", "**972 passed**, 1 skipped in **794 s** of pytest (14.8 min with the "
+     "install; `make demo` beside it for its first 6 min)", "a22efd9, 2026-12-18: 892 passed in 1000 s (load higher); "
+     "2-core VM, 2026-12-12: 565 passed in 400 s", "AMD EPYC, 2 CPUs, load 1-3", "2026-12-23 21:09", "fddebef",
+     "`CI=true bash .ci/run`"),
+    ("Demo (`make demo`, fresh clone, including its install)", "**5 min 52 s**, exit 0, 1.72 GiB peak; default "
+     "`select` mouth vs the generator's true opening r = 0.802", "a22efd9, 2026-12-18: 6 min 38 s (r 0.802); "
+     "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765)",
+     "AMD EPYC, 2 CPUs, the test suite running beside it", "2026-12-23 20:58", "fddebef", "`make demo`"),
 ]
 
 
