@@ -32,10 +32,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from bench_visual_speech import _commit, _cpu  # noqa: E402  (a sibling script: benchmarks/ is on sys.path)
-from bench_voices import DATA, build_corpus  # noqa: E402
+from bench_voices import _jsonable, dev_observations, voice_corpora  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -232,28 +230,20 @@ def main() -> None:
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "regress_variants.json"))
     args = ap.parse_args()
 
-    from hierface.corpus.store import Corpus
-    from hierface.evaluation.speech_eval import corpus_silences, encode_corpus_node, make_folds
+    from hierface.evaluation.speech_eval import corpus_silences, make_folds
     from hierface.hierarchy.model import HierarchicalModel
-    from hierface.synthesis.pipeline import Observation
     from hierface.synthesis.stage import node_observations, speech_node
 
     variants = [parse_variant(v) for v in args.variants.split(",") if v]
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     log = work / "bench_regress_variants.log"
-    other = Corpus(build_corpus(sorted(str(p) for p in (DATA / "grid_other").glob("*.mpg")), work / "grid_other",
-                                log))
-    dev_dir = DATA / "grid_s1" / "dev"
-    dev = Corpus(build_corpus(sorted(str(p) for p in dev_dir.glob("*.mpg")), work / "s1_dev", log,
-                              align_dir=dev_dir))
+    other, dev = voice_corpora(work, log)
     model = HierarchicalModel.load(args.model)
     node = speech_node(model)
     _CORPUS["path"] = args.train_corpus
     train_obs = node_observations(model, train_corpus_of(model), node)
-    C = encode_corpus_node(model, dev, node)
-    dev_obs = [Observation(o.name, C[o.frame_start:o.frame_stop], dev.observation_audio(o.name),
-                           dev.audio_sample_rate, dev.fps) for o in dev.observations]
+    dev_obs = dev_observations(model, dev, node)
     folds = make_folds([o.name for o in train_obs], args.folds, seed=0)
     results = {"host": {"cpu": _cpu(), "python": platform.python_version(), "load": os.getloadavg()},
                "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "model": str(args.model),
@@ -270,12 +260,6 @@ def main() -> None:
         dest.write_text(json.dumps(results, indent=2, default=_jsonable) + "\n", encoding="utf-8")
     print("\n" + table(results["variants"]))
     print(f"\nwrote {dest}")
-
-
-def _jsonable(x):
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    raise TypeError(f"not JSON: {type(x)}")
 
 
 if __name__ == "__main__":

@@ -54,6 +54,30 @@ def build_corpus(videos: list[str], out: Path, log: Path, *, align_dir: Path | N
     return out
 
 
+def voice_corpora(work: Path, log: Path):
+    """The five ``grid_other`` speakers' corpus and the GRID s1 ``dev`` corpus under ``work`` (built there
+    once, reused): ``(other, dev)`` as :class:`~hierface.corpus.store.Corpus`."""
+    from hierface.corpus.store import Corpus
+
+    other = Corpus(build_corpus(sorted(str(p) for p in (DATA / "grid_other").glob("*.mpg")), work / "grid_other",
+                                log))
+    dev_dir = DATA / "grid_s1" / "dev"
+    dev = Corpus(build_corpus(sorted(str(p) for p in dev_dir.glob("*.mpg")), work / "s1_dev", log,
+                              align_dir=dev_dir))
+    return other, dev
+
+
+def dev_observations(model, dev, node: str) -> list:
+    """The ``dev`` clips as speech-stage observations: ``node``'s parameters encoded from their frames,
+    with their audio."""
+    from hierface.evaluation.speech_eval import encode_corpus_node
+    from hierface.synthesis.pipeline import Observation
+
+    C = encode_corpus_node(model, dev, node)
+    return [Observation(o.name, C[o.frame_start:o.frame_stop], dev.observation_audio(o.name), dev.audio_sample_rate,
+                        dev.fps) for o in dev.observations]
+
+
 def dev_figures(model, synth, dev_obs, methods: list[str]) -> dict:
     """``hierface evaluate``'s held-out figures of ``synth`` on the encoded dev observations."""
     from hierface.evaluation.speech_eval import EvaluationResult, NodeGeometry, corpus_silences, score_observations
@@ -219,27 +243,18 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "voices.json"))
     args = ap.parse_args()
 
-    from hierface.corpus.store import Corpus
-    from hierface.evaluation.speech_eval import corpus_silences, encode_corpus_node
+    from hierface.evaluation.speech_eval import corpus_silences
     from hierface.hierarchy.model import HierarchicalModel
-    from hierface.synthesis.pipeline import Observation
     from hierface.synthesis.stage import load_speech_stage
 
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     log = work / "bench_voices.log"
-    other = Corpus(build_corpus(sorted(str(p) for p in (DATA / "grid_other").glob("*.mpg")), work / "grid_other",
-                                log))
-    dev_dir = DATA / "grid_s1" / "dev"
-    dev = Corpus(build_corpus(sorted(str(p) for p in dev_dir.glob("*.mpg")), work / "s1_dev", log,
-                              align_dir=dev_dir))
+    other, dev = voice_corpora(work, log)
     model = HierarchicalModel.load(args.model)
     saved = load_speech_stage(model)
     node = saved.node
-    C = encode_corpus_node(model, dev, node)
-    dev_obs = {"obs": [Observation(o.name, C[o.frame_start:o.frame_stop], dev.observation_audio(o.name),
-                                   dev.audio_sample_rate, dev.fps) for o in dev.observations],
-               "silences": corpus_silences(dev)}
+    dev_obs = {"obs": dev_observations(model, dev, node), "silences": corpus_silences(dev)}
     methods = [m for m in args.methods.split(",") if m]
     results = {"host": {"cpu": _cpu(), "python": platform.python_version()}, "commit": _commit(),
                "date": time.strftime("%Y-%m-%d"), "model": str(args.model),
