@@ -14,7 +14,7 @@ import os
 from collections.abc import Iterator, Sequence
 
 from hierface.errors import HierfaceError
-from hierface.progress import PROGRESS_LINE_S  # noqa: F401  (re-exported: the interval of every progress line)
+from hierface.progress import PROGRESS_LINE_S  # one interval for every progress line in a log
 
 __all__ = ["ClusterError", "SYNC", "scheduler_address", "open_client", "compute", "report_progress",
            "as_completed_results",
