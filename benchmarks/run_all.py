@@ -82,7 +82,7 @@ def bench(work: str) -> list[dict]:
         dict(name="live", capability="Live serving: `hierface serve`, 1 stream of 10 minutes (model2)",
              json="live_model2_600s.json", row=row_live,
              cmd=f"{PY} benchmarks/bench_live.py --model {m2} --seconds 600 --max-lag 600 --animate-repeats 5"
-                 " --batches 1,4:auto --json benchmarks/results/live_model2_600s.json"),
+                 " --batches 1,4 --json benchmarks/results/live_model2_600s.json"),
     ]
 
 
