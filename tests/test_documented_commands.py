@@ -57,8 +57,8 @@ def test_the_docs_give_benchmark_commands():
     assert len(COMMANDS) >= 20, COMMANDS  # the pattern still finds them
 
 
-def refusal(command: str, monkeypatch) -> str | None:
-    """None when ``command``'s script accepts its arguments, else why not."""
+def parse_command(command: str) -> argparse.Namespace | str:
+    """The namespace ``command``'s script makes of its arguments, or why it refuses them."""
     argv = argv_of(command)
     script = ROOT / argv[0]
     if not script.is_file():
@@ -66,12 +66,13 @@ def refusal(command: str, monkeypatch) -> str | None:
     if re.search(r"(^|\s)/(tmp|work|root|home)/", command):
         return "a machine path in the command"
     original = argparse.ArgumentParser.parse_args
+    parsed: list[argparse.Namespace] = []
 
     def parse_then_stop(self, args=None, namespace=None):
-        original(self, args, namespace)
+        parsed.append(original(self, args, namespace))
         raise ParsedOK
 
-    with monkeypatch.context() as m:
+    with pytest.MonkeyPatch.context() as m:
         m.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
         m.setattr(sys, "argv", [str(script), *argv[1:]])
         m.syspath_prepend(str(script.parent))
@@ -79,10 +80,16 @@ def refusal(command: str, monkeypatch) -> str | None:
         try:
             runpy.run_path(str(script), run_name="__main__")
         except ParsedOK:
-            return None
+            return parsed[0]
         except SystemExit as exc:
             return f"{script.name} exited {exc.code} while parsing"
     return f"{script.name} ran to the end without parsing its arguments"
+
+
+def refusal(command: str, monkeypatch=None) -> str | None:
+    """None when ``command``'s script accepts its arguments, else why not."""
+    result = parse_command(command)
+    return result if isinstance(result, str) else None
 
 
 @pytest.mark.parametrize("command,doc", COMMANDS, ids=[c[:90] for c, _ in COMMANDS])
