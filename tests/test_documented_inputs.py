@@ -313,3 +313,24 @@ def test_commands_in_fenced_blocks_and_chains_are_read(tmp_path):
     assert command_lines([doc]) == [
         (".venv/bin/hierface mcgurk build --model bench_work/m2 --out bench_work/stim", "DOC.md"),
         ("git worktree add ../b abc", "DOC.md"), ("make -C ../b install", "DOC.md")]
+
+
+RESULTS_FILE = re.compile(r"benchmarks/results/[A-Za-z0-9_.-]+\.(?:json|md|png)")
+
+
+def missing_results_files(docs: list[Path], root: Path = ROOT) -> list[str]:
+    """The ``benchmarks/results/...`` files the docs name that the repository does not have."""
+    named = {(doc.name, m) for doc in docs for m in RESULTS_FILE.findall(doc.read_text(encoding="utf-8"))}
+    return sorted(f"{doc}: {path}" for doc, path in named if not (root / path).is_file())
+
+
+def test_every_results_file_the_docs_name_is_in_the_repository():
+    assert missing_results_files(DOCS) == []
+
+
+def test_a_results_file_that_is_not_there_is_caught(tmp_path):
+    (tmp_path / "benchmarks" / "results").mkdir(parents=True)
+    (tmp_path / "benchmarks" / "results" / "here.json").write_text("{}", encoding="utf-8")
+    doc = tmp_path / "DOC.md"
+    doc.write_text("See `benchmarks/results/here.json` and `benchmarks/results/gone.json`.\n", encoding="utf-8")
+    assert missing_results_files([doc], root=tmp_path) == ["DOC.md: benchmarks/results/gone.json"]
