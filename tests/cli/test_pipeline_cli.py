@@ -203,3 +203,29 @@ def test_train_regress_input_refits_only_the_speech_stage(trained, synthetic_cor
     assert synth.synths["regress"].n_features_in_ == synth.speech_model.n_components_
     assert main(argv + ["--regress-input", "27"]) == 2  # a HierfaceError: one line, no traceback
     assert "--regress-input 27" in capsys.readouterr().err
+
+
+def test_train_refits_a_regressor_whose_defaults_changed(trained, synthetic_corpus, tmp_path, monkeypatch, capsys):
+    """After an upgrade that changes a default of the regressor (here its penalty), ``train`` on an existing
+    model refits the speech stage instead of calling it up to date; the hierarchy is kept."""
+    import shutil
+
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.synthesis import pipeline
+    from hierface.synthesis.stage import load_speech_stage
+
+    model_dir = tmp_path / "m2"
+    shutil.copytree(trained, model_dir)
+    argv = ["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(model_dir),
+            "--states", "20", "--max-components", "150"]
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "speech synthesisers up to date" in capsys.readouterr().out
+    monkeypatch.setitem(pipeline.REGRESS_DEFAULTS, "mlp_alpha", 3.0)
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "hierarchy up to date" in out and "fitted with other settings (mlp_alpha 0.01 -> 3.0)" in out
+    assert load_speech_stage(HierarchicalModel.load(model_dir)).synths["regress"].mlp_alpha == 3.0
+    assert main(argv) == 0
+    assert "speech synthesisers up to date" in capsys.readouterr().out
+

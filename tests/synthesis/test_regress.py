@@ -7,7 +7,8 @@ import pytest
 
 from hierface.errors import ModelFileError
 from hierface.models.tracks import TrackError
-from hierface.synthesis.regress import TrajectoryRegressor, stack_window, viterbi_select, window_offsets
+from hierface.synthesis.regress import (TrajectoryRegressor, changed_hyperparameters, saved_hyperparameters,
+                                       stack_window, viterbi_select, window_offsets)
 
 
 def _fir_data(n_obs=12, T=200, k=3, seed=0, noise=0.0):
@@ -235,6 +236,27 @@ def test_rest_gate_round_trip_and_older_files():
     # too few silent frames: no gate, no error
     none = TrajectoryRegressor(windows=[(1, 1)], alphas=[1.0]).fit(A, S, silent=[np.zeros(len(a), bool) for a in A])
     assert not none.has_rest_gate
+
+
+def test_saved_settings_are_compared_with_a_new_regressors(tmp_path):
+    """What ``hierface train`` checks before it calls a saved regressor up to date."""
+    from hierface.io.files import write_npz
+
+    A, S, M, _ = _speech_and_pauses(n_obs=4)
+    reg = TrajectoryRegressor(windows=[(1, 1)], alphas=[1.0], stride=1, mlp_alpha=0.5).fit(A, S, silent=M)
+    write_npz(tmp_path / "regress.npz", reg.to_arrays())
+    saved = saved_hyperparameters(tmp_path / "regress.npz")
+    same = TrajectoryRegressor(windows=[(1, 1)], alphas=[1.0], stride=1, mlp_alpha=0.5)
+    assert changed_hyperparameters(saved, same.hyperparameters()) == []  # unfitted: the settings alone
+    other = TrajectoryRegressor(windows=[(1, 1), (2, 4)], alphas=[1.0], stride=1, mlp_alpha=30.0)
+    changes = changed_hyperparameters(saved, other.hyperparameters())
+    assert changes == ["windows [[1, 1]] -> [[1, 1], [2, 4]]", "mlp_alpha 0.5 -> 30.0"]
+    # a file from before the rest gate (and before input_mfcc) was stored
+    old = {k: v for k, v in reg.to_arrays().items() if k not in ("hp_rest_gate", "hp_rest_modes",
+                                                                 "hp_rest_quantile", "hp_input_mfcc")}
+    write_npz(tmp_path / "old.npz", old)
+    assert changed_hyperparameters(saved_hyperparameters(tmp_path / "old.npz"), same.hyperparameters()) == \
+        ["rest_gate False -> True"]
 
 
 def test_fit_holds_about_one_design_matrix_at_a_time():

@@ -213,9 +213,15 @@ def _train_speech(model, args: argparse.Namespace) -> None:
         speech_dir = Path(model.root) / SPEECH_DIR
         stage_files = [speech_dir / f"{m}.npz" for m in methods] + [speech_dir / "synth.json"]
         if model.stage_intact("speech") and all(f.exists() for f in stage_files):
-            print("speech synthesisers up to date")
-            return
-        print("speech synthesisers: files damaged or from an interrupted run; retraining them")
+            changed = _regressor_changes(speech_dir / "regress.npz", regress_options, args) if "regress" in methods \
+                else []
+            if not changed:
+                print("speech synthesisers up to date")
+                return
+            print(f"speech synthesisers: the regressor was fitted with other settings ({'; '.join(changed)}); "
+                  "retraining them")
+        else:
+            print("speech synthesisers: files damaged or from an interrupted run; retraining them")
     say = None if args.quiet else (lambda m: print(m, flush=True))
     synth = train_speech_stage(model, methods=methods, n_states=args.states, n_clusters=args.states,
                                appearance_energy=args.synth_energy, speech_deltas=args.speech_deltas,
@@ -226,6 +232,18 @@ def _train_speech(model, args: argparse.Namespace) -> None:
     print(f"trained {', '.join(m.upper() for m in methods)} on {synth.settings['n_observations']} observations "
           f"({synth.settings['speech_components']} speech components, {synth.settings['n_states']} states) "
           f"in {sum(synth.settings['timings'].values()):.0f} s")
+
+
+def _regressor_changes(saved_path: Path, regress_options: dict | None, args: argparse.Namespace) -> list[str]:
+    """How the saved regressor's settings differ from the one this command would fit (e.g. after an
+    upgrade changed a default): ``[]`` when they are the same."""
+    from hierface.synthesis.pipeline import make_regressor, regressor_input_mfcc
+    from hierface.synthesis.regress import changed_hyperparameters, saved_hyperparameters
+
+    cepstra = regressor_input_mfcc(args.speech_frontend, regress_options) > 0
+    wanted = make_regressor(regress_options, cepstra=cepstra, speech_deltas=args.speech_deltas,
+                            seed=args.seed).hyperparameters()
+    return changed_hyperparameters(saved_hyperparameters(saved_path), wanted)
 
 
 def _print_summary(model, *, as_json: bool) -> None:

@@ -149,6 +149,17 @@ def regressor_input_mfcc(frontend: str, regress_options: dict | None = None) -> 
     return 0 if uses_warp(frontend) else n
 
 
+def make_regressor(regress_options: dict | None, *, cepstra: bool, speech_deltas: int = 0, seed: int = 0):
+    """The unfitted :class:`TrajectoryRegressor` that :meth:`SpeechSynthesiser.fit` fits: ``REGRESS_DEFAULTS``
+    updated by ``regress_options``, reading the front end's cepstra with deltas of its own (``cepstra``) or
+    the speech parameters (deltas unless the speech parameters already carry them)."""
+    from hierface.synthesis.regress import TrajectoryRegressor
+
+    opts = {**REGRESS_DEFAULTS, **(regress_options or {})}
+    opts = {"deltas": 1, **opts} if cepstra else {"deltas": 0 if speech_deltas else 1, **opts, "input_mfcc": 0}
+    return TrajectoryRegressor(random_state=seed, **opts)
+
+
 def build_training_set(observations: Sequence[Observation], speech_model: SpeechModel | None = None, *,
                        max_missing: float = 0.2, energy: float = 0.98, speech_deltas: int = 0,
                        delta_window: int = 2, speech_options: dict | None = None,
@@ -252,7 +263,6 @@ class SpeechSynthesiser:
         ``speech_frontend``, ``speech_n_mfcc``: the speech model's front end
         (:mod:`hierface.speech.frontend`) and cepstra kept; both synthesisers see its output."""
         from hierface.synthesis.hmcm import HMCM
-        from hierface.synthesis.regress import TrajectoryRegressor
         from hierface.synthesis.sam import SAM
 
         unknown = [m for m in methods if m not in METHODS]
@@ -276,12 +286,10 @@ class SpeechSynthesiser:
             if progress:
                 progress(f"fitting {m.upper()} on {len(data.names)} observations ({n_frames} frames at 50 Hz)")
             if m == "regress":
-                if regress_opts["input_mfcc"] and data.features:  # the front end's cepstra, deltas of its own
-                    opts, S = {"deltas": 1, **regress_opts}, data.features
-                else:  # the speech parameters (a warping front end, or input_mfcc=0)
-                    opts, S = {"deltas": 0 if speech_deltas else 1, **regress_opts, "input_mfcc": 0}, data.speech
-                synths[m] = TrajectoryRegressor(random_state=seed, **opts).fit(
-                    data.appearance, S, frames=data.frames, fps=data.fps, silent=data.silent)
+                cepstra = bool(regress_opts["input_mfcc"] and data.features)
+                synths[m] = make_regressor(regress_opts, cepstra=cepstra, speech_deltas=speech_deltas, seed=seed).fit(
+                    data.appearance, data.features if cepstra else data.speech, frames=data.frames, fps=data.fps,
+                    silent=data.silent)
             elif m == "sam":
                 synths[m] = SAM(n_clusters=min(n_clusters, cap), appearance_energy=appearance_energy,
                                 random_state=seed).fit(data.appearance, data.speech)

@@ -71,6 +71,7 @@ file) has none.
 from __future__ import annotations
 
 import logging
+import os
 import warnings
 from collections.abc import Mapping, Sequence
 from typing import Literal
@@ -578,12 +579,11 @@ class TrajectoryRegressor:
         return self.frames_[path[held]]
 
     # ------------------------------------------------------------------ files
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        """Hyper-parameters and learned arrays, for :func:`hierface.io.files.write_npz`."""
-        self._check_fitted()
+    def hyperparameters(self) -> dict[str, np.ndarray]:
+        """The settings that define a fit (fitted or not), as the ``hp_*`` arrays :meth:`to_arrays` saves:
+        a saved regressor whose ``hp_*`` differ from a new one's was fitted with other settings
+        (:func:`saved_hyperparameters`)."""
         return {
-            "format": np.asarray("hierface.TrajectoryRegressor"),
-            "version": np.asarray(1),
             "hp_windows": np.asarray(self.windows, np.int64).reshape(-1, 2),
             "hp_alphas": np.asarray(self.alphas, np.float64),
             "hp_stride": np.asarray(self.stride),
@@ -602,6 +602,15 @@ class TrajectoryRegressor:
             "hp_rest_quantile": np.asarray(self.rest_quantile),
             "hp_input_mfcc": np.asarray(self.input_mfcc),
             "hp_random_state": np.asarray(self.random_state),
+        }
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Hyper-parameters and learned arrays, for :func:`hierface.io.files.write_npz`."""
+        self._check_fitted()
+        return {
+            "format": np.asarray("hierface.TrajectoryRegressor"),
+            "version": np.asarray(1),
+            **self.hyperparameters(),
             "past": np.asarray(self.past_), "future": np.asarray(self.future_), "alpha": np.asarray(self.alpha_),
             "cv_table": self.cv_table_, "s_mean": self.s_mean_, "s_std": self.s_std_, "x_mean": self.x_mean_,
             "a_mean": self.a_mean_, "coef": self.coef_, "hidden_weights": self.hidden_weights_,
@@ -672,3 +681,27 @@ class TrajectoryRegressor:
                 raise ModelFileError(f"{source}: the rest gate's scale or radius is invalid")
         obj.n_features_in_, obj.n_outputs_ = int(k // (obj.deltas + 1)), int(d)
         return obj
+
+
+def saved_hyperparameters(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The ``hp_*`` arrays of a saved regressor (``regress.npz``), without loading its weights. A setting
+    the file predates gets the behaviour of its time: the constructor's default, except the rest gate
+    (a file from before it has none, as :meth:`TrajectoryRegressor.from_arrays` reads it)."""
+    saved = {**TrajectoryRegressor().hyperparameters(), "hp_rest_gate": np.asarray(False)}
+    with np.load(path, allow_pickle=False) as z:
+        saved.update({k: np.asarray(z[k]) for k in z.files if k.startswith("hp_")})
+    return saved
+
+
+def changed_hyperparameters(saved: Mapping[str, np.ndarray], wanted: Mapping[str, np.ndarray]) -> list[str]:
+    """``name saved -> wanted`` for each setting that differs (an empty list: the same fit would result)."""
+    out = []
+    for key, want in wanted.items():
+        have = saved.get(key)
+        same = have is not None and np.shape(have) == np.shape(want) and (
+            np.array_equal(have, want) if np.asarray(want).dtype.kind in "USbiu" else np.allclose(have, want))
+        if not same:
+            def show(v):
+                return "-" if v is None else np.asarray(v).tolist()
+            out.append(f"{key[3:]} {show(have)} -> {show(want)}")
+    return out
