@@ -12,12 +12,22 @@ options changed, :data:`VARIANTS`), on a model2 trained on GRID s1 ``train``:
   figures for ``regress``;
 * ``voices`` -- that refitted stage driven by the five ``grid_other`` speakers' own sentences and by
   espeak-ng speech of the ``dev`` transcripts (``benchmarks/bench_voices.py``'s measures): mean
-  mouth-opening r for ``select`` and ``regress``.
+  mouth-opening r for ``select`` and ``regress``;
+* ``truth`` (``--truth``) -- a measure with ground truth that nothing is tuned on: the built-in
+  synthetic speaker (``--truth-minutes`` of espeak-ng speech, seed ``--truth-seed``; the generator
+  knows its true mouth opening), tracked with dlib and a model2 trained on it (built once under
+  ``WORK/truth_speaker_s{seed}_{minutes}min`` and reused), then ``--truth-folds``-fold
+  cross-validation over its clips: the regressor refitted on each fold's training clips, and each
+  held-out clip's speech drives ``regress`` and ``select``; mean and median r of the synthesised
+  inner-lip height against the generator's (``truth_opening_correlation``, what ``make demo``
+  reports on its three held-out sentences).
 
 Only the regressor is refitted (no SAM or HMCM), so a variant costs one fit on ``train`` and one per
 fold. From a fresh clone, after ``benchmarks/bench_visual_speech.py`` has built ``bench_work/``::
 
     .venv/bin/python benchmarks/bench_regress_variants.py --variants speech_pca,mfcc13_alpha30 --max-folds 3
+    .venv/bin/python benchmarks/bench_regress_variants.py --variants speech_pca,mfcc13_alpha30 --truth \
+        --skip-dev --skip-cv --json benchmarks/results/regress_variants_truth.json
 
 Prints a table and writes ``benchmarks/results/regress_variants.json`` (``--json``).
 """
@@ -187,6 +197,63 @@ def run_variant(name: str, options: dict, *, model, node, train_obs, dev_obs, de
     return row
 
 
+def truth_world(work: Path, *, minutes: float, seed: int, jobs: int = 2):
+    """The synthetic speaker of ``--truth``: ``(model, corpus, observations of the speech node, true
+    opening per clip)``, built under ``work`` on first use (speaker, dlib corpus, model2) and reused."""
+    from hierface.corpus.build import build_corpus
+    from hierface.corpus.store import Corpus
+    from hierface.evaluation.speech_eval import synthetic_true_opening
+    from hierface.hierarchy.build import train_hierarchy
+    from hierface.hierarchy.model import HierarchicalModel
+    from hierface.hierarchy.spec import load_spec
+    from hierface.synthesis.stage import node_observations, speech_node
+    from hierface.synthspeaker.generate import generate_speaker
+
+    root = work / f"truth_speaker_s{seed}_{minutes:g}min"
+    speaker, corpus_dir, model_dir = root / "speaker", root / "corpus", root / "model2"
+    if not (speaker / "manifest.json").exists():
+        print(f"[truth] generating a {minutes:g}-minute synthetic speaker (seed {seed}) in {speaker}", flush=True)
+        generate_speaker(speaker, minutes=minutes, seed=seed, progress=False)
+    if (corpus_dir / "manifest.json").exists():
+        corpus = Corpus(corpus_dir)
+    else:
+        print(f"[truth] building its corpus in {corpus_dir}", flush=True)
+        corpus = build_corpus(sorted((speaker / "clips").glob("*.mp4")), corpus_dir, align_dir=speaker / "clips",
+                              jobs=jobs, progress=False).corpus
+    if not (model_dir / "manifest.json").exists():
+        print(f"[truth] training model2 on it in {model_dir}", flush=True)
+        train_hierarchy(corpus, load_spec("model2"), model_dir, jobs=jobs, progress=False)
+    model = HierarchicalModel.load(model_dir)
+    node = speech_node(model)
+    return model, corpus, node_observations(model, corpus, node), synthetic_true_opening(speaker)
+
+
+def run_truth(name: str, options: dict, world, *, folds: int) -> dict:
+    """``--truth``: per held-out synthetic clip, r of ``regress`` and ``select`` against the true opening."""
+    import numpy as np
+
+    from hierface.evaluation.speech_eval import make_folds, truth_opening_correlation
+
+    from hierface.synthesis.stage import speech_node
+
+    model, corpus, obs, true = world
+    node = speech_node(model)
+    per: dict[str, dict[str, float]] = {"regress": {}, "select": {}}
+    for k, fold in enumerate(make_folds([o.name for o in obs], folds, seed=0)):
+        synth = fit_stage([o for o in obs if o.name not in set(fold)], node, options)
+        for m in per:
+            per[m].update(truth_opening_correlation(model, synth, corpus, true, method=m, names=fold)["per_observation"])
+        print(f"[{name}] truth fold {k + 1}/{folds} done", flush=True)
+    out = {}
+    for m, rs in per.items():
+        r = np.array(list(rs.values()), float)
+        out[m] = {"mean_r": float(np.nanmean(r)), "median_r": float(np.nanmedian(r)), "n": int(np.isfinite(r).sum()),
+                  "per_clip": rs}
+    print(f"[{name}] truth: " + json.dumps({m: {k: v for k, v in d.items() if k != 'per_clip'} for m, d in out.items()}),
+          flush=True)
+    return out
+
+
 _CORPUS = {}
 
 
@@ -227,6 +294,10 @@ def main() -> None:
     ap.add_argument("--skip-cv", action="store_true", help="no cross-validation")
     ap.add_argument("--skip-dev", action="store_true", help="no fit on all of train (no dev and no voices figures)")
     ap.add_argument("--skip-voices", action="store_true", help="no grid_other and espeak-ng figures")
+    ap.add_argument("--truth", action="store_true", help="also the synthetic speaker's true opening (see above)")
+    ap.add_argument("--truth-minutes", type=float, default=3.0)
+    ap.add_argument("--truth-seed", type=int, default=5)
+    ap.add_argument("--truth-folds", type=int, default=4)
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "regress_variants.json"))
     args = ap.parse_args()
 
@@ -250,12 +321,18 @@ def main() -> None:
                "command": "benchmarks/bench_regress_variants.py " + " ".join(sys.argv[1:]), "variants": {}}
     dest = Path(args.json)
     dest.parent.mkdir(parents=True, exist_ok=True)
+    world = truth_world(work, minutes=args.truth_minutes, seed=args.truth_seed) if args.truth else None
+    if world is not None:
+        results["truth"] = {"minutes": args.truth_minutes, "seed": args.truth_seed, "folds": args.truth_folds,
+                            "clips": len(world[2])}
     for name, opts in variants:
         results["variants"][name] = run_variant(name, opts, model=model, node=node, train_obs=train_obs,
                                                 dev_obs=dev_obs, dev_silences=corpus_silences(dev), dev=dev,
                                                 other=other, folds=folds, max_folds=args.max_folds,
                                                 skip_cv=args.skip_cv, skip_dev=args.skip_dev,
                                                 skip_voices=args.skip_voices)
+        if world is not None:
+            results["variants"][name]["truth"] = run_truth(name, opts, world, folds=args.truth_folds)
         results["host"]["load_end"] = os.getloadavg()
         dest.write_text(json.dumps(results, indent=2, default=_jsonable) + "\n", encoding="utf-8")
     print("\n" + table(results["variants"]))
