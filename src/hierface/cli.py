@@ -42,20 +42,27 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, turned into an exception so that clean-up (temporary files, workers) runs as for Ctrl-C."""
 
 
+#: set by SIGTERM: a library that catches the exception and raises its own KeyboardInterrupt (scikit-learn's
+#: perceptron fit, see hierface.synthesis.regress) still exits with SIGTERM's code
+_terminated = threading.Event()
+
+
 def _raise_terminated(signum, frame) -> None:
+    _terminated.set()
     raise Terminated()
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``hierface ARGV``; returns the exit code (user errors: one line on stderr, no traceback)."""
     previous = None
+    _terminated.clear()
     if threading.current_thread() is threading.main_thread():  # first, so that start-up is covered too
         previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return _run(argv)
     except KeyboardInterrupt as exc:
         print("hierface: interrupted; finished work has been kept", file=sys.stderr)
-        return 143 if isinstance(exc, Terminated) else 130
+        return 143 if isinstance(exc, Terminated) or _terminated.is_set() else 130
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -365,3 +365,30 @@ def test_intact_model_verifies(tiny_model):
             "speech/hmcm.npz", "speech/synth.json"} <= set(sums)
     assert all(model.verify_file(rel) for rel in sums)
     assert model.lut("mouth").n_rows == model.manifest["n_used"]
+
+
+def test_sigterm_swallowed_by_a_library_still_exits_as_sigterm(monkeypatch, capsys):
+    """A library that catches hierface's SIGTERM exception and raises a plain KeyboardInterrupt later
+    (scikit-learn's perceptron fit, re-raised by the regressor) still ends the command with 143, not 130."""
+    import argparse
+
+    from hierface import cli
+
+    def command(args):
+        try:
+            cli._raise_terminated(15, None)  # what the SIGTERM handler does
+        except KeyboardInterrupt:
+            pass  # the library swallows it ...
+        raise KeyboardInterrupt("interrupted while fitting a perceptron")  # ... and the caller raises again
+
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=command, verbose=0, quiet=True)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main([]) == 143
+    assert "interrupted" in capsys.readouterr().err
+
+    def ctrl_c(args):
+        raise KeyboardInterrupt
+
+    parser.set_defaults(func=ctrl_c)
+    assert cli.main([]) == 130  # the flag of the run before is cleared

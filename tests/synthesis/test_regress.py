@@ -259,6 +259,25 @@ def test_saved_settings_are_compared_with_a_new_regressors(tmp_path):
         ["rest_gate False -> True"]
 
 
+def test_an_interrupt_inside_a_perceptron_fit_stops_the_fit(monkeypatch):
+    """scikit-learn catches KeyboardInterrupt in its training loop and returns a half-trained network with
+    a warning; the regressor raises it again rather than fit on (and be saved) half-trained."""
+    from sklearn.neural_network import MLPRegressor
+
+    calls = []
+
+    def interrupted(self, *args, **kwargs):
+        calls.append(1)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(MLPRegressor, "_backprop", interrupted)
+    A, S = _fir_data(n_obs=4, T=80)
+    with pytest.raises(KeyboardInterrupt):
+        TrajectoryRegressor(windows=[(1, 1)], alphas=[1.0], stride=1, model="mlp", hidden=8,
+                            n_ensemble=2).fit(A, S)
+    assert len(calls) == 1  # the second perceptron never started
+
+
 def test_fit_holds_about_one_design_matrix_at_a_time():
     """Memory of a fit grows with the corpus through the window design matrix: the fit holds one of them
     (centred in place, filled without a concatenated copy, one fold's held-out rows at a time), not the

@@ -440,7 +440,12 @@ class TrajectoryRegressor:
                                random_state=self.random_state + i)
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", ConvergenceWarning)
+                warnings.simplefilter("always", UserWarning)
                 mlp.fit(X32, target[:, 0] if d == 1 else target)
+            if any(str(w.message).startswith("Training interrupted by user") for w in caught):
+                # scikit-learn catches Ctrl-C (and hierface's SIGTERM) inside its training loop and returns a
+                # half-trained network: stop here instead of saving it as the model
+                raise KeyboardInterrupt("interrupted while fitting a perceptron")
             if any(issubclass(w.category, ConvergenceWarning) for w in caught):
                 log.info("perceptron %d stopped at max_iter=%d before converging", i, mlp.max_iter)
             weights.append(np.asarray(mlp.coefs_[0], np.float64))
