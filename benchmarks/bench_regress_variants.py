@@ -15,8 +15,8 @@ options changed, :data:`VARIANTS`), on a model2 trained on GRID s1 ``train``:
   mouth-opening r for ``select`` and ``regress``;
 * ``truth`` (``--truth``) -- a measure with ground truth that nothing is tuned on: the built-in
   synthetic speaker (``--truth-minutes`` of espeak-ng speech, seed ``--truth-seed``; the generator
-  knows its true mouth opening), tracked with dlib and a model2 trained on it (built once under
-  ``WORK/truth_speaker_s{seed}_{minutes}min`` and reused), then ``--truth-folds``-fold
+  knows its true mouth opening), tracked with dlib and a model2 (``--truth-hierarchy``) trained on it
+  (built once under ``WORK/truth_speaker_s{seed}_{minutes}min`` and reused), then ``--truth-folds``-fold
   cross-validation over its clips: the regressor refitted on each fold's training clips, and each
   held-out clip's speech drives ``regress`` and ``select``; mean and median r of the synthesised
   inner-lip height against the generator's (``truth_opening_correlation``, what ``make demo``
@@ -53,8 +53,9 @@ ROOT = Path(__file__).resolve().parents[1]
 SPEECH_PCA = {"input_mfcc": 0, "mlp_alpha": 0.01}
 
 #: Named variants: options of :class:`hierface.synthesis.regress.TrajectoryRegressor` over
-#: ``REGRESS_DEFAULTS`` (``default``: today's, whatever it is), plus ``seed`` (the stage's seed) and
-#: ``blend_hmcm`` (:class:`BlendedStage`).
+#: ``REGRESS_DEFAULTS`` (``default``: today's, whatever it is), plus ``seed`` and ``speech_deltas`` (the
+#: stage's; the ``*_deltas`` variants are trained as ``make demo`` trains) and ``blend_hmcm``
+#: (:class:`BlendedStage`).
 VARIANTS: dict[str, dict] = {
     "default": {},
     "speech_pca": SPEECH_PCA,
@@ -69,6 +70,8 @@ VARIANTS: dict[str, dict] = {
     "mlp_alpha100": {**SPEECH_PCA, "mlp_alpha": 100.0},
     "alpha30_ensemble5": {**SPEECH_PCA, "mlp_alpha": 30.0, "n_ensemble": 5},
     "mfcc13_alpha30": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 30.0},
+    "speech_pca_deltas": {**SPEECH_PCA, "speech_deltas": 1},
+    "mfcc13_alpha30_deltas": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 30.0, "speech_deltas": 1},
     "mfcc13_alpha30_seed1": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 30.0, "seed": 1},
     "mfcc13_alpha10": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 10.0},
     "future32": {**SPEECH_PCA, "windows": ((8, 24), (12, 32), (16, 32))},
@@ -131,16 +134,19 @@ class BlendedStage:
 def fit_stage(train_obs, node: str, options: dict):
     """The speech stage with only the trajectory regressor, ``REGRESS_DEFAULTS`` updated by ``options``
     (``blend_hmcm`` = w: also the HMCM, and the trajectory blended with it, :class:`BlendedStage`;
-    ``seed``: the stage's seed, :meth:`SpeechSynthesiser.fit`)."""
+    ``seed``, ``speech_deltas``: the stage's, :meth:`SpeechSynthesiser.fit`; ``make demo`` trains with
+    ``speech_deltas`` 1)."""
     from hierface.synthesis.pipeline import REGRESS_DEFAULTS, SpeechSynthesiser
 
     opts = dict(options)
     blend = opts.pop("blend_hmcm", None)
     seed = int(opts.pop("seed", 0))
-    key = (tuple(o.name for o in train_obs), json.dumps(opts, sort_keys=True, default=str), bool(blend), seed)
+    deltas = int(opts.pop("speech_deltas", 0))
+    key = (tuple(o.name for o in train_obs), json.dumps(opts, sort_keys=True, default=str), bool(blend), seed, deltas)
     if key not in _FITTED:  # blends of the same fit at other weights reuse it
         _FITTED[key] = SpeechSynthesiser.fit(train_obs, node=node, methods=["regress"] + (["hmcm"] if blend else []),
-                                             seed=seed, regress_options={**REGRESS_DEFAULTS, **opts})
+                                             seed=seed, speech_deltas=deltas,
+                                             regress_options={**REGRESS_DEFAULTS, **opts})
     synth = _FITTED[key]
     return BlendedStage(synth, blend) if blend else synth
 
@@ -197,9 +203,9 @@ def run_variant(name: str, options: dict, *, model, node, train_obs, dev_obs, de
     return row
 
 
-def truth_world(work: Path, *, minutes: float, seed: int, jobs: int = 2):
+def truth_world(work: Path, *, minutes: float, seed: int, hierarchy: str = "model2", jobs: int = 2):
     """The synthetic speaker of ``--truth``: ``(model, corpus, observations of the speech node, true
-    opening per clip)``, built under ``work`` on first use (speaker, dlib corpus, model2) and reused."""
+    opening per clip)``, built under ``work`` on first use (speaker, dlib corpus, ``hierarchy``) and reused."""
     from hierface.corpus.build import build_corpus
     from hierface.corpus.store import Corpus
     from hierface.evaluation.speech_eval import synthetic_true_opening
@@ -210,7 +216,7 @@ def truth_world(work: Path, *, minutes: float, seed: int, jobs: int = 2):
     from hierface.synthspeaker.generate import generate_speaker
 
     root = work / f"truth_speaker_s{seed}_{minutes:g}min"
-    speaker, corpus_dir, model_dir = root / "speaker", root / "corpus", root / "model2"
+    speaker, corpus_dir, model_dir = root / "speaker", root / "corpus", root / hierarchy
     if not (speaker / "manifest.json").exists():
         print(f"[truth] generating a {minutes:g}-minute synthetic speaker (seed {seed}) in {speaker}", flush=True)
         generate_speaker(speaker, minutes=minutes, seed=seed, progress=False)
@@ -221,8 +227,8 @@ def truth_world(work: Path, *, minutes: float, seed: int, jobs: int = 2):
         corpus = build_corpus(sorted((speaker / "clips").glob("*.mp4")), corpus_dir, align_dir=speaker / "clips",
                               jobs=jobs, progress=False).corpus
     if not (model_dir / "manifest.json").exists():
-        print(f"[truth] training model2 on it in {model_dir}", flush=True)
-        train_hierarchy(corpus, load_spec("model2"), model_dir, jobs=jobs, progress=False)
+        print(f"[truth] training {hierarchy} on it in {model_dir}", flush=True)
+        train_hierarchy(corpus, load_spec(hierarchy), model_dir, jobs=jobs, progress=False)
     model = HierarchicalModel.load(model_dir)
     node = speech_node(model)
     return model, corpus, node_observations(model, corpus, node), synthetic_true_opening(speaker)
@@ -298,6 +304,7 @@ def main() -> None:
     ap.add_argument("--truth-minutes", type=float, default=3.0)
     ap.add_argument("--truth-seed", type=int, default=5)
     ap.add_argument("--truth-folds", type=int, default=4)
+    ap.add_argument("--truth-hierarchy", default="model2", help="model1 is what `make demo` trains")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "regress_variants.json"))
     args = ap.parse_args()
 
@@ -321,10 +328,11 @@ def main() -> None:
                "command": "benchmarks/bench_regress_variants.py " + " ".join(sys.argv[1:]), "variants": {}}
     dest = Path(args.json)
     dest.parent.mkdir(parents=True, exist_ok=True)
-    world = truth_world(work, minutes=args.truth_minutes, seed=args.truth_seed) if args.truth else None
+    world = truth_world(work, minutes=args.truth_minutes, seed=args.truth_seed,
+                        hierarchy=args.truth_hierarchy) if args.truth else None
     if world is not None:
         results["truth"] = {"minutes": args.truth_minutes, "seed": args.truth_seed, "folds": args.truth_folds,
-                            "clips": len(world[2])}
+                            "hierarchy": args.truth_hierarchy, "clips": len(world[2])}
     for name, opts in variants:
         results["variants"][name] = run_variant(name, opts, model=model, node=node, train_obs=train_obs,
                                                 dev_obs=dev_obs, dev_silences=corpus_silences(dev), dev=dev,
