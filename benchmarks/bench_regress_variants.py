@@ -28,6 +28,14 @@ fold. From a fresh clone, after ``benchmarks/bench_visual_speech.py`` has built 
     .venv/bin/python benchmarks/bench_regress_variants.py --variants speech_pca,mfcc13_alpha30 --max-folds 3
     .venv/bin/python benchmarks/bench_regress_variants.py --variants speech_pca,mfcc13_alpha30 --truth \
         --skip-dev --skip-cv --json benchmarks/results/regress_variants_truth.json
+    # make demo's speaker (1.5 min, seed 0, model1) and speech stage, 4-fold CV; then its own split
+    .venv/bin/python benchmarks/bench_regress_variants.py --variants speech_pca_deltas,mfcc13_alpha30_deltas \
+        --truth --truth-minutes 1.5 --truth-seed 0 --truth-hierarchy model1 --skip-dev --skip-cv \
+        --json benchmarks/results/regress_variants_truth_demo.json
+    .venv/bin/python benchmarks/bench_regress_variants.py --truth --truth-minutes 1.5 --truth-seed 0 \
+        --truth-hierarchy model1 --truth-holdout 3 --skip-dev --skip-cv \
+        --variants speech_pca_deltas,speech_pca_deltas_seed1,speech_pca_deltas_seed2,mfcc13_alpha30_deltas,mfcc13_alpha30_deltas_seed1,mfcc13_alpha30_deltas_seed2 \
+        --json benchmarks/results/regress_variants_truth_demo_split.json
 
 Prints a table and writes ``benchmarks/results/regress_variants.json`` (``--json``).
 """
@@ -72,6 +80,10 @@ VARIANTS: dict[str, dict] = {
     "mfcc13_alpha30": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 30.0},
     "speech_pca_deltas": {**SPEECH_PCA, "speech_deltas": 1},
     "mfcc13_alpha30_deltas": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 30.0, "speech_deltas": 1},
+    "speech_pca_deltas_seed1": {**SPEECH_PCA, "speech_deltas": 1, "seed": 1},
+    "speech_pca_deltas_seed2": {**SPEECH_PCA, "speech_deltas": 1, "seed": 2},
+    "mfcc13_alpha30_deltas_seed1": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 30.0, "speech_deltas": 1, "seed": 1},
+    "mfcc13_alpha30_deltas_seed2": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 30.0, "speech_deltas": 1, "seed": 2},
     "mfcc13_alpha30_seed1": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 30.0, "seed": 1},
     "mfcc13_alpha10": {**SPEECH_PCA, "input_mfcc": 13, "mlp_alpha": 10.0},
     "future32": {**SPEECH_PCA, "windows": ((8, 24), (12, 32), (16, 32))},
@@ -79,6 +91,18 @@ VARIANTS: dict[str, dict] = {
     "blend_hmcm20": {**SPEECH_PCA, "blend_hmcm": 0.2},
     "blend_hmcm30": {**SPEECH_PCA, "blend_hmcm": 0.3},
 }
+
+
+def split_variants(text: str) -> list[str]:
+    """``--variants`` split at the commas outside ``{...}`` (a ``NAME=JSON`` variant has commas of its own)."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        depth += {"{": 1, "}": -1}.get(ch, 0)
+        if ch == "," and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+    parts.append(text[start:])
+    return [p for p in (q.strip() for q in parts) if p]
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -234,8 +258,9 @@ def truth_world(work: Path, *, minutes: float, seed: int, hierarchy: str = "mode
     return model, corpus, node_observations(model, corpus, node), synthetic_true_opening(speaker)
 
 
-def run_truth(name: str, options: dict, world, *, folds: int) -> dict:
-    """``--truth``: per held-out synthetic clip, r of ``regress`` and ``select`` against the true opening."""
+def run_truth(name: str, options: dict, world, *, folds: int, holdout: int = 0) -> dict:
+    """``--truth``: per held-out synthetic clip, r of ``regress`` and ``select`` against the true opening
+    (``holdout`` N > 0: one split instead of the folds, the last N clips held out, as ``make demo`` does)."""
     import numpy as np
 
     from hierface.evaluation.speech_eval import make_folds, truth_opening_correlation
@@ -245,11 +270,13 @@ def run_truth(name: str, options: dict, world, *, folds: int) -> dict:
     model, corpus, obs, true = world
     node = speech_node(model)
     per: dict[str, dict[str, float]] = {"regress": {}, "select": {}}
-    for k, fold in enumerate(make_folds([o.name for o in obs], folds, seed=0)):
+    names = [o.name for o in obs]
+    splits = [names[-holdout:]] if holdout else make_folds(names, folds, seed=0)
+    for k, fold in enumerate(splits):
         synth = fit_stage([o for o in obs if o.name not in set(fold)], node, options)
         for m in per:
             per[m].update(truth_opening_correlation(model, synth, corpus, true, method=m, names=fold)["per_observation"])
-        print(f"[{name}] truth fold {k + 1}/{folds} done", flush=True)
+        print(f"[{name}] truth split {k + 1}/{len(splits)} done", flush=True)
     out = {}
     for m, rs in per.items():
         r = np.array(list(rs.values()), float)
@@ -305,6 +332,8 @@ def main() -> None:
     ap.add_argument("--truth-seed", type=int, default=5)
     ap.add_argument("--truth-folds", type=int, default=4)
     ap.add_argument("--truth-hierarchy", default="model2", help="model1 is what `make demo` trains")
+    ap.add_argument("--truth-holdout", type=int, default=0, metavar="N",
+                    help="instead of the folds, hold out the last N clips (make demo: 3)")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "regress_variants.json"))
     args = ap.parse_args()
 
@@ -312,7 +341,7 @@ def main() -> None:
     from hierface.hierarchy.model import HierarchicalModel
     from hierface.synthesis.stage import node_observations, speech_node
 
-    variants = [parse_variant(v) for v in args.variants.split(",") if v]
+    variants = [parse_variant(v) for v in split_variants(args.variants)]
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     log = work / "bench_regress_variants.log"
@@ -332,6 +361,7 @@ def main() -> None:
                         hierarchy=args.truth_hierarchy) if args.truth else None
     if world is not None:
         results["truth"] = {"minutes": args.truth_minutes, "seed": args.truth_seed, "folds": args.truth_folds,
+                            "holdout": args.truth_holdout,
                             "hierarchy": args.truth_hierarchy, "clips": len(world[2])}
     for name, opts in variants:
         results["variants"][name] = run_variant(name, opts, model=model, node=node, train_obs=train_obs,
@@ -340,7 +370,8 @@ def main() -> None:
                                                 skip_cv=args.skip_cv, skip_dev=args.skip_dev,
                                                 skip_voices=args.skip_voices)
         if world is not None:
-            results["variants"][name]["truth"] = run_truth(name, opts, world, folds=args.truth_folds)
+            results["variants"][name]["truth"] = run_truth(name, opts, world, folds=args.truth_folds,
+                                                           holdout=args.truth_holdout)
         results["host"]["load_end"] = os.getloadavg()
         dest.write_text(json.dumps(results, indent=2, default=_jsonable) + "\n", encoding="utf-8")
     print("\n" + table(results["variants"]))
