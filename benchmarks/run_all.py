@@ -56,6 +56,13 @@ def bench(work: str) -> list[dict]:
              json="train_model1.json", row=row_train,
              cmd=f"{PY} benchmarks/bench_scale.py train {work}/s1_train --label readme --args '--synth sam,hmcm'"
                  " --json benchmarks/results/train_model1.json"),
+        dict(name="train_length", capability="Learn: memory in corpus length, the README command (model1 and its default"
+                                              " speech stage) on 63 against 9 minutes of GRID s1",
+             json="train_model1_length_63min.json", row=row_train_length,
+             cmd=f"{PY} benchmarks/bench_scale.py concat {work}/s1_train {work}/s1_extra {work}/s1_train {work}/s1_extra"
+                 f" {work}/s1_train {work}/s1_extra --out {work}/s1_63min && {PY} benchmarks/bench_scale.py length"
+                 f" {work}/s1_train {work}/s1_63min --label s1_9min --label s60_63min --parallel --work {work}/length"
+                 " --json benchmarks/results/train_model1_length_63min.json"),
         dict(name="footage", capability="Acquire + learn: your own footage, 1 minute (build + train model1)",
              json="footage.json", row=row_footage,
              cmd=f"{PY} benchmarks/bench_footage.py --sizes 360,720,1080 --json benchmarks/results/footage.json"),
@@ -247,6 +254,17 @@ def row_model_load(d):
                  f"(**{d['checked_over_baseline']:.2f}x**)")
     else:
         floor = f"same model without checksums {med['unchecked']['first_frame_s']:.2f} s"
+    return fig, floor
+
+
+def row_train_length(d):
+    short, long_ = (d["summary"][k] for k in ("s1_9min", "s60_63min"))
+    fig = (f"63 min: **{long_['peak_rss_gib']:.2f} GiB** peak, **{long_['peak_rss_ratio_to_s1_9min']:.2f}x** the 9-minute "
+           f"{short['peak_rss_gib']:.2f} GiB (the hierarchy {long_['peak_rss_hierarchy_ratio_to_s1_9min']:.3f}x; the peak in "
+           f"the speech stage, {long_['peak_rss_speech_stage_mib']:.0f} MiB); {long_['wall_s'] / 60:.0f} min wall, "
+           f"{long_['cpu_s'] / 60:.0f} min CPU")
+    floor = (f"9 min, same run: {short['wall_s'] / 60:.0f} min wall, {short['cpu_s'] / 60:.1f} min CPU; "
+             f"{long_['minutes'] / short['minutes']:.1f}x the frames")
     return fig, floor
 
 

@@ -27,8 +27,11 @@ COMMAND = re.compile(r"`(\.venv/bin/python benchmarks/[A-Za-z0-9_]+\.py[^`]*)`")
 def documented_commands() -> list[tuple[str, str]]:
     found: dict[str, str] = {}
     for doc in DOCS:
-        for cmd in COMMAND.findall(doc.read_text(encoding="utf-8")):
-            found.setdefault(cmd, doc.name)
+        for span in COMMAND.findall(doc.read_text(encoding="utf-8")):
+            for cmd in span.split("&&"):  # `a && b`: two commands, each parsed by its own script
+                cmd = cmd.strip()
+                if cmd.startswith(".venv/bin/python benchmarks/"):
+                    found.setdefault(cmd, doc.name)
     return sorted((cmd, doc) for cmd, doc in found.items())
 
 
