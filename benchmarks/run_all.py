@@ -117,14 +117,13 @@ STATIC = [
      "HMCM 0.761 / 0.795)", "other clip's speech r 0.263", "AMD EPYC, 2 CPUs, load 8-11", "2026-12-18 03:20",
      "1652d17",
      "`.venv/bin/python -m pytest -s tests/synthesis/test_truth_opening.py`"),
-    ("Test suite, fresh clone (CI=true)", "**972 passed**, 1 skipped in **794 s** of pytest (14.8 min with the "
-     "install; `make demo` beside it for its first 6 min)", "a22efd9, 2026-12-18: 892 passed in 1000 s (load higher); "
-     "2-core VM, 2026-12-12: 565 passed in 400 s", "AMD EPYC, 2 CPUs, load 1-3", "2026-12-23 21:09", "fddebef",
-     "`CI=true bash .ci/run`"),
-    ("Demo (`make demo`, fresh clone, including its install)", "**5 min 52 s**, exit 0, 1.72 GiB peak; default "
-     "`select` mouth vs the generator's true opening r = 0.802", "a22efd9, 2026-12-18: 6 min 38 s (r 0.802); "
+    ("Test suite, fresh clone (CI=true)", "**1043 passed**, 1 skipped in **708 s** of pytest (12.6 min with the "
+     "install)", "fddebef, same host, 2026-12-23 21:09: 972 passed in 794 s; 2-core VM, 2026-12-12: 565 passed in "
+     "400 s", "AMD EPYC, 2 CPUs, load 1-2", "2026-12-23 23:49", "972c1bf", "`CI=true bash .ci/run`"),
+    ("Demo (`make demo`, fresh clone, including its install)", "**4 min 42 s**, exit 0, 1.74 GiB peak; default "
+     "`select` mouth vs the generator's true opening r = 0.802", "fddebef, 2026-12-23: 5 min 52 s (r 0.802); "
      "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765)",
-     "AMD EPYC, 2 CPUs, the test suite running beside it", "2026-12-23 20:58", "fddebef", "`make demo`"),
+     "AMD EPYC, 2 CPUs, `make test` running beside it", "2026-12-23 23:24", "eddf0ff", "`make demo`"),
 ]
 
 
