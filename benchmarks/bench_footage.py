@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import re
 import subprocess
@@ -44,10 +43,10 @@ def _cpu() -> str:
 
 
 def _timed(cmd: list[str]) -> dict:
-    """Run ``cmd`` under GNU time; wall seconds and peak RSS (MiB)."""
+    """Run ``cmd`` under GNU time, in the environment the user has (the commands set their own thread
+    budget, as the README runs them); wall seconds and peak RSS (MiB)."""
     t = time.perf_counter()
-    done = subprocess.run(["/usr/bin/time", "-v", *cmd], capture_output=True, text=True,
-                          env={**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
+    done = subprocess.run(["/usr/bin/time", "-v", *cmd], capture_output=True, text=True)
     wall = time.perf_counter() - t
     if done.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
