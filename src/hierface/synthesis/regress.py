@@ -700,13 +700,14 @@ def saved_hyperparameters(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 def changed_hyperparameters(saved: Mapping[str, np.ndarray], wanted: Mapping[str, np.ndarray]) -> list[str]:
     """``name saved -> wanted`` for each setting that differs (an empty list: the same fit would result)."""
+    def show(v):
+        return "-" if v is None else np.asarray(v).tolist()
+
     out = []
     for key, want in wanted.items():
         have = saved.get(key)
         same = have is not None and np.shape(have) == np.shape(want) and (
             np.array_equal(have, want) if np.asarray(want).dtype.kind in "USbiu" else np.allclose(have, want))
         if not same:
-            def show(v):
-                return "-" if v is None else np.asarray(v).tolist()
             out.append(f"{key[3:]} {show(have)} -> {show(want)}")
     return out
