@@ -199,12 +199,9 @@ def _train_speech(model, args: argparse.Namespace) -> None:
     wanted = {"methods": methods, "n_states": args.states, "appearance_energy": args.synth_energy, "seed": args.seed,
               "speech_deltas": args.speech_deltas, "speech_frontend": args.speech_frontend,
               "speech_n_mfcc": args.speech_mfcc}
-    if "regress" in methods:  # a regressor on other input than today's default is retrained
-        from hierface.synthesis.pipeline import regressor_input_mfcc
-
-        wanted["regress_input_mfcc"] = regressor_input_mfcc(args.speech_frontend, regress_options)
-    # of a stage saved without them
-    defaults = {"speech_deltas": 0, "speech_frontend": "cmn", "speech_n_mfcc": 13, "regress_input_mfcc": 0}
+    # of a stage saved without them; the regressor's own settings (its input among them) are compared with
+    # the saved regressor's below (_regressor_changes)
+    defaults = {"speech_deltas": 0, "speech_frontend": "cmn", "speech_n_mfcc": 13}
     done = model.manifest.get("stages", {}).get("speech")
     if done and all((sorted(done.get(k, [])) == sorted(v)) if k == "methods" else
                     done.get(k, defaults.get(k)) == v for k, v in wanted.items()
