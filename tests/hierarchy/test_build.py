@@ -485,6 +485,39 @@ def test_two_threads_without_a_barrier_between_chunks_give_the_same_model(model1
     assert not (out / ".stream").exists()
 
 
+def test_raw_block_rows_divide_the_run_and_fit_the_budget():
+    from hierface.hierarchy.build import raw_block_rows
+
+    assert raw_block_rows(1920 * 1080 * 3, 250, budget=64 << 20) == 10  # 1080p: 10 frames, not 250
+    assert raw_block_rows(360 * 288 * 3, 250, budget=64 << 20) == 125
+    assert raw_block_rows(100, 250, budget=10 ** 9) == 250  # never more than one run
+    assert raw_block_rows(10 ** 9, 250, budget=64) == 1  # a frame bigger than the budget: one at a time
+    assert raw_block_rows(300, 7, budget=1000) == 1  # 3 fit, but only 1 and 7 divide 7
+
+
+def test_small_raw_blocks_and_several_encoding_runs_give_the_same_model(model1_dir, corpus_dir, tmp_path,
+                                                                        monkeypatch):
+    """The encoding pass decodes raw frames a few at a time (bounded bytes: an HD corpus must not hold
+    hundreds of decoded frames) into each node's run buffer; runs that span many blocks, and a short last
+    run, encode to the model built from whole-run blocks."""
+    import hierface.hierarchy.build as build
+
+    monkeypatch.setattr(build, "RAW_BLOCK_BYTES", 1)  # one raw frame per block
+    monkeypatch.setattr(build, "_ENCODE_ROWS", 100)  # 225 frames: runs of 100, 100 and 25
+    seen = []
+    real = build._frame_blocks
+
+    def spy(corpus, used_idx, block, **kw):
+        seen.append(block)
+        yield from real(corpus, used_idx, block, **kw)
+
+    monkeypatch.setattr(build, "_frame_blocks", spy)
+    out = tmp_path / "m1_small_blocks"
+    train_hierarchy(corpus_dir, load_spec("model1"), out, settings=SMALL, jobs=2)
+    assert seen == [1]
+    assert_same_model(model1_dir, out)
+
+
 def test_a_failing_chunk_model_stops_the_threaded_pass(corpus_dir, tmp_path, monkeypatch):
     import hierface.hierarchy.build as build
 

@@ -528,8 +528,9 @@ def _frame_blocks(corpus: Corpus, used_idx: np.ndarray, block: int, *, desc: str
 
     Yields ``(frames, n_rows, first_row)``, ``frames`` a ``(block, H, W, 3)`` array (the frames' own
     dtype) whose first ``n_rows`` rows are used frames ``first_row ..``, decoded one block ahead in a
-    background thread (:func:`_decoded_chunks`), so the caller can sample and encode a block in several
-    threads while the next one is decoded.
+    background thread (:func:`_decoded_chunks`), so the caller can sample a block in several threads
+    while the next one is decoded. Two blocks are held at once: choose ``block`` with
+    :func:`raw_block_rows` to bound their bytes.
     """
     def new_buffers() -> dict:
         return {}  # allocated at the first frame (size and dtype from the video)
@@ -542,6 +543,20 @@ def _frame_blocks(corpus: Corpus, used_idx: np.ndarray, block: int, *, desc: str
     for bufs, n_rows, first_row in _decoded_chunks(corpus, used_idx, block, new_buffers=new_buffers, fill=fill,
                                                    desc=desc, progress=progress):
         yield bufs["frames"], n_rows, first_row
+
+
+#: bytes of decoded raw frames in one of the encoding pass's two alternating blocks: a 1080p corpus
+#: holds 20 frames rather than 500 (3.1 GB)
+RAW_BLOCK_BYTES = 64 << 20
+
+
+def raw_block_rows(frame_bytes: int, run: int, budget: int | None = None) -> int:
+    """Raw frames per decoded block: the largest divisor of ``run`` (the encoding run, so every run is
+    filled by whole blocks) whose frames fit in ``budget`` bytes (default :data:`RAW_BLOCK_BYTES`); at
+    least 1."""
+    budget = RAW_BLOCK_BYTES if budget is None else budget
+    run, fit = int(run), max(1, int(budget) // max(1, int(frame_bytes)))
+    return max(d for d in range(1, run + 1) if run % d == 0 and d <= fit)
 
 
 def _decoded_chunks(corpus: Corpus, used_idx: np.ndarray, chunk: int, *, new_buffers, fill, desc: str,
@@ -911,18 +926,24 @@ class _NodeEncoding:
             out[kind] = (str(w.path), w.shape)
         return out
 
-    def encode_frames(self, frames: np.ndarray, first_row: int) -> None:
-        """Sample this node's textures of a block of raw frames (used frames ``first_row ..``) and encode
-        them (the nodes of one block run in different threads, each into its own texture buffer)."""
-        n = frames.shape[0]
-        if self._buf is None or self._buf.shape[0] < n:
-            self._buf = np.empty((n, self.st.warp.n_pixels, 3), dtype=np.float32)
-        B, sampler = self._buf[:n], self.st.sampler
-        rows = slice(first_row, first_row + n)
-        pts = self.st.points(rows)
+    def sample_frames(self, frames: np.ndarray, first_row: int, run_first: int) -> None:
+        """Sample this node's textures of a block of raw frames (used frames ``first_row ..``) into its
+        run buffer, whose row 0 is used frame ``run_first`` (the nodes of one block run in different
+        threads, each into its own buffer)."""
+        n, at = frames.shape[0], first_row - run_first
+        if self._buf is None:
+            self._buf = np.empty((_ENCODE_ROWS, self.st.warp.n_pixels, 3), dtype=np.float32)
+        if at < 0 or at + n > self._buf.shape[0]:
+            raise ValueError(f"rows {first_row}..{first_row + n} fall outside the run from {run_first}")
+        B, sampler = self._buf[at:at + n], self.st.sampler
+        pts = self.st.points(slice(first_row, first_row + n))
         for k in range(n):
             B[k] = sampler.sample(frames[k], pts[k])
-        self._encode_rows(B, first_row, self.st.shape_params(rows)[0])
+
+    def encode_run(self, run_first: int, n: int) -> None:
+        """Encode the ``n`` rows sampled into the run buffer (used frames ``run_first ..``)."""
+        rows = slice(run_first, run_first + n)
+        self._encode_rows(self._buf[:n], run_first, self.st.shape_params(rows)[0])
 
     def _encode_rows(self, B: np.ndarray, first_row: int, b_x: np.ndarray) -> None:
         name = self.st.spec.name
@@ -960,6 +981,28 @@ class _NodeEncoding:
             bx = self.st.shape_params(rows)[0]
             bg = self.files.read(f"{name}.b_g", rows.start, bx.shape[0]).astype(np.float64)
             self.files.write(f"{name}.c", rows.start, app.encode(bx, bg))
+
+
+def _encode_locally(corpus: Corpus, used_idx: np.ndarray, enc: dict, order: list[str], pool, *,
+                    progress: bool) -> None:
+    """Pass 4 in this process: the used frames decoded in small raw blocks (:func:`raw_block_rows`), each
+    node's textures sampled into its run buffer of ``_ENCODE_ROWS`` rows, encoded when a run is full
+    (the same runs as a cluster's tasks, so the same float32 products); nodes in ``pool``'s threads."""
+    w, h = corpus.frame_size
+    block = raw_block_rows(w * h * 3, _ENCODE_ROWS)
+    run_first = filled = 0
+
+    def encode_run() -> None:
+        list(pool.map(lambda name: enc[name].encode_run(run_first, filled), order))
+
+    for frames, n_rows, first_row in _frame_blocks(corpus, used_idx, block, desc="encoding", progress=progress):
+        list(pool.map(lambda name: enc[name].sample_frames(frames[:n_rows], first_row, run_first), order))
+        filled += n_rows
+        if filled == _ENCODE_ROWS:
+            encode_run()
+            run_first, filled = run_first + filled, 0
+    if filled:
+        encode_run()
 
 
 def shape_pass(spec: HierarchySpec, landmarks: np.ndarray, used_idx: np.ndarray,
@@ -1137,9 +1180,7 @@ def train_hierarchy(
                                    progress=progress)
         with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
             if client is None:
-                for frames, n_rows, first_row in _frame_blocks(corpus, used_idx, _ENCODE_ROWS, desc="encoding",
-                                                               progress=progress):
-                    list(pool.map(lambda name: enc[name].encode_frames(frames[:n_rows], first_row), order))
+                _encode_locally(corpus, used_idx, enc, order, pool, progress=progress)
             built = dict(zip(order, pool.map(finish, order)))
         nodes: dict[str, NodeModel] = {name: built[name] for name in states}  # spec order
         files.close()
