@@ -8,7 +8,7 @@ import pytest
 from hierface.errors import ModelFileError
 from hierface.models.tracks import TrackError
 from hierface.synthesis.regress import (TrajectoryRegressor, changed_hyperparameters, saved_hyperparameters,
-                                       stack_window, viterbi_select, window_offsets)
+                                       stack_window, validation_layout, viterbi_select, window_offsets)
 
 
 def _fir_data(n_obs=12, T=200, k=3, seed=0, noise=0.0):
@@ -257,6 +257,116 @@ def test_saved_settings_are_compared_with_a_new_regressors(tmp_path):
     write_npz(tmp_path / "old.npz", old)
     assert changed_hyperparameters(saved_hyperparameters(tmp_path / "old.npz"), same.hyperparameters()) == \
         ["rest_gate False -> True"]
+
+
+def test_validation_layout_holds_out_whole_observations_last():
+    lengths = [100, 80, 120, 90, 110, 100, 95, 105, 100, 100]
+    layout, n_train = validation_layout(lengths, fraction=0.1, seed=3)
+    n = sum(lengths)
+    assert sorted(layout.tolist()) == list(range(n))  # a permutation of the rows
+    starts = np.r_[0, np.cumsum(lengths)[:-1]]
+    obs_of = np.repeat(np.arange(len(lengths)), lengths)
+    held = set(obs_of[layout[n_train:]].tolist())
+    assert not held & set(obs_of[layout[:n_train]].tolist())  # no observation on both sides
+    assert 0.1 * n <= n - n_train <= 0.2 * n
+    for o in held:  # each held-out observation's rows in order
+        rows = layout[n_train:][obs_of[layout[n_train:]] == o]
+        np.testing.assert_array_equal(rows, np.arange(starts[o], starts[o] + lengths[o]))
+    again, _ = validation_layout(lengths, fraction=0.1, seed=3)
+    np.testing.assert_array_equal(again, layout)  # seeded
+    assert not np.array_equal(validation_layout(lengths, fraction=0.1, seed=4)[0], layout)
+    # one observation (or one far longer than the share): its last rows
+    for one in ([500], [900, 50, 50]):
+        layout, n_train = validation_layout(one, fraction=0.1, seed=0)
+        np.testing.assert_array_equal(layout, np.arange(sum(one)))
+        assert n_train == sum(one) - int(np.ceil(0.1 * sum(one)))
+
+
+def test_held_out_stopping_keeps_the_best_epoch_and_stops_early(monkeypatch):
+    """An over-fitting network (many units, few frames, no penalty): training stops within the patience
+    of the best held-out score, and the weights kept are that epoch's."""
+    import hierface.synthesis.regress as regress
+
+    scores, kept = [], {}
+    real = regress._fit_held_out_stopping
+
+    def spy(X, y, n_train, mlp, i):
+        real_score = type(mlp).score
+
+        def score(self, Xv, yv):
+            scores.append(real_score(self, Xv, yv))
+            return scores[-1]
+
+        monkeypatch.setattr(type(mlp), "score", score)
+        out = real(X, y, n_train, mlp, i)
+        monkeypatch.setattr(type(mlp), "score", real_score)
+        kept["score"] = real_score(out, X[n_train:], y[n_train:])
+        kept["n_val"] = len(y) - n_train
+        return out
+
+    monkeypatch.setattr(regress, "_fit_held_out_stopping", spy)
+    rng = np.random.default_rng(5)
+    S = [rng.normal(size=(60, 3)) for _ in range(10)]
+    A = [np.tanh(s[:, :1]) + 0.7 * rng.normal(size=(60, 1)) for s in S]  # mostly noise: over-fits
+    reg = TrajectoryRegressor(windows=[(2, 2)], alphas=[1.0], stride=1, model="mlp", hidden=256, mlp_alpha=0.0)
+    reg.fit(A, S)
+    assert kept["n_val"] == 60  # one whole observation of ten
+    assert len(scores) < regress.MLP_MAX_EPOCHS
+    best = int(np.argmax(scores))
+    assert len(scores) - best - 1 > regress.MLP_PATIENCE  # not before the patience ran out
+    assert kept["score"] == pytest.approx(max(scores), abs=1e-6)
+
+
+def test_mlp_validation_setting_is_saved_and_older_files_read_as_random_rows(tmp_path):
+    from hierface.io.files import write_npz
+
+    A, S = _fir_data(n_obs=6, T=80)
+    kw = dict(windows=[(1, 1)], alphas=[1.0], stride=1, model="mlp", hidden=8)
+    reg = TrajectoryRegressor(**kw).fit(A, S)
+    assert reg.mlp_validation == "observations"
+    arrays = reg.to_arrays()
+    assert TrajectoryRegressor.from_arrays(arrays).mlp_validation == "observations"
+    rows = TrajectoryRegressor(mlp_validation="rows", **kw).fit(A, S)  # scikit-learn's own early stopping
+    assert not np.allclose(rows.predict(S[0]), reg.predict(S[0]))
+    old = {k: v for k, v in arrays.items() if k not in ("hp_mlp_validation", "hp_validation_fraction")}
+    assert TrajectoryRegressor.from_arrays(old).mlp_validation == "rows"
+    write_npz(tmp_path / "old.npz", old)
+    assert changed_hyperparameters(saved_hyperparameters(tmp_path / "old.npz"),
+                                   TrajectoryRegressor(**kw).hyperparameters()) == \
+        ["mlp_validation rows -> observations"]  # train refits a perceptron stopped the old way
+    with pytest.raises(ValueError, match="mlp_validation"):
+        TrajectoryRegressor(mlp_validation="random")
+    with pytest.raises(ValueError, match="validation_fraction"):
+        TrajectoryRegressor(validation_fraction=0.7)
+
+
+def test_held_out_stopping_copies_no_window(monkeypatch):
+    """scikit-learn's early stopping splits (copies) the whole float32 window; stopping on held-out
+    observations trains on views of it. Traced peak of the same fit both ways, two epochs each."""
+    import tracemalloc
+
+    import sklearn.neural_network  # noqa: F401  (imported before tracing)
+
+    import hierface.synthesis.regress as regress
+
+    monkeypatch.setattr(regress, "MLP_MAX_EPOCHS", 2)
+    rng = np.random.default_rng(0)
+    A = [rng.standard_normal((400, 4)) for _ in range(30)]
+    S = [rng.standard_normal((400, 11)) for _ in range(30)]
+    kw = dict(windows=[(10, 10)], alphas=[1.0], stride=1, model="mlp", hidden=4, random_state=0)
+    window = sum(len(a) for a in A) * 11 * 21 * 4  # the float32 window's bytes
+
+    def peak(validation):
+        TrajectoryRegressor(mlp_validation=validation, **kw).fit(A[:2], S[:2])  # warm the imports
+        tracemalloc.start()
+        try:
+            TrajectoryRegressor(mlp_validation=validation, **kw).fit(A, S)
+            return tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+
+    rows, held = peak("rows"), peak("observations")
+    assert rows - held > 0.7 * window, (rows / window, held / window)
 
 
 def test_an_interrupt_inside_a_perceptron_fit_stops_the_fit(monkeypatch):

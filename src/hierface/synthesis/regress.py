@@ -167,6 +167,93 @@ def viterbi_select(target: np.ndarray, database: np.ndarray, successor: np.ndarr
     return path
 
 
+#: epochs at most, and epochs without a better validation score before a perceptron's training stops
+MLP_MAX_EPOCHS, MLP_PATIENCE = 200, 8
+#: a validation score must beat the best by this much to count as better (scikit-learn's ``tol``)
+_MLP_TOL = 1e-4
+
+
+def validation_layout(lengths: Sequence[int], *, fraction: float, seed: int) -> tuple[np.ndarray, int]:
+    """``(layout, n_train)``: the rows of the concatenated observations (``lengths`` rows each) ordered
+    training rows first, then about ``fraction`` of them held out for validation.
+
+    Whole observations are held out, drawn in a seeded random order until they hold at least
+    ``fraction`` of the rows (neighbouring frames of one recording are nearly the same, so held-out
+    rows beside trained ones would not show over-fitting). With one observation, or when the first one
+    drawn would take more than twice ``fraction``, the last ``fraction`` of the rows of the whole are
+    held out instead (still unseen speech, as the speech is continuous)."""
+    lengths = np.asarray(lengths, np.int64)
+    n = int(lengths.sum())
+    want = max(1, int(np.ceil(fraction * n)))
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    held: list[int] = []
+    if len(lengths) >= 2:
+        got = 0
+        for o in np.random.default_rng(seed).permutation(len(lengths)):
+            if got >= want:
+                break
+            held.append(int(o))
+            got += int(lengths[o])
+        if got > 2 * want or got >= n:
+            held = []
+    if not held:
+        return np.arange(n, dtype=np.int64), n - want
+    held_set = set(held)
+    keep = [o for o in range(len(lengths)) if o not in held_set]
+    runs = [np.arange(starts[o], starts[o] + lengths[o]) for o in keep + held]
+    return np.concatenate(runs).astype(np.int64), n - int(lengths[held].sum())
+
+
+def _check_interrupted(caught, i: int) -> None:
+    """scikit-learn catches Ctrl-C (and hierface's SIGTERM) inside its training loop and returns a
+    half-trained network, with a warning: stop here instead of saving it as the model."""
+    if any(str(w.message).startswith("Training interrupted by user") for w in caught):
+        raise KeyboardInterrupt(f"interrupted while fitting perceptron {i}")
+
+
+def _fit_sklearn_early_stopping(X: np.ndarray, y: np.ndarray, mlp, i: int):
+    """``mlp`` fitted by scikit-learn's own early stopping (random validation rows; copies ``X``)."""
+    from sklearn.exceptions import ConvergenceWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConvergenceWarning)
+        warnings.simplefilter("always", UserWarning)
+        mlp.fit(X, y)
+    _check_interrupted(caught, i)
+    if any(issubclass(w.category, ConvergenceWarning) for w in caught):
+        log.info("perceptron %d stopped at max_iter=%d before converging", i, mlp.max_iter)
+    return mlp
+
+
+def _fit_held_out_stopping(X: np.ndarray, y: np.ndarray, n_train: int, mlp, i: int):
+    """``mlp`` trained epoch by epoch on rows ``:n_train`` of ``X``/``y`` (views, no copy), stopped when
+    the R^2 of rows ``n_train:`` has not improved by ``_MLP_TOL`` for ``MLP_PATIENCE`` epochs; the best
+    epoch's weights are kept (scikit-learn's early-stopping rule, on rows of our choosing)."""
+    import sklearn
+
+    X_tr, y_tr, X_val, y_val = X[:n_train], y[:n_train], X[n_train:], y[n_train:]
+    best, best_score, stale, epochs = None, -np.inf, 0, 0
+    with sklearn.config_context(assume_finite=True):  # the window is finite; skip the per-epoch scan
+        for epochs in range(1, MLP_MAX_EPOCHS + 1):
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", UserWarning)
+                mlp.partial_fit(X_tr, y_tr)
+            _check_interrupted(caught, i)
+            score = float(mlp.score(X_val, y_val)) if len(y_val) >= 2 else -mlp.loss_
+            stale = stale + 1 if not score >= best_score + _MLP_TOL else 0
+            if score > best_score:
+                best_score = score
+                best = ([c.copy() for c in mlp.coefs_], [b.copy() for b in mlp.intercepts_])
+            if stale > MLP_PATIENCE:
+                break
+        else:
+            log.info("perceptron %d stopped at %d epochs before converging", i, MLP_MAX_EPOCHS)
+    if best is not None:
+        mlp.coefs_, mlp.intercepts_ = best
+    log.debug("perceptron %d: %d epochs, best held-out R^2 %.4f", i, epochs, best_score)
+    return mlp
+
+
 class TrajectoryRegressor:
     """Speech context window -> appearance vector, by ridge regression or a small perceptron.
 
@@ -208,6 +295,15 @@ class TrajectoryRegressor:
         (:class:`hierface.synthesis.pipeline.SpeechSynthesiser`): 0 = the speech model's parameters
         (its PCA, what SAM and HMCM see); ``N`` > 0 = the speech front end's ``N`` normalised
         cepstra before any PCA (:func:`hierface.synthesis.pipeline.regressor_features`).
+    mlp_validation : {"observations", "rows"}
+        The rows that stop each perceptron's training (``validation_fraction`` of them; training
+        stops when their score has not improved for 8 epochs, and the best epoch's weights are kept):
+        ``"observations"``, whole observations held out (chosen by ``random_state``; a single
+        observation gives its last rows), so the stop reflects unseen speech, and no copy of the
+        window is made; ``"rows"``, scikit-learn's own early stopping (random rows, whose
+        neighbours are trained on; it copies the whole window).
+    validation_fraction : float
+        Share of the training rows held out by ``mlp_validation``.
     random_state : int
         Seed of the fold split and the perceptron.
 
@@ -230,7 +326,8 @@ class TrajectoryRegressor:
                  model: Literal["ridge", "mlp"] = "ridge", hidden: int = 256, mlp_alpha: float = 1e-2,
                  n_ensemble: int = 1, deltas: int = 0, delta_window: int = 2, cv_folds: int = 5, output: Literal["regress", "select"] = "regress", select_k: int = 10,
                  join_weight: float = 1.0, rest_gate: bool = True, rest_modes: int = 3, rest_quantile: float = 0.9,
-                 input_mfcc: int = 0, random_state: int = 0) -> None:
+                 input_mfcc: int = 0, mlp_validation: Literal["observations", "rows"] = "observations",
+                 validation_fraction: float = 0.1, random_state: int = 0) -> None:
         self.windows = tuple((int(p), int(f)) for p, f in windows)
         self.alphas = tuple(float(a) for a in alphas)
         self.stride = int(stride)
@@ -250,6 +347,12 @@ class TrajectoryRegressor:
         if int(input_mfcc) < 0:
             raise ValueError(f"input_mfcc must be >= 0, got {input_mfcc}")
         self.input_mfcc = int(input_mfcc)
+        if mlp_validation not in ("observations", "rows"):
+            raise ValueError(f"mlp_validation must be 'observations' or 'rows', got {mlp_validation!r}")
+        if not 0 < float(validation_fraction) < 0.5:
+            raise ValueError(f"validation_fraction must be in (0, 0.5), got {validation_fraction}")
+        self.mlp_validation = mlp_validation
+        self.validation_fraction = float(validation_fraction)
         self.random_state = int(random_state)
 
     # ------------------------------------------------------------------ fitting
@@ -374,14 +477,22 @@ class TrajectoryRegressor:
             self.hidden_weights_ = np.zeros((0, 0))
             self.hidden_bias_ = np.zeros(0)
         # the perceptrons and the rest gate read the centred window in float32, the one whole-corpus copy of
-        # it, filled chunk by chunk (the same numbers as centring the float64 matrix and converting it)
+        # it, filled chunk by chunk (the same numbers as centring the float64 matrix and converting it); with
+        # held-out observations its rows are laid out training rows first, so both parts are views
+        layout, n_train = None, len(Y)
+        if self.model != "ridge" and self.mlp_validation == "observations":
+            layout, n_train = validation_layout(lengths, fraction=self.validation_fraction, seed=self.random_state)
+        where = None if layout is None else np.argsort(layout)  # X32's row of each corpus row
         X32 = np.empty((len(Y), len(self.x_mean_)), np.float32)
         for X, rows in self._design_chunks(S, offsets, range(len(S)), starts):
             X -= self.x_mean_
-            X32[rows[0]:rows[-1] + 1] = X
+            if where is None:
+                X32[rows[0]:rows[-1] + 1] = X
+            else:
+                X32[where[rows[0]:rows[-1] + 1]] = X
         if self.model != "ridge":
-            self._fit_mlp(X32, Y)
-        self._fit_rest_gate(X32, A, silent)
+            self._fit_mlp(X32, Y if layout is None else Y[layout], n_train=n_train)
+        self._fit_rest_gate(X32, A, silent, layout=layout)
         del X32
         self.n_features_in_ = n_in
         self.n_outputs_ = int(A[0].shape[1])
@@ -421,33 +532,27 @@ class TrajectoryRegressor:
                     + Svv
         return errors
 
-    def _fit_mlp(self, X32: np.ndarray, Y: np.ndarray) -> None:
-        """``n_ensemble`` perceptrons (seeds ``random_state + i``) on the centred float32 window ``X32``,
+    def _fit_mlp(self, X32: np.ndarray, Y: np.ndarray, *, n_train: int) -> None:
+        """``n_ensemble`` perceptrons (seeds ``random_state + i``) on the centred float32 window ``X32``
+        (rows ``n_train ..`` held out to stop the training, with ``mlp_validation="observations"``),
         stored as one wide hidden layer.
 
         The mean of M one-hidden-layer networks of H units each is itself one network of M*H
         units whose output weights are divided by M, so prediction and storage stay the same."""
-        from sklearn.exceptions import ConvergenceWarning
-        from sklearn.neural_network import MLPRegressor
-
         y_scale = float(np.sqrt((Y ** 2).mean())) or 1.0
         target = (Y / y_scale).astype(np.float32)
         d = Y.shape[1]
+        if d == 1:
+            target = target[:, 0]
         weights, biases, coefs, intercepts = [], [], [], []
         for i in range(max(1, self.n_ensemble)):
-            mlp = MLPRegressor(hidden_layer_sizes=(self.hidden,), alpha=self.mlp_alpha, learning_rate_init=1e-3,
-                               batch_size=256, max_iter=200, early_stopping=True, n_iter_no_change=8,
-                               random_state=self.random_state + i)
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always", ConvergenceWarning)
-                warnings.simplefilter("always", UserWarning)
-                mlp.fit(X32, target[:, 0] if d == 1 else target)
-            if any(str(w.message).startswith("Training interrupted by user") for w in caught):
-                # scikit-learn catches Ctrl-C (and hierface's SIGTERM) inside its training loop and returns a
-                # half-trained network: stop here instead of saving it as the model
-                raise KeyboardInterrupt("interrupted while fitting a perceptron")
-            if any(issubclass(w.category, ConvergenceWarning) for w in caught):
-                log.info("perceptron %d stopped at max_iter=%d before converging", i, mlp.max_iter)
+            seed = self.random_state + i
+            if self.mlp_validation == "rows":
+                mlp = _fit_sklearn_early_stopping(X32, target, self._mlp(
+                    random_state=seed, early_stopping=True, validation_fraction=self.validation_fraction), i)
+            else:
+                mlp = _fit_held_out_stopping(X32, target, n_train, self._mlp(random_state=np.random.RandomState(seed)),
+                                             i)
             weights.append(np.asarray(mlp.coefs_[0], np.float64))
             biases.append(np.asarray(mlp.intercepts_[0], np.float64))
             coefs.append(np.asarray(mlp.coefs_[1], np.float64).reshape(-1, d))
@@ -458,10 +563,16 @@ class TrajectoryRegressor:
         self.coef_ = np.concatenate(coefs) * (y_scale / m)
         self.a_mean_ = self.a_mean_ + np.mean(intercepts, axis=0) * y_scale
 
+    def _mlp(self, **kw):
+        from sklearn.neural_network import MLPRegressor
+
+        return MLPRegressor(hidden_layer_sizes=(self.hidden,), alpha=self.mlp_alpha, learning_rate_init=1e-3,
+                            batch_size=256, max_iter=MLP_MAX_EPOCHS, n_iter_no_change=MLP_PATIENCE, **kw)
+
     def _fit_rest_gate(self, X32: np.ndarray, A: Sequence[np.ndarray],
-                       silent: Sequence[np.ndarray] | None) -> None:
-        """The logistic P(silence | window) on the centred float32 window ``X32`` and the mean resting
-        appearance (module notes)."""
+                       silent: Sequence[np.ndarray] | None, *, layout: np.ndarray | None = None) -> None:
+        """The logistic P(silence | window) on the centred float32 window ``X32`` (its rows the corpus
+        rows ``layout``, if given) and the mean resting appearance (module notes)."""
         self._no_rest_gate()
         if silent is None:
             return
@@ -469,6 +580,8 @@ class TrajectoryRegressor:
         if len(masks) != len(A) or any(len(m) != len(a) for m, a in zip(masks, A)):
             raise TrackError("silent must give one 50 Hz mask per observation, as long as its appearance track")
         y = np.concatenate(masks)
+        if layout is not None:
+            y = y[layout]
         n_sil = int(y.sum())
         if min(n_sil, len(y) - n_sil) < 50:
             log.info("rest gate: only %d silent and %d speech frames in the training data; no gate", n_sil,
@@ -606,6 +719,8 @@ class TrajectoryRegressor:
             "hp_rest_modes": np.asarray(self.rest_modes),
             "hp_rest_quantile": np.asarray(self.rest_quantile),
             "hp_input_mfcc": np.asarray(self.input_mfcc),
+            "hp_mlp_validation": np.asarray(self.mlp_validation),
+            "hp_validation_fraction": np.asarray(self.validation_fraction),
             "hp_random_state": np.asarray(self.random_state),
         }
 
@@ -639,7 +754,10 @@ class TrajectoryRegressor:
                   n_ensemble=int(s("hp_n_ensemble")), deltas=int(s("hp_deltas")),
                   delta_window=int(s("hp_delta_window")),
                   cv_folds=int(s("hp_cv_folds")), output=str(s("hp_output")), select_k=int(s("hp_select_k")),
-                  join_weight=float(s("hp_join_weight")), random_state=int(s("hp_random_state")))
+                  join_weight=float(s("hp_join_weight")), random_state=int(s("hp_random_state")),
+                  **({"mlp_validation": str(s("hp_mlp_validation")),
+                      "validation_fraction": float(s("hp_validation_fraction"))}
+                     if "hp_mlp_validation" in arrays else {"mlp_validation": "rows"}))
         obj.past_, obj.future_, obj.alpha_ = int(s("past")), int(s("future")), float(s("alpha"))
         if obj.past_ < 0 or obj.future_ < 0 or obj.stride < 1:
             raise ModelFileError(f"{source}: window -{obj.past_}..+{obj.future_} (stride {obj.stride}) is invalid")
@@ -691,8 +809,10 @@ class TrajectoryRegressor:
 def saved_hyperparameters(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """The ``hp_*`` arrays of a saved regressor (``regress.npz``), without loading its weights. A setting
     the file predates gets the behaviour of its time: the constructor's default, except the rest gate
-    (a file from before it has none, as :meth:`TrajectoryRegressor.from_arrays` reads it)."""
-    saved = {**TrajectoryRegressor().hyperparameters(), "hp_rest_gate": np.asarray(False)}
+    (a file from before it has none, as :meth:`TrajectoryRegressor.from_arrays` reads it) and the
+    perceptrons' stopping rows (scikit-learn's random rows before held-out observations)."""
+    saved = {**TrajectoryRegressor().hyperparameters(), "hp_rest_gate": np.asarray(False),
+             "hp_mlp_validation": np.asarray("rows")}
     with np.load(path, allow_pickle=False) as z:
         saved.update({k: np.asarray(z[k]) for k in z.files if k.startswith("hp_")})
     return saved
