@@ -275,6 +275,10 @@ def test_validation_layout_holds_out_whole_observations_last():
     again, _ = validation_layout(lengths, fraction=0.1, seed=3)
     np.testing.assert_array_equal(again, layout)  # seeded
     assert not np.array_equal(validation_layout(lengths, fraction=0.1, seed=4)[0], layout)
+    layout, n_train = validation_layout(lengths, fraction=0.1, seed=3, by="rows")
+    assert sorted(layout.tolist()) == list(range(n)) and n - n_train == int(np.ceil(0.1 * n))
+    assert (np.diff(layout[:n_train]) > 0).all() and (np.diff(layout[n_train:]) > 0).all()
+    assert len(set(obs_of[layout[n_train:]].tolist())) == len(lengths)  # rows from every observation
     # one observation (or one far longer than the share): its last rows
     for one in ([500], [900, 50, 50]):
         layout, n_train = validation_layout(one, fraction=0.1, seed=0)
@@ -326,7 +330,7 @@ def test_mlp_validation_setting_is_saved_and_older_files_read_as_random_rows(tmp
     assert reg.mlp_validation == "observations"
     arrays = reg.to_arrays()
     assert TrajectoryRegressor.from_arrays(arrays).mlp_validation == "observations"
-    rows = TrajectoryRegressor(mlp_validation="rows", **kw).fit(A, S)  # scikit-learn's own early stopping
+    rows = TrajectoryRegressor(mlp_validation="rows", **kw).fit(A, S)  # random rows held out
     assert not np.allclose(rows.predict(S[0]), reg.predict(S[0]))
     old = {k: v for k, v in arrays.items() if k not in ("hp_mlp_validation", "hp_validation_fraction")}
     assert TrajectoryRegressor.from_arrays(old).mlp_validation == "rows"
@@ -340,12 +344,15 @@ def test_mlp_validation_setting_is_saved_and_older_files_read_as_random_rows(tmp
         TrajectoryRegressor(validation_fraction=0.7)
 
 
-def test_held_out_stopping_copies_no_window(monkeypatch):
-    """scikit-learn's early stopping splits (copies) the whole float32 window; stopping on held-out
-    observations trains on views of it. Traced peak of the same fit both ways, two epochs each."""
+@pytest.mark.parametrize("validation", ["observations", "rows"])
+def test_perceptron_fit_copies_no_window(monkeypatch, validation):
+    """scikit-learn's own early stopping splits (copies) the whole float32 window; the held-out rows are
+    laid out last in it instead, and the perceptrons train on views. Traced peak of a two-epoch perceptron
+    fit against a ridge fit of the same data (which builds the same window, for the rest gate)."""
     import tracemalloc
 
-    import sklearn.neural_network  # noqa: F401  (imported before tracing)
+    import sklearn.linear_model  # noqa: F401  (imported before tracing)
+    import sklearn.neural_network  # noqa: F401
 
     import hierface.synthesis.regress as regress
 
@@ -353,20 +360,21 @@ def test_held_out_stopping_copies_no_window(monkeypatch):
     rng = np.random.default_rng(0)
     A = [rng.standard_normal((400, 4)) for _ in range(30)]
     S = [rng.standard_normal((400, 11)) for _ in range(30)]
-    kw = dict(windows=[(10, 10)], alphas=[1.0], stride=1, model="mlp", hidden=4, random_state=0)
+    kw = dict(windows=[(10, 10)], alphas=[1.0], stride=1, hidden=4, random_state=0, mlp_validation=validation)
     window = sum(len(a) for a in A) * 11 * 21 * 4  # the float32 window's bytes
 
-    def peak(validation):
-        TrajectoryRegressor(mlp_validation=validation, **kw).fit(A[:2], S[:2])  # warm the imports
+    def peak(model):
+        TrajectoryRegressor(model=model, **kw).fit(A[:2], S[:2])  # warm the imports
         tracemalloc.start()
         try:
-            TrajectoryRegressor(mlp_validation=validation, **kw).fit(A, S)
+            TrajectoryRegressor(model=model, **kw).fit(A, S)
             return tracemalloc.get_traced_memory()[1]
         finally:
             tracemalloc.stop()
 
-    rows, held = peak("rows"), peak("observations")
-    assert rows - held > 0.7 * window, (rows / window, held / window)
+    ridge, mlp = peak("ridge"), peak("mlp")
+    assert ridge > window  # the window is there in both
+    assert mlp - ridge < 0.3 * window, (ridge / window, mlp / window)
 
 
 def test_an_interrupt_inside_a_perceptron_fit_stops_the_fit(monkeypatch):

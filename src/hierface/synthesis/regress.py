@@ -173,18 +173,25 @@ MLP_MAX_EPOCHS, MLP_PATIENCE = 200, 8
 _MLP_TOL = 1e-4
 
 
-def validation_layout(lengths: Sequence[int], *, fraction: float, seed: int) -> tuple[np.ndarray, int]:
+def validation_layout(lengths: Sequence[int], *, fraction: float, seed: int,
+                      by: Literal["observations", "rows"] = "observations") -> tuple[np.ndarray, int]:
     """``(layout, n_train)``: the rows of the concatenated observations (``lengths`` rows each) ordered
-    training rows first, then about ``fraction`` of them held out for validation.
+    training rows first, then about ``fraction`` of them held out for validation (each part in its
+    original order).
 
-    Whole observations are held out, drawn in a seeded random order until they hold at least
-    ``fraction`` of the rows (neighbouring frames of one recording are nearly the same, so held-out
-    rows beside trained ones would not show over-fitting). With one observation, or when the first one
-    drawn would take more than twice ``fraction``, the last ``fraction`` of the rows of the whole are
-    held out instead (still unseen speech, as the speech is continuous)."""
+    ``by="observations"``: whole observations are held out, drawn in a seeded random order until they
+    hold at least ``fraction`` of the rows (neighbouring frames of one recording are nearly the same,
+    so held-out rows beside trained ones would not show over-fitting). With one observation, or when
+    the observations drawn would take more than twice ``fraction``, the last ``fraction`` of the rows
+    of the whole are held out instead (still unseen speech, as the speech is continuous).
+    ``by="rows"``: ``ceil(fraction * n)`` rows drawn at random."""
     lengths = np.asarray(lengths, np.int64)
     n = int(lengths.sum())
     want = max(1, int(np.ceil(fraction * n)))
+    if by == "rows":
+        out = np.zeros(n, bool)
+        out[np.random.default_rng(seed).permutation(n)[:want]] = True
+        return np.concatenate([np.flatnonzero(~out), np.flatnonzero(out)]).astype(np.int64), n - want
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
     held: list[int] = []
     if len(lengths) >= 2:
@@ -209,20 +216,6 @@ def _check_interrupted(caught, i: int) -> None:
     half-trained network, with a warning: stop here instead of saving it as the model."""
     if any(str(w.message).startswith("Training interrupted by user") for w in caught):
         raise KeyboardInterrupt(f"interrupted while fitting perceptron {i}")
-
-
-def _fit_sklearn_early_stopping(X: np.ndarray, y: np.ndarray, mlp, i: int):
-    """``mlp`` fitted by scikit-learn's own early stopping (random validation rows; copies ``X``)."""
-    from sklearn.exceptions import ConvergenceWarning
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", ConvergenceWarning)
-        warnings.simplefilter("always", UserWarning)
-        mlp.fit(X, y)
-    _check_interrupted(caught, i)
-    if any(issubclass(w.category, ConvergenceWarning) for w in caught):
-        log.info("perceptron %d stopped at max_iter=%d before converging", i, mlp.max_iter)
-    return mlp
 
 
 def _fit_held_out_stopping(X: np.ndarray, y: np.ndarray, n_train: int, mlp, i: int):
@@ -296,12 +289,13 @@ class TrajectoryRegressor:
         (its PCA, what SAM and HMCM see); ``N`` > 0 = the speech front end's ``N`` normalised
         cepstra before any PCA (:func:`hierface.synthesis.pipeline.regressor_features`).
     mlp_validation : {"observations", "rows"}
-        The rows that stop each perceptron's training (``validation_fraction`` of them; training
-        stops when their score has not improved for 8 epochs, and the best epoch's weights are kept):
-        ``"observations"``, whole observations held out (chosen by ``random_state``; a single
-        observation gives its last rows), so the stop reflects unseen speech, and no copy of the
-        window is made; ``"rows"``, scikit-learn's own early stopping (random rows, whose
-        neighbours are trained on; it copies the whole window).
+        The rows held out to stop each perceptron's training (``validation_fraction`` of them;
+        training stops when their score has not improved for 8 epochs, and the best epoch's weights
+        are kept): ``"observations"``, whole observations (chosen by ``random_state``; a single
+        observation gives its last rows), so the stop reflects unseen speech; ``"rows"``, random
+        rows, as scikit-learn's own early stopping draws them (their neighbours are trained on).
+        Either way the held-out rows are laid out last in the one float32 window, so no copy of it
+        is made (scikit-learn's early stopping copies it).
     validation_fraction : float
         Share of the training rows held out by ``mlp_validation``.
     random_state : int
@@ -480,8 +474,9 @@ class TrajectoryRegressor:
         # it, filled chunk by chunk (the same numbers as centring the float64 matrix and converting it); with
         # held-out observations its rows are laid out training rows first, so both parts are views
         layout, n_train = None, len(Y)
-        if self.model != "ridge" and self.mlp_validation == "observations":
-            layout, n_train = validation_layout(lengths, fraction=self.validation_fraction, seed=self.random_state)
+        if self.model != "ridge":
+            layout, n_train = validation_layout(lengths, fraction=self.validation_fraction, seed=self.random_state,
+                                                by=self.mlp_validation)
         where = None if layout is None else np.argsort(layout)  # X32's row of each corpus row
         X32 = np.empty((len(Y), len(self.x_mean_)), np.float32)
         for X, rows in self._design_chunks(S, offsets, range(len(S)), starts):
@@ -534,8 +529,8 @@ class TrajectoryRegressor:
 
     def _fit_mlp(self, X32: np.ndarray, Y: np.ndarray, *, n_train: int) -> None:
         """``n_ensemble`` perceptrons (seeds ``random_state + i``) on the centred float32 window ``X32``
-        (rows ``n_train ..`` held out to stop the training, with ``mlp_validation="observations"``),
-        stored as one wide hidden layer.
+        (rows ``n_train ..`` held out to stop the training, :func:`validation_layout`), stored as one
+        wide hidden layer.
 
         The mean of M one-hidden-layer networks of H units each is itself one network of M*H
         units whose output weights are divided by M, so prediction and storage stay the same."""
@@ -546,13 +541,9 @@ class TrajectoryRegressor:
             target = target[:, 0]
         weights, biases, coefs, intercepts = [], [], [], []
         for i in range(max(1, self.n_ensemble)):
-            seed = self.random_state + i
-            if self.mlp_validation == "rows":
-                mlp = _fit_sklearn_early_stopping(X32, target, self._mlp(
-                    random_state=seed, early_stopping=True, validation_fraction=self.validation_fraction), i)
-            else:
-                mlp = _fit_held_out_stopping(X32, target, n_train, self._mlp(random_state=np.random.RandomState(seed)),
-                                             i)
+            # a RandomState, not a seed: each epoch's partial_fit then draws a new shuffle of the rows
+            mlp = _fit_held_out_stopping(X32, target, n_train, self._mlp(np.random.RandomState(self.random_state + i)),
+                                         i)
             weights.append(np.asarray(mlp.coefs_[0], np.float64))
             biases.append(np.asarray(mlp.intercepts_[0], np.float64))
             coefs.append(np.asarray(mlp.coefs_[1], np.float64).reshape(-1, d))
@@ -563,11 +554,11 @@ class TrajectoryRegressor:
         self.coef_ = np.concatenate(coefs) * (y_scale / m)
         self.a_mean_ = self.a_mean_ + np.mean(intercepts, axis=0) * y_scale
 
-    def _mlp(self, **kw):
+    def _mlp(self, random_state):
         from sklearn.neural_network import MLPRegressor
 
         return MLPRegressor(hidden_layer_sizes=(self.hidden,), alpha=self.mlp_alpha, learning_rate_init=1e-3,
-                            batch_size=256, max_iter=MLP_MAX_EPOCHS, n_iter_no_change=MLP_PATIENCE, **kw)
+                            batch_size=256, random_state=random_state)
 
     def _fit_rest_gate(self, X32: np.ndarray, A: Sequence[np.ndarray],
                        silent: Sequence[np.ndarray] | None, *, layout: np.ndarray | None = None) -> None:
@@ -810,7 +801,7 @@ def saved_hyperparameters(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """The ``hp_*`` arrays of a saved regressor (``regress.npz``), without loading its weights. A setting
     the file predates gets the behaviour of its time: the constructor's default, except the rest gate
     (a file from before it has none, as :meth:`TrajectoryRegressor.from_arrays` reads it) and the
-    perceptrons' stopping rows (scikit-learn's random rows before held-out observations)."""
+    perceptrons' stopping rows (scikit-learn's random rows, before held-out observations)."""
     saved = {**TrajectoryRegressor().hyperparameters(), "hp_rest_gate": np.asarray(False),
              "hp_mlp_validation": np.asarray("rows")}
     with np.load(path, allow_pickle=False) as z:
