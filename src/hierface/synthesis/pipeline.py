@@ -341,8 +341,9 @@ class SpeechSynthesiser:
             return method
         if SYNTHESIS_METHODS[DEFAULT_METHOD][0] in self.synths:
             return DEFAULT_METHOD
-        log.warning("this model has no trajectory regressor (trained before it existed); using the thesis HMCM. "
-                    "Retrain the speech stage (hierface train ... --synth sam,hmcm,regress) for the better mouth")
+        log.warning("this model has no trajectory regressor (trained without it, or before it existed); using the "
+                    "thesis HMCM. Retrain the speech stage (hierface train ... --synth sam,hmcm,regress) for the "
+                    "better mouth")
         return THESIS_METHOD
 
     def predict(self, audio: np.ndarray, audio_rate: int, *, method: str = "hmcm",
