@@ -258,30 +258,51 @@ def truth_world(work: Path, *, minutes: float, seed: int, hierarchy: str = "mode
     return model, corpus, node_observations(model, corpus, node), synthetic_true_opening(speaker)
 
 
-def run_truth(name: str, options: dict, world, *, folds: int, holdout: int = 0) -> dict:
-    """``--truth``: per held-out synthetic clip, r of ``regress`` and ``select`` against the true opening
-    (``holdout`` N > 0: one split instead of the folds, the last N clips held out, as ``make demo`` does)."""
+def truth_splits(names: list[str], *, folds: int, holdout: int = 0, repeats: int = 1) -> list[list[str]]:
+    """The held-out clips of each ``--truth`` split: ``folds`` folds; or (``holdout`` N > 0) the last N
+    clips, as ``make demo`` holds them out, then ``repeats - 1`` more random sets of N (seeds 1, 2, ...)."""
     import numpy as np
 
-    from hierface.evaluation.speech_eval import make_folds, truth_opening_correlation
+    from hierface.evaluation.speech_eval import make_folds
+
+    if not holdout:
+        return make_folds(names, folds, seed=0)
+    out = [names[-holdout:]]
+    for k in range(1, max(1, repeats)):
+        pick = np.random.default_rng(k).choice(len(names), size=holdout, replace=False)
+        out.append([names[i] for i in sorted(pick)])
+    return out
+
+
+def run_truth(name: str, options: dict, world, *, folds: int, holdout: int = 0, repeats: int = 1) -> dict:
+    """``--truth``: per held-out synthetic clip, r of ``regress`` and ``select`` against the true opening
+    (``holdout`` N > 0: instead of the folds, ``repeats`` splits of N held-out clips, the first the last N
+    clips, as ``make demo`` does; :func:`truth_splits`). With repeats, ``split_means`` holds each split's
+    mean r and ``mean_r``/``median_r`` are over every (split, clip) pair."""
+    import numpy as np
+
+    from hierface.evaluation.speech_eval import truth_opening_correlation
 
     from hierface.synthesis.stage import speech_node
 
     model, corpus, obs, true = world
     node = speech_node(model)
-    per: dict[str, dict[str, float]] = {"regress": {}, "select": {}}
-    names = [o.name for o in obs]
-    splits = [names[-holdout:]] if holdout else make_folds(names, folds, seed=0)
+    per: dict[str, list[dict[str, float]]] = {"regress": [], "select": []}
+    splits = truth_splits([o.name for o in obs], folds=folds, holdout=holdout, repeats=repeats)
     for k, fold in enumerate(splits):
         synth = fit_stage([o for o in obs if o.name not in set(fold)], node, options)
         for m in per:
-            per[m].update(truth_opening_correlation(model, synth, corpus, true, method=m, names=fold)["per_observation"])
+            per[m].append(truth_opening_correlation(model, synth, corpus, true, method=m, names=fold)["per_observation"])
         print(f"[{name}] truth split {k + 1}/{len(splits)} done", flush=True)
     out = {}
-    for m, rs in per.items():
-        r = np.array(list(rs.values()), float)
-        out[m] = {"mean_r": float(np.nanmean(r)), "median_r": float(np.nanmedian(r)), "n": int(np.isfinite(r).sum()),
-                  "per_clip": rs}
+    for m, split_rs in per.items():
+        r = np.array([v for rs in split_rs for v in rs.values()], float)
+        out[m] = {"mean_r": float(np.nanmean(r)), "median_r": float(np.nanmedian(r)), "n": int(np.isfinite(r).sum())}
+        if holdout and len(split_rs) > 1:
+            out[m]["split_means"] = [float(np.nanmean(list(rs.values()))) for rs in split_rs]
+            out[m]["per_split"] = split_rs
+        else:
+            out[m]["per_clip"] = {k: v for rs in split_rs for k, v in rs.items()}
     print(f"[{name}] truth: " + json.dumps({m: {k: v for k, v in d.items() if k != 'per_clip'} for m, d in out.items()}),
           flush=True)
     return out
@@ -334,6 +355,8 @@ def main() -> None:
     ap.add_argument("--truth-hierarchy", default="model2", help="model1 is what `make demo` trains")
     ap.add_argument("--truth-holdout", type=int, default=0, metavar="N",
                     help="instead of the folds, hold out the last N clips (make demo: 3)")
+    ap.add_argument("--truth-repeats", type=int, default=1, metavar="K",
+                    help="with --truth-holdout: K splits, the demo's and K-1 random sets of N clips")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "regress_variants.json"))
     args = ap.parse_args()
 
@@ -361,7 +384,7 @@ def main() -> None:
                         hierarchy=args.truth_hierarchy) if args.truth else None
     if world is not None:
         results["truth"] = {"minutes": args.truth_minutes, "seed": args.truth_seed, "folds": args.truth_folds,
-                            "holdout": args.truth_holdout,
+                            "holdout": args.truth_holdout, "repeats": args.truth_repeats,
                             "hierarchy": args.truth_hierarchy, "clips": len(world[2])}
     for name, opts in variants:
         results["variants"][name] = run_variant(name, opts, model=model, node=node, train_obs=train_obs,
@@ -371,7 +394,7 @@ def main() -> None:
                                                 skip_voices=args.skip_voices)
         if world is not None:
             results["variants"][name]["truth"] = run_truth(name, opts, world, folds=args.truth_folds,
-                                                           holdout=args.truth_holdout)
+                                                           holdout=args.truth_holdout, repeats=args.truth_repeats)
         results["host"]["load_end"] = os.getloadavg()
         dest.write_text(json.dumps(results, indent=2, default=_jsonable) + "\n", encoding="utf-8")
     print("\n" + table(results["variants"]))

@@ -21,6 +21,17 @@ def test_variants_split_outside_json_and_parse():
         brv.parse_variant("no_such_variant")
 
 
+def test_truth_splits_demo_split_first_then_seeded_random_sets():
+    names = [f"c{i:02d}" for i in range(20)]
+    splits = brv.truth_splits(names, folds=4, holdout=3, repeats=4)
+    assert splits[0] == ["c17", "c18", "c19"]  # make demo's held-out sentences
+    assert len(splits) == 4 and all(len(s) == 3 and len(set(s)) == 3 and set(s) <= set(names) for s in splits)
+    assert len({tuple(s) for s in splits}) == 4
+    assert brv.truth_splits(names, folds=4, holdout=3, repeats=4) == splits  # seeded
+    folds = brv.truth_splits(names, folds=4)
+    assert sorted(n for f in folds for n in f) == names  # without a holdout: folds covering every clip
+
+
 def test_truth_measure_on_the_synthetic_speaker(tiny_model, synthetic_corpus, synthetic_speaker):
     """Per held-out clip, r of regress and select against the generator's opening: folds cover every clip
     once; ``holdout`` N holds out the last N only; the figures are correlations."""
@@ -40,3 +51,6 @@ def test_truth_measure_on_the_synthetic_speaker(tiny_model, synthetic_corpus, sy
         assert np.all(np.abs(r[np.isfinite(r)]) <= 1) and folds[m]["n"] >= len(names) - 1
     last = brv.run_truth("tiny", tiny, world, folds=2, holdout=2)
     assert set(last["select"]["per_clip"]) == {o.name for o in obs[-2:]}
+    again = brv.run_truth("tiny", tiny, world, folds=2, holdout=2, repeats=2)
+    assert len(again["select"]["split_means"]) == 2 and again["select"]["n"] <= 4
+    assert again["select"]["per_split"][0] == last["select"]["per_clip"]  # the first split is the demo's
