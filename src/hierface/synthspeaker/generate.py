@@ -37,7 +37,9 @@ from hierface.synthspeaker import tts as _tts
 
 log = logging.getLogger(__name__)
 
-__all__ = ["GeneratedSpeaker", "generate_speaker", "default_sentences", "FORMAT", "VERSION"]
+__all__ = ["GeneratedSpeaker", "ClipPlan", "generate_speaker", "plan_speech", "clip_frames", "padded_audio",
+           "padded_phonemes",
+           "default_sentences", "FORMAT", "VERSION"]
 
 FORMAT = "hierface-synth-speaker"
 VERSION = 1
@@ -178,6 +180,47 @@ class _Clip:
     n_frames: int
 
 
+@dataclass(frozen=True)
+class ClipPlan:
+    """How one clip of a synthetic speaker is spoken: its text, espeak-ng settings and silent padding.
+
+    ``base_rate`` / ``base_pitch`` are the speaker's (every clip's ``rate`` / ``pitch`` is jittered
+    around them); ``lead`` and ``tail`` are the seconds of silence before and after the speech.
+    """
+
+    text: str
+    voice: str
+    rate: int
+    pitch: int
+    pitch_range: int
+    lead: float
+    tail: float
+    base_rate: int
+    base_pitch: int
+
+    @property
+    def job(self) -> tuple[str, str, int, int, int]:
+        """The ``(text, voice, rate, pitch, pitch_range)`` tuple :func:`_speak_all` speaks."""
+        return (self.text, self.voice, self.rate, self.pitch, self.pitch_range)
+
+
+def plan_speech(rng: np.random.Generator, *, minutes: float, sentences: Sequence[str], voice: str) -> list[ClipPlan]:
+    """Every clip's :class:`ClipPlan`, drawn from ``rng`` in the order :func:`generate_speaker` draws them.
+
+    The speech plan is the first thing the generator draws from its seeded generator, so the same
+    seed, length and sentences give the same plan: :mod:`hierface.synthspeaker.respeak` replays it to
+    speak a generated speaker's sentences again (in another voice).
+    """
+    texts = _plan(minutes * 60.0, sentences, rng)
+    base_rate = int(rng.integers(150, 171))
+    base_pitch = int(rng.integers(42, 58))
+    settings = [(int(base_rate + rng.integers(-12, 13)), int(np.clip(base_pitch + rng.integers(-4, 5), 0, 100)),
+                 int(rng.integers(40, 65))) for _ in texts]
+    pads = [(float(rng.uniform(0.25, 0.55)), float(rng.uniform(0.3, 0.7))) for _ in texts]
+    return [ClipPlan(t, voice, r, p, pr, lead, tail, base_rate, base_pitch)
+            for t, (r, p, pr), (lead, tail) in zip(texts, settings, pads)]
+
+
 def _plan(total_s: float, sentences: Sequence[str], rng: np.random.Generator) -> list[str]:
     order = list(rng.permutation(len(sentences)))
     texts: list[str] = []
@@ -229,23 +272,37 @@ def _speak_all(jobs: list[tuple[str, str, int, int, int]]) -> list[tuple[np.ndar
         return _tts_batch(jobs)
 
 
-def _make_clip(text: str, spoken: tuple, *, rng: np.random.Generator, fps: int) -> _Clip:
-    audio, sr, phon, words = spoken
-    lead = float(rng.uniform(0.25, 0.55))
-    tail = float(rng.uniform(0.3, 0.7))
-    total = lead + len(audio) / sr + tail
-    n_frames = int(np.ceil(total * fps))
-    n_samples = int(round(n_frames / fps * sr))
-    out = np.zeros(n_samples, np.int16)
-    i0 = int(round(lead * sr))
-    seg = audio[: max(0, n_samples - i0)]
+def clip_frames(n_samples: int, rate: int, *, lead: float, tail: float, fps: float) -> int:
+    """Video frames of a clip whose ``n_samples`` of speech at ``rate`` Hz sit between ``lead`` and ``tail``
+    seconds of silence (the clip's length rounded up to a whole frame)."""
+    return int(np.ceil((lead + n_samples / rate + tail) * fps))
+
+
+def padded_audio(audio: np.ndarray, rate: int, *, lead: float, n_frames: int, fps: float) -> np.ndarray:
+    """int16 ``audio`` placed ``lead`` seconds into ``n_frames / fps`` seconds of silence (cut at the end)."""
+    out = np.zeros(int(round(n_frames / fps * rate)), np.int16)
+    i0 = int(round(lead * rate))
+    seg = audio[: max(0, len(out) - i0)]
     out[i0 : i0 + len(seg)] = seg
-    phonemes = [(p, s + lead, e + lead) for p, s, e in phon]
-    # the added silences are pauses too, so the mouth rests there
-    clip_end = n_frames / fps
-    first = phonemes[0][1] if phonemes else clip_end
-    last = phonemes[-1][2] if phonemes else 0.0
-    phonemes = ([("_", 0.0, first)] if first > 0 else []) + phonemes + ([("_", last, clip_end)] if last < clip_end else [])
+    return out
+
+
+def padded_phonemes(phonemes: Sequence[tuple[str, float, float]], *, lead: float,
+                    clip_end: float) -> list[tuple[str, float, float]]:
+    """Speech-relative ``(phoneme, start, end)`` moved ``lead`` seconds on, with pauses (``"_"``) filling the
+    clip's silent lead and tail up to ``clip_end`` -- the added silences are pauses too, so the mouth rests."""
+    out = [(p, s + lead, e + lead) for p, s, e in phonemes]
+    first = out[0][1] if out else clip_end
+    last = out[-1][2] if out else 0.0
+    return ([("_", 0.0, first)] if first > 0 else []) + out + ([("_", last, clip_end)] if last < clip_end else [])
+
+
+def _make_clip(plan: ClipPlan, spoken: tuple, *, fps: int) -> _Clip:
+    text, lead, tail = plan.text, plan.lead, plan.tail
+    audio, sr, phon, words = spoken
+    n_frames = clip_frames(len(audio), sr, lead=lead, tail=tail, fps=fps)
+    out = padded_audio(audio, sr, lead=lead, n_frames=n_frames, fps=fps)
+    phonemes = padded_phonemes(phon, lead=lead, clip_end=n_frames / fps)
     words_ = [(w, s + lead, e + lead) for w, s, e in words]
     return _Clip(text=text, audio=out, phonemes=phonemes, words=words_, n_frames=n_frames)
 
@@ -329,18 +386,12 @@ def generate_speaker(
     sents = list(sentences) if sentences is not None else default_sentences()
     if not sents:
         raise ValueError("sentences is empty")
-    texts = _plan(minutes * 60.0, sents, rng)
-    base_rate = int(rng.integers(150, 171))
-    base_pitch = int(rng.integers(42, 58))
-
-    jobs = [
-        (t, voice, int(base_rate + rng.integers(-12, 13)), int(np.clip(base_pitch + rng.integers(-4, 5), 0, 100)),
-         int(rng.integers(40, 65)))
-        for t in texts
-    ]
+    plan = plan_speech(rng, minutes=minutes, sentences=sents, voice=voice)
+    texts = [c.text for c in plan]
     _tts.synthesize("check", voice=voice)  # fail early, in this process, on a bad voice or missing library
-    spoken = _speak_all(jobs)
-    clips = [_make_clip(t, sp, rng=rng, fps=fps) for t, sp in zip(texts, spoken)]
+    spoken = _speak_all([c.job for c in plan])
+    clips = [_make_clip(c, sp, fps=fps) for c, sp in zip(plan, spoken)]
+    base_rate, base_pitch = plan[0].base_rate, plan[0].base_pitch
     total_frames = sum(c.n_frames for c in clips)
     sr = _tts.sample_rate()
     log.info("synthesised %d utterances, %.1f s of speech", len(clips), total_frames / fps)
@@ -455,6 +506,7 @@ def generate_speaker(
         "duration": total_frames / fps,
         "video": "speaker.mp4",
         "truth": "truth.npz",
+        "voice": voice,
         "align_rate": ALIGN_RATE,
         "clips": clip_meta,
         "n_blinks": int(len(blink_starts)),
