@@ -11,7 +11,8 @@ phoneme timings, gives the true inner-lip opening for each rendition -- no video
 For each speech front end of ``--frontends`` (``hierface train --speech-frontend``) and each of
 ``--folds`` folds over the clips (the folds of ``--truth``), the speech stage's trajectory regressor
 (``REGRESS_DEFAULTS``; no HMCM) is fitted on the fold's training clips (their corpus audio, as
-``hierface train`` fits) and driven by each held-out clip's sentence in
+``hierface train`` fits; once per seed of ``--seeds``, each clip's r then averaged over the seeds) and
+driven by each held-out clip's sentence in
 
 * ``training-corpus`` -- the clip's own audio as the corpus stores it (what ``--truth`` measures),
 * ``training`` -- the speaker's own voice and settings re-spoken (the same speech, uncompressed),
@@ -73,6 +74,11 @@ def score_fold(model, synth, renditions: dict, names: list[str], *, method: str,
     return {"own": own, "mismatched": mis}
 
 
+def seed_mean(per_seed: list[dict]) -> dict:
+    """Each clip's r averaged over the regressor's seeds."""
+    return {n: float(np.mean([x[n] for x in per_seed])) for n in per_seed[0]}
+
+
 def summary(own: dict, mismatched: dict) -> dict:
     r = np.array(list(own.values()), float)
     return {"mean_r": float(np.nanmean(r)), "median_r": float(np.nanmedian(r)), "min_r": float(np.nanmin(r)),
@@ -110,6 +116,7 @@ def main() -> None:
     ap.add_argument("--voices", default=DEFAULT_VOICES,
                     help="other voices: VOICE or VOICE@RATE_FACTOR@PITCH_SHIFT ('-' keeps the speaker's voice)")
     ap.add_argument("--methods", default="regress,select")
+    ap.add_argument("--seeds", default="0", help="regressor seeds (comma-separated): each clip's r is their mean")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "truth_voices.json"))
     args = ap.parse_args()
 
@@ -126,6 +133,7 @@ def main() -> None:
         raise SystemExit(f"error: {exc}")
     methods = [m for m in args.methods.split(",") if m]
     frontends = [f for f in args.frontends.split(",") if f]
+    seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
     model, corpus, obs, true = truth_world(work, minutes=args.minutes, seed=args.seed, hierarchy=args.hierarchy)
     speaker = work / f"truth_speaker_s{args.seed}_{args.minutes:g}min" / "speaker"
     node = speech_node(model)
@@ -146,7 +154,7 @@ def main() -> None:
                "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M"),
                "command": "benchmarks/bench_truth_voices.py " + " ".join(sys.argv[1:]),
                "speaker": {"minutes": args.minutes, "seed": args.seed, "hierarchy": args.hierarchy,
-                           "clips": len(names), "folds": args.folds},
+                           "clips": len(names), "folds": args.folds, "seeds": seeds},
                "voices": {v.name: {"voice": v.voice, "rate_factor": v.rate_factor, "pitch_shift": v.pitch_shift}
                           for v in [TRAINING_VOICE] + others},
                "mean_clip_s": durations, "frontends": {}}
@@ -154,19 +162,23 @@ def main() -> None:
     dest.parent.mkdir(parents=True, exist_ok=True)
     for fe in frontends:
         c0 = time.process_time()
-        own = {v: {m: {} for m in methods} for v in voices}
-        mis = {v: {m: {} for m in methods} for v in voices}
+        # per voice, method and seed: {clip: r}
+        own = {v: {m: [{} for _ in seeds] for m in methods} for v in voices}
+        mis = {v: {m: [{} for _ in seeds] for m in methods} for v in voices}
         for k, fold in enumerate(folds):
             train = [o for o in obs if o.name not in set(fold)]
-            synth = SpeechSynthesiser.fit(train, node=node, methods=["regress"], speech_frontend=fe,
-                                          regress_options=dict(REGRESS_DEFAULTS))
-            for v in voices:
-                for m in methods:
-                    s = score_fold(model, synth, renditions[v], fold, method=m, fps=corpus.fps)
-                    own[v][m].update(s["own"])
-                    mis[v][m].update(s["mismatched"])
+            for i, seed in enumerate(seeds):
+                synth = SpeechSynthesiser.fit(train, node=node, methods=["regress"], speech_frontend=fe, seed=seed,
+                                              regress_options=dict(REGRESS_DEFAULTS))
+                for v in voices:
+                    for m in methods:
+                        s = score_fold(model, synth, renditions[v], fold, method=m, fps=corpus.fps)
+                        own[v][m][i].update(s["own"])
+                        mis[v][m][i].update(s["mismatched"])
             print(f"[{fe}] fold {k + 1}/{len(folds)} done ({time.process_time() - c0:.0f} CPU s)", flush=True)
-        row = {"voices": {v: {m: summary(own[v][m], mis[v][m]) for m in methods} for v in voices},
+        row = {"voices": {v: {m: {**summary(seed_mean(own[v][m]), seed_mean(mis[v][m])),
+                                  "seed_mean_r": [float(np.nanmean(list(x.values()))) for x in own[v][m]]}
+                              for m in methods} for v in voices},
                "cpu_s": round(time.process_time() - c0, 1)}
         other_names = [v.name for v in others]
         row["other_voices"] = {m: {"mean_r": float(np.mean([row["voices"][v][m]["mean_r"] for v in other_names])),
