@@ -15,8 +15,13 @@ For each speech front end of ``--frontends`` (``hierface train --speech-frontend
 driven by each held-out clip's sentence in
 
 * ``training-corpus`` -- the clip's own audio as the corpus stores it (what ``--truth`` measures),
-* ``training`` -- the speaker's own voice and settings re-spoken (the same speech, uncompressed),
+* ``training`` -- the speaker's own voice and settings re-spoken (the same speech),
 * each other voice of ``--voices`` (:func:`hierface.synthspeaker.respeak.parse_voice`).
+
+Re-spoken audio goes through the same AAC encoding and decoding as the corpus's clips (``--channel
+aac``, the default), so only the voice differs: the stage is fitted on AAC-decoded speech, and raw
+espeak-ng audio (``--channel none``) costs the ``cmn`` front end about 0.015 in r on the training
+voice itself (0.808 against 0.822), a channel effect the other front ends do not show.
 
 Per front end, voice and method (``regress``, ``select``): mean and median r of the synthesised
 inner-lip height (the decoded mouth shape, at 25 fps) against that rendition's true opening, and the
@@ -24,7 +29,10 @@ inner-lip height (the decoded mouth shape, at 25 fps) against that rendition's t
 voice). Each front end is also compared with ``cmn`` clip by clip (mean paired difference of r and
 its standard error). From a fresh clone after ``make install``::
 
-    .venv/bin/python benchmarks/bench_truth_voices.py --json benchmarks/results/truth_voices.json
+    .venv/bin/python benchmarks/bench_truth_voices.py --seeds 0,1,2 \
+        --voices "en-us+f3,en+f2,en-gb-scotland,en-us+m3,-@1.25@25,-@0.8@-20" --json benchmarks/results/truth_voices.json
+
+(about 15 minutes on 2 busy cores; the defaults are these voices and seeds).
 
 Prints a table and writes ``--json``.
 """
@@ -46,7 +54,9 @@ from bench_regress_variants import truth_world  # noqa: E402
 from bench_voices import _jsonable  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_VOICES = "en-us+f3,en+f2,en-gb-scotland,-@1.25@25"
+#: Other voices: a US woman's timbre, a British woman's, a Scottish accent, a US man's timbre, and the
+#: speaker's own voice 25 % faster and higher, 20 % slower and lower.
+DEFAULT_VOICES = "en-us+f3,en+f2,en-gb-scotland,en-us+m3,-@1.25@25,-@0.8@-20"
 
 
 def corpus_renditions(corpus, true: dict) -> dict:
@@ -55,11 +65,35 @@ def corpus_renditions(corpus, true: dict) -> dict:
                      np.asarray(true[o.name], np.float64)[:o.n_frames]) for o in corpus.observations if o.name in true}
 
 
-def spoken_renditions(speaker_dir: Path, voice) -> dict:
-    """Every clip re-spoken in ``voice``: ``{name: (audio, rate, n_frames, true opening)}``."""
+def through_aac(audio: np.ndarray, rate: int, *, n_frames: int, fps: float, scratch: Path) -> np.ndarray:
+    """``audio`` as a corpus of generated clips hears it: written to an MP4's AAC track the way
+    ``generate_speaker`` writes each clip (:class:`~hierface.io.encode.VideoWriter`, its default bit
+    rate) and decoded as ``corpus build`` decodes it (:func:`~hierface.io.media.read_audio`)."""
+    from hierface.io.encode import VideoWriter
+    from hierface.io.media import read_audio
+
+    path = scratch / "clip.mp4"
+    blank = np.zeros((16, 16, 3), np.uint8)
+    with VideoWriter(path, fps=fps, size=(16, 16), audio=audio, audio_rate=rate, threads=1) as vw:
+        for _ in range(n_frames):
+            vw.write(blank)
+    decoded, decoded_rate = read_audio(path)
+    if decoded_rate != rate:
+        raise SystemExit(f"error: the AAC round trip changed the sample rate ({rate} -> {decoded_rate} Hz)")
+    return decoded
+
+
+def spoken_renditions(speaker_dir: Path, voice, *, channel: str, fps: float) -> dict:
+    """Every clip re-spoken in ``voice``: ``{name: (audio, rate, n_frames, true opening)}``; with
+    ``channel="aac"`` the audio goes through the clips' AAC encoding first (:func:`through_aac`)."""
+    import tempfile
+
     from hierface.synthspeaker.respeak import respeak
 
-    return {n: (c.audio, c.audio_rate, c.n_frames, c.opening) for n, c in respeak(speaker_dir, voice).items()}
+    clips = respeak(speaker_dir, voice)
+    with tempfile.TemporaryDirectory() as tmp:
+        return {n: (through_aac(c.audio, c.audio_rate, n_frames=c.n_frames, fps=fps, scratch=Path(tmp))
+                    if channel == "aac" else c.audio, c.audio_rate, c.n_frames, c.opening) for n, c in clips.items()}
 
 
 def score_fold(model, synth, renditions: dict, names: list[str], *, method: str, fps: float) -> dict:
@@ -116,7 +150,9 @@ def main() -> None:
     ap.add_argument("--voices", default=DEFAULT_VOICES,
                     help="other voices: VOICE or VOICE@RATE_FACTOR@PITCH_SHIFT ('-' keeps the speaker's voice)")
     ap.add_argument("--methods", default="regress,select")
-    ap.add_argument("--seeds", default="0", help="regressor seeds (comma-separated): each clip's r is their mean")
+    ap.add_argument("--channel", default="aac", choices=("aac", "none"),
+                    help="re-spoken audio through the clips' AAC encoding (as the corpus hears its own), or raw")
+    ap.add_argument("--seeds", default="0,1,2", help="regressor seeds (comma-separated): each clip's r is their mean")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "truth_voices.json"))
     args = ap.parse_args()
 
@@ -141,7 +177,7 @@ def main() -> None:
     renditions = {"training-corpus": corpus_renditions(corpus, true)}
     for v in [TRAINING_VOICE] + others:
         try:
-            renditions[v.name] = spoken_renditions(speaker, v)
+            renditions[v.name] = spoken_renditions(speaker, v, channel=args.channel, fps=corpus.fps)
         except HierfaceError as exc:
             raise SystemExit(f"error: {exc}")
     voices = list(renditions)
@@ -154,7 +190,8 @@ def main() -> None:
                "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M"),
                "command": "benchmarks/bench_truth_voices.py " + " ".join(sys.argv[1:]),
                "speaker": {"minutes": args.minutes, "seed": args.seed, "hierarchy": args.hierarchy,
-                           "clips": len(names), "folds": args.folds, "seeds": seeds},
+                           "clips": len(names), "folds": args.folds, "seeds": seeds,
+                           "channel": args.channel},
                "voices": {v.name: {"voice": v.voice, "rate_factor": v.rate_factor, "pitch_shift": v.pitch_shift}
                           for v in [TRAINING_VOICE] + others},
                "mean_clip_s": durations, "frontends": {}}
