@@ -258,9 +258,13 @@ def row_model_load(d):
 
 def row_train_length(d):
     short, long_ = (d["summary"][k] for k in ("s1_9min", "s60_63min"))
+    hier, speech = long_["peak_rss_hierarchy_mib"], long_["peak_rss_speech_stage_mib"]
+    hier_ratio = long_["peak_rss_hierarchy_ratio_to_s1_9min"]
+    detail = (f"the peak in the hierarchy, {hier:.0f} MiB ({hier_ratio:.2f}x its 9-minute one); the speech stage "
+              f"{speech:.0f} MiB" if hier >= speech else
+              f"the peak in the speech stage, {speech:.0f} MiB; the hierarchy {hier:.0f} MiB ({hier_ratio:.2f}x)")
     fig = (f"63 min: **{long_['peak_rss_gib']:.2f} GiB** peak, **{long_['peak_rss_ratio_to_s1_9min']:.2f}x** the 9-minute "
-           f"{short['peak_rss_gib']:.2f} GiB (the hierarchy {long_['peak_rss_hierarchy_ratio_to_s1_9min']:.3f}x; the peak in "
-           f"the speech stage, {long_['peak_rss_speech_stage_mib']:.0f} MiB); {long_['wall_s'] / 60:.0f} min wall, "
+           f"{short['peak_rss_gib']:.2f} GiB ({detail}); {long_['wall_s'] / 60:.0f} min wall, "
            f"{long_['cpu_s'] / 60:.0f} min CPU")
     floor = (f"9 min, same run: {short['wall_s'] / 60:.0f} min wall, {short['cpu_s'] / 60:.1f} min CPU; "
              f"{long_['minutes'] / short['minutes']:.1f}x the frames")
