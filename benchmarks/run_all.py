@@ -117,13 +117,14 @@ STATIC = [
      "HMCM 0.761 / 0.795)", "other clip's speech r 0.263", "AMD EPYC, 2 CPUs, load 8-11", "2026-12-18 03:20",
      "1652d17",
      "`.venv/bin/python -m pytest -s tests/synthesis/test_truth_opening.py`"),
-    ("Test suite, fresh clone (CI=true)", "**1043 passed**, 1 skipped in **708 s** of pytest (12.6 min with the "
-     "install)", "fddebef, same host, 2026-12-23 21:09: 972 passed in 794 s; 2-core VM, 2026-12-12: 565 passed in "
-     "400 s", "AMD EPYC, 2 CPUs, load 1-2", "2026-12-23 23:49", "972c1bf", "`CI=true bash .ci/run`"),
-    ("Demo (`make demo`, fresh clone, including its install)", "**4 min 42 s**, exit 0, 1.74 GiB peak; default "
-     "`select` mouth vs the generator's true opening r = 0.802", "fddebef, 2026-12-23: 5 min 52 s (r 0.802); "
-     "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765)",
-     "AMD EPYC, 2 CPUs, `make test` running beside it", "2026-12-23 23:24", "eddf0ff", "`make demo`"),
+    ("Test suite, fresh clone (CI=true)", "**1062 passed**, 1 skipped in **655 s** of pytest (15.6 min with the "
+     "install)", "972c1bf, same host, 2026-12-23 23:49: 1043 passed in 708 s; 2-core VM, 2026-12-12: 565 passed in "
+     "400 s", "AMD EPYC, 2 CPUs, load 0.3-2", "2026-12-24 02:25", "9690835", "`CI=true bash .ci/run`"),
+    ("Demo (`make demo`, fresh clone)", "**1 min 54 s** after `make test`'s install (4 min 42 s with it at eddf0ff), "
+     "exit 0, 1.84 GiB peak; default `select` mouth vs the generator's true opening r = 0.783 (its 3 held-out "
+     "sentences; 0.802 at eddf0ff, before the perceptrons stopped on held-out observations; six 3-sentence "
+     "splits of the same speaker average 0.808)", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765)",
+     "AMD EPYC, 2 CPUs, load ~1", "2026-12-24 02:27", "9690835", "`make demo`"),
 ]
 
 
