@@ -290,7 +290,8 @@ def run_truth(name: str, options: dict, world, *, folds: int, holdout: int = 0, 
     per: dict[str, list[dict[str, float]]] = {"regress": [], "select": []}
     splits = truth_splits([o.name for o in obs], folds=folds, holdout=holdout, repeats=repeats)
     for k, fold in enumerate(splits):
-        synth = fit_stage([o for o in obs if o.name not in set(fold)], node, options)
+        held = set(fold)
+        synth = fit_stage([o for o in obs if o.name not in held], node, options)
         for m in per:
             per[m].append(truth_opening_correlation(model, synth, corpus, true, method=m, names=fold)["per_observation"])
         print(f"[{name}] truth split {k + 1}/{len(splits)} done", flush=True)

@@ -203,7 +203,8 @@ def main() -> None:
         own = {v: {m: [{} for _ in seeds] for m in methods} for v in voices}
         mis = {v: {m: [{} for _ in seeds] for m in methods} for v in voices}
         for k, fold in enumerate(folds):
-            train = [o for o in obs if o.name not in set(fold)]
+            held = set(fold)
+            train = [o for o in obs if o.name not in held]
             for i, seed in enumerate(seeds):
                 synth = SpeechSynthesiser.fit(train, node=node, methods=["regress"], speech_frontend=fe, seed=seed,
                                               regress_options=dict(REGRESS_DEFAULTS))

@@ -244,7 +244,8 @@ def respeak(speaker_dir, voice: VoiceVariant = TRAINING_VOICE, *, names: Sequenc
     unknown = [n for n in wanted if n not in plan]
     if unknown:
         raise RespeakError(f"{d} has no clip {unknown[0]!r} (it has {next(iter(plan))} .. {next(reversed(plan))})")
-    wanted = [n for n in plan if n in set(wanted)]
+    keep = set(wanted)
+    wanted = [n for n in plan if n in keep]
     fps = int(_manifest(d)["fps"])
     try:
         with np.load(d / "truth.npz") as truth:
