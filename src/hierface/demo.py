@@ -30,6 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from hierface.errors import HierfaceError
+from hierface.speech.frontend import DEFAULT_FRONTEND, THESIS_FRONTEND
 from hierface.synthesis.pipeline import DEFAULT_METHOD
 
 log = logging.getLogger(__name__)
@@ -309,7 +310,9 @@ def _run(out: Path, lines: list[str], timings: dict, t0: float, problems: _Warni
         _say(progress, f"Learn: training hierarchical {hierarchy} (every node's shape, appearance and colour models)")
         train_hierarchy(corpus, load_spec(hierarchy), model_dir, settings=train_settings, jobs=jobs, progress=progress)
     model = HierarchicalModel.load(model_dir)
-    if "speech" not in model.manifest.get("stages", {}):
+    speech_done = model.manifest.get("stages", {}).get("speech")
+    # a demo folder from before vtln became the default front end (a stage without the setting is cmn)
+    if speech_done is None or speech_done.get("speech_frontend", THESIS_FRONTEND) != DEFAULT_FRONTEND:
         _say(progress, "Learn: speech model, trajectory regressor, SAM and HMCM")
         train_speech_stage(model, **DEMO_SPEECH, seed=seed)
         model = HierarchicalModel.load(model_dir)

@@ -22,6 +22,7 @@ def trained(synthetic_corpus, tmp_path_factory):
 def test_train_adds_speech_stage_and_is_idempotent(trained, synthetic_corpus, capsys):
     manifest = json.loads((trained / "manifest.json").read_text())
     assert manifest["stages"]["speech"]["methods"] == ["sam", "hmcm", "regress"]
+    assert manifest["stages"]["speech"]["speech_frontend"] == "vtln"  # the default front end
     assert (trained / "speech" / "hmcm.npz").exists() and (trained / "speech" / "sam.npz").exists()
     capsys.readouterr()
     assert main(["-q", "train", str(synthetic_corpus.root), "--hierarchy", "model2", "--out", str(trained),
@@ -143,7 +144,8 @@ def test_train_retrains_a_missing_synthesiser_of_a_model_without_checksums(train
 
 
 def test_evaluate_cross_validates_the_cepstra_regressor(trained, synthetic_corpus, tmp_path, monkeypatch, capsys):
-    """``evaluate --regress-input 26``: each fold's regressor reads 26 cepstra (the default, the speech PCA)."""
+    """``evaluate --regress-input 26 --speech-frontend cmn``: each fold's regressor reads 26 cepstra (the
+    default, the speech PCA); cepstra under the default (warping) front end are refused in one line."""
     from hierface.synthesis.pipeline import SpeechSynthesiser
 
     fitted = []
@@ -157,7 +159,7 @@ def test_evaluate_cross_validates_the_cepstra_regressor(trained, synthetic_corpu
     monkeypatch.setattr(SpeechSynthesiser, "fit", staticmethod(recording_fit))
     argv = ["-q", "evaluate", str(synthetic_corpus.root), "--model", str(trained), "--folds", "4",
             "--max-folds", "1", "--method", "regress,mean_mouth"]
-    assert main(argv + ["--regress-input", "26", "--out", str(tmp_path / "e26")]) == 0
+    assert main(argv + ["--regress-input", "26", "--speech-frontend", "cmn", "--out", str(tmp_path / "e26")]) == 0
     assert main(argv + ["--out", str(tmp_path / "e0")]) == 0
     assert fitted == [26, 0]
     m = json.loads((tmp_path / "e26" / "metrics.json").read_text())
@@ -165,12 +167,15 @@ def test_evaluate_cross_validates_the_cepstra_regressor(trained, synthetic_corpu
     capsys.readouterr()
     assert main(argv + ["--regress-input", "27", "--out", str(tmp_path / "e27")]) == 2
     assert "--regress-input 27" in capsys.readouterr().err
+    assert main(argv + ["--regress-input", "26", "--out", str(tmp_path / "e26v")]) == 2
+    assert "--speech-frontend cmn" in capsys.readouterr().err and fitted == [26, 0]
 
 
 def test_train_regress_input_refits_only_the_speech_stage(trained, synthetic_corpus, tmp_path, capsys):
     """The default regressor reads the speech PCA, so a stage saved before ``regress_input_mfcc`` was
-    recorded is up to date; ``--regress-input 26`` refits the speech stage alone (the hierarchy is kept)
-    on the front end's 26 cepstra, and going back to the default refits it again."""
+    recorded is up to date; ``--regress-input 26`` (with the ``cmn`` front end: the default ``vtln`` is
+    refused in one line) refits the speech stage alone (the hierarchy is kept) on the front end's 26
+    cepstra, saying that the front end changed, and going back to the speech PCA refits it again."""
     import shutil
 
     from hierface.hierarchy.model import HierarchicalModel
@@ -187,16 +192,21 @@ def test_train_regress_input_refits_only_the_speech_stage(trained, synthetic_cor
     capsys.readouterr()
     assert main(argv) == 0
     assert "speech synthesisers up to date" in capsys.readouterr().out
-    assert main(argv + ["--regress-input", "26"]) == 0
+    assert main(argv + ["--regress-input", "26"]) == 2  # the default vtln front end has no cepstra input
+    assert "--speech-frontend cmn" in capsys.readouterr().err
+    cmn = argv + ["--speech-frontend", "cmn"]
+    assert main(cmn + ["--regress-input", "26"]) == 0
     out = capsys.readouterr().out
     assert "hierarchy up to date" in out and "speech synthesisers up to date" not in out and "REGRESS" in out
+    assert "trained with the vtln speech front end, this command fits cmn" in out
     model = HierarchicalModel.load(model_dir)
     assert model.manifest["stages"]["speech"]["regress_input_mfcc"] == 26
     synth = load_speech_stage(model)
+    assert synth.speech_model.frontend == "cmn"
     assert synth.synths["regress"].input_mfcc == 26 and synth.synths["regress"].n_features_in_ == 26
-    assert main(argv + ["--regress-input", "26"]) == 0
+    assert main(cmn + ["--regress-input", "26"]) == 0
     assert "speech synthesisers up to date" in capsys.readouterr().out
-    assert main(argv) == 0  # back to the default: the speech PCA
+    assert main(cmn) == 0  # back to the default regressor input: the speech PCA
     assert "speech synthesisers up to date" not in capsys.readouterr().out
     synth = load_speech_stage(HierarchicalModel.load(model_dir))
     assert synth.synths["regress"].input_mfcc == 0

@@ -82,7 +82,7 @@ def test_evaluate_reports_other_speakers(vtln_model_dir, synthetic_corpus, tmp_p
 def cepstra_model_dir(live_model_dir, synthetic_corpus, tmp_path_factory):
     """The live model with its regressor refitted on the front end's 26 cepstra (``--regress-input 26``)."""
     return _speech_stage_retrained(live_model_dir, synthetic_corpus, tmp_path_factory, "cepstra_model",
-                                   "--synth", "sam,regress", "--regress-input", "26")
+                                   "--synth", "sam,regress", "--speech-frontend", "cmn", "--regress-input", "26")
 
 
 def test_serve_streams_the_cepstra_a_regressor_reads(cepstra_model_dir, speech_clip):

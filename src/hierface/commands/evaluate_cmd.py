@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from hierface.speech.frontend import DEFAULT_FRONTEND, FRONTENDS
+
 DEFAULT_METHODS = "select,regress,hmcm,sam,hmcm_hybrid,nearest_frame,mean_mouth,mismatched_audio"
 
 
@@ -34,6 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="cross-validation: the trajectory regressor reads N of the front end's normalised "
                         "cepstra (0 = the speech PCA, as hierface train fits by default). Held-out evaluation "
                         "uses the model's own regressor")
+    p.add_argument("--speech-frontend", default=DEFAULT_FRONTEND, choices=list(FRONTENDS), metavar="NAME",
+                   help=f"cross-validation: the speech front end each fold fits ({', '.join(FRONTENDS)}; default "
+                        f"{DEFAULT_FRONTEND}, as hierface train). Held-out evaluation uses the model's own")
     p.add_argument("--other-speakers", metavar="CORPUS3",
                    help="a corpus of other people speaking (needs --model): each clip's own speech drives the "
                         "model and its predicted mouth opening is correlated with the opening in that clip's "
@@ -44,14 +49,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _fit_options(args: argparse.Namespace) -> dict | None:
     """What cross-validation refits the speech stage with beyond the defaults (``--speech-deltas``,
-    ``--regress-input``)."""
+    ``--speech-frontend``, ``--regress-input``)."""
     from hierface.commands.train_cmd import regress_input_options
 
     options: dict = {}
     if args.speech_deltas:
         options["speech_deltas"] = args.speech_deltas
+    if args.speech_frontend != DEFAULT_FRONTEND:
+        options["speech_frontend"] = args.speech_frontend
     if args.regress_input:  # 0 is the default regressor
-        options["regress_options"] = regress_input_options(args.regress_input)
+        options["regress_options"] = regress_input_options(args.regress_input, args.speech_frontend)
     return options or None
 
 

@@ -76,14 +76,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_train)
 
 
-def regress_input_options(regress_input: int | None) -> dict | None:
-    """The regressor options of a ``--regress-input N`` flag (None when not given); one line for a bad N."""
+def regress_input_options(regress_input: int | None, frontend: str | None = None) -> dict | None:
+    """The regressor options of a ``--regress-input N`` flag (None when not given); one line for a bad N,
+    or for cepstra asked of a warping ``frontend`` (its regressor always reads the speech PCA)."""
     from hierface.errors import HierfaceError
+    from hierface.speech.frontend import uses_warp
 
     if regress_input is None:
         return None
     if not 0 <= regress_input <= 26:
         raise HierfaceError(f"--regress-input {regress_input}: give 0 (the speech PCA) or 1 to 26 cepstra")
+    if regress_input and frontend is not None and uses_warp(frontend):
+        raise HierfaceError(f"--regress-input {regress_input}: the {frontend} speech front end feeds the regressor "
+                            "its speech PCA; for cepstra add --speech-frontend cmn (or cmvn)")
     return {"input_mfcc": int(regress_input)}
 
 
@@ -195,7 +200,7 @@ def _train_speech(model, args: argparse.Namespace) -> None:
         return
     if not 1 <= args.speech_mfcc <= 26:
         raise HierfaceError(f"--speech-mfcc {args.speech_mfcc}: give 1 to 26 (the 26 mel filters' cepstra)")
-    regress_options = regress_input_options(getattr(args, "regress_input", None))
+    regress_options = regress_input_options(getattr(args, "regress_input", None), args.speech_frontend)
     wanted = {"methods": methods, "n_states": args.states, "appearance_energy": args.synth_energy, "seed": args.seed,
               "speech_deltas": args.speech_deltas, "speech_frontend": args.speech_frontend,
               "speech_n_mfcc": args.speech_mfcc}
@@ -219,6 +224,10 @@ def _train_speech(model, args: argparse.Namespace) -> None:
                   "retraining them")
         else:
             print("speech synthesisers: files damaged or from an interrupted run; retraining them")
+    elif done and done.get("speech_frontend", defaults["speech_frontend"]) != args.speech_frontend:
+        # e.g. a model trained before vtln became the default: say why minutes of work start again
+        print(f"speech synthesisers: trained with the {done.get('speech_frontend', defaults['speech_frontend'])} "
+              f"speech front end, this command fits {args.speech_frontend} (--speech-frontend); retraining them")
     say = None if args.quiet else (lambda m: print(m, flush=True))
     synth = train_speech_stage(model, methods=methods, n_states=args.states, n_clusters=args.states,
                                appearance_energy=args.synth_energy, speech_deltas=args.speech_deltas,

@@ -28,7 +28,9 @@ default ``c0="log_energy"``) at :data:`ENERGY_RANGE` below the recording's loude
 (:func:`floor_energy`, HTK's ``SILFLOOR``): digital silence (synthetic speech, a muted microphone)
 would otherwise give log energies near ``log(1e-10) = -23``, outliers that dominate a variance.
 
-A model saved before front ends existed has no ``frontend`` setting and reads as ``cmn``.
+``hierface train`` fits ``vtln`` unless told otherwise (:data:`DEFAULT_FRONTEND`); a
+:class:`~hierface.speech.model.SpeechModel` built without a front end, and a model saved before front
+ends existed (no ``frontend`` setting), use the thesis's ``cmn`` (:data:`THESIS_FRONTEND`).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ import numpy as np
 
 from hierface.errors import HierfaceError, ModelFileError
 
-__all__ = ["FRONTENDS", "DEFAULT_FRONTEND", "VTLN_WARPS", "FrontendError", "check_frontend", "uses_warp",
+__all__ = ["FRONTENDS", "DEFAULT_FRONTEND", "THESIS_FRONTEND", "VTLN_WARPS", "FrontendError", "check_frontend", "uses_warp",
            "uses_variance", "uses_phones", "streamable", "PHONE_SCALE", "ENERGY_RANGE", "floor_energy",
            "WarpSelector"]
 
@@ -57,8 +59,13 @@ ENERGY_RANGE = float(np.log(1e5))
 #: weight of the phone-class tracks beside the unit-variance CMVN coefficients: an indicator that is
 #: on half of the time then has variance 1, as each coefficient has
 PHONE_SCALE = 2.0
-#: what ``hierface train`` uses unless told otherwise
-DEFAULT_FRONTEND = "cmn"
+#: what ``hierface train`` (and cross-validation, and ``make demo``) fits unless told otherwise: VTLN
+#: follows other voices better than the thesis's CMN and is level on the training speaker's own
+#: (docs/speech.md, "Which front end, measured")
+DEFAULT_FRONTEND = "vtln"
+#: the thesis's front end: a :class:`hierface.speech.model.SpeechModel` built without one, and a
+#: speech model saved before front ends existed (no ``frontend`` setting), use it
+THESIS_FRONTEND = "cmn"
 #: the warp factors VTLN chooses from: 0.82 to 1.18 in steps of 0.03 (1.0, the training speaker's own
 #: scale, among them); adult vocal tracts differ by up to about 20 % in length
 VTLN_WARPS: tuple[float, ...] = tuple(round(0.82 + 0.03 * i, 2) for i in range(13))

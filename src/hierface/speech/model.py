@@ -27,7 +27,7 @@ from hierface.errors import AudioError, ModelFileError
 from hierface.models.pca import PCAModel
 from hierface.speech.audio import SPEECH_RATE, check_speech, resample
 from hierface.speech.frontend import (
-    DEFAULT_FRONTEND,
+    THESIS_FRONTEND,
     FRONTENDS,
     VTLN_WARPS,
     WarpSelector,
@@ -101,7 +101,7 @@ class SpeechModel:
         Normalise each recording as ``frontend`` says (thesis: yes); False gives raw MFCCs.
     frontend : {"cmn", "cmvn", "vtln", "vtln-cmvn", "phones"}
         The per-recording normalisation (:mod:`hierface.speech.frontend`; default ``"cmn"``, the
-        thesis's).
+        thesis's, as for a file saved before front ends existed; ``hierface train`` fits ``"vtln"``).
 
     Attributes
     ----------
@@ -135,7 +135,7 @@ class SpeechModel:
         lifter: float = 0.0,
         c0: str = "log_energy",
         cmn: bool = True,
-        frontend: str = DEFAULT_FRONTEND,
+        frontend: str = THESIS_FRONTEND,
     ) -> None:
         self.energy = energy
         self.n_components = n_components
@@ -447,7 +447,7 @@ class SpeechModel:
         unknown = set(params) - set(_PARAM_NAMES)
         if unknown:
             raise ModelFileError(f"{src}: unknown speech model settings {sorted(unknown)}; rebuild the model")
-        if params.get("frontend", DEFAULT_FRONTEND) not in FRONTENDS:
+        if params.get("frontend", THESIS_FRONTEND) not in FRONTENDS:
             raise ModelFileError(f"{src}: unknown speech front end {params.get('frontend')!r}; this hierface knows "
                                  f"{', '.join(FRONTENDS)}")
         model = cls(**params)

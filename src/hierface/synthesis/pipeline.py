@@ -36,7 +36,7 @@ from hierface.io.files import read_json, read_npz, write_json, write_npz
 from hierface.speech.activity import energy_silence
 from hierface.speech.audio import check_speech, resample, SPEECH_RATE
 from hierface.speech.context import append_deltas
-from hierface.speech.frontend import uses_warp
+from hierface.speech.frontend import DEFAULT_FRONTEND, uses_warp
 from hierface.speech.model import SpeechModel
 from hierface.models.interpolate import resample_track
 
@@ -253,7 +253,7 @@ class SpeechSynthesiser:
     def fit(cls, observations: Sequence[Observation], *, node: str, methods: Sequence[str] = METHODS,
             n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65,
             speech_energy: float = 0.98, speech_deltas: int = 0, delta_window: int = 2, seed: int = 0,
-            regress_options: dict | None = None, speech_frontend: str = "cmn", speech_n_mfcc: int = 13,
+            regress_options: dict | None = None, speech_frontend: str = DEFAULT_FRONTEND, speech_n_mfcc: int = 13,
             progress=None) -> "SpeechSynthesiser":
         """Fit the speech model and the synthesisers on ``observations``.
 
@@ -261,7 +261,8 @@ class SpeechSynthesiser:
         coefficients over ``±delta_window`` 50 Hz frames to the speech vectors the synthesisers
         see (stored in ``settings`` and applied again by :meth:`speech_params`).
         ``speech_frontend``, ``speech_n_mfcc``: the speech model's front end
-        (:mod:`hierface.speech.frontend`) and cepstra kept; both synthesisers see its output."""
+        (:mod:`hierface.speech.frontend`; default ``vtln``, the thesis's is ``cmn``) and cepstra kept;
+        every synthesiser sees its output."""
         from hierface.synthesis.hmcm import HMCM
         from hierface.synthesis.sam import SAM
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from hierface.corpus.store import Corpus
 from hierface.errors import CorpusError, ModelFileError
+from hierface.speech.frontend import DEFAULT_FRONTEND
 from hierface.speech.activity import silent_frames
 from hierface.synthesis.pipeline import Observation, SpeechSynthesiser
 
@@ -71,12 +72,13 @@ def node_observations(model, corpus: Corpus, node: str, *, names: Sequence[str] 
 def train_speech_stage(model, *, corpus: str | os.PathLike | None = None, methods: Sequence[str] = ("sam", "hmcm", "regress"),
                        n_states: int = 120, n_clusters: int = 120, appearance_energy: float = 0.65,
                        speech_energy: float = 0.98, speech_deltas: int = 0, delta_window: int = 2, seed: int = 0,
-                       speech_frontend: str = "cmn", speech_n_mfcc: int = 13, regress_options: dict | None = None,
+                       speech_frontend: str = DEFAULT_FRONTEND, speech_n_mfcc: int = 13, regress_options: dict | None = None,
                        progress=None) -> SpeechSynthesiser:
     """Fit and save the speech synthesisers of ``model`` (a saved HierarchicalModel).
 
     ``speech_deltas``/``delta_window``, ``speech_frontend``/``speech_n_mfcc``, ``regress_options``: see
-    :meth:`SpeechSynthesiser.fit` (0, ``"cmn"``, 13 = thesis)."""
+    :meth:`SpeechSynthesiser.fit` (0 and 13 = thesis; the front end's default is ``vtln``, the thesis's
+    ``cmn``)."""
     t0 = time.perf_counter()
     c = model_corpus(model, corpus)
     node = speech_node(model)
