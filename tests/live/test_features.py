@@ -63,6 +63,28 @@ def test_causal_cmn_recurrence_by_hand():
     assert_allclose(c2(X), X - np.cumsum(X, axis=0) / np.arange(1, 4)[:, None])
 
 
+@pytest.mark.parametrize("variance", [False, True])
+@pytest.mark.parametrize("prior", [True, False])
+def test_causal_normalisers_of_several_warps_at_once_equal_one_per_warp(variance, prior):
+    """``(W, k, d)`` rows (one stream under W warps, what a VTLN stream normalises) give exactly what W
+    separate normalisers give, each fed its own warp's rows, in any chunking."""
+    from hierface.live.features import CausalCMVN
+
+    rng = np.random.default_rng(3)
+    X = rng.standard_normal((3, 40, 4)) + np.array([[[1.0]], [[-2.0]], [[0.5]]])
+    mean, var = (rng.standard_normal(4), 1.0 + rng.random(4)) if prior else (None, None)
+
+    def make():
+        return CausalCMVN(mean, var, prior_frames=5, horizon_frames=12) if variance else \
+            CausalCMN(mean, prior_frames=5, horizon_frames=12)
+
+    together = make()
+    got = np.concatenate([together(X[:, :1]), together(X[:, 1:17]), together(X[:, 17:])], axis=1)
+    want = np.stack([make()(x) for x in X])
+    assert_allclose(got, want, rtol=0, atol=0)
+    assert together.mean.shape == (3, 4)
+
+
 def test_causal_cmn_removes_a_constant_channel_offset_over_time():
     rng = np.random.default_rng(1)
     X = rng.standard_normal((6000, 4))

@@ -75,6 +75,18 @@ def test_mfcc_warped_matches_mfcc_per_warp():
         mfcc_warped(y, warps=[], sample_rate=SR)
 
 
+def test_kept_warped_filterbanks_are_the_filterbanks_and_read_only():
+    """The filterbanks a live stream reuses every 20 ms equal freshly built ones and cannot be changed."""
+    from hierface.speech.mfcc import _filterbanks_t
+
+    kept = _filterbanks_t(26, 512, float(SR), 0.0, None, "exact", (0.82, 1.0, 1.18))
+    assert kept is _filterbanks_t(26, 512, float(SR), 0.0, None, "exact", (0.82, 1.0, 1.18))
+    for fb_t, alpha in zip(kept, (0.82, 1.0, 1.18)):
+        assert np.array_equal(fb_t, mel_filterbank(n_mels=26, n_fft=512, sample_rate=SR, warp=alpha).T)
+        with pytest.raises(ValueError):
+            fb_t[0, 0] = 1.0
+
+
 def test_cmvn_hand_made():
     x = np.array([[1.0, 5.0, 2.0], [3.0, 5.0, 2.0], [5.0, 5.0, 8.0]])
     z = cepstral_mean_variance_normalize(x)

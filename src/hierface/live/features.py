@@ -159,18 +159,31 @@ class CausalCMN:
         self.horizon = int(horizon_frames)
         self.t = 0
 
-    def __call__(self, rows: np.ndarray) -> np.ndarray:
-        """Normalise the next rows of the stream, ``(k, d)`` -> ``(k, d)``."""
+    def _rows(self, rows: np.ndarray) -> np.ndarray:
+        """``rows`` as float ``(..., k, d)``, the statistics widened to its leading axes on first use
+        (``(W, k, d)``: one stream under W warps, each normalised on its own)."""
         X = np.asarray(rows, dtype=np.float64)
+        shape = X.shape[:-2] + X.shape[-1:]
+        for name in ("mean", "var"):
+            v = getattr(self, name, None)
+            if v is not None and v.shape != shape:
+                setattr(self, name, np.broadcast_to(v, shape).copy())
+        return X
+
+    def __call__(self, rows: np.ndarray) -> np.ndarray:
+        """Normalise the next rows of the stream, ``(k, d)`` -> ``(k, d)`` (or ``(W, k, d)``, each of
+        the W streams by its own running mean)."""
+        X = self._rows(rows)
         out = np.empty_like(X)
-        for i, x in enumerate(X):
+        for i in range(X.shape[-2]):
+            x = X[..., i, :]
             if self.mean is None:
                 self.mean = x.copy()
             else:
                 n = min(self.prior_frames + self.t + 1, self.horizon)
                 self.mean += (x - self.mean) / n
             self.t += 1
-            out[i] = x - self.mean
+            out[..., i, :] = x - self.mean
         return out
 
 
@@ -199,9 +212,10 @@ class CausalCMVN(CausalCMN):
         self.min_var = float(min_var)
 
     def __call__(self, rows: np.ndarray) -> np.ndarray:
-        X = np.asarray(rows, dtype=np.float64)
+        X = self._rows(rows)
         out = np.empty_like(X)
-        for i, x in enumerate(X):
+        for i in range(X.shape[-2]):
+            x = X[..., i, :]
             if self.mean is None:
                 self.mean, self.var = x.copy(), np.zeros_like(x)
             else:
@@ -210,7 +224,7 @@ class CausalCMVN(CausalCMN):
                 self.mean += (x - prev) / n
                 self.var += ((x - prev) * (x - self.mean) - self.var) / n
             self.t += 1
-            out[i] = (x - self.mean) / np.sqrt(np.maximum(self.var, self.min_var))
+            out[..., i, :] = (x - self.mean) / np.sqrt(np.maximum(self.var, self.min_var))
         return out
 
 
@@ -236,7 +250,9 @@ class CausalWarp:
 
     def __call__(self, candidates: np.ndarray) -> np.ndarray:
         """``(W, k, d)`` normalised rows of every warp -> the ``(k, d)`` rows of the warp chosen per frame."""
-        ll = np.stack([self.selector.frame_log_likelihood(c) for c in candidates], axis=1)  # (k, W)
+        W, k, d = candidates.shape
+        # every warp's rows in one call (a call per warp cost more than the mixture's arithmetic)
+        ll = self.selector.frame_log_likelihood(candidates.reshape(W * k, d)).reshape(W, k).T  # (k, W)
         out = np.empty(candidates.shape[1:])
         for i in range(ll.shape[0]):
             self.t += 1
@@ -331,7 +347,7 @@ class StreamingSpeech:
         if uses_warp(frontend):
             selector = speech_model.warp_selector_
             self.mfcc = StreamingMFCC(speech_model, warps=selector.warps)
-            self.cmvns = [normaliser() for _ in selector.warps]
+            self.warped = normaliser()  # (W, k, d): each warp's rows by their own running statistics
             self.warp = CausalWarp(selector, horizon_frames=cmn_options.get("horizon_frames", HORIZON_FRAMES))
         else:
             self.mfcc = StreamingMFCC(speech_model)
@@ -353,7 +369,7 @@ class StreamingSpeech:
         rows = self._floor(rows)
         if self.warp is None:
             return self.cmn(rows)
-        return self.warp(np.stack([c(r) for c, r in zip(self.cmvns, rows)]))
+        return self.warp(self.warped(rows))
 
     def _params(self, rows: np.ndarray) -> np.ndarray:
         if not self.project:

@@ -48,6 +48,7 @@ same other settings gives the same numbers as
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -452,13 +453,8 @@ def _mfcc_stack(signal: np.ndarray, warps: tuple[float, ...], options: dict) -> 
         log.warning("frame length %d exceeds n_fft %d; frames are truncated", frame_len, n_fft)
 
     win = _window(o["window"], frame_len)
-    fbs_t = [
-        mel_filterbank(
-            n_mels=n_mels, n_fft=n_fft, sample_rate=sample_rate, fmin_hz=o["fmin_hz"], fmax_hz=o["fmax_hz"],
-            filter_edges=o["filter_edges"], warp=alpha,
-        ).T
-        for alpha in warps
-    ]
+    fbs_t = _filterbanks_t(n_mels, n_fft, float(sample_rate), float(o["fmin_hz"]),
+                           None if o["fmax_hz"] is None else float(o["fmax_hz"]), o["filter_edges"], warps)
     dct = _dct_matrix(n_mels, n_mfcc)
     offsets = np.arange(frame_len)
     out = np.empty((len(warps), starts.size, n_mfcc))
@@ -476,6 +472,21 @@ def _mfcc_stack(signal: np.ndarray, warps: tuple[float, ...], options: dict) -> 
         n = np.arange(n_mfcc)
         out *= 1.0 + (lifter / 2.0) * np.sin(np.pi * n / lifter)  # 1 at n = 0: c0 / energy untouched
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _filterbanks_t(n_mels: int, n_fft: int, sample_rate: float, fmin_hz: float, fmax_hz: float | None,
+                   filter_edges: str, warps: tuple[float, ...]) -> tuple[np.ndarray, ...]:
+    """The transposed filterbank of each warp, ``(n_fft // 2 + 1, n_mels)`` each, read-only and kept:
+    a live stream asks for the same ones every 20 ms (building 13 of them cost more than the rest of
+    its speech path)."""
+    out = []
+    for alpha in warps:
+        fb_t = mel_filterbank(n_mels=n_mels, n_fft=n_fft, sample_rate=sample_rate, fmin_hz=fmin_hz,
+                              fmax_hz=fmax_hz, filter_edges=filter_edges, warp=alpha).T
+        fb_t.flags.writeable = False
+        out.append(fb_t)
+    return tuple(out)
 
 
 def _apply_floor(a: np.ndarray, floor: float | str) -> np.ndarray:
