@@ -150,6 +150,14 @@ def _concat_audio(corpus, names: Sequence[str]) -> np.ndarray:
     return np.concatenate([corpus.observation_audio(n) for n in names])
 
 
+def speech_stage_current(manifest: dict) -> bool:
+    """Whether a demo model's saved speech stage is what the demo trains now: there is one, and its front
+    end is today's default (a demo folder from before ``vtln`` became the default has a ``cmn`` stage,
+    or one without the setting, which is ``cmn`` too)."""
+    done = manifest.get("stages", {}).get("speech")
+    return done is not None and done.get("speech_frontend", THESIS_FRONTEND) == DEFAULT_FRONTEND
+
+
 def run_demo(out_dir: str | os.PathLike, *, videos: Sequence[str | os.PathLike] = (), minutes: float = 1.5,
              seed: int = 0, jobs: int = 2, progress: bool = True, hierarchy: str = "model1") -> Path:
     """Run the whole pipeline and write ``OUT/report.md``; return its path.
@@ -310,9 +318,7 @@ def _run(out: Path, lines: list[str], timings: dict, t0: float, problems: _Warni
         _say(progress, f"Learn: training hierarchical {hierarchy} (every node's shape, appearance and colour models)")
         train_hierarchy(corpus, load_spec(hierarchy), model_dir, settings=train_settings, jobs=jobs, progress=progress)
     model = HierarchicalModel.load(model_dir)
-    speech_done = model.manifest.get("stages", {}).get("speech")
-    # a demo folder from before vtln became the default front end (a stage without the setting is cmn)
-    if speech_done is None or speech_done.get("speech_frontend", THESIS_FRONTEND) != DEFAULT_FRONTEND:
+    if not speech_stage_current(model.manifest):
         _say(progress, "Learn: speech model, trajectory regressor, SAM and HMCM")
         train_speech_stage(model, **DEMO_SPEECH, seed=seed)
         model = HierarchicalModel.load(model_dir)

@@ -29,6 +29,19 @@ def test_demo_runs_every_stage(tmp_path):
         assert ev[method]["mouth_open_corr"]["mean"] > ev["mismatched_audio"]["mouth_open_corr"]["mean"], method
     assert "held_out_vs_truth_mouth_open_corr" in ev
     assert "## What went wrong" in text
+    manifest = json.loads((out / "model" / "manifest.json").read_text())
+    assert manifest["stages"]["speech"]["speech_frontend"] == "vtln"
+
+
+def test_demo_retrains_a_speech_stage_from_before_the_default_front_end():
+    """A demo folder made before vtln became the default (a cmn stage, or one without the setting) gets
+    its speech stage trained again; a stage of today's default is kept."""
+    from hierface.demo import speech_stage_current
+
+    assert speech_stage_current({"stages": {"speech": {"speech_frontend": "vtln"}}})
+    assert not speech_stage_current({"stages": {"speech": {"speech_frontend": "cmn"}}})
+    assert not speech_stage_current({"stages": {"speech": {"methods": ["regress"]}}})
+    assert not speech_stage_current({"stages": {}}) and not speech_stage_current({})
 
 
 @pytest.fixture(scope="module")
