@@ -41,8 +41,8 @@ import numpy as np
 
 from hierface.errors import HierfaceError, ModelFileError
 
-__all__ = ["FRONTENDS", "DEFAULT_FRONTEND", "THESIS_FRONTEND", "VTLN_WARPS", "FrontendError", "check_frontend", "uses_warp",
-           "uses_variance", "uses_phones", "streamable", "PHONE_SCALE", "ENERGY_RANGE", "floor_energy",
+__all__ = ["FRONTENDS", "DEFAULT_FRONTEND", "THESIS_FRONTEND", "VTLN_WARPS", "FrontendError", "check_frontend",
+           "uses_warp", "uses_variance", "uses_phones", "streamable", "PHONE_SCALE", "ENERGY_RANGE", "floor_energy",
            "WarpSelector"]
 
 #: front-end name -> one line for help texts
