@@ -39,8 +39,38 @@ def test_frontend_feeds_hmcm_sam_and_regressor(frontend, tmp_path):
         assert_allclose(again.predict(probe, 16000, method=m, n_frames=150), want, atol=1e-9)
     if frontend != "cmn":  # a different front end gives the synthesisers different speech
         cmn = SpeechSynthesiser.fit(obs, node="mouth", methods=["sam"], n_states=4, n_clusters=4,
-                                    regress_options={"model": "ridge"})
+                                    speech_frontend="cmn", regress_options={"model": "ridge"})
         assert not np.allclose(cmn.speech_params(probe, 16000, n_frames=150)[:, 0], S[:, 0])
+
+
+@pytest.mark.parametrize("frontend", ["vtln", "vtln-cmvn"])
+def test_warping_front_end_trains_on_audio_read_twice_not_held(frontend):
+    """A warping front end's training set is the one fitting on the signals gives (the speech model and
+    every observation's speech parameters), while each observation's audio is read twice, once per
+    pass, and none is kept between the passes."""
+    from hierface.speech.model import SpeechModel
+    from hierface.synthesis.pipeline import build_training_set
+
+    reads = []
+
+    def reader(audio, name):
+        def read():
+            reads.append(name)
+            return audio
+        return read
+
+    plain = _observations()
+    lazy = [Observation(o.name, o.appearance, reader(o.audio, o.name), o.audio_rate, o.fps) for o in plain]
+    data, model = build_training_set(lazy, speech_options={"frontend": frontend})
+    assert sorted(reads) == sorted([o.name for o in plain] * 2)
+    assert reads[:len(plain)] == [o.name for o in plain]  # every first read before any second one
+    lengths = [len(a) for a in data.appearance]
+    want = SpeechModel(frontend=frontend).fit([o.audio for o in plain], sample_rate=16000, n_frames=lengths)
+    assert_allclose(model.pca_.mean_, want.pca_.mean_, rtol=0, atol=1e-12)
+    assert model.n_components_ == want.n_components_ and model.n_frames_ == want.n_frames_
+    assert_allclose(model.training_warps_, want.training_warps_)
+    for S, o, n in zip(data.speech, plain, lengths):
+        assert_allclose(S, want.transform(o.audio, sample_rate=16000, n_frames=n), rtol=0, atol=1e-10)
 
 
 @pytest.mark.parametrize("frontend", ["cmn", "cmvn", "vtln-cmvn"])

@@ -258,7 +258,7 @@ class SpeechModel:
 
     def _as_features(self, rec: np.ndarray, *, sample_rate: int | None, n_frames: int | None, index: int,
                      phones: bool = True) -> np.ndarray:
-        a = np.asarray(rec)
+        a = np.asarray(rec() if callable(rec) else rec)
         if a.ndim == 1:
             if sample_rate is None:
                 raise ValueError("sample_rate= is required when recordings are audio signals")
@@ -295,7 +295,10 @@ class SpeechModel:
         recordings : sequence of arrays
             Mono signals ``(n,)`` at ``sample_rate``, or precomputed MFCC
             tracks ``(T, n_mfcc)`` (CMN is applied to each track here; it is
-            idempotent, so already-normalised tracks are unchanged).
+            idempotent, so already-normalised tracks are unchanged); or functions
+            of no arguments that return a signal, called each time it is needed
+            (the VTLN front ends read each recording twice), so that no more than
+            one recording's audio is held at a time.
         sample_rate : int, optional
             Rate of the signals in Hz (required for signals).
         n_frames : sequence of int or None, optional
@@ -305,6 +308,24 @@ class SpeechModel:
         -------
         self
         """
+        self.fit_features_of(recordings, sample_rate=sample_rate, n_frames=n_frames)
+        return self
+
+    def fit_features_of(
+        self,
+        recordings: Sequence[np.ndarray],
+        *,
+        sample_rate: int | None = None,
+        n_frames: Sequence[int | None] | None = None,
+        unwarped: Sequence[np.ndarray] | None = None,
+    ) -> list[np.ndarray]:
+        """:meth:`fit`, returning each recording's normalised features as the fitted model gives them
+        (what :meth:`features` of that recording gives now; :meth:`project_features` turns them into
+        the speech parameters :meth:`transform` gives), so that a caller need not read them again.
+
+        ``unwarped`` (VTLN front ends): the recordings' first-pass features, computed beforehand by
+        :meth:`features` with ``phones=False`` on a model not fitted yet (the training speaker's own
+        scale); then each recording is read only once more, for its warp."""
         recordings = list(recordings)
         if not recordings:
             raise AudioError("no recordings given; the speech model needs at least one")
@@ -313,11 +334,17 @@ class SpeechModel:
         if n_frames is not None and len(n_frames) != len(recordings):
             raise ValueError(f"n_frames has {len(n_frames)} entries for {len(recordings)} recordings")
         warp = self.cmn and uses_warp(self.frontend)
-        tracks = [
-            self._as_features(r, sample_rate=sample_rate, n_frames=None if n_frames is None else n_frames[i], index=i,
-                              phones=not warp)
-            for i, r in enumerate(recordings)
-        ]
+        if unwarped is not None:
+            if not warp or len(unwarped) != len(recordings):
+                raise ValueError(f"unwarped features are for a VTLN front end, one per recording "
+                                 f"({len(unwarped)} for {len(recordings)}, front end {self.frontend})")
+            tracks = [np.asarray(t, np.float64) for t in unwarped]
+        else:
+            tracks = [
+                self._as_features(r, sample_rate=sample_rate, n_frames=None if n_frames is None else n_frames[i],
+                                  index=i, phones=not warp)
+                for i, r in enumerate(recordings)
+            ]
         X = np.concatenate(tracks, axis=0)
         if X.shape[0] < 2:
             raise AudioError("the recordings give fewer than 2 speech frames; give more speech")
@@ -333,7 +360,8 @@ class SpeechModel:
             X = np.concatenate(tracks, axis=0)
             self.training_warps_ = np.asarray(warps)
             log.info("VTLN: training warps %s", dict(zip(*np.unique(np.round(warps, 2), return_counts=True))))
-        return self._fit_pca(X, n_recordings=len(tracks))
+        self._fit_pca(X, n_recordings=len(tracks))
+        return tracks
 
     def fit_features(self, tracks: Sequence[np.ndarray]) -> "SpeechModel":
         """:meth:`fit` on the recordings' :meth:`features`, computed beforehand (one recording's audio at a

@@ -20,6 +20,7 @@ and saves them as pickle-free ``.npz`` files in one folder.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -175,10 +176,13 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
     One observation's audio is in memory at a time: it is read, resampled, and turned into its
     normalised MFCCs (and the regressor's features), which the speech model is then fitted on and
     projects (the same numbers as fitting on the signals and transforming them, since both compute
-    these MFCCs). Only the front ends that warp the filterbank per recording (``vtln``, ``phones``)
-    need the signals again after the fit; for them the 16 kHz signals are kept until then."""
+    these MFCCs). The front ends that warp the filterbank per recording (``vtln``, ``phones``) need
+    each signal twice, before and after the training speaker's mixture is fitted: the first pass's
+    features are computed as the audio is read, and each observation's audio is read again for the
+    second, so that they, too, hold one observation's audio at a time (holding the 16 kHz signals
+    would be 230 MB of float32 for an hour of speech)."""
     kept: list[tuple[str, np.ndarray, int, np.ndarray, np.ndarray]] = []
-    signals: list[np.ndarray] = []  # 16 kHz signals, only for a warping front end
+    readers: list[Callable[[], np.ndarray]] = []  # 16 kHz signals read again, only for a warping front end
     mfccs: list[np.ndarray] = []  # normalised MFCCs, (T, n_mfcc), to fit the speech model on
     speech: list[np.ndarray] = []  # speech parameters, when the speech model is given
     features: list[np.ndarray] = []
@@ -201,8 +205,9 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
         kept.append((obs.name, a50, len(a50), app, silence_labels(obs, sig, len(a50))))
         if speech_model is not None:
             speech.append(speech_model.transform(sig, sample_rate=SPEECH_RATE, n_frames=len(a50)))
-        elif warp:
-            signals.append(sig)
+        elif warp:  # the first pass now (the speaker's own scale), the warped second pass after the fit
+            mfccs.append(front.features(sig, sample_rate=SPEECH_RATE, n_frames=len(a50), phones=False))
+            readers.append(functools.partial(_speech_signal_of, obs))
         else:
             mfccs.append(front.features(sig, sample_rate=SPEECH_RATE, n_frames=len(a50)))
         if fm is not None and not warp:
@@ -214,9 +219,11 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
         raise ModelFileError("fewer than 2 usable observations for the speech models; is the corpus long enough?")
     lengths = [k[2] for k in kept]
     if speech_model is None and warp:
-        speech_model = front.fit(signals, sample_rate=SPEECH_RATE, n_frames=lengths)
-        speech = [speech_model.transform(x, sample_rate=SPEECH_RATE, n_frames=n) for x, n in zip(signals, lengths)]
-        del signals
+        tracks = front.fit_features_of(readers, sample_rate=SPEECH_RATE, n_frames=lengths, unwarped=mfccs)
+        del mfccs
+        speech_model = front
+        speech = [speech_model.project_features(t) for t in tracks]
+        del tracks
     elif speech_model is None:
         speech_model = front.fit_features(mfccs)
         speech = [speech_model.project_features(m) for m in mfccs]
@@ -225,6 +232,11 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
     fps = float(observations[0].fps) if observations else 25.0
     return (TrainingSet([k[0] for k in kept], [k[1] for k in kept], speech, skipped, [k[3] for k in kept], fps,
                         [k[4] for k in kept], features), speech_model)
+
+
+def _speech_signal_of(obs: Observation) -> np.ndarray:
+    """``obs``'s audio at :data:`SPEECH_RATE` (read now, if it is read on demand)."""
+    return speech_signal(obs.signal(), obs.audio_rate)
 
 
 def silence_labels(obs: Observation, signal: np.ndarray, n_frames: int) -> np.ndarray:
