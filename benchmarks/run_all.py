@@ -117,14 +117,16 @@ STATIC = [
      "HMCM 0.761 / 0.795)", "other clip's speech r 0.263", "AMD EPYC, 2 CPUs, load 8-11", "2026-12-18 03:20",
      "1652d17",
      "`.venv/bin/python -m pytest -s tests/synthesis/test_truth_opening.py`"),
-    ("Test suite, fresh clone (CI=true)", "**1062 passed**, 1 skipped in **655 s** of pytest (15.6 min with the "
-     "install)", "972c1bf, same host, 2026-12-23 23:49: 1043 passed in 708 s; 2-core VM, 2026-12-12: 565 passed in "
-     "400 s", "AMD EPYC, 2 CPUs, load 0.3-2", "2026-12-24 02:25", "9690835", "`CI=true bash .ci/run`"),
-    ("Demo (`make demo`, fresh clone)", "**1 min 54 s** after `make test`'s install (4 min 42 s with it at eddf0ff), "
-     "exit 0, 1.84 GiB peak; default `select` mouth vs the generator's true opening r = 0.783 (its 3 held-out "
-     "sentences; 0.802 at eddf0ff, before the perceptrons stopped on held-out observations; six 3-sentence "
-     "splits of the same speaker average 0.808)", "2-core VM, 2026-12-12: 2 min 56 s (HMCM r 0.765)",
-     "AMD EPYC, 2 CPUs, load ~1", "2026-12-24 02:27", "9690835", "`make demo`"),
+    ("Test suite, fresh clone (CI=true)", "**1084 passed**, 1 skipped in **953 s** of pytest (17.3 min with the "
+     "install)", "b9cfa20, same host, same day: 1080 passed in 766 s; 9690835, 2026-12-24 02:25: 1062 passed in "
+     "655 s; 2-core VM, 2026-12-12: 565 passed in 400 s", "AMD EPYC, 2 CPUs, load ~1.3", "2026-12-24 05:26",
+     "c00aba8", "`CI=true bash .ci/run`"),
+    ("Demo (`make demo`, fresh clone)", "**2 min 52 s** after `make test`'s install, exit 0, 1.77 GiB peak; default "
+     "`select` mouth vs the generator's true opening r = 0.784 (its 3 held-out sentences; `vtln` front end, the "
+     "default since 6830036; 0.783 with `cmn` at 9690835; six 3-sentence splits of the same speaker average 0.808)",
+     "b9cfa20, same host, same day: 2 min 33 s and 2 min 16 s, r 0.784; 9690835: 1 min 54 s; 2-core VM, "
+     "2026-12-12: 2 min 56 s (HMCM r 0.765)", "AMD EPYC, 2 CPUs, load ~1.3", "2026-12-24 05:29", "c00aba8",
+     "`make demo`"),
 ]
 
 
