@@ -85,6 +85,7 @@ def measure(model, synth, signal: np.ndarray, fps: float) -> dict:
     pauses = energy_silence(signal, sample_rate=RATE, n_frames=n, rate=fps, min_frames=int(round(MIN_PAUSE_S * fps)))
     out = {"seconds": round(len(signal) / RATE, 2), "pause_frames": int(pauses.sum()), "frames": n, "methods": {}}
     reg = synth.synths.get("regress")
+    saved_gate = None if reg is None else reg.rest_gate
     for method in ("regress", "select", "hmcm"):
         base = "regress" if method == "select" else method
         if base not in synth.synths:
@@ -98,7 +99,7 @@ def measure(model, synth, signal: np.ndarray, fps: float) -> dict:
             out["methods"][key] = {"pause_px": float(np.mean(op[pauses])) if pauses.any() else None,
                                    "speech_px": float(np.mean(op[~pauses]))}
         if reg is not None:
-            reg.rest_gate = True
+            reg.rest_gate = saved_gate
     return out
 
 

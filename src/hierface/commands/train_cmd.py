@@ -13,7 +13,7 @@ import logging
 from pathlib import Path
 
 from hierface.cluster.dask_run import add_cluster_options
-from hierface.speech.frontend import DEFAULT_FRONTEND, FRONTENDS
+from hierface.speech.frontend import DEFAULT_FRONTEND, FRONTENDS, THESIS_FRONTEND
 
 log = logging.getLogger("hierface")
 
@@ -206,7 +206,7 @@ def _train_speech(model, args: argparse.Namespace) -> None:
               "speech_n_mfcc": args.speech_mfcc}
     # of a stage saved without them; the regressor's own settings (its input among them) are compared with
     # the saved regressor's below (_regressor_changes)
-    defaults = {"speech_deltas": 0, "speech_frontend": "cmn", "speech_n_mfcc": 13}
+    defaults = {"speech_deltas": 0, "speech_frontend": THESIS_FRONTEND, "speech_n_mfcc": 13}
     done = model.manifest.get("stages", {}).get("speech")
     if done and all((sorted(done.get(k, [])) == sorted(v)) if k == "methods" else
                     done.get(k, defaults.get(k)) == v for k, v in wanted.items()
@@ -224,10 +224,10 @@ def _train_speech(model, args: argparse.Namespace) -> None:
                   "retraining them")
         else:
             print("speech synthesisers: files damaged or from an interrupted run; retraining them")
-    elif done and done.get("speech_frontend", defaults["speech_frontend"]) != args.speech_frontend:
+    elif done and (saved_frontend := done.get("speech_frontend", THESIS_FRONTEND)) != args.speech_frontend:
         # e.g. a model trained before vtln became the default: say why minutes of work start again
-        print(f"speech synthesisers: trained with the {done.get('speech_frontend', defaults['speech_frontend'])} "
-              f"speech front end, this command fits {args.speech_frontend} (--speech-frontend); retraining them")
+        print(f"speech synthesisers: trained with the {saved_frontend} speech front end, this command fits "
+              f"{args.speech_frontend} (--speech-frontend); retraining them")
     say = None if args.quiet else (lambda m: print(m, flush=True))
     synth = train_speech_stage(model, methods=methods, n_states=args.states, n_clusters=args.states,
                                appearance_energy=args.synth_energy, speech_deltas=args.speech_deltas,

@@ -150,6 +150,8 @@ class CausalCMN:
     horizon_frames : the running mean's memory once the stream is long, frames (default 1500 = 30 s)
     """
 
+    _STATS = ("mean",)  # the running statistics, widened together by _rows
+
     def __init__(self, prior_mean: np.ndarray | None, *, prior_frames: int = PRIOR_FRAMES,
                  horizon_frames: int = HORIZON_FRAMES) -> None:
         if horizon_frames < 1 or prior_frames < 0:
@@ -164,8 +166,8 @@ class CausalCMN:
         (``(W, k, d)``: one stream under W warps, each normalised on its own)."""
         X = np.asarray(rows, dtype=np.float64)
         shape = X.shape[:-2] + X.shape[-1:]
-        for name in ("mean", "var"):
-            v = getattr(self, name, None)
+        for name in self._STATS:
+            v = getattr(self, name)
             if v is not None and v.shape != shape:
                 setattr(self, name, np.broadcast_to(v, shape).copy())
         return X
@@ -202,6 +204,8 @@ class CausalCMVN(CausalCMN):
     prior_frames, horizon_frames : as :class:`CausalCMN`
     min_var : floor of the variance
     """
+
+    _STATS = ("mean", "var")
 
     def __init__(self, prior_mean: np.ndarray | None, prior_var: np.ndarray | None, *,
                  prior_frames: int = PRIOR_FRAMES, horizon_frames: int = HORIZON_FRAMES,

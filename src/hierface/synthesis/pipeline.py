@@ -196,7 +196,7 @@ def build_training_set(observations: Sequence[Observation], speech_model: Speech
             skipped[obs.name] = f"{missing:.0%} of frames have no parameters (no face, or not used to train the model)"
             continue
         a50 = to_param_rate(app, fps=obs.fps)
-        sig = speech_signal(obs.signal(), obs.audio_rate)
+        sig = _speech_signal_of(obs)
         try:
             check_speech(sig, sample_rate=SPEECH_RATE, source=obs.name)
         except AudioError as exc:
